@@ -1,0 +1,434 @@
+"""The capture folder: what a user brings (``docs/data-format.md``).
+
+::
+
+    capture/
+      calibration.json          camera model + T_cam_from_depth (+ depth_scale_m)
+      images/<stem>.png|.jpg    RGB from the camera
+      clouds/<stem>.pcd|.ply|.bin|.npy   points in the depth sensor's frame, metres
+      depth/<stem>.png          (instead of clouds/) uint16 depth aligned to the camera
+      annotations.json          COCO detection JSON (Roboflow export)
+
+This module reads and checks it: :func:`load_calibration` /
+:func:`save_calibration`, :func:`read_cloud`, and :func:`load_capture`, which
+checks the whole folder up front so a later stage fails on no input it has not
+seen. Every problem is a :class:`~rgbdman.files.DataError` naming the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rgbdman.files import DataError, atomic_write_json, image_size, read_json
+from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
+
+CLOUD_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+PathLike = str | os.PathLike[str]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Contents of ``calibration.json``.
+
+    Attributes:
+        camera: the RGB camera's intrinsics.
+        T_cam_from_depth: ``(4, 4)`` rigid transform, metres; maps a point in the
+            depth sensor's frame into the camera frame.
+        depth_scale_m: metres per unit of the uint16 ``depth/`` PNGs (only needed
+            when the capture has ``depth/``).
+        extra: every other key of the file, kept as read and written back.
+    """
+
+    camera: Camera
+    T_cam_from_depth: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    depth_scale_m: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON object of ``calibration.json`` (extra keys included)."""
+        cam = self.camera
+        out: dict[str, Any] = copy.deepcopy(self.extra)
+        camera_extra = out.pop("camera", {}) if isinstance(out.get("camera"), dict) else {}
+        out["camera"] = {
+            **camera_extra,
+            "model": cam.model,
+            "width": cam.width_px,
+            "height": cam.height_px,
+            "K": cam.K_px.tolist(),
+            "dist": cam.dist.tolist(),
+        }
+        out["T_cam_from_depth"] = np.asarray(self.T_cam_from_depth).tolist()
+        if self.depth_scale_m is not None:
+            out["depth_scale_m"] = self.depth_scale_m
+        return out
+
+    @classmethod
+    def from_json(cls, obj: Any, *, source: PathLike = "calibration.json") -> Calibration:
+        """Parse and check a ``calibration.json`` object; errors name ``source``."""
+        if not isinstance(obj, dict):
+            raise DataError(source, "must hold a JSON object")
+        cam = obj.get("camera")
+        if not isinstance(cam, dict):
+            raise DataError(source, "missing field 'camera' (an object with model, width, height, K, dist)")
+        for key in ("model", "width", "height", "K"):
+            if key not in cam:
+                raise DataError(source, f"missing field 'camera.{key}'")
+        if cam["model"] not in CAMERA_MODELS:
+            raise DataError(
+                source, f"camera.model must be one of {list(CAMERA_MODELS)}, got {cam['model']!r}"
+            )
+        if "T_cam_from_depth" not in obj:
+            raise DataError(source, "missing field 'T_cam_from_depth' (4x4, metres, depth sensor -> camera)")
+        try:
+            camera = Camera(
+                model=cam["model"],
+                width_px=_as_int(cam["width"], "camera.width"),
+                height_px=_as_int(cam["height"], "camera.height"),
+                K_px=np.asarray(cam["K"], dtype=np.float64),
+                dist=np.asarray(cam.get("dist", []), dtype=np.float64),
+            )
+            T = check_rigid(np.asarray(obj["T_cam_from_depth"], dtype=np.float64), name="T_cam_from_depth")
+        except (ValueError, TypeError) as e:
+            raise DataError(source, str(e)) from None
+        scale = obj.get("depth_scale_m")
+        if scale is not None and (not isinstance(scale, int | float) or not scale > 0):
+            raise DataError(source, f"depth_scale_m must be a positive number, got {scale!r}")
+        extra = {k: v for k, v in obj.items() if k not in ("T_cam_from_depth", "depth_scale_m")}
+        extra["camera"] = {k: v for k, v in cam.items() if k not in ("model", "width", "height", "K", "dist")}
+        if not extra["camera"]:
+            del extra["camera"]
+        return cls(camera, T, None if scale is None else float(scale), extra)
+
+
+def load_calibration(path: PathLike) -> Calibration:
+    """Read and check ``calibration.json``."""
+    return Calibration.from_json(read_json(path), source=path)
+
+
+def save_calibration(calibration: Calibration, path: PathLike) -> None:
+    """Write ``calibration.json`` atomically."""
+    atomic_write_json(path, calibration.to_json())
+
+
+def load_kitti_calibration(path: PathLike, *, width_px: int, height_px: int) -> Calibration:
+    """Calibration of KITTI's left colour camera (``image_2``) from a KITTI object ``calib/*.txt``.
+
+    KITTI projects a Velodyne point ``X`` as ``P2 @ R0_rect @ Tr_velo_to_cam @ X``.
+    ``P2 = K [I | t]`` (rectified camera 2, offset from camera 0 by ``t``), so
+    ``K = P2[:, :3]`` and ``T_cam_from_depth = [I | K^-1 P2[:, 3]] @ R0_rect @ Tr_velo_to_cam``.
+    The images are rectified: no distortion.
+    """
+    values: dict[str, NDArray[np.float64]] = {}
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise DataError(path, f"cannot read ({e.strerror})") from None
+    for line in text.splitlines():
+        if ":" in line:
+            key, rest = line.split(":", 1)
+            try:
+                values[key.strip()] = np.array([float(v) for v in rest.split()])
+            except ValueError:
+                raise DataError(path, f"line {key!r} is not a list of numbers") from None
+    for key, n in (("P2", 12), ("R0_rect", 9), ("Tr_velo_to_cam", 12)):
+        if key not in values or values[key].size != n:
+            raise DataError(path, f"missing or malformed {key} (expected {n} numbers)")
+    P2 = values["P2"].reshape(3, 4)
+    K = P2[:, :3]
+    T_rect2_from_rect0 = np.eye(4)
+    T_rect2_from_rect0[:3, 3] = np.linalg.solve(K, P2[:, 3])
+    R0 = np.eye(4)
+    R0[:3, :3] = values["R0_rect"].reshape(3, 3)
+    Tr = np.eye(4)
+    Tr[:3, :] = values["Tr_velo_to_cam"].reshape(3, 4)
+    T = T_rect2_from_rect0 @ R0 @ Tr
+    # R0_rect and Tr are given to 7 digits: re-orthonormalise the rotation.
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = U @ Vt
+    return Calibration(Camera("pinhole", width_px, height_px, K), check_rigid(T, name="KITTI T"))
+
+
+def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
+    """Read a point cloud as ``(N, 3)`` float32 metres in the sensor's frame.
+
+    Formats: PCD (ascii, binary, binary_compressed; via pypcd4), PLY (ascii
+    and binary; via plyfile), KITTI ``.bin`` (float32 x y z reflectance) and
+    ``.npy`` (``(N, 3+)``, first three columns x y z). Extra fields are ignored.
+
+    Returns:
+        The finite points and the number of non-finite (NaN/inf) points dropped.
+
+    Raises:
+        DataError: unreadable, unsupported, malformed, or no finite point.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_SUFFIXES:
+        raise DataError(path, f"unsupported point-cloud format {suffix!r}; use one of {CLOUD_SUFFIXES}")
+    if not path.is_file():
+        raise DataError(path, "file not found")
+    try:
+        xyz = _READERS[suffix](path)
+    except DataError:
+        raise
+    except Exception as e:  # a third-party parser's error: name the file, keep the reason
+        raise DataError(
+            path, f"cannot parse {suffix[1:].upper()} point cloud ({type(e).__name__}: {e})"
+        ) from None
+    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    finite = np.isfinite(xyz).all(axis=1)
+    n_bad = int(xyz.shape[0] - np.count_nonzero(finite))
+    if n_bad:
+        xyz = xyz[finite]
+    if xyz.shape[0] == 0:
+        what = "has no points" if n_bad == 0 else f"has no finite points ({n_bad} NaN/inf)"
+        raise DataError(path, what)
+    return np.ascontiguousarray(xyz), n_bad
+
+
+def _read_pcd(path: Path) -> NDArray[np.floating]:
+    from pypcd4 import PointCloud
+
+    pc = PointCloud.from_path(path)
+    missing = [f for f in ("x", "y", "z") if f not in pc.fields]
+    if missing:
+        raise DataError(path, f"PCD has no field(s) {missing} (fields: {list(pc.fields)})")
+    return pc.numpy(("x", "y", "z"))
+
+
+def _read_ply(path: Path) -> NDArray[np.floating]:
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(path))
+    if "vertex" not in ply:
+        raise DataError(path, "PLY has no 'vertex' element")
+    v = ply["vertex"]
+    names = v.data.dtype.names or ()
+    missing = [f for f in ("x", "y", "z") if f not in names]
+    if missing:
+        raise DataError(path, f"PLY vertices have no propert(ies) {missing} (have: {list(names)})")
+    return np.stack([v["x"], v["y"], v["z"]], axis=1)
+
+
+def _read_kitti_bin(path: Path) -> NDArray[np.floating]:
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % 4:
+        raise DataError(
+            path,
+            f"KITTI .bin must hold float32 (x, y, z, reflectance) records; "
+            f"size {raw.size * 4} bytes is not a multiple of 16",
+        )
+    return raw.reshape(-1, 4)[:, :3]
+
+
+def _read_npy(path: Path) -> NDArray[np.floating]:
+    arr = np.load(path, allow_pickle=False)
+    if arr.ndim != 2 or arr.shape[1] < 3 or not np.issubdtype(arr.dtype, np.number):
+        raise DataError(path, f".npy cloud must be a numeric (N, 3+) array, got {arr.dtype} {arr.shape}")
+    return arr[:, :3]
+
+
+_READERS = {".pcd": _read_pcd, ".ply": _read_ply, ".bin": _read_kitti_bin, ".npy": _read_npy}
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One annotated scene of a capture: its image and its cloud or aligned depth."""
+
+    stem: str
+    image_id: int
+    image_path: Path
+    cloud_path: Path | None
+    depth_path: Path | None
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A checked capture folder (see :func:`load_capture`).
+
+    Attributes:
+        root: the folder.
+        calibration: its ``calibration.json``.
+        frames: the annotated images in ``annotations.json`` order.
+        coco: the annotations, checked (categories, ids, sizes), as read.
+        categories: ``[{"id", "name"}, ...]`` of the object classes (Roboflow's
+            unused dataset-level category removed, see :func:`object_categories`).
+    """
+
+    root: Path
+    calibration: Calibration
+    frames: tuple[Frame, ...]
+    coco: dict[str, Any]
+    categories: tuple[dict[str, Any], ...]
+
+
+def object_categories(coco: dict[str, Any]) -> list[dict[str, Any]]:
+    """The categories that are object classes.
+
+    Roboflow exports add one category named after the project (usually id 0)
+    that is the ``supercategory`` of all the others and has no annotation;
+    it is left out. Other categories are kept, sorted by id.
+
+    Example:
+        >>> coco = {"categories": [{"id": 0, "name": "parts", "supercategory": "none"},
+        ...                        {"id": 1, "name": "nut", "supercategory": "parts"}],
+        ...         "annotations": [{"category_id": 1}]}
+        >>> [c["name"] for c in object_categories(coco)]
+        ['nut']
+    """
+    cats = sorted(coco["categories"], key=lambda c: c["id"])
+    used = {a["category_id"] for a in coco["annotations"]}
+    supers = {c.get("supercategory") for c in cats}
+    return [
+        {"id": int(c["id"]), "name": str(c["name"])}
+        for c in cats
+        if not (c["id"] not in used and c["name"] in supers and len(cats) > 1)
+    ]
+
+
+def load_capture(root: PathLike) -> Capture:
+    """Read and check a capture folder before anything is computed from it.
+
+    Checks: ``calibration.json`` (fields, rigid T), ``annotations.json`` (COCO
+    structure, unique ids, every ``category_id`` known, every ``image_id``
+    known, boxes of 4 numbers), every annotated image present with the size
+    the annotations and the calibration give, and a cloud or aligned depth
+    map beside each (with ``depth_scale_m`` when depth maps are used).
+
+    Raises:
+        DataError: naming the file and the problem (missing files are listed).
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(root, "capture folder not found")
+    calib_path = root / "calibration.json"
+    if not calib_path.exists():
+        raise DataError(
+            calib_path,
+            "file not found (a capture needs its calibration; `rgbdman calibrate` writes one)",
+        )
+    calibration = load_calibration(calib_path)
+    ann_path = root / "annotations.json"
+    coco = _check_coco(read_json(ann_path), ann_path)
+    cam = calibration.camera
+
+    frames: list[Frame] = []
+    missing: list[str] = []
+    seen_stems: dict[str, int] = {}
+    for img in coco["images"]:
+        image_path = _resolve_image(root, img["file_name"])
+        stem = Path(img["file_name"]).stem
+        if stem in seen_stems:
+            raise DataError(
+                ann_path, f"images {seen_stems[stem]} and {img['id']} share the file stem {stem!r}"
+            )
+        seen_stems[stem] = img["id"]
+        if image_path is None:
+            missing.append(f"image for {img['file_name']!r} (looked in {root} and {root / 'images'})")
+            continue
+        cloud = next(
+            (
+                root / "clouds" / f"{stem}{s}"
+                for s in CLOUD_SUFFIXES
+                if (root / "clouds" / f"{stem}{s}").is_file()
+            ),
+            None,
+        )
+        depth = root / "depth" / f"{stem}.png"
+        depth_path = depth if depth.is_file() else None
+        if cloud is None and depth_path is None:
+            missing.append(
+                f"cloud or depth for {stem!r} (clouds/{stem}.{{pcd,ply,bin,npy}} or depth/{stem}.png)"
+            )
+            continue
+        w, h = image_size(image_path)
+        if (w, h) != (img["width"], img["height"]):
+            raise DataError(image_path, f"is {w}x{h} but {ann_path.name} says {img['width']}x{img['height']}")
+        if (w, h) != cam.size:
+            raise DataError(
+                image_path, f"is {w}x{h} but calibration.json's camera is {cam.width_px}x{cam.height_px}"
+            )
+        if cloud is None and calibration.depth_scale_m is None:
+            raise DataError(
+                calib_path, f"depth/{stem}.png needs 'depth_scale_m' (metres per unit) in calibration.json"
+            )
+        frames.append(Frame(stem, int(img["id"]), image_path, cloud, depth_path if cloud is None else None))
+    if missing:
+        shown = "; ".join(missing[:10]) + (f"; and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise DataError(ann_path, f"{len(missing)} annotated image(s) lack files: {shown}")
+    if not frames:
+        raise DataError(ann_path, "lists no images")
+    return Capture(root, calibration, tuple(frames), coco, tuple(object_categories(coco)))
+
+
+def _resolve_image(root: Path, file_name: str) -> Path | None:
+    for candidate in (root / file_name, root / "images" / Path(file_name).name):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
+    if not isinstance(coco, dict):
+        raise DataError(path, "COCO JSON must be an object")
+    for key in ("images", "annotations", "categories"):
+        if not isinstance(coco.get(key), list):
+            raise DataError(path, f"COCO JSON needs a list '{key}'")
+    cat_ids: set[int] = set()
+    for c in coco["categories"]:
+        if not isinstance(c, dict) or "id" not in c or "name" not in c:
+            raise DataError(path, f"category {c!r} needs 'id' and 'name'")
+        if c["id"] in cat_ids:
+            raise DataError(path, f"category id {c['id']} appears twice")
+        cat_ids.add(c["id"])
+    image_ids: set[int] = set()
+    for img in coco["images"]:
+        for key in ("id", "file_name", "width", "height"):
+            if not isinstance(img, dict) or key not in img:
+                raise DataError(path, f"image {img!r} needs '{key}'")
+        if img["id"] in image_ids:
+            raise DataError(path, f"image id {img['id']} appears twice")
+        image_ids.add(img["id"])
+    ann_ids: set[int] = set()
+    for a in coco["annotations"]:
+        for key in ("id", "image_id", "category_id", "bbox"):
+            if not isinstance(a, dict) or key not in a:
+                raise DataError(path, f"annotation {a!r} needs '{key}'")
+        if a["id"] in ann_ids:
+            raise DataError(path, f"annotation id {a['id']} appears twice")
+        ann_ids.add(a["id"])
+        if a["category_id"] not in cat_ids:
+            raise DataError(
+                path,
+                f"annotation {a['id']} has category_id {a['category_id']}, which is not among "
+                f"the categories {sorted(cat_ids)}",
+            )
+        if a["image_id"] not in image_ids:
+            raise DataError(
+                path, f"annotation {a['id']} refers to image_id {a['image_id']}, which is not listed"
+            )
+        box = a["bbox"]
+        if (
+            not isinstance(box, list)
+            or len(box) != 4
+            or not all(isinstance(v, int | float) and math.isfinite(v) for v in box)
+        ):
+            raise DataError(
+                path, f"annotation {a['id']} has bbox {box!r}; expected [x, y, width, height] in pixels"
+            )
+    return coco
+
+
+def _as_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    return int(value)

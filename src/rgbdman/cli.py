@@ -1,0 +1,84 @@
+"""The ``rgbdman`` command: one subcommand per pipeline stage.
+
+Each subcommand parses its flags into keyword arguments of the stage's
+function and prints where its results went. Bad input exits with status 2
+and one line naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from rgbdman import __version__
+from rgbdman.files import DataError
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _build_dataset(args: argparse.Namespace) -> int:
+    from rgbdman.dataset import build_dataset
+
+    manifest = build_dataset(args.capture, args.out, seed=args.seed, progress=not args.quiet)
+    splits = ", ".join(f"{k} {v['images']}" for k, v in manifest["splits"].items())
+    depth = manifest["depth"]
+    print(f"dataset: {Path(args.out) / 'dataset.json'}")
+    print(f"  images: {splits}; classes: {len(manifest['classes'])}")
+    print(
+        f"  depth range: {depth['d_min_m']:.3f} .. {depth['d_max_m']:.3f} m; "
+        f"valid depth pixels: {100 * manifest['stats']['depth_valid_fraction']:.1f} %"
+    )
+    print(
+        f"  boxes clipped: {manifest['stats']['boxes_clipped']}, "
+        f"dropped: {manifest['stats']['boxes_dropped']}; "
+        f"NaN/inf points dropped: {manifest['stats']['points_nonfinite_dropped']}"
+    )
+    return 0
+
+
+def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
+    parser = argparse.ArgumentParser(
+        prog="rgbdman",
+        description="RGB + point-cloud detection of manufacturing parts (see README.md).",
+    )
+    parser.add_argument("--version", action="version", version=f"rgbdman {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    handlers: dict[str, Handler] = {}
+
+    p = sub.add_parser(
+        "build-dataset",
+        help="project clouds into the camera and write the fused RGB-D dataset",
+        description="Build the fused RGB-D dataset (RGBA PNGs, metric depth, COCO splits, manifest) "
+        "from a capture folder (docs/data-format.md).",
+    )
+    p.add_argument(
+        "capture",
+        type=Path,
+        help="capture folder (calibration.json, images/, clouds/ or depth/, annotations.json)",
+    )
+    p.add_argument(
+        "out", type=Path, help="dataset folder to write (resumed if a build of the same inputs was stopped)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the random train/val/test split (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    handlers["build-dataset"] = _build_dataset
+    return parser, handlers
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, handlers = _parser()
+    args = parser.parse_args(argv)
+    try:
+        return handlers[args.command](args)
+    except DataError as e:
+        print(f"rgbdman {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"rgbdman {args.command}: interrupted; re-run the same command to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
