@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_K
 from plyfile import PlyData, PlyElement
 from pypcd4 import Encoding, PointCloud
+from tiny_capture import TINY_K
 
 from rgbdman.capture import (
     Calibration,

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_H, TINY_W
 from PIL import Image
+from tiny_capture import TINY_H, TINY_W
 
 import rgbdman.dataset as dataset_module
 from rgbdman.cli import main

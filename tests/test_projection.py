@@ -3,7 +3,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import TINY_K, TINY_T_CAM_FROM_DEPTH, plane_points_in_depth_frame, rigid, rotation
+from tiny_capture import TINY_K, TINY_T_CAM_FROM_DEPTH, plane_points_in_depth_frame, rigid, rotation
 
 from rgbdman.projection import (
     Camera,

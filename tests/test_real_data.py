@@ -8,7 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import real_data, rigid, rotation
+from conftest import real_data
+from tiny_capture import rigid, rotation
 
 from rgbdman.capture import load_kitti_calibration, read_cloud
 from rgbdman.files import image_size
