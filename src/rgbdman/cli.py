@@ -38,6 +38,30 @@ def _build_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _synth(args: argparse.Namespace) -> int:
+    from rgbdman.synth import synthesize
+
+    try:
+        out = synthesize(
+            args.out,
+            scenes=args.scenes,
+            seed=args.seed,
+            renderer=args.renderer,
+            size=args.size,
+            calibration_pairs=args.calibration_pairs,
+            workers=args.workers,
+            progress=not args.quiet,
+        )
+    except ValueError as e:
+        if isinstance(e, DataError):
+            raise
+        print(f"rgbdman synth: error: {e}", file=sys.stderr)
+        return 2
+    print(f"capture: {out} ({args.scenes} scenes; checkerboard pairs in {out / 'calibration'})")
+    print(f"  ground truth (never read by the pipeline): {out / 'truth'}")
+    return 0
+
+
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     parser = argparse.ArgumentParser(
         prog="rgbdman",
@@ -64,6 +88,26 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--seed", type=int, default=0, help="seed of the random train/val/test split (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["build-dataset"] = _build_dataset
+
+    p = sub.add_parser(
+        "synth",
+        help="make a capture with the digital twin of the rig (scenes + checkerboard pairs)",
+        description="Render task-board scenes and checkerboard pairs with the simulated camera and "
+        "depth sensor; writes a capture folder (without calibration.json) plus truth/.",
+    )
+    p.add_argument("out", type=Path, help="capture folder to write (continued if it was stopped)")
+    p.add_argument("--scenes", type=int, required=True, help="number of scenes (the paper: 301)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--renderer", default="tiny", help="tiny (default, pybullet CPU) or mitsuba")
+    p.add_argument(
+        "--size", default="cpu", choices=["cpu", "full"], help="camera size: cpu 640x400 or full 1920x1200"
+    )
+    p.add_argument(
+        "--calibration-pairs", type=int, default=60, help="checkerboard image/cloud pairs (default 60)"
+    )
+    p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    handlers["synth"] = _synth
     return parser, handlers
 
 

@@ -1,0 +1,498 @@
+"""The digital twin of the two-sensor rig (``rgbdman synth OUT --scenes N --seed S``).
+
+Writes a capture folder in the layout of ``docs/data-format.md``, without
+``calibration.json`` (that is `rgbdman calibrate`'s job)::
+
+    OUT/images/<stem>.png          camera RGB
+    OUT/clouds/<stem>.npy          depth-sensor points in its own frame, metres (float16: 0.5 mm steps)
+    OUT/annotations.json           COCO, as a Roboflow export
+    OUT/calibration/images|clouds  checkerboard pairs; board.json: the board's spec
+    OUT/truth/calibration.json     the true camera model and T_cam_from_depth
+    OUT/truth/scenes/<stem>.json   object poses, light, labels of each scene
+    OUT/truth/calibration_pairs.json  board poses and which pairs were spoiled on purpose
+
+World frame: z up, the table top at z = 0, metres. The rig (camera pose,
+depth-sensor pose, intrinsics) is fixed for a dataset. Every scene is seeded
+by ``(seed, index)`` alone, so scenes are reproducible one by one, can be
+made in parallel, and a stopped run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import trimesh
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from rgbdman.capture import Calibration, save_calibration
+from rgbdman.depth_sensor import sense
+from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json, write_png
+from rgbdman.parts import BOARD, PART_NAMES, PARTS, TABLE, Material, PartSpec, part_mesh
+from rgbdman.projection import Camera, project_points, transform_points
+from rgbdman.render import Light, RenderOutput, Scene, SceneObject, check_renderer, make_renderer
+
+SIZES = {"cpu": (640, 400), "full": (1920, 1200)}
+BOARD_DIMS_M = (0.32, 0.24, 0.012)
+HOLES_BOARD_XY_M = ((-0.10, 0.07), (-0.03, 0.07), (0.04, 0.07), (0.11, 0.07), (-0.10, -0.07), (0.11, -0.07))
+MIN_VISIBLE_PX = 12
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The two sensors, fixed for a dataset."""
+
+    camera: Camera
+    depth_camera: Camera
+    T_world_from_cam: NDArray[np.float64]
+    T_cam_from_depth: NDArray[np.float64]
+
+    @property
+    def T_world_from_depth(self) -> NDArray[np.float64]:
+        return self.T_world_from_cam @ self.T_cam_from_depth
+
+
+def default_rig(size: str = "cpu") -> Rig:
+    """A Basler ace-like camera (1920x1200, f = 2050 px, mild barrel distortion; ``cpu``: 640x400)
+    0.62 m above the table, and a RealSense D435-like depth sensor (its 480x270 mode, 87 deg)
+    12 cm beside it."""
+    if size not in SIZES:
+        raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+    w, h = SIZES[size]
+    s = w / 1920
+    K = np.array(
+        [[2050.0 * s, 0.0, (963.2 + 0.5) * s - 0.5], [0.0, 2050.0 * s, (603.1 + 0.5) * s - 0.5], [0, 0, 1]]
+    )
+    camera = Camera("pinhole", w, h, K, np.array([-0.09, 0.11, 4e-4, -3e-4, 0.0]))
+    Kd = np.array([[250.0, 0.0, 239.5], [0.0, 250.0, 134.5], [0.0, 0.0, 1.0]])
+    depth_camera = Camera("pinhole", 480, 270, Kd)
+    T_world_from_cam = _look_at(eye=np.array([0.0, -0.16, 0.60]), target=np.array([0.0, 0.01, 0.0]))
+    T_cam_from_depth = np.eye(4)
+    T_cam_from_depth[:3, :3] = _rot_xyz(0.012, np.deg2rad(9.0), -0.008)
+    T_cam_from_depth[:3, 3] = [-0.12, 0.015, 0.01]
+    return Rig(camera, depth_camera, T_world_from_cam, T_cam_from_depth)
+
+
+def _look_at(eye: NDArray[np.float64], target: NDArray[np.float64]) -> NDArray[np.float64]:
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def _rot_xyz(rx: float, ry: float, rz: float) -> NDArray[np.float64]:
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(Rotation.from_euler("xyz", [rx, ry, rz]).as_matrix())
+
+
+def _rot_z(a: float) -> NDArray[np.float64]:
+    return _rot_xyz(0.0, 0.0, a)
+
+
+def _pose(R: NDArray[np.float64], t: Sequence[float]) -> NDArray[np.float64]:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+# ---------------------------------------------------------------- scenes
+
+
+def class_deck(n_scenes: int, seed: int, per_scene: tuple[int, int] = (6, 9)) -> list[list[str]]:
+    """The parts of each scene, drawn from shuffled rounds of all nine classes (balanced counts)."""
+    rng = np.random.default_rng([seed, 10_000_019])
+    counts = rng.integers(per_scene[0], per_scene[1] + 1, size=n_scenes)
+    total = int(counts.sum())
+    rounds = -(-total // len(PARTS))
+    deck = [PART_NAMES[i] for _ in range(rounds) for i in rng.permutation(len(PARTS))]
+    out, k = [], 0
+    for c in counts:
+        out.append(deck[k : k + int(c)])
+        k += int(c)
+    return out
+
+
+def _texture(kind: str, rng: np.random.Generator, base: Material) -> NDArray[np.uint8]:
+    n = 256
+    noise = cv2.GaussianBlur(rng.normal(size=(n, n)).astype(np.float32), (0, 0), 2.0)
+    if kind == "wood":
+        rows = np.linspace(0, 18 * np.pi, n)[:, None] + 2.5 * noise
+        pattern = 0.85 + 0.15 * np.sin(rows + 0.3 * noise)
+    else:  # brushed aluminium: streaks along x
+        streak = cv2.GaussianBlur(rng.normal(size=(n, n)).astype(np.float32), (31, 1), 0)
+        pattern = 0.93 + 0.06 * streak / (np.abs(streak).max() + 1e-6)
+    rgb = np.clip(np.asarray(base.rgb)[None, None, :] * pattern[..., None] * 255, 0, 255)
+    return rgb.astype(np.uint8)
+
+
+_REST_POSES: dict[str, list[tuple[float, float, float]]] = {
+    "large_gear": [(0, 0, 0)],
+    "small_gear": [(0, 0, 0)],
+    "hex_nut": [(0, 0, 0)],
+    "usb_c_connector": [(0, np.pi / 2, 0), (np.pi / 2, 0, 0)],
+    "waterproof_connector": [(0, 0, 0), (np.pi / 2, 0, 0)],
+}
+_LYING = [(np.pi / 2, 0, 0)]
+
+
+@dataclass(frozen=True)
+class PlacedPart:
+    spec: PartSpec
+    instance_id: int
+    T_world_from_obj: NDArray[np.float64]
+    placement: str  # "in_hole", "on_board", "on_table"
+
+
+def sample_scene(
+    index: int, seed: int, classes: Sequence[str]
+) -> tuple[Scene, list[PlacedPart], dict[str, Any]]:
+    """Board, parts, textures and light of scene ``index``, seeded by ``(seed, index)`` only."""
+    rng = np.random.default_rng([seed, index])
+    textures = {"table": _texture("wood", rng, TABLE), "board": _texture("alu", rng, BOARD)}
+    table = SceneObject(
+        trimesh.creation.box(extents=[1.6, 1.2, 0.02]),
+        _pose(np.eye(3), [0, 0, -0.01]),
+        TABLE,
+        box_half_extents_m=(0.8, 0.6, 0.01),
+        texture_key="table",
+    )
+    bx, by, bz = BOARD_DIMS_M
+    board_yaw = rng.uniform(-0.6, 0.6)
+    T_world_from_board = _pose(
+        _rot_z(board_yaw), [rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.04), bz / 2]
+    )
+    board = SceneObject(
+        trimesh.creation.box(extents=BOARD_DIMS_M),
+        T_world_from_board,
+        BOARD,
+        box_half_extents_m=(bx / 2, by / 2, bz / 2),
+        texture_key="board",
+    )
+    objects = [table, board]
+    hole_mat = Material((0.03, 0.03, 0.03), metal=False, specular=0.0)
+    for hx, hy in HOLES_BOARD_XY_M:  # the holes: dark discs flush with the top
+        disc = trimesh.creation.cylinder(radius=0.0095, height=0.0004, sections=24)
+        objects.append(
+            SceneObject(disc, T_world_from_board @ _pose(np.eye(3), [hx, hy, bz / 2 - 0.0001]), hole_mat)
+        )
+
+    free_holes = list(rng.permutation(len(HOLES_BOARD_XY_M)))
+    footprints: list[tuple[float, float, float]] = []  # world x, y, radius
+    placed: list[PlacedPart] = []
+    specs = {p.name: p for p in PARTS}
+    for k, name in enumerate(classes):
+        spec = specs[name]
+        mesh = part_mesh(name)
+        inst = k + 1
+        if spec.insertable and free_holes and rng.random() < 0.55:
+            hx, hy = HOLES_BOARD_XY_M[int(free_holes.pop())]
+            sink = 0.35 * mesh.extents[2]
+            T_board_from_obj = _pose(
+                _rot_z(rng.uniform(0, 2 * np.pi)), [hx, hy, bz / 2 + mesh.extents[2] / 2 - sink]
+            )
+            T = T_world_from_board @ T_board_from_obj
+            footprints.append((T[0, 3], T[1, 3], 0.012))
+            placed.append(PlacedPart(spec, inst, T, "in_hole"))
+            continue
+        rest = _REST_POSES.get(name, _LYING)
+        R = _rot_z(rng.uniform(0, 2 * np.pi)) @ _rot_xyz(*rest[int(rng.integers(len(rest)))])
+        verts = mesh.vertices @ R.T
+        half_height = -verts[:, 2].min()
+        radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
+        on_board = rng.random() < 0.5
+        for _attempt in range(60):
+            if on_board:
+                local = np.array(
+                    [
+                        rng.uniform(-bx / 2 + radius, bx / 2 - radius),
+                        rng.uniform(-by / 2 + radius, by / 2 - radius),
+                        0,
+                    ]
+                )
+                xy = (T_world_from_board[:3, :3] @ local + T_world_from_board[:3, 3])[:2]
+                z = bz
+            else:
+                xy = np.array([rng.uniform(-0.30, 0.30), rng.uniform(-0.21, 0.24)])
+                local = T_world_from_board[:3, :3].T @ (np.r_[xy, 0] - T_world_from_board[:3, 3])
+                if abs(local[0]) < bx / 2 + radius and abs(local[1]) < by / 2 + radius:
+                    continue
+                z = 0.0
+            # 0.85: neighbours may touch
+            if all(np.hypot(xy[0] - fx, xy[1] - fy) > 0.85 * (radius + fr) for fx, fy, fr in footprints):
+                break
+        else:
+            continue  # no room: leave this part out
+        footprints.append((float(xy[0]), float(xy[1]), radius))
+        placed.append(
+            PlacedPart(
+                spec, inst, _pose(R, [xy[0], xy[1], z + half_height]), "on_board" if on_board else "on_table"
+            )
+        )
+    for part in placed:
+        objects.append(
+            SceneObject(
+                part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id
+            )
+        )
+
+    elevation = rng.uniform(np.deg2rad(35), np.deg2rad(80))
+    azimuth = rng.uniform(0, 2 * np.pi)
+    tint = 1.0 - rng.uniform(0, 0.22, size=3)
+    light = Light(
+        direction=(
+            float(np.cos(elevation) * np.cos(azimuth)),
+            float(np.cos(elevation) * np.sin(azimuth)),
+            float(np.sin(elevation)),
+        ),
+        color=tuple(float(t) for t in tint / tint.max()),  # type: ignore[arg-type]
+        ambient=float(rng.uniform(0.35, 0.6)),
+        diffuse=float(rng.uniform(0.4, 0.75)),
+        specular=float(rng.uniform(0.3, 0.8)),
+    )
+    meta = {"board_pose": T_world_from_board.tolist(), "light": light.__dict__}
+    return Scene(tuple(objects), light, textures), placed, meta
+
+
+def labels_from_render(
+    out: RenderOutput, placed: Sequence[PlacedPart], camera: Camera, T_cam_from_world: NDArray[np.float64]
+) -> list[dict[str, Any]]:
+    """Tight boxes of the visible pixels of each part (COCO xywh, pixel edges); hidden parts left out.
+
+    ``truncated`` flags a part whose projection lies mostly (> 50 %) outside the image.
+    """
+    labels = []
+    for part in placed:
+        mask = out.instance == part.instance_id
+        n = int(mask.sum())
+        if n < MIN_VISIBLE_PX:
+            continue
+        rows = np.flatnonzero(mask.any(axis=1))
+        cols = np.flatnonzero(mask.any(axis=0))
+        x0, y0 = cols[0] - 0.5, rows[0] - 0.5
+        w, h = float(cols[-1] - cols[0] + 1), float(rows[-1] - rows[0] + 1)
+        verts = transform_points(T_cam_from_world @ part.T_world_from_obj, part_mesh(part.spec.name).vertices)
+        uv, _, _ = project_points(Camera("pinhole", camera.width_px, camera.height_px, camera.K_px), verts)
+        lo, hi = uv.min(0), uv.max(0)
+        full_area = float(np.prod(np.maximum(hi - lo, 1e-6)))
+        inside = np.clip(hi, -0.5, [camera.width_px - 0.5, camera.height_px - 0.5]) - np.clip(
+            lo, -0.5, [camera.width_px - 0.5, camera.height_px - 0.5]
+        )
+        in_frac = float(np.prod(np.maximum(inside, 0)) / full_area)
+        labels.append(
+            {
+                "instance_id": part.instance_id,
+                "category": part.spec.name,
+                "bbox": [float(x0), float(y0), w, h],
+                "visible_px": n,
+                "truncated": in_frac < 0.5,
+                "placement": part.placement,
+            }
+        )
+    return labels
+
+
+# ---------------------------------------------------------------- workers
+
+
+_RENDERER: Any = None
+
+
+def _renderer(name: str) -> Any:
+    global _RENDERER
+    if _RENDERER is None:
+        _RENDERER = make_renderer(name)
+    return _RENDERER
+
+
+def _make_scene(out: Path, index: int, seed: int, classes: list[str], rig: Rig, renderer: str) -> None:
+    stem = f"scene_{index:04d}"
+    truth_path = out / "truth" / "scenes" / f"{stem}.json"
+    if truth_path.exists():
+        return
+    scene, placed, meta = sample_scene(index, seed, classes)
+    r = _renderer(renderer)
+    T_cam_from_world = np.linalg.inv(rig.T_world_from_cam)
+    view = r.render(scene, rig.camera, T_cam_from_world)
+    rng = np.random.default_rng([seed, index, 1])
+    rgb = np.clip(view.rgb.astype(np.float32) + rng.normal(0, 2.0, view.rgb.shape), 0, 255).astype(np.uint8)
+    write_png(out / "images" / f"{stem}.png", rgb, compression=4)
+    depth_view = r.render(scene, rig.depth_camera, np.linalg.inv(rig.T_world_from_depth))
+    metal = {p.instance_id: p.spec.material.metal for p in placed}
+    albedo = {p.instance_id: p.spec.material.albedo for p in placed}
+    cloud = sense(
+        depth_view.z_m,
+        depth_view.instance,
+        rig.depth_camera,
+        metal=metal,
+        albedo=albedo,
+        background_albedo=BOARD.albedo,
+        rng=rng,
+    )
+    with atomic_open(out / "clouds" / f"{stem}.npy") as f:
+        np.save(f, cloud.astype(np.float16))
+    labels = labels_from_render(view, placed, rig.camera, np.asarray(T_cam_from_world, np.float64))
+    truth = {
+        "stem": stem,
+        "classes": classes,
+        "objects": [
+            {
+                "instance_id": p.instance_id,
+                "category": p.spec.name,
+                "placement": p.placement,
+                "T_world_from_obj": p.T_world_from_obj.tolist(),
+            }
+            for p in placed
+        ],
+        "labels": labels,
+        "points": int(cloud.shape[0]),
+        **meta,
+    }
+    atomic_write_json(truth_path, truth)
+
+
+def _worker(args: tuple[Path, int, int, list[str], Rig, str]) -> int:
+    _make_scene(*args)
+    return args[1]
+
+
+def synthesize(
+    out_dir: str | os.PathLike[str],
+    *,
+    scenes: int,
+    seed: int = 0,
+    renderer: str = "tiny",
+    size: str = "cpu",
+    calibration_pairs: int = 60,
+    workers: int | None = None,
+    progress: bool = True,
+) -> Path:
+    """Write a twin capture (see the module docstring) and return its folder.
+
+    Raises:
+        ValueError: bad arguments (no scenes, unknown renderer or size).
+        DataError: ``out_dir`` cannot be written, or holds a twin of other settings.
+    """
+    if scenes < 1:
+        raise ValueError(f"--scenes must be at least 1, got {scenes}")
+    if calibration_pairs < 0:
+        raise ValueError(f"--calibration-pairs must be >= 0, got {calibration_pairs}")
+    check_renderer(renderer)
+    rig = default_rig(size)
+    out = Path(out_dir)
+    settings = {
+        "scenes": scenes,
+        "seed": seed,
+        "renderer": renderer,
+        "size": size,
+        "calibration_pairs": calibration_pairs,
+    }
+    try:
+        (out / "truth" / "scenes").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DataError(out, f"cannot write here ({e.strerror})") from None
+    if not os.access(out, os.W_OK):
+        raise DataError(out, "cannot write here (permission denied)")
+    settings_path = out / "truth" / "synth_settings.json"
+    if settings_path.exists() and read_json(settings_path) != settings:
+        raise DataError(
+            out, f"holds a twin made with other settings ({read_json(settings_path)}); use another folder"
+        )
+    atomic_write_json(settings_path, settings)
+    save_calibration(
+        Calibration(rig.camera, rig.T_cam_from_depth, extra={"source": "rgbdman synth: ground truth"}),
+        out / "truth" / "calibration.json",
+    )
+    atomic_write_json(
+        out / "truth" / "rig.json",
+        {
+            "T_world_from_cam": rig.T_world_from_cam.tolist(),
+            "depth_camera": {
+                "K": rig.depth_camera.K_px.tolist(),
+                "width": rig.depth_camera.width_px,
+                "height": rig.depth_camera.height_px,
+            },
+        },
+    )
+    deck = class_deck(scenes, seed)
+    todo = [i for i in range(scenes) if not (out / "truth" / "scenes" / f"scene_{i:04d}.json").exists()]
+    jobs = [(out, i, seed, deck[i], rig, renderer) for i in todo]
+    n_workers = workers or min(2, os.cpu_count() or 1)
+    bar = tqdm(total=scenes, initial=scenes - len(todo), desc="scenes", unit="scene", disable=not progress)
+    if n_workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=n_workers) as pool:
+            for _ in pool.map(_worker, jobs, chunksize=4):
+                bar.update()
+    else:
+        for job in jobs:
+            _worker(job)
+            bar.update()
+    bar.close()
+    _write_annotations(out, scenes)
+    if calibration_pairs:
+        from rgbdman.checkerboard import write_calibration_pairs
+
+        write_calibration_pairs(
+            out / "calibration",
+            rig,
+            n_pairs=calibration_pairs,
+            seed=seed,
+            truth_path=out / "truth" / "calibration_pairs.json",
+            progress=progress,
+        )
+    return out
+
+
+def _write_annotations(out: Path, scenes: int) -> None:
+    categories = [{"id": 0, "name": "parts", "supercategory": "none"}] + [
+        {"id": i + 1, "name": name, "supercategory": "parts"} for i, name in enumerate(PART_NAMES)
+    ]
+    cat_id = {c["name"]: c["id"] for c in categories}
+    images: list[dict[str, Any]] = []
+    annotations: list[dict[str, Any]] = []
+    w, h = (
+        read_json(out / "truth" / "calibration.json")["camera"]["width"],
+        read_json(out / "truth" / "calibration.json")["camera"]["height"],
+    )
+    for i in range(scenes):
+        truth = read_json(out / "truth" / "scenes" / f"scene_{i:04d}.json")
+        images.append({"id": i + 1, "file_name": f"images/{truth['stem']}.png", "width": w, "height": h})
+        for lab in truth["labels"]:
+            x, y, bw, bh = lab["bbox"]
+            annotations.append(
+                {
+                    "id": len(annotations) + 1,
+                    "image_id": i + 1,
+                    "category_id": cat_id[lab["category"]],
+                    "bbox": [x, y, bw, bh],
+                    "area": bw * bh,
+                    "iscrowd": 0,
+                    "segmentation": [],
+                    "attributes": {"truncated": lab["truncated"], "visible_px": lab["visible_px"]},
+                }
+            )
+    atomic_write_json(
+        out / "annotations.json",
+        {
+            "info": {"description": "rgbdman digital twin", "version": "1"},
+            "licenses": [],
+            "categories": categories,
+            "images": images,
+            "annotations": annotations,
+        },
+    )
+    _ = json  # annotations are plain JSON
