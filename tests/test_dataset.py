@@ -67,7 +67,7 @@ def test_build_on_tiny_capture(tiny_capture: Path, tmp_path: Path) -> None:
         assert [c["name"] for c in coco["categories"]] == ["hex_nut", "small_gear"]
         split_stems[name] = {Path(img["file_name"]).stem for img in coco["images"]}
         assert all((out / "rgbd" / img["file_name"]).is_file() for img in coco["images"])
-        assert all(a["bbox"] == [19.5, 9.5, 20.0, 20.0] for a in coco["annotations"])
+        assert all(a["bbox"] == [20.0, 10.0, 20.0, 20.0] for a in coco["annotations"])
     assert set().union(*split_stems.values()) == set(stems)
     assert sum(map(len, split_stems.values())) == len(stems)
 

@@ -75,9 +75,9 @@ def test_tiny_renderer_depth_and_box_are_exact(renderer: TinyRenderer) -> None:
     ]
     (label,) = labels_from_render(out, placed, cam, T_cam_from_world)
     x, y, w, h = label["bbox"]
-    assert (x, w) == (cols[0] - 0.5, float(cols[-1] - cols[0] + 1))
+    assert (x, w) == (cols[0], float(cols[-1] - cols[0] + 1))
     v_half = 300 * 0.01 / 0.59
-    assert y == pytest.approx(99.5 - v_half, abs=1.0) and h == pytest.approx(2 * v_half, abs=1.0)
+    assert y == pytest.approx(99.5 + 0.5 - v_half, abs=1.0) and h == pytest.approx(2 * v_half, abs=1.0)
 
 
 def test_distorted_camera_render_follows_the_lens(renderer: TinyRenderer) -> None:

@@ -89,7 +89,7 @@ def write_tiny_capture(root: Path, *, n_images: int = 10, seed: int = 0) -> Path
                 "id": i + 1,
                 "image_id": i + 1,
                 "category_id": 1 + i % 2,
-                "bbox": [19.5, 9.5, 20.0, 20.0],
+                "bbox": [20.0, 10.0, 20.0, 20.0],
                 "area": 400.0,
                 "iscrowd": 0,
             }

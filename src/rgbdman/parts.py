@@ -105,7 +105,7 @@ def part_mesh(name: str) -> trimesh.Trimesh:
 
     Example:
         >>> m = part_mesh("large_round_pin")
-        >>> [round(v / INCH_M, 2) for v in m.extents]
+        >>> [round(float(v) / INCH_M, 2) for v in m.extents]
         [0.62, 0.62, 1.19]
     """
     spec = {p.name: p for p in PARTS}.get(name)

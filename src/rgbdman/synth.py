@@ -271,7 +271,7 @@ def sample_scene(
 def labels_from_render(
     out: RenderOutput, placed: Sequence[PlacedPart], camera: Camera, T_cam_from_world: NDArray[np.float64]
 ) -> list[dict[str, Any]]:
-    """Tight boxes of the visible pixels of each part (COCO xywh, pixel edges); hidden parts left out.
+    """Tight boxes of the visible pixels of each part (COCO xywh); hidden parts left out.
 
     ``truncated`` flags a part whose projection lies mostly (> 50 %) outside the image.
     """
@@ -283,7 +283,7 @@ def labels_from_render(
             continue
         rows = np.flatnonzero(mask.any(axis=1))
         cols = np.flatnonzero(mask.any(axis=0))
-        x0, y0 = cols[0] - 0.5, rows[0] - 0.5
+        x0, y0 = cols[0], rows[0]  # COCO: pixel edges, pixel (c, r) covers [c, c + 1) x [r, r + 1)
         w, h = float(cols[-1] - cols[0] + 1), float(rows[-1] - rows[0] + 1)
         verts = transform_points(T_cam_from_world @ part.T_world_from_obj, part_mesh(part.spec.name).vertices)
         uv, _, _ = project_points(Camera("pinhole", camera.width_px, camera.height_px, camera.K_px), verts)
@@ -394,13 +394,8 @@ def synthesize(
     check_renderer(renderer)
     rig = default_rig(size)
     out = Path(out_dir)
-    settings = {
-        "scenes": scenes,
-        "seed": seed,
-        "renderer": renderer,
-        "size": size,
-        "calibration_pairs": calibration_pairs,
-    }
+    # what decides the content of scene i (a re-run may add scenes or pairs, not change these)
+    settings = {"seed": seed, "renderer": renderer, "size": size}
     try:
         (out / "truth" / "scenes").mkdir(parents=True, exist_ok=True)
     except OSError as e:
