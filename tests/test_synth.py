@@ -146,6 +146,7 @@ def test_depth_sensor_loses_metal_dark_and_occluded_pixels() -> None:
 
 def test_class_balance_over_100_scenes() -> None:
     deck = class_deck(100, seed=5)
+    assert class_deck(40, seed=5) == deck[:40], "scene i does not depend on the number of scenes"
     counts = Counter(name for scene in deck for name in scene)
     assert set(counts) == set(PART_NAMES)
     assert max(counts.values()) - min(counts.values()) <= 1
@@ -246,8 +247,6 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys) -> None:
         synthesize(tmp_path / "x", scenes=0)
     with pytest.raises(ValueError, match="unknown renderer 'blender'"):
         make_renderer("blender")
-    with pytest.raises(ValueError, match=r"mitsuba.*not available"):
-        make_renderer("mitsuba")
     blocker = tmp_path / "file"
     blocker.write_text("")
     with pytest.raises(DataError, match="cannot write here"):
@@ -256,3 +255,19 @@ def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys) -> None:
     assert "at least 1" in capsys.readouterr().err
     assert main(["synth", str(tmp_path / "y"), "--scenes", "1", "--renderer", "nope"]) == 2
     assert "unknown renderer" in capsys.readouterr().err
+
+
+def test_measured_report(tmp_path: Path, capsys) -> None:
+    out = synthesize(tmp_path / "twin", scenes=10, seed=2, calibration_pairs=0, progress=False)
+    report = read_json(out / "synth_report.json")
+    assert report["scenes"] == 10 and set(report["per_class"]) == set(PART_NAMES)
+    # the cloud's error on the board matches the D4xx model's sigma at that distance
+    assert report["depth_rms_board_m"] == pytest.approx(report["model_sigma_at_board_m"], rel=0.1)
+    assert abs(report["depth_bias_board_m"]) < 3e-4
+    pc = report["per_class"]
+    # black plastic stands out in RGB, steel on the aluminium board does not; steel loses depth returns
+    assert pc["waterproof_connector"]["rgb_contrast"] > 2 * pc["hex_nut"]["rgb_contrast"]
+    assert pc["hex_nut"]["depth_return_fraction"] < pc["large_gear"]["depth_return_fraction"]
+    assert pc["large_gear"]["box_px"]["sqrt_area"] > 2 * pc["small_round_pin"]["box_px"]["sqrt_area"]
+    assert main(["synth", str(out), "--report", "--quiet"]) == 0
+    assert "| hex_nut |" in capsys.readouterr().out

@@ -39,8 +39,18 @@ def _build_dataset(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from rgbdman.synth import synthesize
+    from rgbdman.synth import format_report, synth_report, synthesize
 
+    if args.report:
+        print(format_report(synth_report(args.out, progress=not args.quiet)))
+        print(f"report: {args.out / 'synth_report.json'}")
+        return 0
+    if args.scenes is None:
+        print(
+            "rgbdman synth: error: --scenes is required (or --report to measure an existing twin)",
+            file=sys.stderr,
+        )
+        return 2
     try:
         out = synthesize(
             args.out,
@@ -96,7 +106,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
         "depth sensor; writes a capture folder (without calibration.json) plus truth/.",
     )
     p.add_argument("out", type=Path, help="capture folder to write (continued if it was stopped)")
-    p.add_argument("--scenes", type=int, required=True, help="number of scenes (the paper: 301)")
+    p.add_argument("--scenes", type=int, default=None, help="number of scenes (the paper: 301)")
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="only measure an existing twin in OUT and write OUT/synth_report.json",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--renderer", default="tiny", help="tiny (default, pybullet CPU) or mitsuba")
     p.add_argument(

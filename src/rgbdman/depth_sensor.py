@@ -48,7 +48,7 @@ class DepthSensorModel:
     edge_px: int = 1
     edge_step_m: float = 0.004
 
-    def sigma_z_m(self, z_m: NDArray[np.floating], fx_px: float) -> NDArray[np.floating]:
+    def sigma_z_m(self, z_m: NDArray[np.floating] | float, fx_px: float) -> NDArray[np.floating]:
         """Depth noise RMS, metres, at depth ``z_m``."""
         return self.subpixel * np.asarray(z_m) ** 2 / (fx_px * self.baseline_m)
 

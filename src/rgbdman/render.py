@@ -12,8 +12,9 @@ sensor noise model (:mod:`rgbdman.depth_sensor`) is renderer-independent.
   and pixels follow OpenCV's convention (tested). Lens distortion is applied
   by remapping a pinhole render with a margin. Metal is plastic with strong
   highlights: good for geometry, depth and labels.
-* ``"mitsuba"``: a physically based option (not available in this version;
-  asking for it is a clear error).
+* ``"mitsuba"``: Mitsuba 3's LLVM CPU back end, path traced (~1-2 s per 640x400
+  frame at 16 samples per pixel): rough-conductor metal with real highlights and
+  reflections, soft light. Exact depth and ids by ray casting pixel centres.
 """
 
 from __future__ import annotations
@@ -256,14 +257,186 @@ def _quat_xyzw(R: NDArray[np.float64]) -> list[float]:
     return [float(v) for v in Rotation.from_matrix(R).as_quat()]
 
 
-RENDERERS: dict[str, Callable[[], Renderer]] = {"tiny": TinyRenderer}
-_NOT_YET = {"mitsuba": "the Mitsuba 3 back end is not implemented in this version; use 'tiny'"}
+def _find_libllvm() -> str | None:
+    """The newest system libLLVM (>= 16) for Dr.Jit's LLVM back end; older ones were seen to abort."""
+    import glob
+    import re
+
+    found = []
+    for path in glob.glob("/usr/lib/*/libLLVM*.so*") + glob.glob("/usr/lib/llvm-*/lib/libLLVM*.so*"):
+        m = re.search(r"libLLVM[-.]?(?:so\.)?(\d+)", os.path.basename(path))
+        if m and int(m.group(1)) >= 16:
+            found.append((int(m.group(1)), path))
+    return max(found)[1] if found else None
+
+
+class MitsubaRenderer:
+    """Mitsuba 3 (``llvm_ad_rgb``): path-traced RGB with rough-conductor metal and soft light.
+
+    Depth and instance ids are not taken from Mitsuba's AOVs (those average the
+    samples of a pixel, and its depth is the ray length past the near plane) but
+    from ``scene.ray_intersect`` of one ray through each pixel centre, built with
+    the camera's own lens model: exact z and ids in OpenCV's pixel convention.
+    Shapes are loaded with merging off so that every object keeps its id.
+
+    Needs ``pip install mitsuba`` (the ``rgbdman[mitsuba]`` extra) and a system
+    libLLVM >= 16 (Debian: ``apt-get install libllvm19``); ``DRJIT_LIBLLVM_PATH``
+    overrides the search.
+    """
+
+    def __init__(self, *, spp: int = 16) -> None:
+        if "DRJIT_LIBLLVM_PATH" not in os.environ:
+            lib = _find_libllvm()
+            if lib is None:
+                raise ValueError(
+                    "renderer 'mitsuba' needs a system libLLVM >= 16 (Debian: apt-get install libllvm19) "
+                    "or DRJIT_LIBLLVM_PATH"
+                )
+            os.environ["DRJIT_LIBLLVM_PATH"] = lib
+        try:
+            import drjit
+            import mitsuba
+        except ImportError:
+            raise ValueError(
+                "renderer 'mitsuba' needs the mitsuba package: pip install 'rgbdman[mitsuba]'"
+            ) from None
+        mitsuba.set_variant("llvm_ad_rgb")
+        self._mi, self._dr = mitsuba, drjit
+        self.spp = spp
+        self._dir = Path(tempfile.mkdtemp(prefix="rgbdman-mitsuba-"))
+
+    def render(self, scene: Scene, camera: Camera, T_cam_from_world: NDArray[np.float64]) -> RenderOutput:
+        mi, dr = self._mi, self._dr
+        desc, names = self._scene_dict(scene)
+        T_world_from_cam = np.linalg.inv(T_cam_from_world)
+        margin = int(0.08 * max(camera.width_px, camera.height_px)) + 2 if camera.has_distortion else 0
+        W, H = camera.width_px + 2 * margin, camera.height_px + 2 * margin
+        K = camera.K_px.copy()
+        K[0, 2] += margin
+        K[1, 2] += margin
+        # Mitsuba's camera looks along +z with +x to the left and +y up; its film's pixel i is
+        # centred at i + 0.5, so OpenCV's cx is Mitsuba's cx + 0.5.
+        desc["sensor"] = {
+            "type": "perspective",
+            "fov_axis": "y",
+            "fov": float(np.degrees(2 * np.arctan(H / 2 / K[1, 1]))),
+            "principal_point_offset_x": float(-((K[0, 2] + 0.5) - W / 2) / W),
+            "principal_point_offset_y": float(-((K[1, 2] + 0.5) - H / 2) / H),
+            "near_clip": NEAR_M,
+            "far_clip": FAR_M,
+            "to_world": mi.ScalarTransform4f(T_world_from_cam @ np.diag([-1.0, -1.0, 1.0, 1.0])),
+            "film": {
+                "type": "hdrfilm",
+                "width": W,
+                "height": H,
+                "pixel_format": "rgb",
+                "rfilter": {"type": "gaussian"},
+            },
+            "sampler": {"type": "independent", "sample_count": self.spp},
+        }
+        desc["integrator"] = {"type": "path", "max_depth": 4}
+        loaded = mi.load_dict(desc, optimize=False)  # no shape merging: keep per-object ids
+        hdr = np.asarray(mi.render(loaded, spp=self.spp), dtype=np.float32)[..., :3]
+        srgb = np.where(hdr <= 0.0031308, 12.92 * hdr, 1.055 * np.power(np.maximum(hdr, 0), 1 / 2.4) - 0.055)
+        rgb = (np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+        if margin:
+            rgb = _remap_rgb(camera, K, rgb)
+        # exact depth and ids: one ray per pixel centre through the real lens model
+        xy = _rays(camera).reshape(-1, 2).astype(np.float64)
+        d_cam = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+        norm = np.linalg.norm(d_cam, axis=1)
+        d_world = (d_cam / norm[:, None]) @ T_world_from_cam[:3, :3].T
+        o = np.broadcast_to(T_world_from_cam[:3, 3], d_world.shape)
+        ray = mi.Ray3f(
+            mi.Point3f(*(o[:, i].astype(np.float32) for i in range(3))),
+            mi.Vector3f(*(d_world[:, i].astype(np.float32) for i in range(3))),
+        )
+        si = loaded.ray_intersect(ray)
+        valid = np.asarray(si.is_valid())
+        t = np.asarray(si.t, dtype=np.float64)
+        z = np.where(valid, t / norm, 0.0).astype(np.float32).reshape(camera.height_px, camera.width_px)
+        ptr = np.asarray(dr.reinterpret_array(mi.UInt32, si.shape))
+        lut = {
+            int(np.asarray(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s)))[0]): names.get(s.id(), 0)
+            for s in loaded.shapes()
+        }
+        inst = np.array([lut.get(int(p), 0) for p in np.unique(ptr)], dtype=np.int32)
+        _, inverse = np.unique(ptr, return_inverse=True)
+        instance = (
+            np.where(valid, inst[inverse], 0).astype(np.int32).reshape(camera.height_px, camera.width_px)
+        )
+        return RenderOutput(np.ascontiguousarray(rgb), z, instance)
+
+    def _scene_dict(self, scene: Scene) -> tuple[dict[str, object], dict[str, int]]:
+        import trimesh as tm
+
+        mi = self._mi
+        light = scene.light
+        direction = -np.asarray(light.direction, dtype=np.float64)
+        desc: dict[str, object] = {
+            "type": "scene",
+            "sun": {
+                "type": "directional",
+                "direction": direction.tolist(),
+                "irradiance": {"type": "rgb", "value": [3.2 * light.diffuse * c for c in light.color]},
+            },
+            "sky": {
+                "type": "constant",
+                "radiance": {"type": "rgb", "value": [0.55 * light.ambient * c for c in light.color]},
+            },
+        }
+        names: dict[str, int] = {}
+        for k, obj in enumerate(scene.objects):
+            name = f"obj{k}"
+            names[name] = obj.instance_id
+            mesh = obj.mesh
+            T = obj.T_world_from_obj
+            path = self._dir / f"{name}.ply"
+            tm.Trimesh(mesh.vertices @ T[:3, :3].T + T[:3, 3], mesh.faces, process=False).export(path)
+            desc[name] = {"type": "ply", "filename": str(path), "bsdf": self._bsdf(obj, scene)}
+            if obj.texture_key is not None and obj.box_half_extents_m is not None:
+                hx, hy, hz = obj.box_half_extents_m  # the printed top face: a textured rectangle
+                top = T @ np.array([[hx, 0, 0, 0], [0, hy, 0, 0], [0, 0, 1, hz + 2e-5], [0, 0, 0, 1]])
+                tex = self._dir / f"{obj.texture_key}.png"
+                if not tex.exists():
+                    cv2.imwrite(str(tex), cv2.cvtColor(scene.textures[obj.texture_key], cv2.COLOR_RGB2BGR))
+                desc[name + "_top"] = {
+                    "type": "rectangle",
+                    "to_world": mi.ScalarTransform4f(top),
+                    "bsdf": {
+                        "type": "roughplastic",
+                        "alpha": 0.25,
+                        "diffuse_reflectance": {"type": "bitmap", "filename": str(tex)},
+                    },
+                }
+                names[name + "_top"] = obj.instance_id
+        return desc, names
+
+    @staticmethod
+    def _bsdf(obj: SceneObject, scene: Scene) -> dict[str, object]:
+        m = obj.material
+        rgb = {"type": "rgb", "value": list(m.rgb)}
+        if m.metal:
+            return {"type": "roughconductor", "material": "none", "alpha": 0.12, "specular_reflectance": rgb}
+        if m.specular == 0:
+            return {"type": "diffuse", "reflectance": rgb}
+        return {"type": "roughplastic", "alpha": 0.3, "diffuse_reflectance": rgb}
+
+
+def _remap_rgb(camera: Camera, K_canvas: NDArray[np.float64], rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    xy = _rays(camera)
+    map_x = (K_canvas[0, 0] * xy[..., 0] + K_canvas[0, 1] * xy[..., 1] + K_canvas[0, 2]).astype(np.float32)
+    map_y = (K_canvas[1, 1] * xy[..., 1] + K_canvas[1, 2]).astype(np.float32)
+    return np.asarray(
+        cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.uint8
+    )
+
+
+RENDERERS: dict[str, Callable[[], Renderer]] = {"tiny": TinyRenderer, "mitsuba": MitsubaRenderer}
 
 
 def check_renderer(name: str) -> None:
-    """Raise ``ValueError`` unless ``name`` is a renderer this installation can make."""
-    if name in _NOT_YET:
-        raise ValueError(f"renderer {name!r} is not available: {_NOT_YET[name]}")
+    """Raise ``ValueError`` unless ``name`` names a renderer."""
     if name not in RENDERERS:
         raise ValueError(f"unknown renderer {name!r}; choose one of {sorted(RENDERERS)}")
 

@@ -9,6 +9,9 @@ Writes a capture folder in the layout of ``docs/data-format.md``, without
     OUT/calibration/images|clouds  checkerboard pairs; board.json: the board's spec
     OUT/truth/calibration.json     the true camera model and T_cam_from_depth
     OUT/truth/scenes/<stem>.json   object poses, light, labels of each scene
+    OUT/truth/masks/<stem>.png     camera instance ids (uint8: parts 1..n, board 255, table 0)
+    OUT/truth/depth_masks/<stem>.png  the same in the depth sensor's image
+    OUT/synth_report.json          measured realism figures (see :func:`synth_report`)
     OUT/truth/calibration_pairs.json  board poses and which pairs were spoiled on purpose
 
 World frame: z up, the table top at z = 0, metres. The rig (camera pose,
@@ -34,8 +37,16 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.capture import Calibration, save_calibration
-from rgbdman.depth_sensor import sense
-from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json, write_png
+from rgbdman.depth_sensor import DepthSensorModel, sense
+from rgbdman.files import (
+    DataError,
+    atomic_open,
+    atomic_write_json,
+    read_json,
+    read_png_unchanged,
+    read_rgb,
+    write_png,
+)
 from rgbdman.parts import BOARD, PART_NAMES, PARTS, TABLE, Material, PartSpec, part_mesh
 from rgbdman.projection import Camera, project_points, transform_points
 from rgbdman.render import Light, RenderOutput, Scene, SceneObject, check_renderer, make_renderer
@@ -44,6 +55,8 @@ SIZES = {"cpu": (640, 400), "full": (1920, 1200)}
 BOARD_DIMS_M = (0.32, 0.24, 0.012)
 HOLES_BOARD_XY_M = ((-0.10, 0.07), (-0.03, 0.07), (0.04, 0.07), (0.11, 0.07), (-0.10, -0.07), (0.11, -0.07))
 MIN_VISIBLE_PX = 12
+#: instance id of the task board in the truth masks (parts are 1..n, the table 0)
+BOARD_INSTANCE = 255
 
 
 @dataclass(frozen=True)
@@ -114,12 +127,16 @@ def _pose(R: NDArray[np.float64], t: Sequence[float]) -> NDArray[np.float64]:
 
 
 def class_deck(n_scenes: int, seed: int, per_scene: tuple[int, int] = (6, 9)) -> list[list[str]]:
-    """The parts of each scene, drawn from shuffled rounds of all nine classes (balanced counts)."""
-    rng = np.random.default_rng([seed, 10_000_019])
-    counts = rng.integers(per_scene[0], per_scene[1] + 1, size=n_scenes)
+    """The parts of each scene, drawn from shuffled rounds of all nine classes (balanced counts).
+
+    Scene ``i``'s parts do not depend on ``n_scenes``: a twin of 40 scenes is the
+    first 40 scenes of a twin of 301 with the same seed.
+    """
+    counts = np.random.default_rng([seed, 10_000_019]).integers(per_scene[0], per_scene[1] + 1, size=n_scenes)
     total = int(counts.sum())
     rounds = -(-total // len(PARTS))
-    deck = [PART_NAMES[i] for _ in range(rounds) for i in rng.permutation(len(PARTS))]
+    shuffle = np.random.default_rng([seed, 10_000_079])
+    deck = [PART_NAMES[i] for _ in range(rounds) for i in shuffle.permutation(len(PARTS))]
     out, k = [], 0
     for c in counts:
         out.append(deck[k : k + int(c)])
@@ -182,6 +199,7 @@ def sample_scene(
         BOARD,
         box_half_extents_m=(bx / 2, by / 2, bz / 2),
         texture_key="board",
+        instance_id=BOARD_INSTANCE,
     )
     objects = [table, board]
     hole_mat = Material((0.03, 0.03, 0.03), metal=False, specular=0.0)
@@ -331,7 +349,11 @@ def _make_scene(out: Path, index: int, seed: int, classes: list[str], rig: Rig, 
     rng = np.random.default_rng([seed, index, 1])
     rgb = np.clip(view.rgb.astype(np.float32) + rng.normal(0, 2.0, view.rgb.shape), 0, 255).astype(np.uint8)
     write_png(out / "images" / f"{stem}.png", rgb, compression=4)
+    write_png(out / "truth" / "masks" / f"{stem}.png", view.instance.astype(np.uint8), compression=6)
     depth_view = r.render(scene, rig.depth_camera, np.linalg.inv(rig.T_world_from_depth))
+    write_png(
+        out / "truth" / "depth_masks" / f"{stem}.png", depth_view.instance.astype(np.uint8), compression=6
+    )
     metal = {p.instance_id: p.spec.material.metal for p in placed}
     albedo = {p.instance_id: p.spec.material.albedo for p in placed}
     cloud = sense(
@@ -449,6 +471,7 @@ def synthesize(
             truth_path=out / "truth" / "calibration_pairs.json",
             progress=progress,
         )
+    synth_report(out, progress=progress)
     return out
 
 
@@ -491,3 +514,125 @@ def _write_annotations(out: Path, scenes: int) -> None:
         },
     )
     _ = json  # annotations are plain JSON
+
+
+# ---------------------------------------------------------------- measured report
+
+
+def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> dict[str, Any]:
+    """Measure a twin capture and write ``OUT/synth_report.json``.
+
+    Per class, over all its labelled instances:
+
+    * ``rgb_contrast``: distance between the mean RGB of the part's visible pixels
+      and that of a 6-px ring of non-part pixels around it, divided by
+      ``255 * sqrt(3)`` (0 = invisible against its background, 1 = black on white);
+    * ``depth_return_fraction``: the share of the part's pixels in the depth
+      sensor's own image that have a return in the cloud;
+    * ``box_px``: mean box width, height and ``sqrt(w * h)`` in camera pixels.
+
+    And ``depth_rms_board_m``: RMS of cloud z minus the true z on the board's top
+    face (away from its edges and the parts), with the board's mean distance and
+    the model's expected sigma there.
+    """
+    out = Path(out_dir)
+    rig_json = read_json(out / "truth" / "rig.json")
+    settings = read_json(out / "truth" / "synth_settings.json")
+    rig = default_rig(settings["size"])
+    Kd = np.asarray(rig_json["depth_camera"]["K"])
+    stems = sorted(p.stem for p in (out / "truth" / "scenes").glob("*.json"))
+    if not stems:
+        raise DataError(out, "holds no twin scenes (truth/scenes/ is empty)")
+    acc: dict[str, dict[str, list[float]]] = {
+        n: {"contrast": [], "ret": [], "w": [], "h": []} for n in PART_NAMES
+    }
+    board_err: list[NDArray[np.float32]] = []
+    board_z: list[float] = []
+    T_depth_from_world = np.linalg.inv(rig.T_world_from_depth)
+    kernel = np.ones((13, 13), np.uint8)
+    for stem in tqdm(stems, desc="report", unit="scene", disable=not progress):
+        truth = read_json(out / "truth" / "scenes" / f"{stem}.json")
+        rgb = read_rgb(out / "images" / f"{stem}.png").astype(np.float64)
+        mask = read_png_unchanged(out / "truth" / "masks" / f"{stem}.png")
+        dmask = read_png_unchanged(out / "truth" / "depth_masks" / f"{stem}.png")
+        cloud = np.load(out / "clouds" / f"{stem}.npy").astype(np.float64)
+        col = np.rint(cloud[:, 0] / cloud[:, 2] * Kd[0, 0] + Kd[0, 2]).astype(int)
+        row = np.rint(cloud[:, 1] / cloud[:, 2] * Kd[1, 1] + Kd[1, 2]).astype(int)
+        ok = (col >= 0) & (col < dmask.shape[1]) & (row >= 0) & (row < dmask.shape[0])
+        col, row, cloud = col[ok], row[ok], cloud[ok]
+        returned = np.zeros(dmask.shape, bool)
+        returned[row, col] = True
+        parts_px = (mask > 0) & (mask != BOARD_INSTANCE)
+        for lab in truth["labels"]:
+            inst = lab["instance_id"]
+            m = mask == inst
+            ring = (cv2.dilate(m.astype(np.uint8), kernel) > 0) & ~m & ~parts_px
+            if ring.sum() >= 10:
+                diff = rgb[m].mean(0) - rgb[ring].mean(0)
+                acc[lab["category"]]["contrast"].append(float(np.linalg.norm(diff) / (255 * np.sqrt(3))))
+            dm = dmask == inst
+            if dm.sum() >= 3:
+                acc[lab["category"]]["ret"].append(float(returned[dm].mean()))
+            acc[lab["category"]]["w"].append(lab["bbox"][2])
+            acc[lab["category"]]["h"].append(lab["bbox"][3])
+        # board top face: plane z = board thickness in the world, expressed in the depth frame
+        on_board = dmask[row, col] == BOARD_INSTANCE
+        interior = cv2.erode((dmask == BOARD_INSTANCE).astype(np.uint8), kernel) > 0
+        sel = on_board & interior[row, col]
+        if sel.sum() > 100:
+            n_w = np.array([0.0, 0.0, 1.0])
+            n_d = T_depth_from_world[:3, :3] @ n_w
+            p_d = (
+                T_depth_from_world[:3, :3] @ np.array([0.0, 0.0, BOARD_DIMS_M[2]]) + T_depth_from_world[:3, 3]
+            )
+            ray = np.stack(
+                [(col[sel] - Kd[0, 2]) / Kd[0, 0], (row[sel] - Kd[1, 2]) / Kd[1, 1], np.ones(sel.sum())], 1
+            )
+            z_true = (p_d @ n_d) / (ray @ n_d)
+            board_err.append((cloud[sel, 2] - z_true).astype(np.float32))
+            board_z.append(float(np.mean(z_true)))
+    per_class = {}
+    for name, a in acc.items():
+        w, h = np.array(a["w"]), np.array(a["h"])
+        per_class[name] = {
+            "instances": len(a["w"]),
+            "rgb_contrast": float(np.mean(a["contrast"])) if a["contrast"] else None,
+            "depth_return_fraction": float(np.mean(a["ret"])) if a["ret"] else None,
+            "box_px": {"w": float(w.mean()), "h": float(h.mean()), "sqrt_area": float(np.sqrt(w * h).mean())}
+            if w.size
+            else None,
+        }
+    err = np.concatenate(board_err) if board_err else np.zeros(0)
+    z_mean = float(np.mean(board_z)) if board_z else float("nan")
+    report = {
+        "scenes": len(stems),
+        "settings": settings,
+        "per_class": per_class,
+        "depth_rms_board_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
+        "depth_bias_board_m": float(np.mean(err)) if err.size else None,
+        "board_distance_m": z_mean,
+        "model_sigma_at_board_m": float(DepthSensorModel().sigma_z_m(z_mean, float(Kd[0, 0]))),
+    }
+    atomic_write_json(out / "synth_report.json", report)
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as a Markdown table (what ``rgbdman synth --report`` prints)."""
+    rms_mm = 1000 * (report["depth_rms_board_m"] or float("nan"))
+    sigma_mm = 1000 * report["model_sigma_at_board_m"]
+    lines = [
+        f"{report['scenes']} scenes; board depth RMS {rms_mm:.2f} mm at {report['board_distance_m']:.3f} m "
+        f"(model sigma {sigma_mm:.2f} mm)",
+        "",
+        "| class | instances | RGB contrast | depth returns | box w x h (px) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, c in report["per_class"].items():
+        box = c["box_px"]
+        lines.append(
+            f"| {name} | {c['instances']} | {c['rgb_contrast'] or float('nan'):.3f} | "
+            f"{c['depth_return_fraction'] or float('nan'):.2f} | "
+            + (f"{box['w']:.0f} x {box['h']:.0f} |" if box else "- |")
+        )
+    return "\n".join(lines)
