@@ -64,12 +64,8 @@ def main() -> None:
     print(f"{'camera':<38}{'fast ms':>9}{'reference ms':>14}{'ratio':>8}  goal <= 35 ms")
     for name, cam in cameras.items():
         fast = median_ms(lambda cam=cam: depth_map_from_points(pts, cam, T), args.repeats)
-        ref = median_ms(
-            lambda cam=cam: depth_map_from_points_reference(pts, cam, T), max(5, args.repeats // 3)
-        )
-        assert np.array_equal(
-            depth_map_from_points(pts, cam, T), depth_map_from_points_reference(pts, cam, T)
-        )
+        ref = median_ms(lambda cam=cam: depth_map_from_points_reference(pts, cam, T), max(5, args.repeats // 3))
+        assert np.array_equal(depth_map_from_points(pts, cam, T), depth_map_from_points_reference(pts, cam, T))
         print(f"{name:<38}{fast:>9.1f}{ref:>14.1f}{ref / fast:>7.1f}x  {'met' if fast <= 35 else 'MISSED'}")
 
 

@@ -24,9 +24,7 @@ POINTS = np.array([[0.1, -0.2, 1.5], [1.0, 2.0, 3.0], [-0.5, 0.25, 0.75]], dtype
 
 @pytest.mark.parametrize("encoding", [Encoding.ASCII, Encoding.BINARY, Encoding.BINARY_COMPRESSED])
 def test_pcd_encodings(tmp_path: Path, encoding: Encoding) -> None:
-    pts = np.tile(
-        POINTS, (200, 1)
-    )  # repetitive, so LZF compresses it (pypcd4 falls back to binary otherwise)
+    pts = np.tile(POINTS, (200, 1))  # repetitive, so LZF compresses it (pypcd4 falls back to binary otherwise)
     intensity = np.full((pts.shape[0], 1), 5.0, dtype=np.float32)
     pc = PointCloud.from_xyzi_points(np.hstack([pts, intensity]))
     path = tmp_path / "cloud.pcd"
@@ -39,9 +37,7 @@ def test_pcd_encodings(tmp_path: Path, encoding: Encoding) -> None:
 
 @pytest.mark.parametrize("text", [True, False])
 def test_ply_ascii_and_binary(tmp_path: Path, text: bool) -> None:
-    vertex = np.array(
-        [(*tuple(p), 255) for p in POINTS], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1")]
-    )
+    vertex = np.array([(*tuple(p), 255) for p in POINTS], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1")])
     path = tmp_path / "cloud.ply"
     PlyData([PlyElement.describe(vertex, "vertex")], text=text).write(str(path))
     xyz, _ = read_cloud(path)

@@ -49,9 +49,7 @@ def test_build_on_tiny_capture(tiny_capture: Path, tmp_path: Path) -> None:
         assert depth_mm.dtype == np.uint16
         # metric depth: the part's patch at 800 mm, the plane elsewhere at its known distance
         assert np.all(depth_mm[10:30, 20:40] == 800)
-        plane = np.delete(
-            depth_mm.ravel(), np.ravel_multi_index(np.mgrid[10:30, 20:40].reshape(2, -1), depth_mm.shape)
-        )
+        plane = np.delete(depth_mm.ravel(), np.ravel_multi_index(np.mgrid[10:30, 20:40].reshape(2, -1), depth_mm.shape))
         np.testing.assert_allclose(plane, 1000 + 40 * i, atol=1)
         # RGB passes through; D follows the paper's formula
         np.testing.assert_array_equal(rgbd[..., :3], read_rgb(tiny_capture / "images" / f"{stem}.png"))
@@ -170,9 +168,7 @@ def _remove_image(cap: Path) -> str:
 
 def _unknown_category(cap: Path) -> str:
     _edit_json(cap / "annotations.json", lambda c: c["annotations"][0].update(category_id=42))
-    return (
-        r"annotations\.json: annotation 1 has category_id 42, which is not among the categories \[0, 1, 2\]"
-    )
+    return r"annotations\.json: annotation 1 has category_id 42, which is not among the categories \[0, 1, 2\]"
 
 
 def _calibration_missing_field(cap: Path) -> str:
@@ -181,9 +177,7 @@ def _calibration_missing_field(cap: Path) -> str:
 
 
 def _non_rigid(cap: Path) -> str:
-    _edit_json(
-        cap / "calibration.json", lambda c: c.update(T_cam_from_depth=np.diag([1.0, 1.1, 1.0, 1.0]).tolist())
-    )
+    _edit_json(cap / "calibration.json", lambda c: c.update(T_cam_from_depth=np.diag([1.0, 1.1, 1.0, 1.0]).tolist()))
     return r"calibration\.json: T_cam_from_depth is not a rigid transform"
 
 
@@ -222,9 +216,7 @@ def _camera_size(cap: Path) -> str:
         _camera_size,
     ],
 )
-def test_bad_input_is_a_clear_error_and_out_is_not_written(
-    tiny_capture: Path, tmp_path: Path, corrupt
-) -> None:
+def test_bad_input_is_a_clear_error_and_out_is_not_written(tiny_capture: Path, tmp_path: Path, corrupt) -> None:
     message = corrupt(tiny_capture)
     out = tmp_path / "ds"
     with pytest.raises(DataError, match=message):
@@ -273,9 +265,7 @@ def test_aligned_depth_pngs_instead_of_clouds(tiny_capture: Path, tmp_path: Path
     manifest = build_dataset(tiny_capture, tmp_path / "ds", progress=False)
     assert manifest["depth"]["d_min_m"] == ref["depth"]["d_min_m"]
     for p in (tmp_path / "ref" / "depth_mm").glob("*.png"):
-        np.testing.assert_array_equal(
-            read_png_unchanged(tmp_path / "ds" / "depth_mm" / p.name), read_png_unchanged(p)
-        )
+        np.testing.assert_array_equal(read_png_unchanged(tmp_path / "ds" / "depth_mm" / p.name), read_png_unchanged(p))
 
 
 def test_encode_depth_keeps_zero_for_no_return() -> None:

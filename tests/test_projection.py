@@ -97,9 +97,7 @@ def test_points_behind_camera_and_outside_image_are_dropped() -> None:
 def test_projection_matches_opencv(model: str, dist: np.ndarray) -> None:
     cam = Camera(model, 1920, 1200, K_HD, dist)
     rng = np.random.default_rng(1)
-    pts = np.stack(
-        [rng.uniform(-0.5, 0.5, 5000), rng.uniform(-0.3, 0.3, 5000), rng.uniform(0.7, 1.5, 5000)], 1
-    )
+    pts = np.stack([rng.uniform(-0.5, 0.5, 5000), rng.uniform(-0.3, 0.3, 5000), rng.uniform(0.7, 1.5, 5000)], 1)
     uv, z, valid = project_points(cam, pts)
     if model == "fisheye":
         ref = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K_HD, dist)[0]
@@ -124,9 +122,7 @@ def test_distortion_fold_back_is_dropped() -> None:
     assert not valid[0]
 
 
-@pytest.mark.parametrize(
-    "model,dist", [("pinhole", PINHOLE_DIST), ("fisheye", FISHEYE_DIST), ("pinhole", np.zeros(0))]
-)
+@pytest.mark.parametrize("model,dist", [("pinhole", PINHOLE_DIST), ("fisheye", FISHEYE_DIST), ("pinhole", np.zeros(0))])
 def test_depth_points_depth_round_trip(model: str, dist: np.ndarray) -> None:
     K = np.array([[300.0, 0.0, 159.5], [0.0, 300.0, 99.5], [0.0, 0.0, 1.0]])
     cam = Camera(model, 320, 200, K, dist)

@@ -50,11 +50,7 @@ def test_kitti_projection_follows_p2_r0_tr(stem: str) -> None:
 
 
 def _labels(root: Path, stem: str, kind: str) -> list[list[str]]:
-    return [
-        ln.split()
-        for ln in (root / "label_2" / f"{stem}.txt").read_text().splitlines()
-        if ln.split()[0] == kind
-    ]
+    return [ln.split() for ln in (root / "label_2" / f"{stem}.txt").read_text().splitlines() if ln.split()[0] == kind]
 
 
 @pytest.mark.parametrize("stem", ["000001", "000002"])
@@ -88,9 +84,7 @@ def test_pjlab_lane_markings_are_bright_where_the_extrinsic_puts_them() -> None:
     root = real_data("pjlab_lidar2camera")
     intr = json.loads((root / "center_camera-intrinsic.json").read_text())["center_camera-intrinsic"]["param"]
     ext = json.loads((root / "top_center_lidar-to-center_camera-extrinsic.json").read_text())
-    T_cam_from_lidar = np.array(
-        ext["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"]
-    )
+    T_cam_from_lidar = np.array(ext["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"])
     cam = Camera(
         "pinhole",
         intr["img_dist_w"],

@@ -16,9 +16,7 @@ BLACK = Material((0.02, 0.02, 0.02), metal=False, specular=0.0)
 
 @pytest.fixture(scope="module")
 def mitsuba_renderer():
-    pytest.importorskip(
-        "mitsuba", reason="the mitsuba package is not installed (pip install 'rgbdman[mitsuba]')"
-    )
+    pytest.importorskip("mitsuba", reason="the mitsuba package is not installed (pip install 'rgbdman[mitsuba]')")
     try:
         return make_renderer("mitsuba")
     except ValueError as e:  # no system libLLVM
@@ -44,9 +42,7 @@ def test_mitsuba_depth_ids_and_pixels_follow_opencv(mitsuba_renderer) -> None:
         BLACK,
         box_half_extents_m=(1.0, 1.0, 0.01),
     )
-    block = SceneObject(
-        trimesh.creation.box(extents=[0.04, 0.02, 0.01]), _pose([0, 0, 0.005]), WHITE, instance_id=7
-    )
+    block = SceneObject(trimesh.creation.box(extents=[0.04, 0.02, 0.01]), _pose([0, 0, 0.005]), WHITE, instance_id=7)
     out = mitsuba_renderer.render(
         Scene((table, block), Light(direction=(0, 0, 1), ambient=1.0, diffuse=0.0)), cam, T_cam_from_world
     )

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.checkerboard import BoardSpec, write_calibration_pairs
+from rgbdman.checkerboard import TWIN_BOARD, write_calibration_pairs
 from rgbdman.cli import main
 from rgbdman.depth_sensor import DepthSensorModel, sense
 from rgbdman.files import DataError, read_json
@@ -163,7 +163,7 @@ def test_class_balance_over_100_scenes() -> None:
 
 def test_calibration_pairs_project_true_corners_onto_rendered_ones(tmp_path: Path) -> None:
     rig = default_rig("cpu")
-    spec = BoardSpec()
+    spec = TWIN_BOARD
     write_calibration_pairs(
         tmp_path / "calibration",
         rig,
@@ -180,9 +180,7 @@ def test_calibration_pairs_project_true_corners_onto_rendered_ones(tmp_path: Pat
     for rec in truth["pairs"]:
         if rec["spoiled"]:
             continue
-        img = cv2.imread(
-            str(tmp_path / "calibration" / "images" / f"{rec['stem']}.png"), cv2.IMREAD_GRAYSCALE
-        )
+        img = cv2.imread(str(tmp_path / "calibration" / "images" / f"{rec['stem']}.png"), cv2.IMREAD_GRAYSCALE)
         found, corners = cv2.findChessboardCorners(img, spec.inner_corners)
         assert found, rec["stem"]
         corners = cv2.cornerSubPix(
@@ -190,9 +188,7 @@ def test_calibration_pairs_project_true_corners_onto_rendered_ones(tmp_path: Pat
         ).reshape(-1, 2)
         T = np.array(rec["T_cam_from_board"])
         rvec, _ = cv2.Rodrigues(T[:3, :3])
-        true_px = cv2.projectPoints(spec.corners_board_m(), rvec, T[:3, 3], cam.K_px, cam.dist)[0].reshape(
-            -1, 2
-        )
+        true_px = cv2.projectPoints(spec.object_points(), rvec, T[:3, 3], cam.K_px, cam.dist)[0].reshape(-1, 2)
         # the detector's corner order depends on the board's orientation: match each to the nearest
         dist = np.linalg.norm(corners[:, None, :] - true_px[None, :, :], axis=2)
         assert sorted(dist.argmin(axis=1).tolist()) == list(range(len(true_px)))  # one-to-one

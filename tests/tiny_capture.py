@@ -108,9 +108,7 @@ def write_tiny_capture(root: Path, *, n_images: int = 10, seed: int = 0) -> Path
     return root
 
 
-def _patch_points(
-    z_m: float, *, col0: int, col1: int, row0: int, row1: int, step_px: float = 0.25
-) -> np.ndarray:
+def _patch_points(z_m: float, *, col0: int, col1: int, row0: int, row1: int, step_px: float = 0.25) -> np.ndarray:
     """Camera-frame points at depth ``z_m`` whose projections cover pixels [col0, col1) x [row0, row1)."""
     cols = np.arange(col0 - 0.5 + step_px / 2, col1 - 0.5, step_px)
     rows = np.arange(row0 - 0.5 + step_px / 2, row1 - 0.5, step_px)

@@ -83,9 +83,7 @@ class Calibration:
             if key not in cam:
                 raise DataError(source, f"missing field 'camera.{key}'")
         if cam["model"] not in CAMERA_MODELS:
-            raise DataError(
-                source, f"camera.model must be one of {list(CAMERA_MODELS)}, got {cam['model']!r}"
-            )
+            raise DataError(source, f"camera.model must be one of {list(CAMERA_MODELS)}, got {cam['model']!r}")
         if "T_cam_from_depth" not in obj:
             raise DataError(source, "missing field 'T_cam_from_depth' (4x4, metres, depth sensor -> camera)")
         try:
@@ -181,9 +179,7 @@ def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
     except DataError:
         raise
     except Exception as e:  # a third-party parser's error: name the file, keep the reason
-        raise DataError(
-            path, f"cannot parse {suffix[1:].upper()} point cloud ({type(e).__name__}: {e})"
-        ) from None
+        raise DataError(path, f"cannot parse {suffix[1:].upper()} point cloud ({type(e).__name__}: {e})") from None
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     finite = np.isfinite(xyz).all(axis=1)
     n_bad = int(xyz.shape[0] - np.count_nonzero(finite))
@@ -328,39 +324,27 @@ def load_capture(root: PathLike) -> Capture:
         image_path = _resolve_image(root, img["file_name"])
         stem = Path(img["file_name"]).stem
         if stem in seen_stems:
-            raise DataError(
-                ann_path, f"images {seen_stems[stem]} and {img['id']} share the file stem {stem!r}"
-            )
+            raise DataError(ann_path, f"images {seen_stems[stem]} and {img['id']} share the file stem {stem!r}")
         seen_stems[stem] = img["id"]
         if image_path is None:
             missing.append(f"image for {img['file_name']!r} (looked in {root} and {root / 'images'})")
             continue
         cloud = next(
-            (
-                root / "clouds" / f"{stem}{s}"
-                for s in CLOUD_SUFFIXES
-                if (root / "clouds" / f"{stem}{s}").is_file()
-            ),
+            (root / "clouds" / f"{stem}{s}" for s in CLOUD_SUFFIXES if (root / "clouds" / f"{stem}{s}").is_file()),
             None,
         )
         depth = root / "depth" / f"{stem}.png"
         depth_path = depth if depth.is_file() else None
         if cloud is None and depth_path is None:
-            missing.append(
-                f"cloud or depth for {stem!r} (clouds/{stem}.{{pcd,ply,bin,npy}} or depth/{stem}.png)"
-            )
+            missing.append(f"cloud or depth for {stem!r} (clouds/{stem}.{{pcd,ply,bin,npy}} or depth/{stem}.png)")
             continue
         w, h = image_size(image_path)
         if (w, h) != (img["width"], img["height"]):
             raise DataError(image_path, f"is {w}x{h} but {ann_path.name} says {img['width']}x{img['height']}")
         if (w, h) != cam.size:
-            raise DataError(
-                image_path, f"is {w}x{h} but calibration.json's camera is {cam.width_px}x{cam.height_px}"
-            )
+            raise DataError(image_path, f"is {w}x{h} but calibration.json's camera is {cam.width_px}x{cam.height_px}")
         if cloud is None and calibration.depth_scale_m is None:
-            raise DataError(
-                calib_path, f"depth/{stem}.png needs 'depth_scale_m' (metres per unit) in calibration.json"
-            )
+            raise DataError(calib_path, f"depth/{stem}.png needs 'depth_scale_m' (metres per unit) in calibration.json")
         frames.append(Frame(stem, int(img["id"]), image_path, cloud, depth_path if cloud is None else None))
     if missing:
         shown = "; ".join(missing[:10]) + (f"; and {len(missing) - 10} more" if len(missing) > 10 else "")
@@ -413,18 +397,14 @@ def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
                 f"the categories {sorted(cat_ids)}",
             )
         if a["image_id"] not in image_ids:
-            raise DataError(
-                path, f"annotation {a['id']} refers to image_id {a['image_id']}, which is not listed"
-            )
+            raise DataError(path, f"annotation {a['id']} refers to image_id {a['image_id']}, which is not listed")
         box = a["bbox"]
         if (
             not isinstance(box, list)
             or len(box) != 4
             or not all(isinstance(v, int | float) and math.isfinite(v) for v in box)
         ):
-            raise DataError(
-                path, f"annotation {a['id']} has bbox {box!r}; expected [x, y, width, height] in pixels"
-            )
+            raise DataError(path, f"annotation {a['id']} has bbox {box!r}; expected [x, y, width, height] in pixels")
     return coco
 
 

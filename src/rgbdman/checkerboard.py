@@ -18,15 +18,15 @@ rows, z out of the printed face (towards the cameras); metres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from rgbdman.calibration import Board
 from rgbdman.depth_sensor import sense
 from rgbdman.files import atomic_open, atomic_write_json, write_png
 from rgbdman.projection import Camera, pixel_rays, undistort_pixels
@@ -35,34 +35,15 @@ if TYPE_CHECKING:
     from rgbdman.synth import Rig
 
 
-@dataclass(frozen=True)
-class BoardSpec:
-    inner_corners: tuple[int, int] = (9, 6)  # a 10x7-square board, as in the paper
-    square_m: float = 0.025
-    board_size_m: tuple[float, float] = (0.30, 0.225)
-
-    def to_json(self) -> dict[str, Any]:
-        c, r = self.inner_corners
-        return {
-            "inner_corners": [c, r],
-            "squares": [c + 1, r + 1],
-            "square_mm": self.square_m * 1000,
-            "board_size_mm": [self.board_size_m[0] * 1000, self.board_size_m[1] * 1000],
-        }
-
-    def corners_board_m(self) -> NDArray[np.float64]:
-        """Inner corners in the board frame, ``(rows * cols, 3)``, row-major as OpenCV orders them."""
-        c, r = self.inner_corners
-        xs = (np.arange(c) - (c - 1) / 2) * self.square_m
-        ys = (np.arange(r) - (r - 1) / 2) * self.square_m
-        xx, yy = np.meshgrid(xs, ys)
-        return np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], axis=1)
+#: The twin's board: 10x7 squares (9x6 inner corners) of 25 mm on a 300 x 225 mm plate.
+TWIN_BOARD = Board((9, 6), 0.025, (0.30, 0.225))
 
 
 def _board_colour(
-    bx: NDArray[np.float64], by: NDArray[np.float64], spec: BoardSpec
+    bx: NDArray[np.float64], by: NDArray[np.float64], spec: Board
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Reflectance (0..1) at board coordinates and whether the point is on the plate."""
+    assert spec.board_size_m is not None
     w, h = spec.board_size_m
     on = (np.abs(bx) <= w / 2) & (np.abs(by) <= h / 2)
     c, r = spec.inner_corners
@@ -91,7 +72,7 @@ def _intersect(
 def render_board_image(
     camera: Camera,
     T_cam_from_board: NDArray[np.float64],
-    spec: BoardSpec,
+    spec: Board,
     rng: np.random.Generator,
     *,
     samples: int = 3,
@@ -116,7 +97,7 @@ def render_board_image(
 
 
 def board_cloud(
-    depth_camera: Camera, T_depth_from_board: NDArray[np.float64], spec: BoardSpec, rng: np.random.Generator
+    depth_camera: Camera, T_depth_from_board: NDArray[np.float64], spec: Board, rng: np.random.Generator
 ) -> NDArray[np.float32]:
     """The depth sensor's cloud of the board in front of the wall (z = 1.5 m), in its frame."""
     rays = pixel_rays(depth_camera)
@@ -126,9 +107,7 @@ def board_cloud(
     wall = np.full(z.shape, 1.5, dtype=np.float32)
     z_map = np.where(hit & (z < wall), z, wall).astype(np.float32)
     instance = np.where(hit, 1, 0).astype(np.int32)
-    return sense(
-        z_map, instance, depth_camera, metal={1: False}, albedo={1: 0.5}, background_albedo=0.45, rng=rng
-    )
+    return sense(z_map, instance, depth_camera, metal={1: False}, albedo={1: 0.5}, background_albedo=0.45, rng=rng)
 
 
 def sample_board_pose(rng: np.random.Generator, *, out_of_view: bool = False) -> NDArray[np.float64]:
@@ -139,9 +118,7 @@ def sample_board_pose(rng: np.random.Generator, *, out_of_view: bool = False) ->
     x, y = rng.uniform(-0.12, 0.12) * z / 0.6, rng.uniform(-0.07, 0.07) * z / 0.6
     if out_of_view:
         x += np.sign(rng.uniform(-1, 1)) * 0.22 * z / 0.6
-    tilt = Rotation.from_euler(
-        "xyz", [rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.35, 0.35)]
-    )
+    tilt = Rotation.from_euler("xyz", [rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.35, 0.35)])
     R = tilt.as_matrix() @ np.diag([1.0, -1.0, -1.0])  # board z towards the camera
     T = np.eye(4)
     T[:3, :3] = R
@@ -156,7 +133,7 @@ def write_calibration_pairs(
     n_pairs: int,
     seed: int,
     truth_path: Path,
-    spec: BoardSpec | None = None,
+    spec: Board | None = None,
     progress: bool = True,
 ) -> None:
     """Write ``folder/images``, ``folder/clouds`` and ``board.json``; the board poses go to ``truth_path``.
@@ -164,7 +141,7 @@ def write_calibration_pairs(
     About 1 in 12 pairs is spoiled: motion blur with the board moved 2-4 cm between image and cloud,
     or the board partly out of the camera's view.
     """
-    spec = spec or BoardSpec()
+    spec = spec or TWIN_BOARD
     rng = np.random.default_rng([seed, 777])
     n_bad = max(1, n_pairs // 12) if n_pairs >= 8 else 0
     bad = rng.choice(n_pairs, size=n_bad, replace=False) if n_bad else np.array([], dtype=int)

@@ -72,6 +72,95 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate(args: argparse.Namespace) -> int:
+    from rgbdman.calibration import (
+        Board,
+        CalibrationError,
+        calibrate,
+        find_board_size,
+        parse_size,
+        write_outputs,
+    )
+    from rgbdman.files import read_json
+
+    calib_dir = Path(args.calib_dir)
+    try:
+        if args.board is None:
+            spec = calib_dir / "board.json"
+            if not spec.exists():
+                print(
+                    "rgbdman calibrate: error: give --board COLSxROWS and --square-mm, or put board.json in "
+                    f"{calib_dir}",
+                    file=sys.stderr,
+                )
+                return 2
+            board = Board.from_json(read_json(spec), source=spec)
+        else:
+            if args.square_mm is None:
+                print("rgbdman calibrate: error: --square-mm is needed with --board", file=sys.stderr)
+                return 2
+            if args.board == "auto":
+                import cv2
+
+                from rgbdman.calibration import list_pairs
+
+                images, _ = list_pairs(calib_dir)
+                grays = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(images.values())]
+                cols, rows = find_board_size([g for g in grays if g is not None])
+                print(f"board: {cols}x{rows} inner corners (found by --board auto)")
+            else:
+                c, r = parse_size(args.board, "--board")
+                cols, rows = int(c), int(r)
+            size = None
+            if args.board_size_mm:
+                w, h = parse_size(args.board_size_mm, "--board-size-mm")
+                size = (w / 1000, h / 1000)
+            board = Board((cols, rows), args.square_mm / 1000, size)
+        intrinsics = None
+        if args.intrinsics:
+            from rgbdman.calibration import load_intrinsics
+
+            intrinsics = load_intrinsics(args.intrinsics)
+        roi = None
+        if args.cloud_roi:
+            roi = tuple(float(v) for v in args.cloud_roi.split(","))
+            if len(roi) != 6:
+                raise ValueError("--cloud-roi takes xmin,xmax,ymin,ymax,zmin,zmax (metres, depth-sensor frame)")
+        cal, report, draw = calibrate(
+            calib_dir,
+            board=board,
+            camera_model=args.camera_model,
+            intrinsics=intrinsics,
+            max_translation_m=args.max_translation_m,
+            max_rotation_deg=args.max_rotation_deg,
+            plane_threshold_m=args.plane_threshold_m,
+            roi=roi,  # type: ignore[arg-type]
+        )
+    except (CalibrationError, ValueError) as e:
+        if isinstance(e, DataError):
+            raise
+        print(f"rgbdman calibrate: error: {e}", file=sys.stderr)
+        return 2
+    write_outputs(cal, report, draw, args.out, board=board)
+    ext = report["extrinsics"]
+    if report["intrinsics"].get("estimated"):
+        print(
+            f"intrinsics: RMS {report['intrinsics']['rms_px']:.3f} px; board not found in "
+            f"{len(report['board_not_found_in_images'])} of {report['images']} images"
+        )
+    if ext["estimated"]:
+        errs = ext["errors"].values()
+        print(
+            f"extrinsics: {len(ext['kept'])} pairs kept of {ext['pairs']} ({len(ext['rejected'])} rejected, "
+            f"{len(ext['removed'])} removed); largest errors {1000 * max(e['translation_m'] for e in errs):.2f} mm, "
+            f"{max(e['rotation_deg'] for e in errs):.3f} deg"
+        )
+    else:
+        print(f"extrinsics: not estimated ({ext['why']})")
+    print(f"calibration: {args.out}; report: {Path(args.out).parent / 'calibration_report.md'}")
+    return 0
+
+
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     parser = argparse.ArgumentParser(
         prog="rgbdman",
@@ -92,9 +181,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
         type=Path,
         help="capture folder (calibration.json, images/, clouds/ or depth/, annotations.json)",
     )
-    p.add_argument(
-        "out", type=Path, help="dataset folder to write (resumed if a build of the same inputs was stopped)"
-    )
+    p.add_argument("out", type=Path, help="dataset folder to write (resumed if a build of the same inputs was stopped)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random train/val/test split (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["build-dataset"] = _build_dataset
@@ -114,15 +201,47 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--renderer", default="tiny", help="tiny (default, pybullet CPU) or mitsuba")
-    p.add_argument(
-        "--size", default="cpu", choices=["cpu", "full"], help="camera size: cpu 640x400 or full 1920x1200"
-    )
-    p.add_argument(
-        "--calibration-pairs", type=int, default=60, help="checkerboard image/cloud pairs (default 60)"
-    )
+    p.add_argument("--size", default="cpu", choices=["cpu", "full"], help="camera size: cpu 640x400 or full 1920x1200")
+    p.add_argument("--calibration-pairs", type=int, default=60, help="checkerboard image/cloud pairs (default 60)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["synth"] = _synth
+
+    p = sub.add_parser(
+        "calibrate",
+        help="camera intrinsics and T_cam_from_depth from checkerboard image/cloud pairs",
+        description="Calibrate the camera and the camera-to-depth-sensor transform from CALIB_DIR/images/<stem>.* "
+        "and CALIB_DIR/clouds/<stem>.* pairs; writes calibration.json, calibration_report.md/.json and overlays.",
+    )
+    p.add_argument("calib_dir", type=Path)
+    p.add_argument(
+        "--board",
+        default=None,
+        help="inner corners COLSxROWS (a board of 10x7 squares is 9x6), or 'auto'; default: CALIB_DIR/board.json",
+    )
+    p.add_argument("--square-mm", type=float, default=None, help="square side, millimetres")
+    p.add_argument(
+        "--board-size-mm",
+        default=None,
+        help="plate size WxH in mm (W along the columns); needed for extrinsics",
+    )
+    p.add_argument("--camera-model", default="pinhole", choices=["pinhole", "fisheye"])
+    p.add_argument(
+        "--intrinsics",
+        type=Path,
+        default=None,
+        help="use this calibration.json's camera instead of estimating it",
+    )
+    p.add_argument("--max-translation-m", type=float, default=0.0045)
+    p.add_argument("--max-rotation-deg", type=float, default=4.5)
+    p.add_argument("--plane-threshold-m", type=float, default=0.01, help="RANSAC inlier distance (lidars: ~0.03)")
+    p.add_argument(
+        "--cloud-roi",
+        default=None,
+        help="xmin,xmax,ymin,ymax,zmin,zmax (m, depth frame) to search the board in",
+    )
+    p.add_argument("--out", type=Path, required=True, help="calibration.json to write (reports go beside it)")
+    handlers["calibrate"] = _calibrate
     return parser, handlers
 
 

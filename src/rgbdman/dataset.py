@@ -182,9 +182,7 @@ def build_dataset(
     ]
     valid = [s for s in frame_stats if s["valid_px"] > 0]
     if not valid:
-        raise DataError(
-            capture.root, "no cloud has a single point inside the camera image; check T_cam_from_depth"
-        )
+        raise DataError(capture.root, "no cloud has a single point inside the camera image; check T_cam_from_depth")
     d_min_mm = float(min(s["min_mm"] for s in valid))
     d_max_mm = float(max(s["max_mm"] for s in valid))
 
@@ -317,8 +315,7 @@ def _depth_pass(capture: Capture, frame: Frame, out: Path, build: Path) -> dict[
         if raw.shape[::-1] != cal.camera.size:
             raise DataError(
                 frame.depth_path,
-                f"is {raw.shape[1]}x{raw.shape[0]} but the camera is "
-                f"{cal.camera.width_px}x{cal.camera.height_px}",
+                f"is {raw.shape[1]}x{raw.shape[0]} but the camera is {cal.camera.width_px}x{cal.camera.height_px}",
             )
         depth_m = raw.astype(np.float64) * cal.depth_scale_m
         nonfinite, n_points = 0, 0

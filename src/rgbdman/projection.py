@@ -72,17 +72,14 @@ class Camera:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-            raise ValueError(
-                f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}"
-            )
+            raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}")
         dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(dist)):
             raise ValueError("distortion coefficients must be finite")
         allowed = _PINHOLE_DIST_LENGTHS if self.model == "pinhole" else (0, 4)
         if dist.size not in allowed:
             raise ValueError(
-                f"a {self.model} camera takes {' or '.join(map(str, allowed))} distortion "
-                f"coefficients, got {dist.size}"
+                f"a {self.model} camera takes {' or '.join(map(str, allowed))} distortion coefficients, got {dist.size}"
             )
         object.__setattr__(self, "K_px", K)
         object.__setattr__(self, "dist", dist)
@@ -149,9 +146,7 @@ def check_rigid(T_in: NDArray[np.floating], *, name: str = "T", tol: float = 1e-
     R = T[:3, :3]
     err = float(np.max(np.abs(R.T @ R - np.eye(3))))
     if err > tol:
-        raise ValueError(
-            f"{name} is not a rigid transform: R^T R differs from I by {err:.3g} (tolerance {tol})"
-        )
+        raise ValueError(f"{name} is not a rigid transform: R^T R differs from I by {err:.3g} (tolerance {tol})")
     if np.linalg.det(R) < 0:
         raise ValueError(f"{name} is not a rigid transform: its rotation is a reflection (det < 0)")
     return T

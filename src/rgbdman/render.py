@@ -239,16 +239,12 @@ def _apply_distortion(
 
 
 @cache
-def _rays_cached(
-    model: str, w: int, h: int, K: tuple[float, ...], dist: tuple[float, ...]
-) -> NDArray[np.float32]:
+def _rays_cached(model: str, w: int, h: int, K: tuple[float, ...], dist: tuple[float, ...]) -> NDArray[np.float32]:
     return pixel_rays(Camera(model, w, h, np.array(K).reshape(3, 3), np.array(dist)))  # type: ignore[arg-type]
 
 
 def _rays(camera: Camera) -> NDArray[np.float32]:
-    return _rays_cached(
-        camera.model, camera.width_px, camera.height_px, tuple(camera.K_px.ravel()), tuple(camera.dist)
-    )
+    return _rays_cached(camera.model, camera.width_px, camera.height_px, tuple(camera.K_px.ravel()), tuple(camera.dist))
 
 
 def _quat_xyzw(R: NDArray[np.float64]) -> list[float]:
@@ -297,9 +293,7 @@ class MitsubaRenderer:
             import drjit
             import mitsuba
         except ImportError:
-            raise ValueError(
-                "renderer 'mitsuba' needs the mitsuba package: pip install 'rgbdman[mitsuba]'"
-            ) from None
+            raise ValueError("renderer 'mitsuba' needs the mitsuba package: pip install 'rgbdman[mitsuba]'") from None
         mitsuba.set_variant("llvm_ad_rgb")
         self._mi, self._dr = mitsuba, drjit
         self.spp = spp
@@ -362,9 +356,7 @@ class MitsubaRenderer:
         }
         inst = np.array([lut.get(int(p), 0) for p in np.unique(ptr)], dtype=np.int32)
         _, inverse = np.unique(ptr, return_inverse=True)
-        instance = (
-            np.where(valid, inst[inverse], 0).astype(np.int32).reshape(camera.height_px, camera.width_px)
-        )
+        instance = np.where(valid, inst[inverse], 0).astype(np.int32).reshape(camera.height_px, camera.width_px)
         return RenderOutput(np.ascontiguousarray(rgb), z, instance)
 
     def _scene_dict(self, scene: Scene) -> tuple[dict[str, object], dict[str, int]]:
@@ -427,9 +419,7 @@ def _remap_rgb(camera: Camera, K_canvas: NDArray[np.float64], rgb: NDArray[np.ui
     xy = _rays(camera)
     map_x = (K_canvas[0, 0] * xy[..., 0] + K_canvas[0, 1] * xy[..., 1] + K_canvas[0, 2]).astype(np.float32)
     map_y = (K_canvas[1, 1] * xy[..., 1] + K_canvas[1, 2]).astype(np.float32)
-    return np.asarray(
-        cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.uint8
-    )
+    return np.asarray(cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.uint8)
 
 
 RENDERERS: dict[str, Callable[[], Renderer]] = {"tiny": TinyRenderer, "mitsuba": MitsubaRenderer}

@@ -81,9 +81,7 @@ def default_rig(size: str = "cpu") -> Rig:
         raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
     w, h = SIZES[size]
     s = w / 1920
-    K = np.array(
-        [[2050.0 * s, 0.0, (963.2 + 0.5) * s - 0.5], [0.0, 2050.0 * s, (603.1 + 0.5) * s - 0.5], [0, 0, 1]]
-    )
+    K = np.array([[2050.0 * s, 0.0, (963.2 + 0.5) * s - 0.5], [0.0, 2050.0 * s, (603.1 + 0.5) * s - 0.5], [0, 0, 1]])
     camera = Camera("pinhole", w, h, K, np.array([-0.09, 0.11, 4e-4, -3e-4, 0.0]))
     Kd = np.array([[250.0, 0.0, 239.5], [0.0, 250.0, 134.5], [0.0, 0.0, 1.0]])
     depth_camera = Camera("pinhole", 480, 270, Kd)
@@ -175,9 +173,7 @@ class PlacedPart:
     placement: str  # "in_hole", "on_board", "on_table"
 
 
-def sample_scene(
-    index: int, seed: int, classes: Sequence[str]
-) -> tuple[Scene, list[PlacedPart], dict[str, Any]]:
+def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, list[PlacedPart], dict[str, Any]]:
     """Board, parts, textures and light of scene ``index``, seeded by ``(seed, index)`` only."""
     rng = np.random.default_rng([seed, index])
     textures = {"table": _texture("wood", rng, TABLE), "board": _texture("alu", rng, BOARD)}
@@ -190,9 +186,7 @@ def sample_scene(
     )
     bx, by, bz = BOARD_DIMS_M
     board_yaw = rng.uniform(-0.6, 0.6)
-    T_world_from_board = _pose(
-        _rot_z(board_yaw), [rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.04), bz / 2]
-    )
+    T_world_from_board = _pose(_rot_z(board_yaw), [rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.04), bz / 2])
     board = SceneObject(
         trimesh.creation.box(extents=BOARD_DIMS_M),
         T_world_from_board,
@@ -205,9 +199,7 @@ def sample_scene(
     hole_mat = Material((0.03, 0.03, 0.03), metal=False, specular=0.0)
     for hx, hy in HOLES_BOARD_XY_M:  # the holes: dark discs flush with the top
         disc = trimesh.creation.cylinder(radius=0.0095, height=0.0004, sections=24)
-        objects.append(
-            SceneObject(disc, T_world_from_board @ _pose(np.eye(3), [hx, hy, bz / 2 - 0.0001]), hole_mat)
-        )
+        objects.append(SceneObject(disc, T_world_from_board @ _pose(np.eye(3), [hx, hy, bz / 2 - 0.0001]), hole_mat))
 
     free_holes = list(rng.permutation(len(HOLES_BOARD_XY_M)))
     footprints: list[tuple[float, float, float]] = []  # world x, y, radius
@@ -220,9 +212,7 @@ def sample_scene(
         if spec.insertable and free_holes and rng.random() < 0.55:
             hx, hy = HOLES_BOARD_XY_M[int(free_holes.pop())]
             sink = 0.35 * mesh.extents[2]
-            T_board_from_obj = _pose(
-                _rot_z(rng.uniform(0, 2 * np.pi)), [hx, hy, bz / 2 + mesh.extents[2] / 2 - sink]
-            )
+            T_board_from_obj = _pose(_rot_z(rng.uniform(0, 2 * np.pi)), [hx, hy, bz / 2 + mesh.extents[2] / 2 - sink])
             T = T_world_from_board @ T_board_from_obj
             footprints.append((T[0, 3], T[1, 3], 0.012))
             placed.append(PlacedPart(spec, inst, T, "in_hole"))
@@ -257,15 +247,11 @@ def sample_scene(
             continue  # no room: leave this part out
         footprints.append((float(xy[0]), float(xy[1]), radius))
         placed.append(
-            PlacedPart(
-                spec, inst, _pose(R, [xy[0], xy[1], z + half_height]), "on_board" if on_board else "on_table"
-            )
+            PlacedPart(spec, inst, _pose(R, [xy[0], xy[1], z + half_height]), "on_board" if on_board else "on_table")
         )
     for part in placed:
         objects.append(
-            SceneObject(
-                part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id
-            )
+            SceneObject(part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id)
         )
 
     elevation = rng.uniform(np.deg2rad(35), np.deg2rad(80))
@@ -351,9 +337,7 @@ def _make_scene(out: Path, index: int, seed: int, classes: list[str], rig: Rig, 
     write_png(out / "images" / f"{stem}.png", rgb, compression=4)
     write_png(out / "truth" / "masks" / f"{stem}.png", view.instance.astype(np.uint8), compression=6)
     depth_view = r.render(scene, rig.depth_camera, np.linalg.inv(rig.T_world_from_depth))
-    write_png(
-        out / "truth" / "depth_masks" / f"{stem}.png", depth_view.instance.astype(np.uint8), compression=6
-    )
+    write_png(out / "truth" / "depth_masks" / f"{stem}.png", depth_view.instance.astype(np.uint8), compression=6)
     metal = {p.instance_id: p.spec.material.metal for p in placed}
     albedo = {p.instance_id: p.spec.material.albedo for p in placed}
     cloud = sense(
@@ -426,9 +410,7 @@ def synthesize(
         raise DataError(out, "cannot write here (permission denied)")
     settings_path = out / "truth" / "synth_settings.json"
     if settings_path.exists() and read_json(settings_path) != settings:
-        raise DataError(
-            out, f"holds a twin made with other settings ({read_json(settings_path)}); use another folder"
-        )
+        raise DataError(out, f"holds a twin made with other settings ({read_json(settings_path)}); use another folder")
     atomic_write_json(settings_path, settings)
     save_calibration(
         Calibration(rig.camera, rig.T_cam_from_depth, extra={"source": "rgbdman synth: ground truth"}),
@@ -543,9 +525,7 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
     stems = sorted(p.stem for p in (out / "truth" / "scenes").glob("*.json"))
     if not stems:
         raise DataError(out, "holds no twin scenes (truth/scenes/ is empty)")
-    acc: dict[str, dict[str, list[float]]] = {
-        n: {"contrast": [], "ret": [], "w": [], "h": []} for n in PART_NAMES
-    }
+    acc: dict[str, dict[str, list[float]]] = {n: {"contrast": [], "ret": [], "w": [], "h": []} for n in PART_NAMES}
     board_err: list[NDArray[np.float32]] = []
     board_z: list[float] = []
     T_depth_from_world = np.linalg.inv(rig.T_world_from_depth)
@@ -582,12 +562,8 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
         if sel.sum() > 100:
             n_w = np.array([0.0, 0.0, 1.0])
             n_d = T_depth_from_world[:3, :3] @ n_w
-            p_d = (
-                T_depth_from_world[:3, :3] @ np.array([0.0, 0.0, BOARD_DIMS_M[2]]) + T_depth_from_world[:3, 3]
-            )
-            ray = np.stack(
-                [(col[sel] - Kd[0, 2]) / Kd[0, 0], (row[sel] - Kd[1, 2]) / Kd[1, 1], np.ones(sel.sum())], 1
-            )
+            p_d = T_depth_from_world[:3, :3] @ np.array([0.0, 0.0, BOARD_DIMS_M[2]]) + T_depth_from_world[:3, 3]
+            ray = np.stack([(col[sel] - Kd[0, 2]) / Kd[0, 0], (row[sel] - Kd[1, 2]) / Kd[1, 1], np.ones(sel.sum())], 1)
             z_true = (p_d @ n_d) / (ray @ n_d)
             board_err.append((cloud[sel, 2] - z_true).astype(np.float32))
             board_z.append(float(np.mean(z_true)))
