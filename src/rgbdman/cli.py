@@ -161,6 +161,61 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+_TRAIN_FLAGS = {  # flag -> TrainConfig field
+    "max_epochs": "max_epochs",
+    "patience": "patience",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "backbone": "backbone",
+    "norm": "norm",
+    "min_size": "min_size",
+    "max_size": "max_size",
+    "workers": "num_workers",
+    "init_weights": "init_weights",
+    "warmup_steps": "warmup_steps",
+    "score_threshold": "score_threshold",
+}
+
+
+def _train(args: argparse.Namespace) -> int:
+    from rgbdman.training import PRESETS, train
+
+    changes = {field: getattr(args, flag) for flag, field in _TRAIN_FLAGS.items() if getattr(args, flag) is not None}
+    config = PRESETS[args.preset].replace(modality=args.modality, seed=args.seed, **changes)
+    if config.init_weights:
+        config = config.replace(init_weights=str(Path(config.init_weights).resolve()))
+    metrics = train(
+        args.dataset,
+        args.out,
+        config,
+        resume=args.resume,
+        progress=not args.quiet,
+        accelerator=args.accelerator,
+        devices=args.devices,
+    )
+    if metrics:
+        print(
+            f"test: mAP@0.5 {metrics['map_50']:.3f}, Mean Precision {metrics['mean_precision']:.3f}, "
+            f"mAP@[.5:.95] {metrics['map_50_95']:.3f} (best epoch {metrics.get('best_epoch')})"
+        )
+        print(f"run: {args.out} (best.ckpt, last.ckpt, metrics.csv, test_metrics.json)")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from rgbdman.training import evaluate_run
+
+    m = evaluate_run(args.run, split=args.split, dataset_dir=args.dataset, checkpoint=args.checkpoint)
+    print(
+        f"{args.split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
+        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
+    )
+    for name, ap in m["ap_50_per_class"].items():
+        print(f"  {name:<22} AP@0.5 {ap:.3f}   precision {m['precision_per_class'].get(name, 0.0):.3f}")
+    print(f"metrics: {Path(args.run) / (args.split + '_metrics.json')}")
+    return 0
+
+
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     parser = argparse.ArgumentParser(
         prog="rgbdman",
@@ -242,6 +297,47 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     )
     p.add_argument("--out", type=Path, required=True, help="calibration.json to write (reports go beside it)")
     handlers["calibrate"] = _calibrate
+
+    p = sub.add_parser(
+        "train",
+        help="train Faster R-CNN on RGB, Depth or RGB-D with the paper's protocol",
+        description="Train from scratch, early-stop on validation mAP@0.5, "
+        "score the best checkpoint on the test split.",
+    )
+    p.add_argument("dataset", type=Path, help="a dataset folder from `rgbdman build-dataset`")
+    p.add_argument("--modality", required=True, choices=["rgb", "depth", "rgbd"])
+    p.add_argument(
+        "--preset",
+        default="paper",
+        choices=["paper", "cpu"],
+        help="paper: R50-FPN, bs 4, SGD 0.001 Nesterov, patience 10; cpu: R18-FPN, small images",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run from RUN/last.ckpt")
+    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--patience", type=int, help="epochs without val mAP@0.5 improvement before stopping")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup-steps", type=int)
+    p.add_argument("--backbone", choices=["resnet50", "resnet18", "mobilenet_v3_large"])
+    p.add_argument("--norm", choices=["batch", "group"])
+    p.add_argument("--min-size", type=int, help="shorter image side the model resizes to (pixels)")
+    p.add_argument("--max-size", type=int)
+    p.add_argument("--score-threshold", type=float, help="score threshold of Mean Precision (default 0.5)")
+    p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument("--init-weights", help="a torchvision state dict on disk to start from (nothing is downloaded)")
+    p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
+    p.add_argument("--devices", default="auto", help="Lightning devices: auto, N (DDP over N GPUs)")
+    p.add_argument("--quiet", action="store_true")
+    handlers["train"] = _train
+
+    p = sub.add_parser("evaluate", help="score a trained run on a split (mAP@0.5, per-class AP, Mean Precision)")
+    p.add_argument("run", type=Path)
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--dataset", type=Path, default=None, help="default: the run's dataset")
+    p.add_argument("--checkpoint", default="best.ckpt")
+    handlers["evaluate"] = _evaluate
     return parser, handlers
 
 

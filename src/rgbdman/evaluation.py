@@ -1,0 +1,118 @@
+"""Detection metrics: mAP@0.5 (the paper's), per-class AP@0.5, COCO mAP@[.5:.95], Mean Precision.
+
+* **mAP@0.5**: COCO-style average precision at IoU 0.5 (101-point interpolated
+  precision-recall curve, up to 100 detections per image), averaged over the
+  classes that have ground truth; computed by torchmetrics'
+  ``MeanAveragePrecision`` (faster-coco-eval back end, cross-checked against
+  pycocotools in the tests).
+* **Mean Precision** (the paper's second number): for each class, the
+  precision ``TP / (TP + FP)`` of the detections with score >= ``score_threshold``
+  (0.5 by default), a detection being a true positive when it matches a
+  not-yet-matched ground-truth box of its class with IoU >= 0.5 (greedy, highest
+  score first); averaged over the classes that have ground truth or
+  detections. A class with ground truth but no detection above the threshold
+  counts as precision 0.
+
+Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
+"scores": [N], "labels": [N]}`` and targets ``{"boxes": [M, 4], "labels": [M]}``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torchvision.ops import box_iou
+
+Detections = dict[str, torch.Tensor]
+
+
+def mean_precision(
+    preds: Sequence[Detections],
+    targets: Sequence[Detections],
+    *,
+    score_threshold: float = 0.5,
+    iou_threshold: float = 0.5,
+) -> tuple[float, dict[int, float]]:
+    """Mean over classes of precision at ``iou_threshold`` for detections scoring >= ``score_threshold``.
+
+    Returns the mean and the per-class precision (label -> value).
+
+    Example:
+        >>> gt = [{"boxes": torch.tensor([[0.0, 0, 10, 10]]), "labels": torch.tensor([1])}]
+        >>> det = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [20.0, 20, 30, 30]]),
+        ...         "scores": torch.tensor([0.9, 0.8]), "labels": torch.tensor([1, 1])}]
+        >>> mean_precision(det, gt)
+        (0.5, {1: 0.5})
+    """
+    tp: dict[int, int] = {}
+    fp: dict[int, int] = {}
+    has_gt: set[int] = set()
+    for p, t in zip(preds, targets, strict=True):
+        keep = p["scores"] >= score_threshold
+        boxes, scores, labels = p["boxes"][keep], p["scores"][keep], p["labels"][keep]
+        has_gt.update(int(v) for v in t["labels"])
+        for c in set(int(v) for v in labels) | set(int(v) for v in t["labels"]):
+            d = boxes[labels == c][torch.argsort(scores[labels == c], descending=True)]
+            g = t["boxes"][t["labels"] == c]
+            matched = torch.zeros(len(g), dtype=torch.bool)
+            ious = box_iou(d, g) if len(d) and len(g) else torch.zeros((len(d), len(g)))
+            for i in range(len(d)):
+                cand = ious[i].clone()
+                cand[matched] = -1.0
+                j = int(torch.argmax(cand)) if len(g) else -1
+                if j >= 0 and cand[j] >= iou_threshold:
+                    matched[j] = True
+                    tp[c] = tp.get(c, 0) + 1
+                else:
+                    fp[c] = fp.get(c, 0) + 1
+    classes = sorted(has_gt | set(tp) | set(fp))
+    per_class = {}
+    for c in classes:
+        n = tp.get(c, 0) + fp.get(c, 0)
+        per_class[c] = tp.get(c, 0) / n if n else 0.0
+    return (sum(per_class.values()) / len(per_class) if per_class else 0.0), per_class
+
+
+def detection_metrics(
+    preds: Sequence[Detections],
+    targets: Sequence[Detections],
+    *,
+    class_names: Sequence[str],
+    score_threshold: float = 0.5,
+) -> dict[str, Any]:
+    """All metrics of a split, as written to ``*_metrics.json``.
+
+    Keys: ``map_50``, ``map_50_95``, ``mean_precision``, ``ap_50_per_class`` and
+    ``precision_per_class`` (by class name; classes without ground truth are absent
+    from the AP table), ``score_threshold``, ``images``.
+    """
+    from torchmetrics.detection import MeanAveragePrecision
+
+    p = [{k: v.detach().cpu() for k, v in d.items() if k in ("boxes", "scores", "labels")} for d in preds]
+    t = [{k: v.detach().cpu() for k, v in d.items() if k in ("boxes", "labels")} for d in targets]
+    at50 = MeanAveragePrecision(iou_thresholds=[0.5], class_metrics=True, backend="faster_coco_eval")
+    at50.update(p, t)
+    r50 = at50.compute()
+    coco = MeanAveragePrecision(backend="faster_coco_eval")
+    coco.update(p, t)
+    rcoco = coco.compute()
+    mp, per_class_p = mean_precision(p, t, score_threshold=score_threshold)
+    classes = r50["classes"].reshape(-1).tolist()
+    ap = r50["map_per_class"].reshape(-1).tolist()
+    name = {i + 1: n for i, n in enumerate(class_names)}
+    return {
+        "map_50": _clean(float(r50["map"])),
+        "map_50_95": _clean(float(rcoco["map"])),
+        "mean_precision": mp,
+        "ap_50_per_class": {name.get(int(c), str(c)): _clean(a) for c, a in zip(classes, ap, strict=True) if a >= 0},
+        "precision_per_class": {name.get(c, str(c)): v for c, v in per_class_p.items()},
+        "score_threshold": score_threshold,
+        "images": len(p),
+    }
+
+
+def _clean(v: float) -> float:
+    """torchmetrics reports -1 where a value is undefined (no ground truth): that is 0 here."""
+    return max(float(v), 0.0)

@@ -1,0 +1,185 @@
+"""The detector: torchvision's Faster R-CNN whose first layer takes 1, 3 or 4 channels.
+
+``build_model(modality, num_classes, ...)`` builds it from scratch (as the
+paper does) with a trainable normalisation (BatchNorm, or GroupNorm, which
+trains detectors from scratch better at batch 4). torchvision's default,
+FrozenBatchNorm, is no normalisation at all without pretrained weights (and
+its denormal floats made CPU steps 10x slower). The per-channel mean/std of
+the dataset (``dataset.json``) normalise the input inside the model
+(``GeneralizedRCNNTransform``), depth included, as the paper does.
+
+Input contract (torchvision's): a list of ``C x H x W`` float tensors in 0..1,
+``C`` = 3 (rgb: R, G, B), 1 (depth: D8 / 255) or 4 (rgbd); targets
+``{"boxes": FloatTensor[N, 4] (x1, y1, x2, y2, pixels), "labels": Int64Tensor[N]}``
+with labels 1..num_classes (0 is background).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import nn
+from torchvision.models.detection import FasterRCNN
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
+
+from rgbdman.dataset import MODALITY_CHANNELS
+
+BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large")
+NORMS = ("batch", "group")
+
+
+def _norm_layer(norm: str) -> Callable[[int], nn.Module]:
+    if norm == "batch":
+        return nn.BatchNorm2d
+    if norm == "group":
+
+        def group_norm(c: int) -> nn.Module:
+            groups = 32 if c % 32 == 0 else 8 if c % 8 == 0 else 1
+            return nn.GroupNorm(groups, c)
+
+        return group_norm
+    raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
+
+
+def build_model(
+    modality: str,
+    num_classes: int,
+    *,
+    backbone: str = "resnet50",
+    norm: str = "batch",
+    image_mean: Sequence[float],
+    image_std: Sequence[float],
+    min_size: int = 800,
+    max_size: int = 1333,
+    rpn_pre_nms_top_n_train: int = 2000,
+    rpn_post_nms_top_n_train: int = 2000,
+    rpn_post_nms_top_n_test: int = 1000,
+    box_batch_size_per_image: int = 512,
+    box_detections_per_img: int = 100,
+    box_score_thresh: float = 0.05,
+) -> FasterRCNN:
+    """Faster R-CNN for ``modality`` ("rgb", "depth" or "rgbd") and ``num_classes`` object classes.
+
+    Args:
+        modality: picks the number of input channels (``MODALITY_CHANNELS``).
+        num_classes: object classes, background excluded.
+        backbone: "resnet50" (FPN, the paper's), "resnet18" (FPN) or "mobilenet_v3_large" (FPN).
+        norm: "batch" (trainable BatchNorm) or "group" (GroupNorm).
+        image_mean, image_std: per-channel normalisation, one value per input channel, 0..1 scale.
+        min_size, max_size: GeneralizedRCNNTransform's resize bounds (pixels).
+        rpn_*, box_*: torchvision's knobs; on a CPU the ROI head's 512 sampled boxes per image
+            dominate a training step (128 halves it).
+
+    Example:
+        >>> m = build_model("rgbd", 9, backbone="resnet18", image_mean=[0.5] * 4, image_std=[0.25] * 4)
+        >>> first_conv(m).in_channels, len(m.transform.image_mean)
+        (4, 4)
+    """
+    if modality not in MODALITY_CHANNELS:
+        raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+    channels = len(MODALITY_CHANNELS[modality])
+    if len(image_mean) != channels or len(image_std) != channels:
+        raise ValueError(
+            f"{modality} has {channels} channels but image_mean/image_std have "
+            f"{len(image_mean)}/{len(image_std)} values"
+        )
+    if num_classes < 1:
+        raise ValueError(f"num_classes must be >= 1, got {num_classes}")
+    norm_layer = _norm_layer(norm)
+    anchor_generator = None
+    if backbone in ("resnet50", "resnet18"):
+        body = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm_layer, trainable_layers=5)
+    elif backbone == "mobilenet_v3_large":
+        body = mobilenet_backbone(
+            backbone_name=backbone, weights=None, fpn=True, norm_layer=norm_layer, trainable_layers=6
+        )
+        # its FPN returns 3 maps: one size tuple per map (as torchvision's own builder does)
+        anchor_generator = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
+    else:
+        raise ValueError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
+    _set_in_channels(body, channels)
+    return FasterRCNN(
+        body,
+        num_classes=num_classes + 1,
+        min_size=min_size,
+        max_size=max_size,
+        image_mean=list(image_mean),
+        image_std=list(image_std),
+        rpn_anchor_generator=anchor_generator,
+        rpn_pre_nms_top_n_train=rpn_pre_nms_top_n_train,
+        rpn_post_nms_top_n_train=rpn_post_nms_top_n_train,
+        rpn_post_nms_top_n_test=rpn_post_nms_top_n_test,
+        box_batch_size_per_image=box_batch_size_per_image,
+        box_detections_per_img=box_detections_per_img,
+        box_score_thresh=box_score_thresh,
+    )
+
+
+def first_conv(model: nn.Module) -> nn.Conv2d:
+    """The detector's first convolution (the one that sees the input channels)."""
+    for m in model.modules():
+        if isinstance(m, nn.Conv2d):
+            return m
+    raise ValueError("model has no convolution")
+
+
+def _set_in_channels(body: nn.Module, channels: int) -> None:
+    conv = first_conv(body)
+    if conv.in_channels == channels:
+        return
+    new = nn.Conv2d(
+        channels,
+        conv.out_channels,
+        kernel_size=conv.kernel_size,  # type: ignore[arg-type]
+        stride=conv.stride,  # type: ignore[arg-type]
+        padding=conv.padding,  # type: ignore[arg-type]
+        bias=conv.bias is not None,
+    )
+    for module in body.modules():
+        for child_name, child in module.named_children():
+            if child is conv:
+                setattr(module, child_name, new)
+                return
+
+
+def expand_first_conv_weight(weight_rgb: torch.Tensor, modality: str) -> torch.Tensor:
+    """Adapt an RGB first-conv kernel ``(out, 3, k, k)`` to ``modality``'s channels.
+
+    RGB kernels are copied; the depth kernel is the mean of the three RGB kernels.
+
+    Example:
+        >>> w = torch.arange(6.0).reshape(1, 3, 1, 2)
+        >>> expand_first_conv_weight(w, "rgbd")[0, :, 0, 0].tolist()
+        [0.0, 2.0, 4.0, 2.0]
+    """
+    if weight_rgb.ndim != 4 or weight_rgb.shape[1] != 3:
+        raise ValueError(f"expected an RGB kernel (out, 3, k, k), got {tuple(weight_rgb.shape)}")
+    depth = weight_rgb.mean(dim=1, keepdim=True)
+    return {"rgb": weight_rgb, "depth": depth, "rgbd": torch.cat([weight_rgb, depth], dim=1)}[modality].clone()
+
+
+def load_init_weights(model: FasterRCNN, state_dict: dict[str, torch.Tensor], modality: str) -> list[str]:
+    """Initialise ``model`` from a torchvision state dict on disk (nothing is downloaded).
+
+    The first conv's RGB kernel is adapted with :func:`expand_first_conv_weight`;
+    keys whose shape does not fit (e.g. the box predictor of another class count)
+    are skipped and returned.
+    """
+    own = model.state_dict()
+    conv_key = next(k for k in own if k.endswith("weight") and own[k].ndim == 4)
+    skipped, loadable = [], {}
+    for k, v in state_dict.items():
+        key = k if k in own else f"backbone.body.{k}" if f"backbone.body.{k}" in own else None
+        if key is None:
+            skipped.append(k)
+            continue
+        if key == conv_key and v.ndim == 4 and v.shape[1] == 3:
+            v = expand_first_conv_weight(v, modality)
+        if own[key].shape != v.shape:
+            skipped.append(k)
+            continue
+        loadable[key] = v
+    model.load_state_dict(loadable, strict=False)
+    return skipped

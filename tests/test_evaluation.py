@@ -1,0 +1,127 @@
+"""Golden tests: detections whose mAP@0.5 and Mean Precision are worked out by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rgbdman.evaluation import detection_metrics, mean_precision
+
+A = [10.0, 10.0, 50.0, 50.0]
+B = [60.0, 60.0, 90.0, 100.0]
+FAR = [200.0, 200.0, 240.0, 240.0]
+
+
+def det(boxes, scores, labels):
+    return {"boxes": torch.tensor(boxes).reshape(-1, 4), "scores": torch.tensor(scores), "labels": torch.tensor(labels)}
+
+
+def gt(boxes, labels):
+    return {"boxes": torch.tensor(boxes).reshape(-1, 4), "labels": torch.tensor(labels)}
+
+
+NAMES = ["nut", "pin"]
+
+
+def test_perfect() -> None:
+    m = detection_metrics([det([A, B], [0.9, 0.8], [1, 2])], [gt([A, B], [1, 2])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(1.0, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(1.0)
+    assert m["ap_50_per_class"] == {"nut": pytest.approx(1.0, abs=1e-3), "pin": pytest.approx(1.0, abs=1e-3)}
+
+
+def test_one_false_positive() -> None:
+    # ranked below the true positive: AP stays 1; precision at score >= 0.5 is 1/2
+    m = detection_metrics([det([A, FAR], [0.9, 0.8], [1, 1])], [gt([A], [1])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(1.0, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(0.5)
+    # ranked above it: precision 1/2 at recall 1, interpolated to every recall level -> AP 0.5
+    m = detection_metrics([det([A, FAR], [0.7, 0.9], [1, 1])], [gt([A], [1])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(0.5, abs=1e-3)
+    # under the score threshold a false positive does not count for Mean Precision
+    m = detection_metrics([det([A, FAR], [0.9, 0.3], [1, 1])], [gt([A], [1])], class_names=NAMES)
+    assert m["mean_precision"] == pytest.approx(1.0)
+
+
+def test_one_miss() -> None:
+    # 2 ground-truth boxes, 1 found: precision 1 up to recall 0.5 -> 51 of the 101 recall points
+    m = detection_metrics([det([A], [0.9], [1])], [gt([A, B], [1, 1])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(51 / 101, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(1.0)
+
+
+def test_duplicate() -> None:
+    # the second box on the same object is a false positive
+    m = detection_metrics([det([A, A], [0.9, 0.8], [1, 1])], [gt([A], [1])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(1.0, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(0.5)
+
+
+def test_mean_over_classes_and_missed_class_counts_zero() -> None:
+    # nut found, pin missed entirely: mAP = (1 + 0) / 2; Mean Precision = (1 + 0) / 2
+    m = detection_metrics([det([A], [0.9], [1])], [gt([A, B], [1, 2])], class_names=NAMES)
+    assert m["map_50"] == pytest.approx(0.5, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(0.5)
+    assert m["precision_per_class"] == {"nut": 1.0, "pin": 0.0}
+
+
+def test_iou_just_under_half_is_a_miss() -> None:
+    shifted = [A[0] + 14, A[1], A[2] + 14, A[3]]  # IoU = 26 * 40 / (54 * 40) = 0.48
+    mp, _ = mean_precision([det([shifted], [0.9], [1])], [gt([A], [1])])
+    assert mp == 0.0
+
+
+def test_torchmetrics_agrees_with_pycocotools() -> None:
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    rng = np.random.default_rng(0)
+    preds, targets, images, anns, dets = [], [], [], [], []
+    for i in range(12):
+        n = int(rng.integers(1, 6))
+        xy = rng.uniform(0, 300, (n, 2))
+        wh = rng.uniform(15, 80, (n, 2))
+        g = np.hstack([xy, xy + wh])
+        labels = rng.integers(1, 4, n)
+        noisy = g + rng.normal(0, 6, g.shape)
+        exy = rng.uniform(0, 300, (2, 2))
+        extra = np.hstack([exy, exy + rng.uniform(15, 80, (2, 2))])  # two false positives
+        d = np.vstack([noisy, extra])
+        dl = np.r_[labels, rng.integers(1, 4, 2)]
+        ds = rng.uniform(0.05, 1.0, len(d))
+        # whole pixels: float32 (torchmetrics) and float64 (pycocotools) then compute the same IoUs
+        g, d = np.round(g), np.round(d)
+        preds.append(det(d.tolist(), ds.tolist(), dl.tolist()))
+        targets.append(gt(g.tolist(), labels.tolist()))
+        images.append({"id": i + 1, "width": 400, "height": 400})
+        for b, c in zip(g, labels, strict=True):
+            anns.append(
+                {
+                    "id": len(anns) + 1,
+                    "image_id": i + 1,
+                    "category_id": int(c),
+                    "iscrowd": 0,
+                    "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]],
+                    "area": (b[2] - b[0]) * (b[3] - b[1]),
+                }
+            )
+        for b, c, s in zip(d, dl, ds, strict=True):
+            dets.append(
+                {
+                    "image_id": i + 1,
+                    "category_id": int(c),
+                    "score": float(s),
+                    "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]],
+                }
+            )
+    m = detection_metrics(preds, targets, class_names=["a", "b", "c"])
+    coco = COCO()
+    coco.dataset = {"images": images, "annotations": anns, "categories": [{"id": k} for k in (1, 2, 3)]}
+    coco.createIndex()
+    ev = COCOeval(coco, coco.loadRes(dets), "bbox")
+    ev.evaluate()
+    ev.accumulate()
+    ev.summarize()
+    assert m["map_50"] == pytest.approx(ev.stats[1], abs=1e-3)
+    assert m["map_50_95"] == pytest.approx(ev.stats[0], abs=1e-3)

@@ -1,0 +1,73 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from torchvision.ops.misc import FrozenBatchNorm2d
+
+from rgbdman.model import build_model, expand_first_conv_weight, first_conv, load_init_weights
+
+
+def _tiny(modality: str, **kw) -> torch.nn.Module:
+    c = {"rgb": 3, "depth": 1, "rgbd": 4}[modality]
+    kw.setdefault("backbone", "resnet18")
+    return build_model(modality, 3, image_mean=[0.4] * c, image_std=[0.2] * c, min_size=48, max_size=64, **kw)
+
+
+@pytest.mark.parametrize("modality,channels", [("rgb", 3), ("depth", 1), ("rgbd", 4)])
+def test_forward_backward_each_modality_with_an_empty_image(modality: str, channels: int) -> None:
+    torch.manual_seed(0)
+    model = _tiny(modality)
+    assert first_conv(model).in_channels == channels
+    assert len(model.transform.image_mean) == len(model.transform.image_std) == channels
+    assert not any(isinstance(m, FrozenBatchNorm2d) for m in model.modules()), "from scratch needs a trainable norm"
+    images = [torch.rand(channels, 48, 64), torch.rand(channels, 48, 64)]
+    targets = [
+        {"boxes": torch.tensor([[10.0, 10.0, 30.0, 28.0]]), "labels": torch.tensor([2])},
+        {"boxes": torch.zeros((0, 4)), "labels": torch.zeros((0,), dtype=torch.int64)},  # no boxes
+    ]
+    model.train()
+    losses = model(images, targets)
+    loss = sum(losses.values())
+    assert torch.isfinite(loss)
+    loss.backward()
+    assert first_conv(model).weight.grad is not None and first_conv(model).weight.grad.abs().sum() > 0
+    model.eval()
+    with torch.no_grad():
+        out = model(images)
+    assert len(out) == 2 and set(out[0]) == {"boxes", "scores", "labels"}
+
+
+@pytest.mark.parametrize("backbone,norm", [("mobilenet_v3_large", "batch"), ("resnet18", "group")])
+def test_other_backbones_and_group_norm(backbone: str, norm: str) -> None:
+    model = _tiny("rgbd", backbone=backbone, norm=norm)
+    assert first_conv(model).in_channels == 4
+    if norm == "group":
+        assert any(isinstance(m, torch.nn.GroupNorm) for m in model.modules())
+    model.eval()
+    with torch.no_grad():
+        model([torch.rand(4, 48, 64)])
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="rgbd has 4 channels but image_mean/image_std have 3/3"):
+        build_model("rgbd", 3, image_mean=[0.5] * 3, image_std=[0.2] * 3)
+    with pytest.raises(ValueError, match="modality must be one of"):
+        build_model("thermal", 3, image_mean=[0.5], image_std=[0.2])
+    with pytest.raises(ValueError, match="backbone must be one of"):
+        build_model("rgb", 3, backbone="vgg", image_mean=[0.5] * 3, image_std=[0.2] * 3)
+
+
+def test_init_weights_copy_rgb_and_average_for_depth() -> None:
+    torch.manual_seed(1)
+    rgb_model = _tiny("rgb")
+    state = rgb_model.state_dict()
+    rgbd_model = _tiny("rgbd")
+    skipped = load_init_weights(rgbd_model, state, "rgbd")
+    w_rgb, w = first_conv(rgb_model).weight, first_conv(rgbd_model).weight
+    torch.testing.assert_close(w[:, :3], w_rgb)
+    torch.testing.assert_close(w[:, 3], w_rgb.mean(dim=1))
+    assert skipped == []
+    depth_model = _tiny("depth")
+    load_init_weights(depth_model, state, "depth")
+    torch.testing.assert_close(first_conv(depth_model).weight[:, 0], w_rgb.mean(dim=1))
+    assert expand_first_conv_weight(w_rgb, "rgb").shape == w_rgb.shape

@@ -1,0 +1,145 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+
+from rgbdman.dataset import build_dataset
+from rgbdman.files import DataError
+from rgbdman.loader import FusedDetectionDataset
+from rgbdman.training import PRESETS, evaluate_run, read_metrics_csv, train
+from tiny_capture import write_tiny_capture
+
+TINY = PRESETS["cpu"].replace(
+    min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("tiny")
+    cap = write_tiny_capture(root / "capture", n_images=10)
+    coco = json.loads((cap / "annotations.json").read_text())
+    coco["annotations"] = [a for a in coco["annotations"] if a["image_id"] not in (1, 2)]  # two empty images
+    (cap / "annotations.json").write_text(json.dumps(coco))
+    build_dataset(cap, root / "dataset", seed=0, progress=False)
+    return root / "dataset"
+
+
+def test_loader_contract(tiny_dataset: Path) -> None:
+    for modality, c in (("rgb", 3), ("depth", 1), ("rgbd", 4)):
+        ds = FusedDetectionDataset(tiny_dataset, "train", modality, augment=True)
+        image, target = ds[0]
+        assert image.shape == (c, 48, 64) and image.dtype == torch.float32 and 0 <= image.min() <= image.max() <= 1
+        assert target["boxes"].dtype == torch.float32 and target["boxes"].shape[1] == 4
+        assert target["labels"].dtype == torch.int64
+    boxes = []
+    for split in ("train", "val", "test"):
+        ds = FusedDetectionDataset(tiny_dataset, split, "rgbd")
+        boxes += [ds[i][1]["boxes"] for i in range(len(ds))]
+    assert any(b.shape[0] == 0 for b in boxes), "the empty images are kept"
+    assert any(b.tolist() == [[20.0, 10.0, 40.0, 30.0]] for b in boxes), "COCO xywh became xyxy"
+
+
+@pytest.mark.slow
+def test_tiny_overfit_drives_the_loss_down(tiny_dataset: Path) -> None:
+    from rgbdman.loader import collate
+    from rgbdman.model import build_model
+
+    torch.manual_seed(0)
+    ds = FusedDetectionDataset(tiny_dataset, "train", "rgbd")
+    images, targets = collate([ds[i] for i in range(4)])
+    targets = [{"boxes": t["boxes"], "labels": t["labels"]} for t in targets]
+    model = build_model(
+        "rgbd",
+        2,
+        backbone="resnet18",
+        image_mean=[0.5] * 4,
+        image_std=[0.3] * 4,
+        min_size=48,
+        max_size=64,
+        box_batch_size_per_image=64,
+    )
+    opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
+    model.train()
+    losses = []
+    for _ in range(40):
+        loss = sum(model(images, targets).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5
+
+
+@pytest.mark.slow
+def test_train_writes_the_run_folder(tiny_dataset: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    metrics = train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False)
+    for name in ("config.json", "best.ckpt", "last.ckpt", "metrics.csv", "test_metrics.json"):
+        assert (run / name).is_file(), name
+    assert not list(run.glob("*.tmp")) and not list(run.glob(".*.tmp"))
+    saved = json.loads((run / "test_metrics.json").read_text())
+    assert saved == metrics and {"map_50", "mean_precision", "ap_50_per_class", "map_50_95"} <= set(saved)
+    rows = read_metrics_csv(run / "metrics.csv")
+    assert [int(r["epoch"]) for r in rows] == [0, 1]
+    config = json.loads((run / "config.json").read_text())
+    assert config["config"]["modality"] == "rgbd" and config["classes"] == ["hex_nut", "small_gear"]
+    assert len(config["image_mean"]) == 4
+    # a second identical command trains nothing; other settings into the same folder are refused
+    assert train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False) == metrics
+    with pytest.raises(DataError, match="other settings"):
+        train(tiny_dataset, run, TINY.replace(modality="rgb"), progress=False)
+    # evaluate again on val; a damaged checkpoint is a clear error and leaves the rest alone
+    assert "map_50" in evaluate_run(run, split="val")
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != "best.ckpt"}
+    (run / "best.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match=r"best\.ckpt: not a readable rgbdman checkpoint"):
+        evaluate_run(run, split="test")
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != "best.ckpt"} == before
+
+
+class _Kill(L.Callback):
+    """Dies at the start of an epoch, after the previous one's checkpoint was written."""
+
+    def __init__(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        if trainer.current_epoch == self.epoch:
+            raise RuntimeError("simulated kill")
+
+
+@pytest.mark.slow
+def test_resume_after_a_kill_gives_the_same_epochs(tiny_dataset: Path, tmp_path: Path) -> None:
+    cfg = TINY.replace(modality="depth", max_epochs=3, patience=10)
+    train(tiny_dataset, tmp_path / "whole", cfg, progress=False)
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(tiny_dataset, tmp_path / "killed", cfg, progress=False, callbacks=[_Kill(2)])
+    assert (tmp_path / "killed" / "last.ckpt").is_file() and not (tmp_path / "killed" / "test_metrics.json").exists()
+    with pytest.raises(DataError, match="pass --resume"):
+        train(tiny_dataset, tmp_path / "killed", cfg, progress=False)
+    train(tiny_dataset, tmp_path / "killed", cfg, progress=False, resume=True)
+    whole = [r["epoch"] for r in read_metrics_csv(tmp_path / "whole" / "metrics.csv")]
+    resumed = [r["epoch"] for r in read_metrics_csv(tmp_path / "killed" / "metrics.csv")]
+    assert whole == resumed == ["0", "1", "2"]
+    assert (tmp_path / "killed" / "test_metrics.json").is_file()
+
+
+def test_bad_datasets_and_checkpoints(tiny_dataset: Path, tmp_path: Path) -> None:
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(tiny_dataset, other)
+    manifest = json.loads((other / "dataset.json").read_text())
+    manifest["channels"] = ["R", "G", "B"]
+    (other / "dataset.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=r"channels \['R', 'G', 'B'\] are not \['R', 'G', 'B', 'D'\]"):
+        train(other, tmp_path / "run", TINY, progress=False)
+    with pytest.raises(DataError, match="checkpoint not found"):
+        from rgbdman.training import load_checkpoint
+
+        load_checkpoint(tmp_path / "missing.ckpt")
