@@ -48,7 +48,7 @@ def inference_ratio(backbone: str, repeats: int) -> None:
 
 
 def loader_overhead(dataset: str, steps: int) -> None:
-    import lightning as L
+    import lightning as L  # noqa: N812
 
     from rgbdman.training import PRESETS, train
 

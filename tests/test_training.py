@@ -3,15 +3,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import lightning as L
+import lightning as L  # noqa: N812
 import pytest
 import torch
+from tiny_capture import write_tiny_capture
 
 from rgbdman.dataset import build_dataset
 from rgbdman.files import DataError
 from rgbdman.loader import FusedDetectionDataset
 from rgbdman.training import PRESETS, evaluate_run, read_metrics_csv, train
-from tiny_capture import write_tiny_capture
 
 TINY = PRESETS["cpu"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
