@@ -26,19 +26,23 @@ def inference_ratio(backbone: str, repeats: int) -> None:
     from rgbdman.model import build_model
 
     torch.set_flush_denormal(True)
-    times = {}
+    models, inputs = {}, {}
     for modality, c in (("rgb", 3), ("rgbd", 4)):
         torch.manual_seed(0)
-        m = build_model(modality, 9, backbone=backbone, image_mean=[0.5] * c, image_std=[0.25] * c).eval()
-        x = [torch.rand(c, 1200, 1920)]
-        with torch.no_grad():
-            m(x)  # warm-up
-            ts = []
-            for _ in range(repeats):
+        models[modality] = build_model(
+            modality, 9, backbone=backbone, image_mean=[0.5] * c, image_std=[0.25] * c
+        ).eval()
+        inputs[modality] = [torch.rand(c, 1200, 1920)]
+    samples: dict[str, list[float]] = {"rgb": [], "rgbd": []}
+    with torch.no_grad():
+        for m in ("rgb", "rgbd"):
+            models[m](inputs[m])  # warm-up
+        for _ in range(repeats):  # interleaved, so drifts of the machine hit both alike
+            for m in ("rgb", "rgbd"):
                 t0 = time.perf_counter()
-                m(x)
-                ts.append(time.perf_counter() - t0)
-        times[modality] = statistics.median(ts)
+                models[m](inputs[m])
+                samples[m].append(time.perf_counter() - t0)
+    times = {m: statistics.median(v) for m, v in samples.items()}
     r = times["rgbd"] / times["rgb"]
     print(
         f"1. inference {backbone}-FPN, 1920x1200 -> 1280x800, {torch.get_num_threads()} threads, median of {repeats}: "
@@ -64,10 +68,9 @@ def loader_overhead(dataset: str, steps: int) -> None:
             self._s0 = time.perf_counter()
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            self.steps.append(time.perf_counter() - self._s0)
-
-        def on_train_epoch_end(self, trainer, pl_module) -> None:
-            self.epoch = time.perf_counter() - self._e0
+            now = time.perf_counter()
+            self.steps.append(now - self._s0)
+            self.epoch = now - self._e0  # the training part of the epoch (validation excluded)
 
     import tempfile
 
@@ -100,6 +103,7 @@ def _one_paper_step() -> None:
         image_std=[0.25] * 4,
         min_size=cfg.min_size,
         max_size=cfg.max_size,
+        activation_checkpointing=cfg.activation_checkpointing and "--no-checkpointing" not in sys.argv,
     )
     opt = torch.optim.SGD(m.parameters(), lr=cfg.lr, momentum=0.9, nesterov=True, weight_decay=1e-4)
     images = [torch.rand(4, 1200, 1920) for _ in range(cfg.batch_size)]
@@ -122,12 +126,15 @@ def _one_paper_step() -> None:
 
 
 def peak_memory() -> None:
-    out = subprocess.run([sys.executable, __file__, "--one-paper-step"], capture_output=True, text=True, check=True)
-    r = json.loads(out.stdout.strip().splitlines()[-1])
-    print(
-        f"3. one paper-preset training step (R50-FPN, batch 4, 1920x1200 -> 1280x800, CPU): {r['seconds']:.1f} s, "
-        f"peak RSS {r['max_rss_gib']:.2f} GiB (goal <= 8 GiB: {'met' if r['max_rss_gib'] <= 8 else 'MISSED'})"
-    )
+    for extra, what in (([], "activation checkpointing on (the preset's default)"), (["--no-checkpointing"], "off")):
+        cmd = [sys.executable, __file__, "--one-paper-step", *extra]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(
+            f"3. one paper-preset training step (R50-FPN, batch 4, 1920x1200 -> 1280x800, CPU), {what}: "
+            f"{r['seconds']:.1f} s, peak RSS {r['max_rss_gib']:.2f} GiB "
+            f"(goal <= 8 GiB: {'met' if r['max_rss_gib'] <= 8 else 'MISSED'})"
+        )
 
 
 def main() -> None:
@@ -137,6 +144,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--one-paper-step", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--no-checkpointing", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one_paper_step:
         _one_paper_step()

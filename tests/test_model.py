@@ -71,3 +71,26 @@ def test_init_weights_copy_rgb_and_average_for_depth() -> None:
     load_init_weights(depth_model, state, "depth")
     torch.testing.assert_close(first_conv(depth_model).weight[:, 0], w_rgb.mean(dim=1))
     assert expand_first_conv_weight(w_rgb, "rgb").shape == w_rgb.shape
+
+
+def test_activation_checkpointing_gives_the_same_gradients() -> None:
+    torch.manual_seed(2)
+    plain = _tiny("rgbd")
+    ckpt = _tiny("rgbd", activation_checkpointing=True)
+    # the checkpointed stages keep their parameters under ".inner"
+    ckpt.load_state_dict({_inner(k): v for k, v in plain.state_dict().items()})
+    images = [torch.rand(4, 48, 64)]
+    targets = [{"boxes": torch.tensor([[10.0, 10.0, 30.0, 28.0]]), "labels": torch.tensor([1])}]
+    grads = []
+    for m in (plain, ckpt):
+        torch.manual_seed(3)  # the same RPN/ROI sampling
+        m.train()
+        sum(m(images, targets).values()).backward()
+        grads.append(first_conv(m).weight.grad.clone())
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
+
+
+def _inner(key: str) -> str:
+    for stage in ("layer1", "layer2", "layer3", "layer4"):
+        key = key.replace(f"backbone.body.{stage}.", f"backbone.body.{stage}.inner.")
+    return key

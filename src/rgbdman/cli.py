@@ -174,6 +174,7 @@ _TRAIN_FLAGS = {  # flag -> TrainConfig field
     "init_weights": "init_weights",
     "warmup_steps": "warmup_steps",
     "score_threshold": "score_threshold",
+    "activation_checkpointing": "activation_checkpointing",
 }
 
 
@@ -326,6 +327,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--max-size", type=int)
     p.add_argument("--score-threshold", type=float, help="score threshold of Mean Precision (default 0.5)")
     p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument(
+        "--activation-checkpointing",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="recompute backbone activations in backward (less memory; the paper preset's default)",
+    )
     p.add_argument("--init-weights", help="a torchvision state dict on disk to start from (nothing is downloaded)")
     p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
     p.add_argument("--devices", default="auto", help="Lightning devices: auto, N (DDP over N GPUs)")

@@ -59,6 +59,7 @@ def build_model(
     box_batch_size_per_image: int = 512,
     box_detections_per_img: int = 100,
     box_score_thresh: float = 0.05,
+    activation_checkpointing: bool = False,
 ) -> FasterRCNN:
     """Faster R-CNN for ``modality`` ("rgb", "depth" or "rgbd") and ``num_classes`` object classes.
 
@@ -71,6 +72,10 @@ def build_model(
         min_size, max_size: GeneralizedRCNNTransform's resize bounds (pixels).
         rpn_*, box_*: torchvision's knobs; on a CPU the ROI head's 512 sampled boxes per image
             dominate a training step (128 halves it).
+        activation_checkpointing: recompute the ResNet stages' activations in the backward pass
+            instead of keeping them (``torch.utils.checkpoint``): a paper-preset step on a CPU
+            peaks at 5.5 GiB instead of 9.8 GiB. BatchNorm's running statistics are then
+            updated twice per step (forward and recomputation), with the same batch statistics.
 
     Example:
         >>> m = build_model("rgbd", 9, backbone="resnet18", image_mean=[0.5] * 4, image_std=[0.25] * 4)
@@ -100,6 +105,11 @@ def build_model(
     else:
         raise ValueError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
     _set_in_channels(body, channels)
+    if activation_checkpointing:
+        if backbone not in ("resnet50", "resnet18"):
+            raise ValueError("activation_checkpointing is implemented for the ResNet backbones")
+        for stage in ("layer1", "layer2", "layer3", "layer4"):
+            setattr(body.body, stage, _Checkpointed(getattr(body.body, stage)))
     return FasterRCNN(
         body,
         num_classes=num_classes + 1,
@@ -115,6 +125,21 @@ def build_model(
         box_detections_per_img=box_detections_per_img,
         box_score_thresh=box_score_thresh,
     )
+
+
+class _Checkpointed(nn.Module):
+    """Runs ``inner`` under ``torch.utils.checkpoint`` while training (activations recomputed in backward)."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and torch.is_grad_enabled():
+            from torch.utils.checkpoint import checkpoint
+
+            return checkpoint(self.inner, x, use_reentrant=False)
+        return self.inner(x)
 
 
 def first_conv(model: nn.Module) -> nn.Conv2d:

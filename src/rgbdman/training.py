@@ -69,6 +69,7 @@ class TrainConfig:
     rpn_post_nms_top_n_test: int = 1000
     box_batch_size_per_image: int = 512
     box_detections_per_img: int = 100
+    activation_checkpointing: bool = False
     score_threshold: float = 0.5
     num_workers: int = 1
     seed: int = 0
@@ -90,7 +91,7 @@ class TrainConfig:
 
 #: The paper's protocol, and one that trains in minutes on a 2-core CPU (a small backbone, small images).
 PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(),
+    "paper": TrainConfig(activation_checkpointing=True),
     "cpu": TrainConfig(
         backbone="resnet18",
         lr=0.005,
@@ -137,6 +138,7 @@ class DetectorModule(L.LightningModule):
             rpn_post_nms_top_n_test=self.cfg.rpn_post_nms_top_n_test,
             box_batch_size_per_image=self.cfg.box_batch_size_per_image,
             box_detections_per_img=self.cfg.box_detections_per_img,
+            activation_checkpointing=self.cfg.activation_checkpointing,
         )
         self._val: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
         self._loss_sum, self._loss_n, self._t0 = 0.0, 0, time.perf_counter()
