@@ -93,8 +93,18 @@ def test_train_writes_the_run_folder(tiny_dataset: Path, tmp_path: Path) -> None
     assert train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False) == metrics
     with pytest.raises(DataError, match="other settings"):
         train(tiny_dataset, run, TINY.replace(modality="rgb"), progress=False)
-    # evaluate again on val; a damaged checkpoint is a clear error and leaves the rest alone
+    # evaluate again on val; a dataset with other classes is refused
     assert "map_50" in evaluate_run(run, split="val")
+    import shutil
+
+    renamed = tmp_path / "renamed"
+    shutil.copytree(tiny_dataset, renamed)
+    manifest = json.loads((renamed / "dataset.json").read_text())
+    manifest["classes"][0]["name"] = "large_gear"
+    (renamed / "dataset.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="the checkpoint's classes"):
+        evaluate_run(run, split="test", dataset_dir=renamed)
+    # a damaged checkpoint is a clear error and leaves the rest alone
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != "best.ckpt"}
     (run / "best.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(DataError, match=r"best\.ckpt: not a readable rgbdman checkpoint"):
@@ -143,3 +153,13 @@ def test_bad_datasets_and_checkpoints(tiny_dataset: Path, tmp_path: Path) -> Non
         from rgbdman.training import load_checkpoint
 
         load_checkpoint(tmp_path / "missing.ckpt")
+
+
+@pytest.mark.slow
+def test_same_seed_same_run_on_cpu(tiny_dataset: Path, tmp_path: Path) -> None:
+    cfg = TINY.replace(modality="rgb", max_epochs=1)
+    a = train(tiny_dataset, tmp_path / "a", cfg, progress=False)
+    b = train(tiny_dataset, tmp_path / "b", cfg, progress=False)
+    ra, rb = read_metrics_csv(tmp_path / "a" / "metrics.csv"), read_metrics_csv(tmp_path / "b" / "metrics.csv")
+    assert [r["train_loss"] for r in ra] == [r["train_loss"] for r in rb]
+    assert a["map_50"] == b["map_50"]
