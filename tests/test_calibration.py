@@ -308,3 +308,19 @@ def test_pjlab_intrinsics_with_auto_board(tmp_path: Path) -> None:
     assert report["intrinsics"]["rms_px"] <= 0.5
     assert len(report["intrinsics"]["per_image_rms_px"]) >= 15
     assert report["extrinsics"]["estimated"] is False
+
+
+def test_fisheye_intrinsics_from_known_corners() -> None:
+    D = np.array([-0.05, 0.02, -0.01, 0.003])
+    K_fish = np.array([[420.0, 0.0, 321.0], [0.0, 421.0, 199.0], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(5)
+    corners = {}
+    for i, T in enumerate(_poses(25, 7, spread=2.5)):
+        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        uv = cv2.fisheye.projectPoints(BOARD.object_points().reshape(-1, 1, 3).astype(np.float64), rvec,
+                                       T[:3, 3], K_fish, D)[0].reshape(-1, 2)
+        corners[f"p{i}"] = (uv + rng.normal(0, 0.05, uv.shape)).astype(np.float32)
+    intr = calibrate_intrinsics(corners, BOARD, (640, 400), model="fisheye")
+    assert intr.camera.model == "fisheye"
+    np.testing.assert_allclose(intr.camera.K_px, K_fish, rtol=5e-3, atol=0.5)
+    assert intr.rms_px < 0.1
