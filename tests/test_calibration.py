@@ -317,8 +317,9 @@ def test_fisheye_intrinsics_from_known_corners() -> None:
     corners = {}
     for i, T in enumerate(_poses(25, 7, spread=2.5)):
         rvec, _ = cv2.Rodrigues(T[:3, :3])
-        uv = cv2.fisheye.projectPoints(BOARD.object_points().reshape(-1, 1, 3).astype(np.float64), rvec,
-                                       T[:3, 3], K_fish, D)[0].reshape(-1, 2)
+        uv = cv2.fisheye.projectPoints(
+            BOARD.object_points().reshape(-1, 1, 3).astype(np.float64), rvec, T[:3, 3], K_fish, D
+        )[0].reshape(-1, 2)
         corners[f"p{i}"] = (uv + rng.normal(0, 0.05, uv.shape)).astype(np.float32)
     intr = calibrate_intrinsics(corners, BOARD, (640, 400), model="fisheye")
     assert intr.camera.model == "fisheye"

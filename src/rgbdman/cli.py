@@ -217,6 +217,45 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment(args: argparse.Namespace) -> int:
+    from rgbdman.experiments import run_experiment
+    from rgbdman.report import write_report
+
+    overrides = {
+        field: getattr(args, flag)
+        for flag, field in _TRAIN_FLAGS.items()
+        if hasattr(args, flag) and getattr(args, flag) is not None
+    }
+    seeds = list(range(args.seeds)) if args.seed_list is None else [int(s) for s in args.seed_list.split(",")]
+    records = run_experiment(
+        args.dataset,
+        args.out,
+        modalities=args.modalities.split(","),
+        seeds=seeds,
+        preset=args.preset,
+        overrides=overrides,
+        progress=not args.quiet,
+        accelerator=args.accelerator,
+    )
+    print(f"results: {Path(args.out) / 'results.jsonl'} ({len(records)} runs)")
+    print(f"report: {write_report(args.out)}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from rgbdman.report import write_report
+
+    print(f"report: {write_report(args.exp)}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from rgbdman.demo import QUICK, DemoConfig, run_demo
+
+    run_demo(args.out, QUICK if args.quick else DemoConfig(), seed=args.seed)
+    return 0
+
+
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     parser = argparse.ArgumentParser(
         prog="rgbdman",
@@ -345,6 +384,35 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--dataset", type=Path, default=None, help="default: the run's dataset")
     p.add_argument("--checkpoint", default="best.ckpt")
     handlers["evaluate"] = _evaluate
+
+    p = sub.add_parser("experiment", help="train and test every modality x seed, then write the report")
+    p.add_argument("dataset", type=Path)
+    p.add_argument("--modalities", default="rgb,depth,rgbd")
+    p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (the paper: 10)")
+    p.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5 (overrides --seeds)")
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--out", type=Path, required=True, help="experiment folder (re-running continues it)")
+    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--patience", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--backbone", choices=["resnet50", "resnet18", "mobilenet_v3_large"])
+    p.add_argument("--min-size", type=int)
+    p.add_argument("--max-size", type=int)
+    p.add_argument("--workers", type=int)
+    p.add_argument("--accelerator", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    handlers["experiment"] = _experiment
+
+    p = sub.add_parser("report", help="write EXP/report.md and its figures from EXP/results.jsonl")
+    p.add_argument("exp", type=Path)
+    handlers["report"] = _report
+
+    p = sub.add_parser("demo", help="the whole pipeline on the digital twin: synth, calibrate, build, train, report")
+    p.add_argument("--out", type=Path, default=Path("demo"), help="folder for every stage's files (default ./demo)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a few scenes and one epoch (a smoke test, ~2 minutes)")
+    handlers["demo"] = _demo
     return parser, handlers
 
 

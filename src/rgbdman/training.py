@@ -241,6 +241,21 @@ def _git_revision() -> str | None:
         return None
 
 
+def _quiet_lightning() -> None:
+    """Keep Lightning's banners and known-harmless warnings out of the user's terminal."""
+    import logging
+    import warnings
+
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    for pattern in (
+        r".*Checkpoint directory .* exists and is not empty.*",
+        r".*LeafSpec.*",
+        r".*log_every_n_steps.*",
+        r".*does not have many workers.*",
+    ):
+        warnings.filterwarnings("ignore", message=pattern)
+
+
 def _check_dataset(dataset_dir: Path, modality: str) -> dict[str, Any]:
     manifest = load_manifest(dataset_dir)
     if list(manifest.get("channels", [])) != list(CHANNELS):
@@ -292,6 +307,7 @@ def train(
     Raises:
         DataError: a bad dataset, or a run folder that holds another run (without ``resume``).
     """
+    _quiet_lightning()
     ds_dir, run = Path(dataset_dir), Path(run_dir)
     manifest = _check_dataset(ds_dir, config.modality)
     mean, std = normalization(manifest, config.modality)

@@ -1,0 +1,393 @@
+"""The experiment report (``rgbdman report EXP``): the paper's table, chart and figure.
+
+Reads only result files (``results.jsonl``, each run's ``metrics.csv``,
+``config.json`` and ``best.ckpt``, the dataset's ``dataset.json`` and the
+capture's ``calibration_report.json``), so it can be rebuilt at any time. Writes::
+
+    EXP/report.md
+    EXP/results_chart.png     mAP@0.5 and Mean Precision per modality, mean with std error bars
+    EXP/training_curves.png   validation mAP@0.5 per epoch, one line per run
+    EXP/qualitative.png       the same test scenes: ground truth, RGB, RGB-D, Depth detections
+
+Statistics: mean and sample standard deviation (n - 1) over seeds; the relative
+improvements as the paper states them, ``100 * (a - b) / b``; Welch's t-test
+(unequal variances) of RGB-D against RGB with the 95 % confidence interval of
+the difference of means (Welch-Satterthwaite degrees of freedom).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rgbdman.capture import PathLike
+from rgbdman.experiments import read_results
+from rgbdman.files import DataError, atomic_write_bytes, read_json
+
+ORDER = ("rgb", "depth", "rgbd")
+LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D"}
+COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c"}
+PAPER = {"rgbd": (0.480, 0.474), "rgb": (0.425, 0.424), "depth": (0.269, 0.301)}
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Per modality: n, mean and std of mAP@0.5 and Mean Precision; improvements; Welch's test.
+
+    Example:
+        >>> recs = [{"modality": "rgb", "seed": 0, "map_50": 0.4, "mean_precision": 0.5},
+        ...         {"modality": "rgb", "seed": 1, "map_50": 0.6, "mean_precision": 0.5}]
+        >>> s = summarize(recs)["per_modality"]["rgb"]
+        >>> round(s["map_50"]["mean"], 3), round(s["map_50"]["std"], 4)
+        (0.5, 0.1414)
+    """
+    per: dict[str, Any] = {}
+    for m in ORDER:
+        rs = [r for r in records if r["modality"] == m]
+        if not rs:
+            continue
+        per[m] = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
+        for key in ("map_50", "mean_precision"):
+            v = np.array([float(r[key]) for r in rs])
+            per[m][key] = {
+                "mean": float(v.mean()),
+                "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                "values": v.tolist(),
+            }
+    out: dict[str, Any] = {"per_modality": per, "improvement_pct": {}, "welch_rgbd_vs_rgb": {}}
+    for a, b in (("rgbd", "rgb"), ("rgbd", "depth")):
+        if a in per and b in per:
+            out["improvement_pct"][f"{a}_vs_{b}"] = {
+                key: 100 * (per[a][key]["mean"] - per[b][key]["mean"]) / per[b][key]["mean"]
+                if per[b][key]["mean"] > 0
+                else None
+                for key in ("map_50", "mean_precision")
+            }
+    if "rgbd" in per and "rgb" in per:
+        for key in ("map_50", "mean_precision"):
+            out["welch_rgbd_vs_rgb"][key] = welch(per["rgbd"][key]["values"], per["rgb"][key]["values"])
+    return out
+
+
+def welch(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
+    """Welch's t-test of mean(a) - mean(b) with its 95 % confidence interval (None where n < 2 or no variance)."""
+    from scipy import stats
+
+    x, y = np.asarray(a, float), np.asarray(b, float)
+    diff = float(x.mean() - y.mean())
+    if len(x) < 2 or len(y) < 2:
+        return {"diff": diff, "t": None, "df": None, "p": None, "ci95_low": None, "ci95_high": None}
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    se = math.sqrt(vx + vy)
+    if se == 0:
+        return {"diff": diff, "t": None, "df": None, "p": None, "ci95_low": diff, "ci95_high": diff}
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    t = diff / se
+    p = float(2 * stats.t.sf(abs(t), df))
+    half = float(stats.t.ppf(0.975, df) * se)
+    return {"diff": diff, "t": float(t), "df": float(df), "p": p, "ci95_low": diff - half, "ci95_high": diff + half}
+
+
+def per_class_ap(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Mean AP@0.5 per class and modality over seeds: ``{class: {modality: value}}``."""
+    table: dict[str, dict[str, list[float]]] = {}
+    for r in records:
+        for cls, ap in (r.get("ap_50_per_class") or {}).items():
+            table.setdefault(cls, {}).setdefault(r["modality"], []).append(float(ap))
+    return {c: {m: float(np.mean(v)) for m, v in ms.items()} for c, ms in table.items()}
+
+
+def results_chart(summary: dict[str, Any], path: Path) -> None:
+    """Grouped bars of both metrics per modality, std error bars, the paper's values as markers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per = summary["per_modality"]
+    mods = [m for m in ORDER if m in per]
+    fig, ax = plt.subplots(figsize=(8, 4.8), dpi=100)
+    width = 0.38
+    for k, (key, name, hatch) in enumerate((("map_50", "mAP@0.5", ""), ("mean_precision", "Mean Precision", "//"))):
+        xs = np.arange(len(mods)) + (k - 0.5) * width
+        means = [per[m][key]["mean"] for m in mods]
+        stds = [per[m][key]["std"] for m in mods]
+        bars = ax.bar(
+            xs,
+            means,
+            width,
+            yerr=stds,
+            capsize=6,
+            color=[COLOUR[m] for m in mods],
+            hatch=hatch,
+            edgecolor="black",
+            linewidth=0.8,
+            alpha=0.9 if k == 0 else 0.6,
+            label=name,
+        )
+        for b, v, sd in zip(bars, means, stds, strict=True):
+            x = b.get_x() + b.get_width() / 2
+            ax.text(x, v + sd + 0.015, f"{v:.3f}", ha="center", va="bottom", fontsize=10)
+        ax.scatter(
+            xs + 0.3 * width,
+            [PAPER[m][k] for m in mods],
+            marker="D",
+            color="black",
+            zorder=5,
+            s=24,
+            label="paper (RGBD-Man)" if k == 0 else None,
+        )
+    ax.set_xticks(np.arange(len(mods)), [f"{LABEL[m]}\n(n = {per[m]['n']})" for m in mods], fontsize=11)
+    ax.set_ylabel("score on the test split", fontsize=11)
+    ax.set_ylim(0, 1.05)
+    ax.set_title("Detection by modality: mean and std over seeds", fontsize=12)
+    ax.legend(loc="upper left", fontsize=10)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def training_curves(records: Sequence[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rgbdman.training import read_metrics_csv
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    for r in sorted(records, key=lambda r: (ORDER.index(r["modality"]), r["seed"])):
+        rows = read_metrics_csv(Path(r["run_dir"]) / "metrics.csv")
+        if not rows:
+            continue
+        ax.plot(
+            [int(x["epoch"]) for x in rows],
+            [float(x["val_map_50"]) for x in rows],
+            marker="os^Dv*"[r["seed"] % 6],
+            ms=4,
+            linestyle=("-", "--", ":", "-.")[r["seed"] % 4],
+            color=COLOUR[r["modality"]],
+            alpha=0.85,
+            label=f"{LABEL[r['modality']]} seed {r['seed']}",
+        )
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("epoch", fontsize=11)
+    ax.set_ylabel("validation mAP@0.5", fontsize=11)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=3)
+    ax.set_title("Training curves", fontsize=12)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def qualitative(
+    records: Sequence[dict[str, Any]], path: Path, *, scenes: int = 3, score_threshold: float = 0.5
+) -> bool:
+    """GT | RGB | RGB-D | Depth on the same test scenes, from each modality's first seed's best checkpoint.
+
+    Returns False (and writes nothing) when a modality's checkpoint is missing.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.patches as patches
+    import matplotlib.pyplot as plt
+    import torch
+
+    from rgbdman.loader import FusedDetectionDataset
+    from rgbdman.training import load_checkpoint
+
+    first: dict[str, dict[str, Any]] = {}
+    for r in sorted(records, key=lambda r: r["seed"]):
+        first.setdefault(r["modality"], r)
+    mods = [m for m in ("rgb", "rgbd", "depth") if m in first]
+    if not mods or any(not (Path(first[m]["run_dir"]) / "best.ckpt").exists() for m in mods):
+        return False
+    cfg = read_json(Path(first[mods[0]]["run_dir"]) / "config.json")
+    ds_dir = Path(cfg["dataset"])
+    gt_ds = FusedDetectionDataset(ds_dir, "test", "rgbd")
+    idx = list(range(min(scenes, len(gt_ds))))
+    names = cfg["classes"]
+    cmap = plt.get_cmap("tab10")
+    cols = ["ground truth"] + [LABEL[m] for m in mods]
+    h, w = gt_ds[0][0].shape[1:]
+    fig, axes = plt.subplots(
+        len(idx), len(cols), figsize=(4.2 * len(cols), 4.2 * len(idx) * h / w + 0.6), dpi=100, squeeze=False
+    )
+    preds: dict[str, list[dict[str, torch.Tensor]]] = {}
+    for m in mods:
+        module = load_checkpoint(Path(first[m]["run_dir"]) / "best.ckpt")
+        ds = FusedDetectionDataset(ds_dir, "test", m)
+        with torch.no_grad():
+            preds[m] = module([ds[i][0] for i in idx])
+    for row, i in enumerate(idx):
+        image, target = gt_ds[i]
+        rgb = image[:3].permute(1, 2, 0).numpy()
+        depth = image[3].numpy()
+        panels = [("gt", target)] + [(m, preds[m][row]) for m in mods]
+        for col, (what, det) in enumerate(panels):
+            ax = axes[row][col]
+            ax.imshow(depth if what == "depth" else rgb, cmap="viridis" if what == "depth" else None)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 0:
+                ax.set_title(cols[col], fontsize=13)
+            keep = (
+                torch.ones(len(det["labels"]), dtype=torch.bool) if what == "gt" else det["scores"] >= score_threshold
+            )
+            for k in torch.nonzero(keep).flatten().tolist():
+                x1, y1, x2, y2 = det["boxes"][k].tolist()
+                lab = int(det["labels"][k])
+                c = cmap((lab - 1) % 10)
+                ax.add_patch(patches.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, edgecolor=c, linewidth=1.6))
+                text = names[lab - 1].replace("_", " ") + ("" if what == "gt" else f" {float(det['scores'][k]):.2f}")
+                ax.text(
+                    x1,
+                    y1 - 2,
+                    text,
+                    fontsize=7,
+                    color="white",
+                    va="bottom",
+                    bbox={"facecolor": c, "alpha": 0.85, "pad": 1, "linewidth": 0},
+                )
+    fig.suptitle(f"Test scenes: ground truth and detections with score >= {score_threshold}", fontsize=13)
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def _save(fig: Any, path: Path) -> None:
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _fmt(v: float | None, spec: str = ".3f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def write_report(exp_dir: PathLike, *, qualitative_scenes: int = 3) -> Path:
+    """Write ``report.md`` and the figures of an experiment; return the report's path."""
+    exp = Path(exp_dir)
+    records = read_results(exp)
+    if not records:
+        raise DataError(exp / "results.jsonl", "no finished runs to report")
+    s = summarize(records)
+    per = s["per_modality"]
+    results_chart(s, exp / "results_chart.png")
+    training_curves(records, exp / "training_curves.png")
+    has_qual = qualitative(records, exp / "qualitative.png", scenes=qualitative_scenes)
+    lines = ["# RGBD-Man experiment report", ""]
+    lines += [
+        "## Results (test split)",
+        "",
+        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for m in ORDER:
+        if m in per:
+            p = per[m]
+            lines.append(
+                f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
+                f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
+                f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |"
+            )
+    lines.append("")
+    for key, (a, b) in (("rgbd_vs_rgb", ("RGB-D", "RGB")), ("rgbd_vs_depth", ("RGB-D", "Depth"))):
+        imp = s["improvement_pct"].get(key)
+        if imp:
+            lines.append(
+                f"- {a} vs {b}: mAP@0.5 {_fmt(imp['map_50'], '+.1f')} %, "
+                f"Mean Precision {_fmt(imp['mean_precision'], '+.1f')} % "
+                "(paper: +12.9 % / +11.8 % vs RGB, +78.4 % / +57.5 % vs Depth)"
+            )
+    for key, name in (("map_50", "mAP@0.5"), ("mean_precision", "Mean Precision")):
+        w = s["welch_rgbd_vs_rgb"].get(key)
+        if w:
+            lines.append(
+                f"- Welch's t-test, RGB-D vs RGB, {name}: difference {w['diff']:+.3f}, 95 % CI "
+                f"[{_fmt(w['ci95_low'], '+.3f')}, {_fmt(w['ci95_high'], '+.3f')}], t = {_fmt(w['t'], '.2f')}, "
+                f"df = {_fmt(w['df'], '.1f')}, p = {_fmt(w['p'], '.3g')}"
+            )
+    lines += ["", "![results](results_chart.png)", ""]
+    table = per_class_ap(records)
+    if table:
+        mods = [m for m in ORDER if m in per]
+        lines += [
+            "## AP@0.5 per class (mean over seeds)",
+            "",
+            "| class | " + " | ".join(LABEL[m] for m in mods) + " |",
+            "| --- |" + " --- |" * len(mods),
+        ]
+        for cls, vals in table.items():
+            lines.append(f"| {cls} | " + " | ".join(_fmt(vals.get(m)) for m in mods) + " |")
+        lines += [
+            "",
+            "The paper's qualitative claims: RGB misses metal parts whose colour is close to the "
+            "background (pins, nut); Depth misses thin, short parts (USB-C connector, small pins).",
+            "",
+        ]
+    if has_qual:
+        lines += ["## Detections", "", "![qualitative](qualitative.png)", ""]
+    lines += [
+        "## Training",
+        "",
+        "![training curves](training_curves.png)",
+        "",
+        "| run | best epoch | test mAP@0.5 | test Mean Precision |",
+        "| --- | --- | --- | --- |",
+    ]
+    for r in sorted(records, key=lambda r: (ORDER.index(r["modality"]), r["seed"])):
+        lines.append(
+            f"| {r['modality']} seed {r['seed']} | {r.get('best_epoch', '-')} | {r['map_50']:.3f} | "
+            f"{r['mean_precision']:.3f} |"
+        )
+    lines += ["", *_provenance(records)]
+    path = exp / "report.md"
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    return path
+
+
+def _provenance(records: Sequence[dict[str, Any]]) -> list[str]:
+    """The dataset's manifest and the calibration report summary."""
+    cfg_path = Path(records[0]["run_dir"]) / "config.json"
+    if not cfg_path.exists():
+        return []
+    cfg = read_json(cfg_path)
+    lines = ["## Data", "", f"- training settings: `{cfg_path}` (preset values: {cfg['config']})"]
+    ds = Path(cfg["dataset"])
+    if (ds / "dataset.json").exists():
+        man = read_json(ds / "dataset.json")
+        sp = man["splits"]
+        lines.append(
+            f"- dataset `{ds}`: {sp['train']['images']} / {sp['val']['images']} / {sp['test']['images']} "
+            f"images (train / val / test), {len(man['classes'])} classes, depth "
+            f"{man['depth']['d_min_m']:.3f}..{man['depth']['d_max_m']:.3f} m, "
+            f"{100 * man['stats']['depth_valid_fraction']:.1f} % of pixels with depth, "
+            f"capture `{man['capture']}`"
+        )
+        cal_report = Path(man["capture"]) / "calibration_report.json"
+        if cal_report.exists():
+            cr = read_json(cal_report)
+            ext = cr.get("extrinsics", {})
+            intr = cr.get("intrinsics", {})
+            if ext.get("estimated"):
+                errs = ext["errors"].values()
+                lines.append(
+                    f"- calibration: intrinsic RMS {_fmt(intr.get('rms_px'))} px; {len(ext['kept'])} of "
+                    f"{ext['pairs']} pairs kept; largest errors "
+                    f"{1000 * max(e['translation_m'] for e in errs):.2f} mm, "
+                    f"{max(e['rotation_deg'] for e in errs):.3f} deg"
+                )
+    return lines

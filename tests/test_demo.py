@@ -1,0 +1,28 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from rgbdman.cli import main
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_quick(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "demo"
+    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "report:" in printed.out
+    for stage in ("[1/5", "[2/5", "[3/5", "[4/5", "[5/5"):
+        assert stage in printed.err
+    # calibrated from the checkerboard pairs, not copied from the truth
+    assert (out / "capture" / "calibration_report.md").is_file()
+    assert (out / "capture" / "calibration.json").read_bytes() != (
+        out / "capture" / "truth" / "calibration.json"
+    ).read_bytes()
+    report = (out / "experiment" / "report.md").read_text()
+    for label in ("| RGB |", "| Depth |", "| RGB-D |"):
+        assert label in report
+    for png in ("results_chart.png", "training_curves.png", "qualitative.png"):
+        assert (out / "experiment" / png).is_file()
+    assert len((out / "experiment" / "results.jsonl").read_text().splitlines()) == 6

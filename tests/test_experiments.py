@@ -1,0 +1,68 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import lightning as L  # noqa: N812
+import pytest
+from tiny_capture import write_tiny_capture
+
+import rgbdman.experiments as experiments_module
+from rgbdman.dataset import build_dataset
+from rgbdman.experiments import read_results, run_experiment
+from rgbdman.files import DataError
+from rgbdman.report import write_report
+
+FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("tinyexp")
+    cap = write_tiny_capture(root / "capture", n_images=10)
+    build_dataset(cap, root / "dataset", seed=0, progress=False)
+    return root / "dataset"
+
+
+@pytest.mark.slow
+def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_path: Path, monkeypatch) -> None:
+    exp = tmp_path / "exp"
+    kw = {"modalities": ["rgb", "rgbd"], "seeds": [0, 1], "preset": "cpu", "overrides": FAST, "progress": False}
+    # the third run dies mid-way (after its first epoch's checkpoint)
+    real_train = experiments_module.train
+    calls = {"n": 0}
+
+    class Kill(L.Callback):
+        def on_train_epoch_start(self, trainer, pl_module) -> None:
+            if trainer.current_epoch == 1:
+                raise RuntimeError("killed")
+
+    def flaky_train(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            kwargs["callbacks"] = [Kill()]
+        return real_train(*args, **kwargs)
+
+    monkeypatch.setattr(experiments_module, "train", flaky_train)
+    with pytest.raises(RuntimeError, match="killed"):
+        run_experiment(tiny_dataset, exp, **kw)
+    assert len(read_results(exp)) == 2
+    killed = exp / "runs" / "rgb_s1"
+    assert (killed / "last.ckpt").exists() and not (killed / "test_metrics.json").exists()
+    monkeypatch.setattr(experiments_module, "train", real_train)
+    records = run_experiment(tiny_dataset, exp, **kw)
+    assert sorted((r["modality"], r["seed"]) for r in records) == [("rgb", 0), ("rgb", 1), ("rgbd", 0), ("rgbd", 1)]
+    assert all({"map_50", "mean_precision", "run_dir"} <= set(r) for r in records)
+    rows = (killed / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1"], "the killed run resumed, not restarted"
+    # a second invocation trains nothing
+    calls["n"] = 0
+    monkeypatch.setattr(experiments_module, "train", lambda *a, **k: calls.__setitem__("n", calls["n"] + 1))
+    assert len(run_experiment(tiny_dataset, exp, **kw)) == 4 and calls["n"] == 0
+    with pytest.raises(DataError, match="another dataset, preset or overrides"):
+        run_experiment(tiny_dataset, exp, **{**kw, "overrides": {**FAST, "lr": 0.1}})
+    report = write_report(exp)
+    assert "| RGB-D | 2 |" in report.read_text()
+    assert (exp / "qualitative.png").is_file()
+    lines = [json.loads(x) for x in (exp / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 4
