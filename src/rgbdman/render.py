@@ -222,10 +222,8 @@ def _apply_distortion(
     instance: NDArray[np.int32],
 ) -> tuple[NDArray[np.uint8], NDArray[np.float32], NDArray[np.int32]]:
     """Resample a pinhole render (with margin) into the distorted camera's pixel grid."""
-    xy = _rays(camera)
-    map_x = (K_canvas[0, 0] * xy[..., 0] + K_canvas[0, 1] * xy[..., 1] + K_canvas[0, 2]).astype(np.float32)
-    map_y = (K_canvas[1, 1] * xy[..., 1] + K_canvas[1, 2]).astype(np.float32)
-    rgb_d = cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    map_x, map_y = _distortion_maps(camera, K_canvas)
+    rgb_d = _remap_rgb(camera, K_canvas, rgb)
     z_d = cv2.remap(z, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     inst_d = cv2.remap(
         instance.astype(np.float32),
@@ -415,10 +413,16 @@ class MitsubaRenderer:
         return {"type": "roughplastic", "alpha": 0.3, "diffuse_reflectance": rgb}
 
 
-def _remap_rgb(camera: Camera, K_canvas: NDArray[np.float64], rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+def _distortion_maps(camera: Camera, K_canvas: NDArray[np.float64]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """For each pixel of the distorted camera, where it lies in the pinhole canvas (``cv2.remap`` maps)."""
     xy = _rays(camera)
     map_x = (K_canvas[0, 0] * xy[..., 0] + K_canvas[0, 1] * xy[..., 1] + K_canvas[0, 2]).astype(np.float32)
     map_y = (K_canvas[1, 1] * xy[..., 1] + K_canvas[1, 2]).astype(np.float32)
+    return map_x, map_y
+
+
+def _remap_rgb(camera: Camera, K_canvas: NDArray[np.float64], rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    map_x, map_y = _distortion_maps(camera, K_canvas)
     return np.asarray(cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.uint8)
 
 
