@@ -456,8 +456,9 @@ def initial_extrinsics(pairs: list[Pair], board: Board) -> NDArray[np.float64]:
     Raises:
         CalibrationError: the boards' normals are nearly parallel (degenerate).
     """
-    nc = np.array([_camera_board(p, board)[0] for p in pairs])
-    cc = np.array([_camera_board(p, board)[1] for p in pairs])
+    cam = [_camera_board(p, board) for p in pairs]
+    nc = np.array([c[0] for c in cam])
+    cc = np.array([c[1] for c in cam])
     nl = np.array([p.cloud_board.normal for p in pairs])
     cl = np.array([p.cloud_board.centre for p in pairs])
     s = np.linalg.svd(nc - 0.0, compute_uv=False)

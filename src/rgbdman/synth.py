@@ -22,7 +22,6 @@ made in parallel, and a stopped run continues where it stopped.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -464,10 +463,8 @@ def _write_annotations(out: Path, scenes: int) -> None:
     cat_id = {c["name"]: c["id"] for c in categories}
     images: list[dict[str, Any]] = []
     annotations: list[dict[str, Any]] = []
-    w, h = (
-        read_json(out / "truth" / "calibration.json")["camera"]["width"],
-        read_json(out / "truth" / "calibration.json")["camera"]["height"],
-    )
+    camera = read_json(out / "truth" / "calibration.json")["camera"]
+    w, h = camera["width"], camera["height"]
     for i in range(scenes):
         truth = read_json(out / "truth" / "scenes" / f"scene_{i:04d}.json")
         images.append({"id": i + 1, "file_name": f"images/{truth['stem']}.png", "width": w, "height": h})
@@ -495,7 +492,6 @@ def _write_annotations(out: Path, scenes: int) -> None:
             "annotations": annotations,
         },
     )
-    _ = json  # annotations are plain JSON
 
 
 # ---------------------------------------------------------------- measured report

@@ -42,7 +42,7 @@ from rgbdman import __version__
 from rgbdman.capture import PathLike
 from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS, load_manifest, normalization
 from rgbdman.evaluation import detection_metrics
-from rgbdman.files import DataError, atomic_open, atomic_write_json
+from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json
 from rgbdman.loader import FusedDetectionDataset, class_names, collate
 from rgbdman.model import build_model, load_init_weights
 
@@ -325,8 +325,6 @@ def train(
     }
     last = run / "last.ckpt"
     if cfg_path.exists():
-        from rgbdman.files import read_json
-
         old = read_json(cfg_path)
         if old.get("config") != record["config"] or old.get("dataset_fingerprint") != record["dataset_fingerprint"]:
             raise DataError(run, "holds a run with other settings or another dataset; use another --out")
@@ -407,8 +405,6 @@ def evaluate_run(
     run_dir: PathLike, *, split: str = "test", dataset_dir: PathLike | None = None, checkpoint: str = "best.ckpt"
 ) -> dict[str, Any]:
     """Score a run's checkpoint on a split; writes ``RUN/<split>_metrics.json``."""
-    from rgbdman.files import read_json
-
     run = Path(run_dir)
     record = read_json(run / "config.json")
     ds_dir = Path(dataset_dir or record["dataset"])
