@@ -441,7 +441,9 @@ def synthesize(
             bar.update()
     bar.close()
     _write_annotations(out, scenes)
-    if calibration_pairs:
+    pairs_truth = out / "truth" / "calibration_pairs.json"
+    pairs_done = pairs_truth.exists() and len(read_json(pairs_truth)["pairs"]) == calibration_pairs
+    if calibration_pairs and not pairs_done:
         from rgbdman.checkerboard import write_calibration_pairs
 
         write_calibration_pairs(
@@ -449,9 +451,12 @@ def synthesize(
             rig,
             n_pairs=calibration_pairs,
             seed=seed,
-            truth_path=out / "truth" / "calibration_pairs.json",
+            truth_path=pairs_truth,
             progress=progress,
         )
+    report = out / "synth_report.json"
+    if not todo and report.exists() and read_json(report).get("scenes") == scenes:
+        return out  # nothing new: the report stands
     synth_report(out, progress=progress)
     return out
 
