@@ -224,7 +224,7 @@ def _experiment(args: argparse.Namespace) -> int:
     overrides = {
         field: getattr(args, flag)
         for flag, field in _TRAIN_FLAGS.items()
-        if hasattr(args, flag) and getattr(args, flag) is not None
+        if getattr(args, flag, None) is not None  # experiment has no --init-weights
     }
     seeds = list(range(args.seeds)) if args.seed_list is None else [int(s) for s in args.seed_list.split(",")]
     records = run_experiment(
@@ -254,6 +254,27 @@ def _demo(args: argparse.Namespace) -> int:
 
     run_demo(args.out, QUICK if args.quick else DemoConfig(), seed=args.seed)
     return 0
+
+
+def _add_training_flags(p: argparse.ArgumentParser) -> None:
+    """The TrainConfig overrides shared by `train` and `experiment` (see _TRAIN_FLAGS)."""
+    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--patience", type=int, help="epochs without val mAP@0.5 improvement before stopping")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup-steps", type=int)
+    p.add_argument("--backbone", choices=["resnet50", "resnet18", "mobilenet_v3_large"])
+    p.add_argument("--norm", choices=["batch", "group"])
+    p.add_argument("--min-size", type=int, help="shorter image side the model resizes to (pixels)")
+    p.add_argument("--max-size", type=int)
+    p.add_argument("--score-threshold", type=float, help="score threshold of Mean Precision (default 0.5)")
+    p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument(
+        "--activation-checkpointing",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="recompute backbone activations in backward (less memory; the paper preset's default)",
+    )
 
 
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
@@ -355,23 +376,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--resume", action="store_true", help="continue a stopped run from RUN/last.ckpt")
-    p.add_argument("--max-epochs", type=int)
-    p.add_argument("--patience", type=int, help="epochs without val mAP@0.5 improvement before stopping")
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--warmup-steps", type=int)
-    p.add_argument("--backbone", choices=["resnet50", "resnet18", "mobilenet_v3_large"])
-    p.add_argument("--norm", choices=["batch", "group"])
-    p.add_argument("--min-size", type=int, help="shorter image side the model resizes to (pixels)")
-    p.add_argument("--max-size", type=int)
-    p.add_argument("--score-threshold", type=float, help="score threshold of Mean Precision (default 0.5)")
-    p.add_argument("--workers", type=int, help="data-loader worker processes")
-    p.add_argument(
-        "--activation-checkpointing",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="recompute backbone activations in backward (less memory; the paper preset's default)",
-    )
+    _add_training_flags(p)
     p.add_argument("--init-weights", help="a torchvision state dict on disk to start from (nothing is downloaded)")
     p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
     p.add_argument("--devices", default="auto", help="Lightning devices: auto, N (DDP over N GPUs)")
@@ -392,14 +397,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5 (overrides --seeds)")
     p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
     p.add_argument("--out", type=Path, required=True, help="experiment folder (re-running continues it)")
-    p.add_argument("--max-epochs", type=int)
-    p.add_argument("--patience", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--backbone", choices=["resnet50", "resnet18", "mobilenet_v3_large"])
-    p.add_argument("--min-size", type=int)
-    p.add_argument("--max-size", type=int)
-    p.add_argument("--workers", type=int)
+    _add_training_flags(p)
     p.add_argument("--accelerator", default="auto")
     p.add_argument("--quiet", action="store_true")
     handlers["experiment"] = _experiment

@@ -187,6 +187,8 @@ def _run_on_gpus(
         "max_size": "--max-size",
         "warmup_steps": "--warmup-steps",
         "num_workers": "--workers",
+        "score_threshold": "--score-threshold",
+        "activation_checkpointing": "--activation-checkpointing",
     }
 
     def job(item: tuple[str, int]) -> None:
@@ -215,7 +217,10 @@ def _run_on_gpus(
             for k, v in overrides.items():
                 if k not in flags:
                     raise ValueError(f"override {k!r} has no CLI flag for multi-GPU runs")
-                cmd += [flags[k], str(v)]
+                if isinstance(v, bool):  # a BooleanOptionalAction flag
+                    cmd.append(flags[k] if v else flags[k].replace("--", "--no-", 1))
+                else:
+                    cmd += [flags[k], str(v)]
             if (run / "last.ckpt").exists():
                 cmd.append("--resume")
             subprocess.run(cmd, check=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": str(g)})
