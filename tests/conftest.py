@@ -21,3 +21,11 @@ def real_data(name: str) -> Path:
 @pytest.fixture
 def tiny_capture(tmp_path: Path) -> Path:
     return write_tiny_capture(tmp_path / "capture")
+
+
+@pytest.fixture(scope="session")
+def twin_model(tmp_path_factory):
+    """Six twin scenes (true calibration) and an rgbd detector over-fitted on them (~1-2 minutes on 2 cores)."""
+    from twin_model import make_twin_model
+
+    return make_twin_model(tmp_path_factory.mktemp("twin_model"))

@@ -11,9 +11,10 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from rgbdman import __version__
-from rgbdman.files import DataError
+from rgbdman.files import DataError, read_json
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -81,7 +82,6 @@ def _calibrate(args: argparse.Namespace) -> int:
         parse_size,
         write_outputs,
     )
-    from rgbdman.files import read_json
 
     calib_dir = Path(args.calib_dir)
     try:
@@ -175,7 +175,21 @@ _TRAIN_FLAGS = {  # flag -> TrainConfig field
     "warmup_steps": "warmup_steps",
     "score_threshold": "score_threshold",
     "activation_checkpointing": "activation_checkpointing",
+    "fpn_channels": "fpn_channels",
+    "box_head_size": "box_head_size",
+    "box_batch_size_per_image": "box_batch_size_per_image",
+    "anchor_sizes": "anchor_sizes",
 }
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -256,6 +270,107 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_predictor(args: argparse.Namespace) -> Any:
+    from rgbdman.detect import load_predictor, read_transform
+
+    T = read_transform(args.robot_transform) if args.robot_transform else None
+    return load_predictor(
+        args.checkpoint, calibration=args.calibration, score_threshold=args.score_threshold, T_robot_from_cam=T
+    )
+
+
+def _detect(args: argparse.Namespace) -> int:
+    from rgbdman.detect import run_detect
+
+    predictor = _load_predictor(args)
+    path = run_detect(
+        predictor,
+        args.inputs,
+        args.out,
+        model=args.checkpoint,
+        calibration=args.calibration,
+        overlays=not args.no_overlays,
+        progress=not args.quiet,
+    )
+    doc = read_json(path)
+    n = sum(len(r["detections"]) for r in doc["images"])
+    print(f"{n} detections in {len(doc['images'])} images: {path} (overlays in {Path(args.out) / 'overlays'})")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from rgbdman.export import export_onnx
+
+    report = export_onnx(args.checkpoint, args.out, image_size_px=args.size)
+    print(
+        f"{args.out}: ONNX Runtime matches PyTorch on {report.samples} inputs ({report.detections} detections): "
+        f"boxes within {report.max_box_diff_px:.2g} px, scores within {report.max_score_diff:.2g}; "
+        f"{report.torch_ms:.0f} ms (PyTorch) vs {report.onnx_ms:.0f} ms (ONNX Runtime) per image"
+    )
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from rgbdman.service import serve
+
+    predictor = _load_predictor(args)
+    serve(
+        predictor,
+        host=args.host,
+        port=args.port,
+        model_name=Path(args.checkpoint).name,
+        max_request_bytes=int(args.max_request_mb * 1024 * 1024),
+    )
+    return 0
+
+
+def _capture(args: argparse.Namespace) -> int:
+    from rgbdman.sensors import capture_pairs, enter_key, open_camera, open_depth
+
+    try:
+        camera = open_camera(args.camera, source=args.camera_source, serial=args.camera_serial)
+    except (RuntimeError, ValueError) as e:
+        print(f"rgbdman capture: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        depth = open_depth(args.depth, source=args.depth_source, serial=args.depth_serial)
+    except (RuntimeError, ValueError) as e:
+        camera.close()
+        print(f"rgbdman capture: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        stems = capture_pairs(
+            args.out,
+            camera,
+            depth,
+            count=args.count,
+            interval_s=args.interval,
+            wait_for_key=enter_key if args.trigger == "key" else None,
+        )
+    finally:
+        camera.close()
+        depth.close()
+    print(f"{len(stems)} pairs written to {args.out} (images/, clouds/); next: rgbdman calibrate / build-dataset")
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    return w, h
+
+
+def _add_model_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", type=Path, required=True, help="best.ckpt of rgbdman train, or an exported .onnx")
+    p.add_argument("--calibration", type=Path, help="calibration.json (needed for clouds and depth models)")
+    p.add_argument("--score-threshold", type=float, default=0.5, help="drop detections below it (default 0.5)")
+    p.add_argument(
+        "--robot-transform", type=Path, help="JSON with T_robot_from_cam (4x4, metres): adds robot-frame positions"
+    )
+
+
 def _add_training_flags(p: argparse.ArgumentParser) -> None:
     """The TrainConfig overrides shared by `train` and `experiment` (see _TRAIN_FLAGS)."""
     p.add_argument("--max-epochs", type=int)
@@ -269,6 +384,12 @@ def _add_training_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-size", type=int)
     p.add_argument("--score-threshold", type=float, help="score threshold of Mean Precision (default 0.5)")
     p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument("--fpn-channels", type=int, help="width of the FPN, RPN head and ROI features (torchvision: 256)")
+    p.add_argument("--box-head-size", type=int, help="width of the box head's two FC layers (torchvision: 1024)")
+    p.add_argument("--box-batch-size-per-image", type=int, help="ROIs sampled per image for the box head's loss")
+    p.add_argument(
+        "--anchor-sizes", type=_int_list, help="anchor side per FPN level, finest first, e.g. 16,32,64,128,256"
+    )
     p.add_argument(
         "--activation-checkpointing",
         action=argparse.BooleanOptionalAction,
@@ -411,6 +532,44 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a few scenes and one epoch (a smoke test, ~2 minutes)")
     handlers["demo"] = _demo
+
+    p = sub.add_parser(
+        "detect",
+        help="detect parts (with 3D positions) in images + clouds; writes detections.json and overlays",
+        description="INPUT: capture folders (images/ + clouds/ or depth/) or files IMAGE [CLOUD] IMAGE [CLOUD] ...",
+    )
+    _add_model_flags(p)
+    p.add_argument("inputs", nargs="+", type=Path, metavar="INPUT")
+    p.add_argument("--out", type=Path, required=True, help="folder for detections.json and overlays/")
+    p.add_argument("--no-overlays", action="store_true", help="skip the overlay PNGs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    handlers["detect"] = _detect
+
+    p = sub.add_parser("export", help="export a checkpoint to ONNX and check it against ONNX Runtime")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("out", type=Path, help="the .onnx file to write")
+    p.add_argument("--size", type=_size, help="input WIDTHxHEIGHT, for checkpoints that do not record it")
+    handlers["export"] = _export
+
+    p = sub.add_parser("serve", help="HTTP service: POST /detect (image + cloud or depth), GET /health")
+    _add_model_flags(p)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--max-request-mb", type=float, default=64.0, help="larger requests get 413 (default 64)")
+    handlers["serve"] = _serve
+
+    p = sub.add_parser("capture", help="grab image/cloud pairs from the sensors into a capture folder")
+    p.add_argument("out", type=Path)
+    p.add_argument("--camera", choices=["basler", "file"], required=True)
+    p.add_argument("--depth", choices=["realsense", "file"], required=True)
+    p.add_argument("--camera-source", type=Path, help="folder of images (--camera file)")
+    p.add_argument("--depth-source", type=Path, help="folder of clouds (--depth file) or a RealSense .bag")
+    p.add_argument("--camera-serial")
+    p.add_argument("--depth-serial")
+    p.add_argument("--trigger", choices=["count", "key"], default="count", help="count: every --interval s")
+    p.add_argument("--count", type=int, help="pairs to grab (default: until stopped)")
+    p.add_argument("--interval", type=float, default=1.0, help="seconds between pairs with --trigger count")
+    handlers["capture"] = _capture
     return parser, handlers
 
 

@@ -24,7 +24,7 @@ class DemoConfig:
     scenes: int = 100
     calibration_pairs: int = 24
     seeds: int = 2
-    max_epochs: int = 3
+    max_epochs: int = 5
     backbone: str = "resnet18"
     min_size: int = 200
     max_size: int = 320

@@ -176,20 +176,9 @@ def _run_on_gpus(
     gpus: queue.Queue[int] = queue.Queue()
     for g in range(n_gpus):
         gpus.put(g)
-    flags = {
-        "max_epochs": "--max-epochs",
-        "patience": "--patience",
-        "batch_size": "--batch-size",
-        "lr": "--lr",
-        "backbone": "--backbone",
-        "norm": "--norm",
-        "min_size": "--min-size",
-        "max_size": "--max-size",
-        "warmup_steps": "--warmup-steps",
-        "num_workers": "--workers",
-        "score_threshold": "--score-threshold",
-        "activation_checkpointing": "--activation-checkpointing",
-    }
+
+    def flag(field: str) -> str:  # the CLI spells each TrainConfig field as a flag (cli._TRAIN_FLAGS)
+        return "--workers" if field == "num_workers" else "--" + field.replace("_", "-")
 
     def job(item: tuple[str, int]) -> None:
         m, s = item
@@ -215,12 +204,14 @@ def _run_on_gpus(
                 "1",
             ]
             for k, v in overrides.items():
-                if k not in flags:
+                if k in ("modality", "seed", "init_weights", "limit_train_batches"):
                     raise ValueError(f"override {k!r} has no CLI flag for multi-GPU runs")
                 if isinstance(v, bool):  # a BooleanOptionalAction flag
-                    cmd.append(flags[k] if v else flags[k].replace("--", "--no-", 1))
+                    cmd.append(flag(k) if v else flag(k).replace("--", "--no-", 1))
+                elif isinstance(v, (tuple, list)):
+                    cmd += [flag(k), ",".join(str(x) for x in v)]
                 else:
-                    cmd += [flags[k], str(v)]
+                    cmd += [flag(k), str(v)]
             if (run / "last.ckpt").exists():
                 cmd.append("--resume")
             subprocess.run(cmd, check=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": str(g)})

@@ -20,9 +20,12 @@ from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
+from torchvision.models import resnet
 from torchvision.models.detection import FasterRCNN
 from torchvision.models.detection.anchor_utils import AnchorGenerator
-from torchvision.models.detection.backbone_utils import mobilenet_backbone, resnet_fpn_backbone
+from torchvision.models.detection.backbone_utils import BackboneWithFPN, mobilenet_backbone
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from rgbdman.dataset import MODALITY_CHANNELS
 
@@ -59,6 +62,9 @@ def build_model(
     box_batch_size_per_image: int = 512,
     box_detections_per_img: int = 100,
     box_score_thresh: float = 0.05,
+    fpn_channels: int = 256,
+    box_head_size: int = 1024,
+    anchor_sizes: Sequence[int] = (32, 64, 128, 256, 512),
     activation_checkpointing: bool = False,
 ) -> FasterRCNN:
     """Faster R-CNN for ``modality`` ("rgb", "depth" or "rgbd") and ``num_classes`` object classes.
@@ -72,6 +78,12 @@ def build_model(
         min_size, max_size: GeneralizedRCNNTransform's resize bounds (pixels).
         rpn_*, box_*: torchvision's knobs; on a CPU the ROI head's 512 sampled boxes per image
             dominate a training step (128 halves it).
+        fpn_channels: channels of every FPN level, RPN head and ROI features (torchvision: 256).
+        box_head_size: width of the two fully connected layers of the box head (torchvision: 1024).
+            On a CPU at small image sizes the FPN's stride-4 level and the box head dominate a
+            step: 128 / 512 make a ResNet-18 step about twice as fast (docs/benchmarks.md).
+        anchor_sizes: the anchor side (pixels, after the resize) of each feature map, finest
+            first, one per map (torchvision: 32..512). Small images need smaller anchors.
         activation_checkpointing: recompute the ResNet stages' activations in the backward pass
             instead of keeping them (``torch.utils.checkpoint``): a paper-preset step on a CPU
             peaks at 5.5 GiB instead of 9.8 GiB. BatchNorm's running statistics are then
@@ -93,15 +105,32 @@ def build_model(
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
     norm_layer = _norm_layer(norm)
-    anchor_generator = None
+    if fpn_channels < 1 or box_head_size < 1:
+        raise ValueError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
+    sizes = tuple(int(a) for a in anchor_sizes)
+    body: nn.Module
     if backbone in ("resnet50", "resnet18"):
-        body = resnet_fpn_backbone(backbone_name=backbone, weights=None, norm_layer=norm_layer, trainable_layers=5)
+        if len(sizes) != 5:
+            raise ValueError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
+        # resnet_fpn_backbone with a choice of FPN width (same module names, so weights load alike)
+        net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
+        stage2 = net.inplanes // 8
+        body = BackboneWithFPN(
+            net,
+            return_layers={"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"},
+            in_channels_list=[stage2 * 2 ** (i - 1) for i in (1, 2, 3, 4)],
+            out_channels=fpn_channels,
+            extra_blocks=LastLevelMaxPool(),
+        )
+        anchor_generator = AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 5)
     elif backbone == "mobilenet_v3_large":
+        if fpn_channels != 256:
+            raise ValueError("torchvision's MobileNet FPN has 256 channels: fpn_channels must be 256 with it")
         body = mobilenet_backbone(
             backbone_name=backbone, weights=None, fpn=True, norm_layer=norm_layer, trainable_layers=6
         )
-        # its FPN returns 3 maps: one size tuple per map (as torchvision's own builder does)
-        anchor_generator = AnchorGenerator(((32, 64, 128, 256, 512),) * 3, ((0.5, 1.0, 2.0),) * 3)
+        # its FPN returns 3 maps: every size on each map (as torchvision's own builder does)
+        anchor_generator = AnchorGenerator((sizes,) * 3, ((0.5, 1.0, 2.0),) * 3)
     else:
         raise ValueError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
     _set_in_channels(body, channels)
@@ -112,7 +141,8 @@ def build_model(
             setattr(body.body, stage, _Checkpointed(getattr(body.body, stage)))
     return FasterRCNN(
         body,
-        num_classes=num_classes + 1,
+        box_head=TwoMLPHead(fpn_channels * 7 * 7, box_head_size),
+        box_predictor=FastRCNNPredictor(box_head_size, num_classes + 1),
         min_size=min_size,
         max_size=max_size,
         image_mean=list(image_mean),

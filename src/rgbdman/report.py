@@ -304,13 +304,13 @@ def write_report(exp_dir: PathLike, *, qualitative_scenes: int = 3) -> Path:
                 f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |"
             )
     lines.append("")
+    paper_pct = {"rgbd_vs_rgb": "+12.9 % / +11.8 %", "rgbd_vs_depth": "+78.4 % / +57.5 %"}
     for key, (a, b) in (("rgbd_vs_rgb", ("RGB-D", "RGB")), ("rgbd_vs_depth", ("RGB-D", "Depth"))):
         imp = s["improvement_pct"].get(key)
         if imp:
             lines.append(
                 f"- {a} vs {b}: mAP@0.5 {_fmt(imp['map_50'], '+.1f')} %, "
-                f"Mean Precision {_fmt(imp['mean_precision'], '+.1f')} % "
-                "(paper: +12.9 % / +11.8 % vs RGB, +78.4 % / +57.5 % vs Depth)"
+                f"Mean Precision {_fmt(imp['mean_precision'], '+.1f')} % (paper: {paper_pct[key]})"
             )
     for key, name in (("map_50", "mAP@0.5"), ("mean_precision", "Mean Precision")):
         w = s["welch_rgbd_vs_rgb"].get(key)

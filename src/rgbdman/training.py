@@ -69,12 +69,18 @@ class TrainConfig:
     rpn_post_nms_top_n_test: int = 1000
     box_batch_size_per_image: int = 512
     box_detections_per_img: int = 100
+    fpn_channels: int = 256
+    box_head_size: int = 1024
+    anchor_sizes: tuple[int, ...] = (32, 64, 128, 256, 512)
     activation_checkpointing: bool = False
     score_threshold: float = 0.5
     num_workers: int = 1
     seed: int = 0
     init_weights: str | None = None
     limit_train_batches: float | int = 1.0
+
+    def __post_init__(self) -> None:  # JSON gives lists back: keep the field hashable and comparable
+        object.__setattr__(self, "anchor_sizes", tuple(int(a) for a in self.anchor_sizes))
 
     def replace(self, **changes: Any) -> TrainConfig:
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
@@ -103,8 +109,11 @@ PRESETS: dict[str, TrainConfig] = {
         rpn_pre_nms_top_n_train=1000,
         rpn_post_nms_top_n_train=500,
         rpn_post_nms_top_n_test=300,
-        box_batch_size_per_image=128,
+        box_batch_size_per_image=64,
         box_detections_per_img=50,
+        fpn_channels=128,
+        box_head_size=512,
+        anchor_sizes=(16, 32, 64, 128, 256),
     ),
 }
 
@@ -119,11 +128,17 @@ class DetectorModule(L.LightningModule):
         classes: list[str],
         image_mean: list[float],
         image_std: list[float],
+        depth_range_m: list[float] | None = None,
+        image_size_px: list[int] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
         self.cfg = TrainConfig(**config)
         self.classes = classes
+        #: the dataset's depth encoding range [d_min_m, d_max_m] and image size [width, height]:
+        #: what inference needs to prepare an input as build-dataset did (rgbdman.predictor)
+        self.depth_range_m = depth_range_m
+        self.image_size_px = image_size_px
         self.model = build_model(
             self.cfg.modality,
             num_classes,
@@ -138,6 +153,9 @@ class DetectorModule(L.LightningModule):
             rpn_post_nms_top_n_test=self.cfg.rpn_post_nms_top_n_test,
             box_batch_size_per_image=self.cfg.box_batch_size_per_image,
             box_detections_per_img=self.cfg.box_detections_per_img,
+            fpn_channels=self.cfg.fpn_channels,
+            box_head_size=self.cfg.box_head_size,
+            anchor_sizes=self.cfg.anchor_sizes,
             activation_checkpointing=self.cfg.activation_checkpointing,
         )
         self._val: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
@@ -314,7 +332,7 @@ def train(
     names = class_names(manifest)
     cfg_path = run / "config.json"
     record = {
-        "config": dataclasses.asdict(config),
+        "config": json.loads(json.dumps(dataclasses.asdict(config))),  # as read back (tuples -> lists)
         "dataset": str(ds_dir.resolve()),
         "dataset_fingerprint": manifest.get("fingerprint"),
         "classes": names,
@@ -337,7 +355,16 @@ def train(
 
     L.seed_everything(config.seed, workers=True, verbose=False)
     torch.set_flush_denormal(True)
-    module = DetectorModule(dataclasses.asdict(config), len(names), names, mean, std)
+    camera = manifest.get("calibration", {}).get("camera", {})
+    module = DetectorModule(
+        dataclasses.asdict(config),
+        len(names),
+        names,
+        mean,
+        std,
+        depth_range_m=[float(manifest["depth"]["d_min_m"]), float(manifest["depth"]["d_max_m"])],
+        image_size_px=[int(camera["width"]), int(camera["height"])] if "width" in camera else None,
+    )
     module.metrics_csv = run / "metrics.csv"
     if config.init_weights:
         sd = torch.load(config.init_weights, map_location="cpu", weights_only=True)

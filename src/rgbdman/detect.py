@@ -1,0 +1,264 @@
+"""``rgbdman detect``: detections (with 3D positions) and overlays for captured frames.
+
+Inputs: capture folders (``images/`` with ``clouds/`` or aligned ``depth/``, as
+in docs/data-format.md; no annotations needed) and/or files given as
+``IMAGE [CLOUD] IMAGE [CLOUD] ...`` (a cloud is a ``.pcd/.ply/.bin/.npy`` and
+belongs to the image before it).
+
+Outputs in ``OUT/``::
+
+    detections.json           one record per image (schema: rgbdman/detections.schema.json)
+    overlays/<stem>.png       the image with boxes, class, score and the 3D position (camera frame, m)
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, PathLike, read_cloud
+from rgbdman.files import DataError, atomic_write_json, read_png_unchanged, read_rgb, write_png
+from rgbdman.predictor import Detection, Predictor
+
+SCHEMA_ID = "rgbdman.detections/1"
+
+
+def detections_schema() -> dict[str, Any]:
+    """The JSON Schema of ``detections.json`` (shipped with the package)."""
+    text = resources.files("rgbdman").joinpath("detections.schema.json").read_text(encoding="utf-8")
+    schema: dict[str, Any] = json.loads(text)
+    return schema
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One frame to detect on: an image and optionally a cloud or an aligned depth PNG."""
+
+    image: Path
+    cloud: Path | None = None
+    depth: Path | None = None
+
+
+def collect_inputs(inputs: Sequence[PathLike]) -> list[FrameInput]:
+    """Expand capture folders and ``IMAGE [CLOUD]`` file sequences into frames.
+
+    Raises:
+        DataError: a path that does not exist, is of an unknown type, or a cloud without an image before it.
+    """
+    frames: list[FrameInput] = []
+    for raw in inputs:
+        p = Path(raw)
+        suffix = p.suffix.lower()
+        if p.is_dir():
+            frames.extend(_capture_frames(p))
+        elif not p.exists():
+            raise DataError(p, "input not found")
+        elif suffix in CLOUD_SUFFIXES:
+            if not frames or frames[-1].cloud is not None or frames[-1].depth is not None:
+                raise DataError(p, "a cloud must follow its image (IMAGE CLOUD IMAGE CLOUD ...)")
+            frames[-1] = FrameInput(frames[-1].image, cloud=p)
+        elif suffix in IMAGE_SUFFIXES:
+            frames.append(FrameInput(p))
+        else:
+            raise DataError(
+                p,
+                f"unknown input type {suffix!r}: give images {IMAGE_SUFFIXES}, clouds "
+                f"{CLOUD_SUFFIXES} or capture folders",
+            )
+    if not frames:
+        raise DataError(Path(inputs[0]) if inputs else Path("."), "no images to detect on")
+    return frames
+
+
+def _capture_frames(root: Path) -> list[FrameInput]:
+    images_dir = root / "images"
+    if not images_dir.is_dir():
+        raise DataError(root, "is a folder but not a capture (no images/ inside)")
+    out = []
+    for image in sorted(f for f in images_dir.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES):
+        cloud = next(
+            (
+                root / "clouds" / f"{image.stem}{s}"
+                for s in CLOUD_SUFFIXES
+                if (root / "clouds" / f"{image.stem}{s}").is_file()
+            ),
+            None,
+        )
+        depth = root / "depth" / f"{image.stem}.png"
+        out.append(FrameInput(image, cloud=cloud, depth=depth if cloud is None and depth.is_file() else None))
+    if not out:
+        raise DataError(images_dir, "holds no images")
+    return out
+
+
+def detect_frame(predictor: Predictor, frame: FrameInput) -> tuple[NDArray[np.uint8], list[Detection], float]:
+    """Read one frame's files and detect; returns the RGB image, its detections and the seconds taken."""
+    rgb = read_rgb(frame.image)
+    t = time.perf_counter()
+    try:
+        if frame.cloud is not None:
+            points, _ = read_cloud(frame.cloud)
+            dets = predictor.predict(rgb, cloud=points)
+        elif frame.depth is not None:
+            dets = predictor.predict(rgb, depth=read_png_unchanged(frame.depth))
+        else:
+            dets = predictor.predict(rgb)
+    except ValueError as e:
+        if isinstance(e, DataError):
+            raise
+        raise DataError(frame.image, str(e)) from None
+    return rgb, dets, time.perf_counter() - t
+
+
+def draw_detections(rgb: NDArray[np.uint8], detections: Iterable[Detection]) -> NDArray[np.uint8]:
+    """The image with each detection's box and a label ``class score (x, y, z) m`` (RGB in, RGB out)."""
+    img = np.ascontiguousarray(rgb.copy())
+    scale = max(img.shape[1] / 1280.0, 0.4)
+    thick = max(1, round(2 * scale))
+    for d in detections:
+        color = _class_color(d.class_id)
+        x1, y1, x2, y2 = (round(v) for v in d.box_px)
+        cv2.rectangle(img, (x1, y1), (x2 - 1, y2 - 1), color, thick)
+        pos = d.position_cam_m
+        where = "no depth" if np.isnan(pos[0]) else f"({pos[0]:+.3f}, {pos[1]:+.3f}, {pos[2]:.3f}) m"
+        label = f"{d.class_name} {d.score:.2f} {where}"
+        (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, 1)
+        ty = y1 - 3 if y1 - th - base - 3 >= 0 else min(y2 + th + 3, img.shape[0] - base)
+        cv2.rectangle(img, (x1, ty - th - 2), (x1 + tw + 2, ty + base), color, -1)
+        cv2.putText(img, label, (x1 + 1, ty), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def _class_color(class_id: int) -> tuple[int, int, int]:
+    palette = [
+        (230, 159, 0),
+        (86, 180, 233),
+        (0, 158, 115),
+        (240, 228, 66),
+        (0, 114, 178),
+        (213, 94, 0),
+        (204, 121, 167),
+        (255, 255, 255),
+        (160, 160, 160),
+    ]  # Okabe-Ito + greys
+    return palette[(class_id - 1) % len(palette)]
+
+
+def run_detect(
+    predictor: Predictor,
+    inputs: Sequence[PathLike],
+    out_dir: PathLike,
+    *,
+    model: PathLike,
+    calibration: PathLike | None,
+    overlays: bool = True,
+    progress: bool = True,
+) -> Path:
+    """Detect on every input frame; write ``detections.json`` (atomically) and overlays; return the JSON path."""
+    from tqdm import tqdm
+
+    frames = collect_inputs(inputs)
+    out = Path(out_dir)
+    (out / "overlays").mkdir(parents=True, exist_ok=True)
+    records = []
+    for frame in tqdm(frames, desc="detect", unit="image", disable=not progress):
+        rgb, dets, seconds = detect_frame(predictor, frame)
+        overlay = None
+        if overlays:
+            overlay = out / "overlays" / f"{frame.image.stem}.png"
+            write_png(overlay, draw_detections(rgb, dets))
+        records.append(image_record(frame, rgb.shape[1], rgb.shape[0], dets, seconds, overlay, out))
+    doc = document(predictor, records, model=model, calibration=calibration)
+    path = out / "detections.json"
+    atomic_write_json(path, doc)
+    return path
+
+
+def image_record(
+    frame: FrameInput,
+    width: int,
+    height: int,
+    detections: Sequence[Detection],
+    seconds: float,
+    overlay: Path | None = None,
+    relative_to: Path | None = None,
+) -> dict[str, Any]:
+    """One image's entry of ``detections.json``."""
+
+    def rel(p: Path | None) -> str | None:
+        if p is None:
+            return None
+        try:
+            return str(p.resolve().relative_to(relative_to.resolve())) if relative_to else str(p)
+        except ValueError:
+            return str(p)
+
+    return {
+        "image": str(frame.image),
+        "cloud": None if frame.cloud is None else str(frame.cloud),
+        "depth": None if frame.depth is None else str(frame.depth),
+        "overlay": rel(overlay),
+        "width": int(width),
+        "height": int(height),
+        "seconds": round(seconds, 4),
+        "detections": [d.to_json() for d in detections],
+    }
+
+
+def document(
+    predictor: Predictor, records: list[dict[str, Any]], *, model: PathLike, calibration: PathLike | None
+) -> dict[str, Any]:
+    """The whole ``detections.json`` object."""
+    T = predictor.T_robot_from_cam
+    return {
+        "schema": SCHEMA_ID,
+        "model": str(model),
+        "calibration": None if calibration is None else str(calibration),
+        "modality": predictor.modality,
+        "classes": list(predictor.classes),
+        "score_threshold": predictor.score_threshold,
+        "T_robot_from_cam": None if T is None else np.asarray(T).tolist(),
+        "images": records,
+    }
+
+
+def load_predictor(
+    model: PathLike,
+    *,
+    calibration: PathLike | None,
+    score_threshold: float = 0.5,
+    T_robot_from_cam: NDArray[np.floating] | None = None,
+) -> Predictor:
+    """A Predictor on a ``.ckpt`` (PyTorch) or ``.onnx`` (ONNX Runtime) file."""
+    p = Path(model)
+    kwargs: dict[str, Any] = {
+        "calibration": calibration,
+        "score_threshold": score_threshold,
+        "T_robot_from_cam": T_robot_from_cam,
+    }
+    if p.suffix.lower() == ".onnx":
+        return Predictor.from_onnx(p, **kwargs)
+    return Predictor.from_checkpoint(p, **kwargs)
+
+
+def read_transform(path: PathLike) -> NDArray[np.float64]:
+    """A 4x4 transform from a JSON file: a bare ``[[...] x4]`` or ``{"T_robot_from_cam": [[...] x4]}``."""
+    from rgbdman.files import read_json
+    from rgbdman.projection import check_rigid
+
+    obj = read_json(path)
+    if isinstance(obj, dict):
+        obj = obj.get("T_robot_from_cam")
+    try:
+        return check_rigid(np.asarray(obj, dtype=np.float64), name="T_robot_from_cam")
+    except (ValueError, TypeError) as e:
+        raise DataError(path, f"is not a 4x4 rigid transform ({e})") from None

@@ -1,0 +1,197 @@
+"""Predictor, 3D positions, detect CLI and ONNX export, on twin scenes with an over-fitted tiny model."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from twin_model import TwinModel, iou, object_centre_cam, surface_truth
+
+from rgbdman.capture import load_calibration
+from rgbdman.cli import main
+from rgbdman.detect import detections_schema
+from rgbdman.files import DataError, read_png_unchanged
+from rgbdman.predictor import Predictor, near_group, part_position
+from rgbdman.projection import depth_map_from_points, pixel_rays
+
+pytestmark = pytest.mark.slow
+
+
+def _labels(twin: TwinModel, stem: str) -> list[dict]:
+    return [lab for lab in twin.truth(stem)["labels"] if not lab["truncated"]]
+
+
+def _xyxy(bbox: list[float]) -> np.ndarray:
+    x, y, w, h = bbox
+    return np.array([x, y, x + w, y + h])
+
+
+def test_position_from_true_boxes_is_within_1_cm(twin_model: TwinModel) -> None:
+    """With the right box, the background in it (table, board, holes) does not move the position.
+
+    Truth: the part's mesh ray-cast at the pixels its truth mask gives it (the exact visible surface).
+    """
+    cal = load_calibration(twin_model.calibration)
+    rays = pixel_rays(cal.camera)
+    errors, checked = [], 0
+    stems = sorted(p.stem for p in (twin_model.capture / "images").glob("*.png"))
+    for stem in stems:
+        _, points = twin_model.frame(stem)
+        depth = depth_map_from_points(points, cal.camera, cal.T_cam_from_depth)
+        for lab in _labels(twin_model, stem):
+            truth, _ = surface_truth(twin_model, stem, lab["instance_id"])
+            pos, _, note = part_position(depth, _xyxy(lab["bbox"]), rays)
+            if note:  # no depth in the box (a thin part the sensor missed): NaN, said so
+                assert math.isnan(pos[0]) and "depth pixel" in note
+                continue
+            checked += 1
+            errors.append(float(np.linalg.norm(np.asarray(pos) - truth)))
+            # and the visible surface lies on the part: within its half-diagonal of its centre
+            centre = object_centre_cam(twin_model, stem, lab["instance_id"])
+            assert np.linalg.norm(np.asarray(pos) - centre) < 0.045, (stem, lab["category"])
+    assert checked >= 30
+    assert max(errors) < 0.01, sorted(errors)[-5:]
+    assert np.median(errors) < 0.004
+
+
+def test_position_edge_cases() -> None:
+    from rgbdman.projection import Camera
+
+    cam = Camera("pinhole", 8, 8, np.array([[4.0, 0, 3.5], [0, 4.0, 3.5], [0, 0, 1]]))
+    rays = pixel_rays(cam)
+    empty = np.zeros((8, 8), np.float32)
+    pos, n, note = part_position(empty, (1, 1, 6, 6), rays)
+    assert all(math.isnan(v) for v in pos) and n == 0 and "0 depth pixel" in note
+    pos, n, note = part_position(empty, (20, 20, 30, 30), rays)
+    assert all(math.isnan(v) for v in pos) and "outside" in note
+    # holes do not pull the position: half the part's pixels missing, same answer
+    d = np.full((8, 8), 0.6, np.float32)
+    d[2:6, 2:6] = 0.5
+    holed = d.copy()
+    holed[2:6:2, 2:6] = 0
+    assert part_position(holed, (1, 1, 7, 7), rays)[0][2] == pytest.approx(0.5)
+    # one surface (no background): everything kept
+    assert near_group(np.array([0.5, 0.501, 0.502, 0.503])).all()
+
+
+def test_predictor_positions_of_detected_parts(twin_model: TwinModel) -> None:
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration, T_robot_from_cam=T)
+    matched = 0
+    for stem in twin_model.train_stems():
+        rgb, points = twin_model.frame(stem)
+        dets = p.predict(rgb, cloud=points)
+        assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
+        for d in dets:
+            assert d.score >= 0.5 and d.class_name == p.classes[d.class_id - 1]
+            robot = T[:3, :3] @ np.asarray(d.position_cam_m) + T[:3, 3]
+            np.testing.assert_allclose(d.position_robot_m, robot, atol=1e-9)
+            best = max(_labels(twin_model, stem), key=lambda lab: iou(np.asarray(d.box_px), _xyxy(lab["bbox"])))
+            if iou(np.asarray(d.box_px), _xyxy(best["bbox"])) < 0.7 or best["category"] != d.class_name:
+                continue  # the box is not right: no claim on its position
+            truth, _ = surface_truth(twin_model, stem, best["instance_id"])
+            matched += 1
+            assert np.linalg.norm(np.asarray(d.position_cam_m) - truth) < 0.01, (stem, d)
+    assert matched >= 3, "the over-fitted model should find some parts of its training scenes"
+
+
+def test_predictor_depth_input_equals_cloud_input(twin_model: TwinModel) -> None:
+    p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
+    stem = twin_model.train_stems()[0]
+    rgb, points = twin_model.frame(stem)
+    depth_m = p.depth_map(cloud=points)
+    assert depth_m is not None
+    assert p.predict(rgb, cloud=points) == p.predict(rgb, depth=depth_m)
+    depth_mm = read_png_unchanged(twin_model.dataset / "depth_mm" / f"{stem}.png")
+    image = p.model_input(rgb, depth_mm.astype(np.float32) / 1000.0)
+    rgbd = read_png_unchanged(twin_model.dataset / "rgbd" / f"{stem}.png")
+    np.testing.assert_array_equal(np.rint(image * 255).astype(np.uint8), rgbd.transpose(2, 0, 1))
+
+
+def test_predictor_rejects_bad_input(twin_model: TwinModel, tmp_path: Path) -> None:
+    p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
+    rgb, points = twin_model.frame(twin_model.train_stems()[0])
+    with pytest.raises(ValueError, match="320x200 but the calibration's camera is 640x400"):
+        p.predict(rgb[::2, ::2].copy(), cloud=points)
+    with pytest.raises(ValueError, match="not both"):
+        p.predict(rgb, cloud=points, depth=np.zeros(rgb.shape[:2], np.float32))
+    with pytest.raises(ValueError, match="needs a cloud"):
+        p.predict(rgb)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        p.predict(rgb, cloud=points[:, :2])
+    with pytest.raises(ValueError, match="needs a calibration"):
+        Predictor.from_checkpoint(twin_model.checkpoint, calibration=None)
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(DataError, match=r"bad\.ckpt"):
+        Predictor.from_checkpoint(bad, calibration=twin_model.calibration)
+
+
+def test_detect_cli_writes_schema_valid_json(twin_model: TwinModel, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "det"
+    stem = twin_model.train_stems()[0]
+    pair = [str(twin_model.capture / "images" / f"{stem}.png"), str(twin_model.capture / "clouds" / f"{stem}.npy")]
+    rc = main(["detect", "--checkpoint", str(twin_model.checkpoint), "--calibration", str(twin_model.calibration),
+               str(twin_model.capture), *pair, "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    doc = json.loads((out / "detections.json").read_text())
+    jsonschema.validate(doc, detections_schema())
+    n_images = len(list((twin_model.capture / "images").glob("*.png")))
+    assert len(doc["images"]) == n_images + 1 and doc["modality"] == "rgbd"
+    assert doc["images"][-1]["cloud"].endswith(f"{stem}.npy")
+    assert sum(len(r["detections"]) for r in doc["images"]) > 0
+    for r in doc["images"]:
+        overlay = read_png_unchanged(out / r["overlay"])
+        assert overlay.shape == (400, 640, 3)
+    # a bad input: a clear error naming it, exit code 2
+    rc = main(["detect", "--checkpoint", str(twin_model.checkpoint), "--calibration", str(twin_model.calibration),
+               pair[1], "--out", str(tmp_path / "x")])  # fmt: skip
+    assert rc == 2 and "a cloud must follow its image" in capsys.readouterr().err
+
+
+def test_onnx_export_matches_pytorch_and_runs_without_torch(twin_model: TwinModel, tmp_path: Path) -> None:
+    from rgbdman.export import export_onnx
+
+    torch_p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration, score_threshold=0.3)
+    frames = [twin_model.frame(s) for s in twin_model.train_stems()[:2]]
+    samples = [torch_p.model_input(rgb, torch_p.depth_map(cloud=pts)) for rgb, pts in frames]
+    onnx_path = tmp_path / "model.onnx"
+    report = export_onnx(twin_model.checkpoint, onnx_path, samples=samples)
+    assert report.ok and report.detections > 0 and report.max_box_diff_px <= 1.0 and report.max_score_diff <= 1e-3
+    onnx_p = Predictor.from_onnx(onnx_path, calibration=twin_model.calibration, score_threshold=0.3)
+    for rgb, pts in frames:
+        a, b = torch_p.predict(rgb, cloud=pts), onnx_p.predict(rgb, cloud=pts)
+        assert [d.class_id for d in a] == [d.class_id for d in b] and len(a) > 0
+        np.testing.assert_allclose([d.box_px for d in a], [d.box_px for d in b], atol=1.0)
+        np.testing.assert_allclose([d.score for d in a], [d.score for d in b], atol=1e-3)
+        np.testing.assert_allclose([d.position_cam_m for d in a], [d.position_cam_m for d in b], atol=2e-3)
+    # inference needs no torch: block its import in a fresh interpreter
+    stem = twin_model.train_stems()[0]
+    cap = twin_model.capture
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from pathlib import Path\n"
+        "from rgbdman.predictor import Predictor\n"
+        "from rgbdman.detect import detect_frame, FrameInput\n"
+        f"p = Predictor.from_onnx({str(onnx_path)!r}, calibration={str(twin_model.calibration)!r},"
+        " score_threshold=0.3)\n"
+        f"frame = FrameInput(Path({str(cap / 'images' / stem)!r} + '.png'),"
+        f" Path({str(cap / 'clouds' / stem)!r} + '.npy'))\n"
+        "print(len(detect_frame(p, frame)[1]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert int(out.stdout.strip()) == len(torch_p.predict(*frames[0][:1], cloud=frames[0][1]))
+
+
+def test_export_cli_reports_parity(twin_model: TwinModel, tmp_path: Path, capsys) -> None:
+    assert main(["export", str(twin_model.checkpoint), str(tmp_path / "m.onnx")]) == 0
+    assert "ONNX Runtime matches PyTorch" in capsys.readouterr().out and (tmp_path / "m.onnx").is_file()
+    assert not list(tmp_path.glob(".*.tmp"))
