@@ -179,7 +179,9 @@ def main() -> None:
         results["onnx_parity"] = {"max_box_diff_px": report.max_box_diff_px, "max_score_diff": report.max_score_diff}
         ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]
         results["onnx_over_torch_end_to_end"] = ratio
-        print("cpu preset, ONNX Runtime:", json.dumps(results["cpu_onnx"]), f"(ONNX / PyTorch end to end: {ratio:.2f}x)")
+        print(
+            "cpu preset, ONNX Runtime:", json.dumps(results["cpu_onnx"]), f"(ONNX / PyTorch end to end: {ratio:.2f}x)"
+        )
 
         results["service"] = service_throughput(cpu_p, cap, stems, args.clients, args.requests, args.max_seconds)
         print("service (cpu preset, loopback):", json.dumps(results["service"]))

@@ -66,3 +66,33 @@ def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_pat
     assert (exp / "qualitative.png").is_file()
     lines = [json.loads(x) for x in (exp / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 4
+
+
+def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path, monkeypatch) -> None:
+    """One `rgbdman train` per GPU: every override becomes a flag that `rgbdman train` parses back to it."""
+    from rgbdman.cli import _TRAIN_FLAGS, _parser
+
+    calls: list[tuple[list[str], str]] = []
+
+    def fake_run(cmd, check, env):
+        calls.append((cmd, env["CUDA_VISIBLE_DEVICES"]))
+        run = Path(cmd[cmd.index("--out") + 1])
+        run.mkdir(parents=True, exist_ok=True)
+        metrics = {"map_50": 0.5, "mean_precision": 0.4, "map_50_95": 0.2, "ap_50_per_class": {}}
+        (run / "test_metrics.json").write_text(json.dumps(metrics))
+
+    monkeypatch.setattr(experiments_module.subprocess, "run", fake_run)
+    overrides = {"max_epochs": 3, "lr": 0.01, "anchor_sizes": (16, 32, 64, 128, 256), "num_workers": 2,
+                 "activation_checkpointing": False, "fpn_channels": 128}  # fmt: skip
+    exp = tmp_path / "exp"
+    experiments_module._run_on_gpus(tmp_path / "ds", exp, [("rgb", 0), ("rgbd", 1)], "cpu", overrides, 2)
+    assert sorted(c[0][c[0].index("--modality") + 1] for c in calls) == ["rgb", "rgbd"]
+    assert sorted(gpu for _, gpu in calls) == ["0", "1"]
+    parser, _ = _parser()
+    field_of = {v: k for k, v in _TRAIN_FLAGS.items()}
+    for cmd, _ in calls:
+        args = parser.parse_args(cmd[cmd.index("train") :])
+        for field, value in overrides.items():
+            parsed = getattr(args, field_of[field])
+            assert (tuple(parsed) if isinstance(value, tuple) else parsed) == value, field
+    assert len(read_results(exp)) == 2
