@@ -301,12 +301,15 @@ def _detect(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from rgbdman.export import export_onnx
 
-    report = export_onnx(args.checkpoint, args.out, image_size_px=args.size)
+    report = export_onnx(args.checkpoint, args.out, image_size_px=args.size, dataset_dir=args.dataset)
     print(
-        f"{args.out}: ONNX Runtime matches PyTorch on {report.samples} inputs ({report.detections} detections): "
-        f"boxes within {report.max_box_diff_px:.2g} px, scores within {report.max_score_diff:.2g}; "
-        f"{report.torch_ms:.0f} ms (PyTorch) vs {report.onnx_ms:.0f} ms (ONNX Runtime) per image"
+        f"{args.out}: ONNX Runtime matches PyTorch on {report.samples} inputs from {report.sample_source} "
+        f"({report.detections} detections): boxes within {report.max_box_diff_px:.2g} px, scores within "
+        f"{report.max_score_diff:.2g}; {report.torch_ms:.0f} ms (PyTorch) vs {report.onnx_ms:.0f} ms "
+        "(ONNX Runtime) per image"
     )
+    if report.detections == 0:
+        print("note: no detections were compared; give --dataset DIR to compare on real images", file=sys.stderr)
     return 0
 
 
@@ -549,6 +552,9 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("out", type=Path, help="the .onnx file to write")
     p.add_argument("--size", type=_size, help="input WIDTHxHEIGHT, for checkpoints that do not record it")
+    p.add_argument(
+        "--dataset", type=Path, help="fused dataset whose test images are the samples (default: the run's own)"
+    )
     handlers["export"] = _export
 
     p = sub.add_parser("serve", help="HTTP service: POST /detect (image + cloud or depth), GET /health")

@@ -133,8 +133,9 @@ def draw_detections(rgb: NDArray[np.uint8], detections: Iterable[Detection]) -> 
         label = f"{d.class_name} {d.score:.2f} {where}"
         (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, 1)
         ty = y1 - 3 if y1 - th - base - 3 >= 0 else min(y2 + th + 3, img.shape[0] - base)
-        cv2.rectangle(img, (x1, ty - th - 2), (x1 + tw + 2, ty + base), color, -1)
-        cv2.putText(img, label, (x1 + 1, ty), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 0, 0), 1, cv2.LINE_AA)
+        tx = max(0, min(x1, img.shape[1] - tw - 3))  # keep the label inside the image
+        cv2.rectangle(img, (tx, ty - th - 2), (tx + tw + 2, ty + base), color, -1)
+        cv2.putText(img, label, (tx + 1, ty), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale, (0, 0, 0), 1, cv2.LINE_AA)
     return img
 
 

@@ -18,7 +18,9 @@ torchvision tests its detection models with.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +48,8 @@ class ParityReport:
         max_box_diff_px: largest coordinate difference of matched boxes.
         max_score_diff: largest score difference.
         same_classes: every matched pair has the same label and both sides have as many detections.
+        sample_source: where the inputs came from ("given", "the dataset's test split", "random":
+            a trained model may detect nothing on random inputs, which then proves little).
         torch_ms, onnx_ms: median latency per image of each runtime (ms).
     """
 
@@ -58,6 +62,7 @@ class ParityReport:
     onnx_ms: float
     box_tolerance_px: float = 1.0
     score_tolerance: float = 1e-3
+    sample_source: str = "given"
 
     @property
     def ok(self) -> bool:
@@ -75,6 +80,7 @@ def export_onnx(
     samples: Sequence[NDArray[np.float32]] | None = None,
     image_size_px: tuple[int, int] | None = None,
     depth_range_m: tuple[float, float] | None = None,
+    dataset_dir: PathLike | None = None,
     score_floor: float = 0.05,
 ) -> ParityReport:
     """Export ``checkpoint`` to ``out_path`` and compare it with PyTorch on ``samples``.
@@ -82,11 +88,13 @@ def export_onnx(
     Args:
         checkpoint: a ``best.ckpt`` of ``rgbdman train``.
         out_path: the ``.onnx`` file to write (written whole or not at all).
-        samples: ``(C, H, W)`` float32 0..1 inputs to compare on; default: two
-            random images of the training size.
+        samples: ``(C, H, W)`` float32 0..1 inputs to compare on; default: the first two
+            test images of ``dataset_dir`` or of the dataset the run's ``config.json`` names
+            (real detections to compare), else two random images of the training size.
         image_size_px: ``(width, height)`` of the graph's input, for checkpoints
             that do not record it.
         depth_range_m: for checkpoints that do not record it (see ``Predictor.from_checkpoint``).
+        dataset_dir: the fused dataset to take the samples from.
         score_floor: detections below this score are not compared (near-ties at
             the bottom of the list may legitimately reorder).
 
@@ -100,7 +108,30 @@ def export_onnx(
     if size is None:
         raise DataError(checkpoint, "records no image size: pass image_size_px=(width, height) (--size WxH)")
     meta["image_size_px"] = [int(size[0]), int(size[1])]
-    return export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor)
+    source = "given"
+    if samples is None:
+        samples = dataset_samples(checkpoint, module.cfg.modality, dataset_dir=dataset_dir)
+        source = "the dataset's test split" if samples is not None else "random"
+    report = export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor)
+    return dataclasses.replace(report, sample_source=source)
+
+
+def dataset_samples(
+    checkpoint: PathLike, modality: str, *, dataset_dir: PathLike | None = None, n: int = 2
+) -> list[NDArray[np.float32]] | None:
+    """The first ``n`` test images of the checkpoint's dataset (its run's ``config.json`` names it), or None."""
+    from rgbdman.files import read_json
+    from rgbdman.loader import FusedDetectionDataset
+
+    if dataset_dir is None:
+        cfg = Path(checkpoint).parent / "config.json"
+        if not cfg.is_file():
+            return None
+        dataset_dir = read_json(cfg).get("dataset")
+    if dataset_dir is None or not (Path(dataset_dir) / "dataset.json").is_file():
+        return None
+    ds = FusedDetectionDataset(dataset_dir, "test", modality)
+    return [ds[i][0].numpy() for i in range(min(n, len(ds)))] or None
 
 
 def export_model(
@@ -119,9 +150,11 @@ def export_model(
 
     channels = len(model.transform.image_mean)  # type: ignore[union-attr, arg-type]
     w, h = meta["image_size_px"]
+    source = "given"
     if samples is None:
         rng = np.random.default_rng(0)
         samples = [rng.random((channels, h, w), dtype=np.float32) for _ in range(2)]
+        source = "random"
     for s in samples:
         if s.shape != (channels, h, w):
             raise ValueError(f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
@@ -131,7 +164,10 @@ def export_model(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            # the tracer's notes on torchvision's detection code (constants, advanced indexing):
+            # the parity check below is what tells whether the graph is right
+            warnings.simplefilter("ignore")
             torch.onnx.export(
                 wrapper,
                 (torch.from_numpy(samples[0]),),
@@ -154,7 +190,9 @@ def export_model(
                 o = wrapper(torch.from_numpy(image))
             return tuple(t.numpy() for t in o)
 
-        report = compare_backends(torch_backend, backend, samples, score_floor=score_floor)
+        report = dataclasses.replace(
+            compare_backends(torch_backend, backend, samples, score_floor=score_floor), sample_source=source
+        )
         if not report.ok:
             raise DataError(
                 out,
