@@ -195,3 +195,23 @@ def test_export_cli_reports_parity(twin_model: TwinModel, tmp_path: Path, capsys
     assert main(["export", str(twin_model.checkpoint), str(tmp_path / "m.onnx")]) == 0
     assert "ONNX Runtime matches PyTorch" in capsys.readouterr().out and (tmp_path / "m.onnx").is_file()
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("modality", ["depth", "rgb"])
+def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) -> None:
+    from rgbdman.dataset import MODALITY_CHANNELS
+    from rgbdman.export import export_model
+    from rgbdman.model import build_model
+    from rgbdman.predictor import onnx_backend
+
+    c = len(MODALITY_CHANNELS[modality])
+    model = build_model(modality, 2, backbone="resnet18", image_mean=[0.5] * c, image_std=[0.25] * c,
+                        min_size=64, max_size=96, fpn_channels=64, box_head_size=128,
+                        anchor_sizes=(8, 16, 32, 64, 128), box_score_thresh=0.0)  # fmt: skip
+    meta = {"modality": modality, "classes": ["a", "b"], "depth_range_m": [0.5, 0.7], "image_size_px": [96, 64]}
+    report = export_model(model.eval(), meta, tmp_path / "m.onnx")
+    assert report.ok and report.detections > 0 and report.sample_source == "random"  # scores >= 0: boxes to compare
+    backend, read_meta = onnx_backend(tmp_path / "m.onnx")
+    assert read_meta == meta
+    boxes, labels, scores = backend(np.random.default_rng(1).random((c, 64, 96), dtype=np.float32))
+    assert boxes.shape[1] == 4 and len(labels) == len(scores)
