@@ -33,20 +33,9 @@ from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.export import export_model
 from rgbdman.files import read_rgb
 from rgbdman.model import build_model
-from rgbdman.predictor import Predictor, onnx_backend
+from rgbdman.predictor import Predictor
 from rgbdman.synth import synthesize
 from rgbdman.training import PRESETS
-
-
-def torch_predictor(model: torch.nn.Module, meta: dict[str, Any], calibration: Path) -> Predictor:
-    model.eval()
-
-    def backend(image: Any) -> Any:
-        with torch.inference_mode():
-            o = model([torch.from_numpy(image)])[0]
-        return o["boxes"].numpy(), o["labels"].numpy(), o["scores"].numpy()
-
-    return Predictor._make(backend, meta, calibration, 0.5, None, source="bench")
 
 
 def random_model(preset: str, classes: int) -> torch.nn.Module:
@@ -164,17 +153,16 @@ def main() -> None:
             results["cpu_weights"] = str(args.checkpoint)
         else:
             cpu_model, results["cpu_weights"] = random_model("cpu", 9), "random"
-        cpu_p = torch_predictor(cpu_model, meta, cal_path)
+        cpu_p = Predictor.from_model(cpu_model, meta, calibration=cal_path)
         results["cpu_torch"] = time_frames(cpu_p, frames, args.repeats)
         print("cpu preset, PyTorch:", json.dumps(results["cpu_torch"]))
-        paper_p = torch_predictor(random_model("paper", len(meta["classes"])), meta, cal_path)
+        paper_p = Predictor.from_model(random_model("paper", len(meta["classes"])), meta, calibration=cal_path)
         results["paper_torch"] = time_frames(paper_p, frames[:2], 1)
         print("paper preset (random weights), PyTorch:", json.dumps(results["paper_torch"]))
 
         samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
         report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
-        backend, _ = onnx_backend(tmp / "cpu.onnx")
-        onnx_p = Predictor._make(backend, meta, cal_path, 0.5, None, source="bench")
+        onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)
         results["cpu_onnx"] = time_frames(onnx_p, frames, args.repeats)
         results["onnx_parity"] = {"max_box_diff_px": report.max_box_diff_px, "max_score_diff": report.max_score_diff}
         ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]

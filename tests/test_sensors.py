@@ -13,12 +13,12 @@ import pytest
 from rgbdman.capture import read_cloud
 from rgbdman.cli import main
 from rgbdman.files import DataError, read_rgb
-from rgbdman.sensors import FileCloudSource, FileImageSource, capture_pairs, next_index
+from rgbdman.sensors import capture_pairs, file_clouds, file_images, next_index
 
 
 def test_file_sources_write_a_capture_and_continue_numbering(tiny_capture: Path, tmp_path: Path) -> None:
     out = tmp_path / "cap"
-    cam, depth = FileImageSource(tiny_capture / "images"), FileCloudSource(tiny_capture / "clouds")
+    cam, depth = file_images(tiny_capture / "images"), file_clouds(tiny_capture / "clouds")
     stems = capture_pairs(out, cam, depth, count=2, progress=False)
     assert stems == ["frame_0000", "frame_0001"] and next_index(out) == 2
     sources = sorted((tiny_capture / "images").iterdir())

@@ -306,20 +306,42 @@ class Predictor:
         ``depth_range_m`` is only needed for checkpoints written before it was
         stored in them (it is ``dataset.json``'s ``depth.d_min_m, d_max_m``).
         """
-        import torch
-
         from rgbdman.training import load_checkpoint
 
         module = load_checkpoint(path)
-        model = module.model.to(device).eval()
         meta = checkpoint_metadata(module, source=path, depth_range_m=depth_range_m)
+        return cls.from_model(
+            module.model, meta, calibration=calibration, score_threshold=score_threshold,
+            T_robot_from_cam=T_robot_from_cam, device=device, source=path,
+        )  # fmt: skip
+
+    @classmethod
+    def from_model(
+        cls,
+        model: Any,
+        meta: dict[str, Any],
+        *,
+        calibration: Calibration | PathLike | None,
+        score_threshold: float = 0.5,
+        T_robot_from_cam: NDArray[np.floating] | None = None,
+        device: str = "cpu",
+        source: PathLike = "model",
+    ) -> Predictor:
+        """A Predictor on a torchvision detection model in memory.
+
+        ``meta`` is what :func:`checkpoint_metadata` gives: ``modality``, ``classes``,
+        ``depth_range_m`` and ``image_size_px`` (None when unknown).
+        """
+        import torch
+
+        model = model.to(device).eval()
 
         def backend(image: NDArray[np.float32]) -> Any:
             with torch.inference_mode():
                 out = model([torch.from_numpy(image).to(device)])[0]
             return out["boxes"].cpu().numpy(), out["labels"].cpu().numpy(), out["scores"].cpu().numpy()
 
-        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path)
+        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=source)
 
     @classmethod
     def from_onnx(

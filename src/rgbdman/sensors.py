@@ -64,41 +64,38 @@ def _files(folder: PathLike, suffixes: tuple[str, ...], what: str) -> list[Path]
 
 
 @dataclass
-class FileImageSource:
-    """Images of a folder in name order (raises DataError when they run out)."""
+class FolderSource:
+    """The files of a folder in name order, one per :meth:`grab` (DataError when they run out).
+
+    Use :func:`file_images` (RGB images) or :func:`file_clouds` (point clouds).
+    """
 
     folder: Path
+    suffixes: tuple[str, ...]
+    what: str
+    reader: Callable[[Path], NDArray[Any]]
     _it: Iterator[Path] | None = None
 
-    def grab(self) -> NDArray[np.uint8]:
+    def grab(self) -> NDArray[Any]:
         if self._it is None:
-            self._it = iter(_files(self.folder, IMAGE_SUFFIXES, "image"))
+            self._it = iter(_files(self.folder, self.suffixes, self.what))
         path = next(self._it, None)
         if path is None:
-            raise DataError(self.folder, "no more images")
-        return read_rgb(path)
+            raise DataError(self.folder, f"no more {self.what}s")
+        return self.reader(path)
 
     def close(self) -> None:
         self._it = None
 
 
-@dataclass
-class FileCloudSource:
-    """Clouds of a folder in name order (raises DataError when they run out)."""
+def file_images(folder: PathLike) -> FolderSource:
+    """The ``.png/.jpg`` images of a folder, read as RGB."""
+    return FolderSource(Path(folder), IMAGE_SUFFIXES, "image", read_rgb)
 
-    folder: Path
-    _it: Iterator[Path] | None = None
 
-    def grab(self) -> NDArray[np.float32]:
-        if self._it is None:
-            self._it = iter(_files(self.folder, CLOUD_SUFFIXES, "cloud"))
-        path = next(self._it, None)
-        if path is None:
-            raise DataError(self.folder, "no more clouds")
-        return read_cloud(path)[0]
-
-    def close(self) -> None:
-        self._it = None
+def file_clouds(folder: PathLike) -> FolderSource:
+    """The ``.pcd/.ply/.bin/.npy`` clouds of a folder (depth sensor's frame, metres)."""
+    return FolderSource(Path(folder), CLOUD_SUFFIXES, "cloud", lambda p: read_cloud(p)[0])
 
 
 class BaslerCamera:
@@ -211,7 +208,7 @@ def open_camera(kind: str, *, source: PathLike | None = None, serial: str | None
     if kind == "file":
         if source is None:
             raise ValueError("--camera file needs --camera-source DIR")
-        return FileImageSource(Path(source))
+        return file_images(source)
     raise ValueError(f"camera must be basler or file, got {kind!r}")
 
 
@@ -222,7 +219,7 @@ def open_depth(kind: str, *, source: PathLike | None = None, serial: str | None 
     if kind == "file":
         if source is None:
             raise ValueError("--depth file needs --depth-source DIR")
-        return FileCloudSource(Path(source))
+        return file_clouds(source)
     raise ValueError(f"depth must be realsense or file, got {kind!r}")
 
 
