@@ -54,6 +54,18 @@ Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np
 METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
 
 
+class InputError(ValueError):
+    """A frame :meth:`Predictor.predict` cannot use; ``argument`` names the input at fault.
+
+    ``argument`` is ``"rgb"``, ``"cloud"``, ``"depth"`` or None (the combination, not one
+    input). The HTTP service reports it as the multipart field.
+    """
+
+    def __init__(self, argument: str | None, message: str) -> None:
+        super().__init__(message)
+        self.argument = argument
+
+
 @dataclass(frozen=True)
 class Detection:
     """One detected part.
@@ -399,24 +411,25 @@ class Predictor:
     ) -> NDArray[np.float32] | None:
         """The ``(H, W)`` camera-aligned depth in metres of a cloud or an aligned depth map (None without either)."""
         if cloud is not None and depth is not None:
-            raise ValueError("give cloud or depth, not both")
+            raise InputError(None, "give cloud or depth, not both")
         if cloud is None and depth is None:
             return None
         cal = self._need_calibration()
         if cloud is not None:
             pts = np.asarray(cloud)
             if pts.ndim != 2 or pts.shape[1] < 3:
-                raise ValueError(f"cloud must be (N, 3) points in metres, got shape {pts.shape}")
+                raise InputError("cloud", f"cloud must be (N, 3) points in metres, got shape {pts.shape}")
             return depth_map_from_points(pts[:, :3], cal.camera, cal.T_cam_from_depth)
         d = np.asarray(depth)
         if d.shape != (cal.camera.height_px, cal.camera.width_px):
-            raise ValueError(
+            raise InputError(
+                "depth",
                 f"depth is {d.shape[1] if d.ndim > 1 else '?'}x{d.shape[0]} but the camera is "
-                f"{cal.camera.width_px}x{cal.camera.height_px} (it must be aligned to the camera image)"
+                f"{cal.camera.width_px}x{cal.camera.height_px} (it must be aligned to the camera image)",
             )
         if np.issubdtype(d.dtype, np.integer):
             if cal.depth_scale_m is None:
-                raise ValueError("integer depth needs the calibration's depth_scale_m (metres per unit)")
+                raise InputError("depth", "integer depth needs the calibration's depth_scale_m (metres per unit)")
             return (d.astype(np.float64) * cal.depth_scale_m).astype(np.float32)
         return np.nan_to_num(d.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
 
@@ -425,15 +438,21 @@ class Predictor:
         parts = []
         if self.modality in ("rgb", "rgbd"):
             if rgb is None:
-                raise ValueError(f"a {self.modality} model needs the rgb image")
+                raise InputError("rgb", f"a {self.modality} model needs the rgb image")
             img = np.asarray(rgb)
             if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise ValueError(f"rgb must be (H, W, 3) uint8, got {img.dtype} {img.shape}")
-            self._check_size(img.shape[1], img.shape[0], "rgb image")
+                raise InputError("rgb", f"rgb must be (H, W, 3) uint8, got {img.dtype} {img.shape}")
+            cam = self.calibration.camera if self.calibration is not None else None
+            if cam is not None and (img.shape[1], img.shape[0]) != cam.size:
+                raise InputError(
+                    "rgb",
+                    f"the rgb image is {img.shape[1]}x{img.shape[0]} but the calibration's camera is "
+                    f"{cam.width_px}x{cam.height_px}",
+                )
             parts.append(img.transpose(2, 0, 1).astype(np.float32) / np.float32(255.0))
         if self.modality in ("depth", "rgbd"):
             if depth_m is None:
-                raise ValueError(f"a {self.modality} model needs a cloud or an aligned depth map")
+                raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
             assert self.depth_range_m is not None
             mm, _ = metres_to_depth_mm(depth_m)
             d_min_mm, d_max_mm = (round(v * 1000.0) for v in self.depth_range_m)
@@ -495,15 +514,8 @@ class Predictor:
 
     def _need_calibration(self) -> Calibration:
         if self.calibration is None:
-            raise ValueError("this Predictor has no calibration: a cloud or depth cannot be used")
+            raise InputError(None, "this Predictor has no calibration: a cloud or depth cannot be used")
         return self.calibration
-
-    def _check_size(self, width: int, height: int, what: str) -> None:
-        if self.calibration is not None and (width, height) != self.calibration.camera.size:
-            cam = self.calibration.camera
-            raise ValueError(
-                f"the {what} is {width}x{height} but the calibration's camera is {cam.width_px}x{cam.height_px}"
-            )
 
 
 def checkpoint_metadata(

@@ -35,7 +35,7 @@ from rgbdman import __version__
 from rgbdman.capture import CLOUD_SUFFIXES, read_cloud
 from rgbdman.detect import FrameInput, document, image_record
 from rgbdman.files import DataError
-from rgbdman.predictor import Predictor
+from rgbdman.predictor import InputError, Predictor
 
 DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024
 
@@ -90,8 +90,11 @@ def create_app(
                 dets = predictor.predict(rgb, depth=dmap)
             else:
                 dets = predictor.predict(rgb)
+        except InputError as e:
+            field = {"rgb": "image"}.get(e.argument or "", e.argument)  # the multipart field of each argument
+            raise HTTPException(422, f"{field}: {e}" if field else str(e)) from None
         except ValueError as e:  # DataError included: a bad input, never a crash
-            raise HTTPException(422, _field_message(e)) from None
+            raise HTTPException(422, str(e)) from None
         frame = FrameInput(Path(image.filename or "image"), cloud=_name(cloud), depth=_name(depth))
         record = image_record(frame, rgb.shape[1], rgb.shape[0], dets, time.perf_counter() - t)
         return document(predictor, [record], model=model_name, calibration=None)
@@ -101,17 +104,6 @@ def create_app(
 
 def _name(upload: UploadFile | None) -> Path | None:
     return None if upload is None else Path(upload.filename or "upload")
-
-
-def _field_message(e: ValueError) -> str:
-    text = str(e)
-    if "the rgb image is" in text:
-        return "image: " + text
-    if "needs a cloud" in text:
-        return "cloud: " + text
-    if text.startswith("depth is"):
-        return "depth: " + text
-    return text
 
 
 def _read_limited(upload: UploadFile, field: str, limit: int) -> bytes:
