@@ -15,14 +15,16 @@ import time
 import torch
 
 from rgbdman.model import build_model
+from rgbdman.training import PRESETS
 
+CPU = PRESETS["cpu"]
 SETTINGS = {
     "torchvision heads (FPN 256, box head 1024, 128 ROIs)": {"box_batch_size_per_image": 128},
     "FPN 128, box head 512, 128 ROIs": {"box_batch_size_per_image": 128, "fpn_channels": 128, "box_head_size": 512},
-    "cpu preset (FPN 128, box head 512, 64 ROIs)": {
-        "box_batch_size_per_image": 64,
-        "fpn_channels": 128,
-        "box_head_size": 512,
+    f"cpu preset (FPN {CPU.fpn_channels}, box head {CPU.box_head_size}, {CPU.box_batch_size_per_image} ROIs)": {
+        "box_batch_size_per_image": CPU.box_batch_size_per_image,
+        "fpn_channels": CPU.fpn_channels,
+        "box_head_size": CPU.box_head_size,
     },
 }
 

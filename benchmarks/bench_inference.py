@@ -5,11 +5,13 @@
 Per frame, end to end: the cloud -> depth map (projection) -> detector -> 3D
 positions, for the cpu preset (the ``--checkpoint``'s trained model, e.g. the
 demo's rgbd run; random weights without one) and the paper preset (ResNet-50,
-random weights: its cost does not depend on what it learned). Then the cpu
-model exported to ONNX, timed against PyTorch on the same inputs in the same
-run, and the HTTP service under uvicorn on loopback with concurrent clients
-(bounded: ``--requests`` in all, at most ``--max-seconds``). Frames come from a
-small twin capture written to a temporary folder (its true calibration).
+random weights: its cost does not depend on what it learned). Then, with
+``--checkpoint``, the cpu model exported to ONNX, timed against PyTorch on the
+same inputs in the same run (random weights do not export to a matching graph:
+an untrained RPN's near-tied scores pick other proposals in each runtime), and
+the HTTP service under uvicorn on loopback with concurrent clients (bounded:
+``--requests`` in all, at most ``--max-seconds``). Frames come from a small twin
+capture written to a temporary folder (its true calibration).
 """
 
 from __future__ import annotations
@@ -32,21 +34,16 @@ from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.export import export_model
 from rgbdman.files import read_rgb
-from rgbdman.model import build_model
 from rgbdman.predictor import Predictor
 from rgbdman.synth import synthesize
-from rgbdman.training import PRESETS
+from rgbdman.training import PRESETS, model_from_config
 
 
 def random_model(preset: str, classes: int) -> torch.nn.Module:
-    c = PRESETS[preset]
     n = len(MODALITY_CHANNELS["rgbd"])
-    return build_model(
-        "rgbd", classes, backbone=c.backbone, image_mean=[0.5] * n, image_std=[0.25] * n,
-        min_size=c.min_size, max_size=c.max_size, rpn_post_nms_top_n_test=c.rpn_post_nms_top_n_test,
-        box_detections_per_img=c.box_detections_per_img, fpn_channels=c.fpn_channels,
-        box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
-    )  # fmt: skip
+    return model_from_config(
+        PRESETS[preset].replace(modality="rgbd"), classes, image_mean=[0.5] * n, image_std=[0.25] * n
+    )
 
 
 def time_frames(p: Predictor, frames: list[tuple[Any, Any]], repeats: int) -> dict[str, float]:
@@ -160,16 +157,24 @@ def main() -> None:
         results["paper_torch"] = time_frames(paper_p, frames[:2], 1)
         print("paper preset (random weights), PyTorch:", json.dumps(results["paper_torch"]))
 
-        samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
-        report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
-        onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)
-        results["cpu_onnx"] = time_frames(onnx_p, frames, args.repeats)
-        results["onnx_parity"] = {"max_box_diff_px": report.max_box_diff_px, "max_score_diff": report.max_score_diff}
-        ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]
-        results["onnx_over_torch_end_to_end"] = ratio
-        print(
-            "cpu preset, ONNX Runtime:", json.dumps(results["cpu_onnx"]), f"(ONNX / PyTorch end to end: {ratio:.2f}x)"
-        )
+        if args.checkpoint:
+            samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
+            report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
+            onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)
+            results["cpu_onnx"] = time_frames(onnx_p, frames, args.repeats)
+            results["onnx_parity"] = {
+                "max_box_diff_px": report.max_box_diff_px,
+                "max_score_diff": report.max_score_diff,
+            }
+            ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]
+            results["onnx_over_torch_end_to_end"] = ratio
+            print(
+                "cpu preset, ONNX Runtime:",
+                json.dumps(results["cpu_onnx"]),
+                f"(ONNX / PyTorch end to end: {ratio:.2f}x)",
+            )
+        else:  # an untrained RPN's near-tied objectness makes the runtimes pick other proposals: no parity
+            print("cpu preset, ONNX Runtime: skipped (random weights; give --checkpoint for the ONNX comparison)")
 
         results["service"] = service_throughput(cpu_p, cap, stems, args.clients, args.requests, args.max_seconds)
         print("service (cpu preset, loopback):", json.dumps(results["service"]))

@@ -37,6 +37,7 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback, EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader
+from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
 from rgbdman.capture import PathLike
@@ -118,6 +119,21 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
+def model_from_config(
+    config: TrainConfig, num_classes: int, *, image_mean: Sequence[float], image_std: Sequence[float]
+) -> FasterRCNN:
+    """The untrained detector of a TrainConfig (``build_model`` with the config's model fields)."""
+    c = config
+    return build_model(
+        c.modality, num_classes, backbone=c.backbone, norm=c.norm, image_mean=image_mean, image_std=image_std,
+        min_size=c.min_size, max_size=c.max_size, rpn_pre_nms_top_n_train=c.rpn_pre_nms_top_n_train,
+        rpn_post_nms_top_n_train=c.rpn_post_nms_top_n_train, rpn_post_nms_top_n_test=c.rpn_post_nms_top_n_test,
+        box_batch_size_per_image=c.box_batch_size_per_image, box_detections_per_img=c.box_detections_per_img,
+        fpn_channels=c.fpn_channels, box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
+        activation_checkpointing=c.activation_checkpointing,
+    )  # fmt: skip
+
+
 class DetectorModule(L.LightningModule):
     """Faster R-CNN + the paper's optimiser; validation computes mAP@0.5 and Mean Precision."""
 
@@ -139,25 +155,7 @@ class DetectorModule(L.LightningModule):
         #: what inference needs to prepare an input as build-dataset did (rgbdman.predictor)
         self.depth_range_m = depth_range_m
         self.image_size_px = image_size_px
-        self.model = build_model(
-            self.cfg.modality,
-            num_classes,
-            backbone=self.cfg.backbone,
-            norm=self.cfg.norm,
-            image_mean=image_mean,
-            image_std=image_std,
-            min_size=self.cfg.min_size,
-            max_size=self.cfg.max_size,
-            rpn_pre_nms_top_n_train=self.cfg.rpn_pre_nms_top_n_train,
-            rpn_post_nms_top_n_train=self.cfg.rpn_post_nms_top_n_train,
-            rpn_post_nms_top_n_test=self.cfg.rpn_post_nms_top_n_test,
-            box_batch_size_per_image=self.cfg.box_batch_size_per_image,
-            box_detections_per_img=self.cfg.box_detections_per_img,
-            fpn_channels=self.cfg.fpn_channels,
-            box_head_size=self.cfg.box_head_size,
-            anchor_sizes=self.cfg.anchor_sizes,
-            activation_checkpointing=self.cfg.activation_checkpointing,
-        )
+        self.model = model_from_config(self.cfg, num_classes, image_mean=image_mean, image_std=image_std)
         self._val: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
         self._loss_sum, self._loss_n, self._t0 = 0.0, 0, time.perf_counter()
         self.metrics_csv: Path | None = None  # set by train(): one row per epoch
