@@ -330,15 +330,13 @@ def _serve(args: argparse.Namespace) -> int:
 def _capture(args: argparse.Namespace) -> int:
     from rgbdman.sensors import capture_pairs, enter_key, open_camera, open_depth
 
+    camera = None
     try:
         camera = open_camera(args.camera, source=args.camera_source, serial=args.camera_serial)
-    except (RuntimeError, ValueError) as e:
-        print(f"rgbdman capture: error: {e}", file=sys.stderr)
-        return 2
-    try:
         depth = open_depth(args.depth, source=args.depth_source, serial=args.depth_serial)
     except (RuntimeError, ValueError) as e:
-        camera.close()
+        if camera is not None:
+            camera.close()
         print(f"rgbdman capture: error: {e}", file=sys.stderr)
         return 2
     try:

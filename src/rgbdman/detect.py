@@ -24,10 +24,12 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, PathLike, read_cloud
-from rgbdman.files import DataError, atomic_write_json, read_png_unchanged, read_rgb, write_png
+from rgbdman.files import DataError, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.predictor import Detection, Predictor
+from rgbdman.projection import check_rigid
 
 SCHEMA_ID = "rgbdman.detections/1"
 
@@ -165,8 +167,6 @@ def run_detect(
     progress: bool = True,
 ) -> Path:
     """Detect on every input frame; write ``detections.json`` (atomically) and overlays; return the JSON path."""
-    from tqdm import tqdm
-
     frames = collect_inputs(inputs)
     out = Path(out_dir)
     (out / "overlays").mkdir(parents=True, exist_ok=True)
@@ -253,9 +253,6 @@ def load_predictor(
 
 def read_transform(path: PathLike) -> NDArray[np.float64]:
     """A 4x4 transform from a JSON file: a bare ``[[...] x4]`` or ``{"T_robot_from_cam": [[...] x4]}``."""
-    from rgbdman.files import read_json
-    from rgbdman.projection import check_rigid
-
     obj = read_json(path)
     if isinstance(obj, dict):
         obj = obj.get("T_robot_from_cam")
