@@ -35,8 +35,6 @@ from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.files import DataError, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.training import PRESETS, TrainConfig, train
 
-RECORD_KEYS = ("modality", "seed", "map_50", "mean_precision", "map_50_95", "ap_50_per_class", "best_epoch", "run_dir")
-
 
 def read_results(exp_dir: PathLike) -> list[dict[str, Any]]:
     """The records of ``EXP/results.jsonl`` (a damaged line is an error naming its number)."""
