@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -22,6 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 TMP_SUFFIX = ".tmp"
+
+#: The most pixels an image may declare before it is decoded (a 4K frame is 8.3 M; the paper's camera 2.3 M).
+MAX_IMAGE_PIXELS = 50_000_000
 
 
 class DataError(ValueError):
@@ -84,18 +88,123 @@ def read_json(path: str | os.PathLike[str]) -> Any:
         raise DataError(path, f"cannot read ({e.strerror})") from None
 
 
-def read_rgb(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
-    """Read an 8-bit colour image as ``(H, W, 3)`` uint8 RGB (grey is expanded, alpha dropped)."""
-    img = _imread(path, cv2.IMREAD_COLOR)
-    if img.dtype != np.uint8:
-        raise DataError(path, f"expected an 8-bit image, got {img.dtype}")
-    rgb = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
-    return rgb
+def read_rgb(path: str | os.PathLike[str], *, expected_size: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+    """Read an 8-bit colour image as ``(H, W, 3)`` uint8 RGB (alpha dropped).
+
+    A grey (1-channel) or 16-bit file is refused: a camera image is 8-bit colour, and
+    OpenCV would otherwise expand or truncate it silently. The header's size is
+    checked before decoding (``expected_size`` as ``(width, height)``, else at most
+    :data:`MAX_IMAGE_PIXELS`).
+
+    Raises:
+        DataError: naming the file: unreadable, too large, not the expected size, grey or 16-bit.
+    """
+    data = _read_bytes(path)
+    return decode_rgb(data, source=path, expected_size=expected_size)
 
 
-def read_png_unchanged(path: str | os.PathLike[str]) -> NDArray[Any]:
-    """Read an image as stored (uint16 depth stays uint16, RGBA stays 4 channels, in RGBA order)."""
-    img = _imread(path, cv2.IMREAD_UNCHANGED)
+def decode_rgb(
+    data: bytes, *, source: str | os.PathLike[str], expected_size: tuple[int, int] | None = None
+) -> NDArray[np.uint8]:
+    """Decode PNG or JPEG bytes into ``(H, W, 3)`` uint8 RGB, checking the header first.
+
+    The width and height come from the header (:func:`image_header`) before any
+    pixel is decoded, so a decompression bomb costs nothing.
+
+    Raises:
+        DataError: naming ``source``: see :func:`read_rgb`.
+    """
+    fmt, w, h, channels, bit_depth = image_header(data, source=source, expected_size=expected_size)
+    if bit_depth != 8:
+        raise DataError(source, f"is a {bit_depth}-bit {fmt}; a camera image must be 8-bit colour")
+    if channels < 3:
+        raise DataError(source, f"is a {'grey' if channels == 1 else 'grey+alpha'} {fmt}; a camera image must be colour")
+    img = _decode(data, cv2.IMREAD_COLOR, source)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+
+
+def image_header(
+    data: bytes, *, source: str | os.PathLike[str], expected_size: tuple[int, int] | None = None
+) -> tuple[str, int, int, int, int]:
+    """``(format, width, height, channels, bit_depth)`` of PNG or JPEG bytes, from the header only.
+
+    PNG: the IHDR chunk; JPEG: the first SOF marker. The size is refused when it is
+    not ``expected_size`` (``(width, height)``) or, without one, over
+    :data:`MAX_IMAGE_PIXELS`.
+
+    Example:
+        >>> import cv2, numpy as np
+        >>> ok, png = cv2.imencode(".png", np.zeros((4, 6, 3), np.uint8))
+        >>> image_header(png.tobytes(), source="x.png")
+        ('PNG', 6, 4, 3, 8)
+
+    Raises:
+        DataError: naming ``source``: not PNG/JPEG, a damaged header, or a size refused.
+    """
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        if len(data) < 33 or data[12:16] != b"IHDR":
+            raise DataError(source, "PNG without a valid IHDR header")
+        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        bit_depth, colour_type = data[24], data[25]
+        channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(colour_type)
+        if channels is None:
+            raise DataError(source, f"PNG with an invalid colour type {colour_type}")
+        fmt = "PNG"
+        if colour_type == 3:
+            bit_depth = 8  # palette indices expand to 8-bit colour
+    elif data.startswith(b"\xff\xd8"):
+        w, h, channels, bit_depth = _jpeg_sof(data, source)
+        fmt = "JPEG"
+    else:
+        raise DataError(source, "not a PNG or JPEG file")
+    if w <= 0 or h <= 0:
+        raise DataError(source, f"{fmt} header declares an empty {w}x{h} image")
+    if expected_size is not None and (w, h) != tuple(expected_size):
+        raise DataError(source, f"is {w}x{h}, expected {expected_size[0]}x{expected_size[1]}")
+    if w * h > MAX_IMAGE_PIXELS:
+        raise DataError(source, f"{fmt} header declares {w}x{h} pixels, over the limit of {MAX_IMAGE_PIXELS}")
+    return fmt, w, h, channels, bit_depth
+
+
+def _jpeg_sof(data: bytes, source: str | os.PathLike[str]) -> tuple[int, int, int, int]:
+    """Width, height, components and precision from a JPEG's first SOF marker."""
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise DataError(source, f"damaged JPEG (no marker at byte {i})")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if length < 2:
+            raise DataError(source, f"damaged JPEG (segment length {length} at byte {i})")
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            if i + 10 > n:
+                break
+            precision = data[i + 4]
+            h = int.from_bytes(data[i + 5 : i + 7], "big")
+            w = int.from_bytes(data[i + 7 : i + 9], "big")
+            return w, h, data[i + 9], precision
+        if marker == 0xDA:  # start of scan before any frame header
+            break
+        i += 2 + length
+    raise DataError(source, "JPEG without a frame (SOF) header")
+
+
+def read_png_unchanged(
+    path: str | os.PathLike[str], *, expected_size: tuple[int, int] | None = None
+) -> NDArray[Any]:
+    """Read an image as stored (uint16 depth stays uint16, RGBA stays 4 channels, in RGBA order).
+
+    The header's size is checked before decoding, as in :func:`read_rgb`.
+    """
+    data = _read_bytes(path)
+    image_header(data, source=path, expected_size=expected_size)
+    img = _decode(data, cv2.IMREAD_UNCHANGED, path)
     if img.ndim == 3 and img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
     elif img.ndim == 3 and img.shape[2] == 3:
@@ -140,15 +249,41 @@ def remove_stale_temporaries(folder: str | os.PathLike[str]) -> int:
     return n
 
 
-def _imread(path: str | os.PathLike[str], flags: int) -> NDArray[Any]:
+def _read_bytes(path: str | os.PathLike[str]) -> bytes:
     path = Path(path)
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        return path.read_bytes()
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
     except OSError as e:
         raise DataError(path, f"cannot read ({e.strerror})") from None
-    img = cv2.imdecode(data, flags) if data.size else None
+
+
+def _decode(data: bytes, flags: int, source: str | os.PathLike[str]) -> NDArray[Any]:
+    """cv2.imdecode with libpng/libjpeg's own complaints kept off stderr (our one line says it)."""
+    with _quiet_stderr():
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if img is None:
-        raise DataError(path, "not a readable image (corrupt or unsupported format)")
+        raise DataError(source, "not a readable image (corrupt or unsupported format)")
     return img
+
+
+_STDERR_LOCK = threading.Lock()
+
+
+@contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """Silence file descriptor 2 for the duration (libpng writes its errors there directly)."""
+    with _STDERR_LOCK:
+        try:
+            saved = os.dup(2)
+        except OSError:
+            yield
+            return
+        try:
+            with open(os.devnull, "wb") as null:
+                os.dup2(null.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
