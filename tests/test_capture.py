@@ -68,7 +68,7 @@ def test_bad_clouds_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"no finite points \(4 NaN/inf\)"):
         read_cloud(tmp_path / "nan.npy")
     (tmp_path / "bad.pcd").write_text("this is not a PCD file\n")
-    with pytest.raises(DataError, match=r"bad\.pcd: cannot parse PCD"):
+    with pytest.raises(DataError, match=r"bad\.pcd: (cannot parse PCD|PCD header)"):
         read_cloud(tmp_path / "bad.pcd")
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat nonsense\n")
     with pytest.raises(DataError, match=r"bad\.ply: cannot parse PLY"):

@@ -183,7 +183,7 @@ def _non_rigid(cap: Path) -> str:
 
 def _unreadable_image(cap: Path) -> str:
     (cap / "images" / "scene_003.png").write_bytes(b"\x89PNG garbage")
-    return r"scene_003\.png: not a readable image"
+    return r"scene_003\.png: (not a readable image|not a PNG or JPEG file)"
 
 
 def _empty_cloud(cap: Path) -> str:

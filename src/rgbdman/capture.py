@@ -27,10 +27,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.files import DataError, atomic_write_json, image_size, read_json
+from rgbdman.files import DataError, atomic_write_json, image_header, read_json
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
 CLOUD_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
+#: The most points a cloud file may declare (a VLP-128 sweep is ~0.25 M, a 1920x1200 depth camera 2.3 M).
+MAX_CLOUD_POINTS = 20_000_000
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 PathLike = str | os.PathLike[str]
 
@@ -194,6 +196,7 @@ def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
 def _read_pcd(path: Path) -> NDArray[np.floating]:
     from pypcd4 import PointCloud
 
+    _check_pcd_header(path)
     pc = PointCloud.from_path(path)
     missing = [f for f in ("x", "y", "z") if f not in pc.fields]
     if missing:
@@ -201,10 +204,47 @@ def _read_pcd(path: Path) -> NDArray[np.floating]:
     return pc.numpy(("x", "y", "z"))
 
 
+def _check_pcd_header(path: Path) -> None:
+    """Refuse a PCD whose header declares more points than the limit, or than its body holds."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    fields: dict[str, list[str]] = {}
+    offset = 0
+    for raw in head.split(b"\n"):
+        offset += len(raw) + 1
+        line = raw.decode("ascii", "replace").strip()
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        fields[key.upper()] = values
+        if key.upper() == "DATA":
+            break
+    else:
+        raise DataError(path, "PCD header has no DATA line in its first 4096 bytes")
+    try:
+        n = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
+        sizes = [int(v) for v in fields.get("SIZE", [])]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    except (KeyError, IndexError, ValueError):
+        raise DataError(path, "PCD header lacks valid POINTS (or WIDTH/HEIGHT), SIZE and COUNT lines") from None
+    if n < 0 or n > MAX_CLOUD_POINTS:
+        raise DataError(path, f"PCD header declares {n} points; the limit is {MAX_CLOUD_POINTS}")
+    if len(counts) != len(sizes) or any(v <= 0 for v in sizes + counts):
+        raise DataError(path, f"PCD header has SIZE {sizes} and COUNT {counts}; they must be positive and match")
+    row = sum(a * b for a, b in zip(sizes, counts, strict=True))
+    body = path.stat().st_size - offset
+    kind = fields["DATA"][0].lower() if fields["DATA"] else ""
+    if kind == "binary" and body < n * row:
+        raise DataError(path, f"PCD declares {n} points of {row} bytes but holds only {body} bytes of data")
+    if kind == "binary_compressed" and n * row > 64 * body + 1024:  # LZF expands at most ~100x; data is ~2-5x
+        raise DataError(path, f"PCD declares {n} points ({n * row} bytes) from {body} compressed bytes")
+
+
 def _read_ply(path: Path) -> NDArray[np.floating]:
     from plyfile import PlyData
 
     ply = PlyData.read(str(path))
+    _check_ply_length(path, ply)
     if "vertex" not in ply:
         raise DataError(path, "PLY has no 'vertex' element")
     v = ply["vertex"]
@@ -215,7 +255,32 @@ def _read_ply(path: Path) -> NDArray[np.floating]:
     return np.stack([v["x"], v["y"], v["z"]], axis=1)
 
 
+def _check_ply_length(path: Path, ply: Any) -> None:
+    """The body must hold exactly the rows the header declares (plyfile ignores what follows)."""
+    from plyfile import PlyListProperty
+
+    total = sum(int(e.count) for e in ply.elements)
+    if total > MAX_CLOUD_POINTS:
+        raise DataError(path, f"PLY header declares {total} rows; the limit is {MAX_CLOUD_POINTS}")
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    body = data[data.index(b"\n", end) + 1 :] if end >= 0 and b"\n" in data[end:] else b""
+    counts = ", ".join(f"{e.count} {e.name}" for e in ply.elements)
+    if ply.text:
+        rows = len([ln for ln in body.splitlines() if ln.strip() and not ln.lstrip().startswith(b"comment")])
+        if rows != total:
+            raise DataError(path, f"PLY header declares {counts} but the ASCII body has {rows} rows")
+    elif not any(isinstance(p, PlyListProperty) for e in ply.elements for p in e.properties):
+        expected = sum(int(e.count) * np.dtype(e.dtype(ply.byte_order)).itemsize for e in ply.elements)
+        if len(body) != expected:
+            raise DataError(path, f"PLY header declares {counts} ({expected} bytes) but the body has {len(body)} bytes")
+
+
 def _read_kitti_bin(path: Path) -> NDArray[np.floating]:
+    if path.stat().st_size > MAX_CLOUD_POINTS * 16:
+        raise DataError(
+            path, f"KITTI .bin of {path.stat().st_size} bytes is over the limit of {MAX_CLOUD_POINTS} points"
+        )
     raw = np.fromfile(path, dtype=np.float32)
     if raw.size % 4:
         raise DataError(
@@ -227,9 +292,21 @@ def _read_kitti_bin(path: Path) -> NDArray[np.floating]:
 
 
 def _read_npy(path: Path) -> NDArray[np.floating]:
+    with open(path, "rb") as f:  # the header first: shape and dtype, checked against the file's size
+        version = np.lib.format.read_magic(f)
+        if version not in ((1, 0), (2, 0)):
+            raise DataError(path, f".npy format version {version} is not supported (1.0 or 2.0)")
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(f)
+        body = path.stat().st_size - f.tell()
+    real = np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)
+    if len(shape) != 2 or shape[1] < 3 or not real or dtype == np.bool_:
+        raise DataError(path, f".npy cloud must be a real-valued (N, 3+) array, got {dtype} {shape}")
+    if shape[0] > MAX_CLOUD_POINTS:
+        raise DataError(path, f".npy cloud declares {shape[0]} points; the limit is {MAX_CLOUD_POINTS}")
+    if body < shape[0] * shape[1] * dtype.itemsize:
+        raise DataError(path, f".npy header declares {dtype} {shape} but the file holds only {body} bytes of data")
     arr = np.load(path, allow_pickle=False)
-    if arr.ndim != 2 or arr.shape[1] < 3 or not np.issubdtype(arr.dtype, np.number):
-        raise DataError(path, f".npy cloud must be a numeric (N, 3+) array, got {arr.dtype} {arr.shape}")
     return arr[:, :3]
 
 
@@ -321,7 +398,7 @@ def load_capture(root: PathLike) -> Capture:
     missing: list[str] = []
     seen_stems: dict[str, int] = {}
     for img in coco["images"]:
-        image_path = _resolve_image(root, img["file_name"])
+        image_path = _resolve_image(root, img["file_name"], ann_path, img["id"])
         stem = Path(img["file_name"]).stem
         if stem in seen_stems:
             raise DataError(ann_path, f"images {seen_stems[stem]} and {img['id']} share the file stem {stem!r}")
@@ -338,7 +415,7 @@ def load_capture(root: PathLike) -> Capture:
         if cloud is None and depth_path is None:
             missing.append(f"cloud or depth for {stem!r} (clouds/{stem}.{{pcd,ply,bin,npy}} or depth/{stem}.png)")
             continue
-        w, h = image_size(image_path)
+        w, h = _check_camera_image(image_path)
         if (w, h) != (img["width"], img["height"]):
             raise DataError(image_path, f"is {w}x{h} but {ann_path.name} says {img['width']}x{img['height']}")
         if (w, h) != cam.size:
@@ -354,39 +431,74 @@ def load_capture(root: PathLike) -> Capture:
     return Capture(root, calibration, tuple(frames), coco, tuple(object_categories(coco)))
 
 
-def _resolve_image(root: Path, file_name: str) -> Path | None:
-    for candidate in (root / file_name, root / "images" / Path(file_name).name):
+def _resolve_image(root: Path, file_name: str, ann_path: Path, image_id: Any) -> Path | None:
+    """The image file of a COCO ``file_name``: under ``root`` or ``root/images``, never outside the capture."""
+    name = Path(file_name)
+    if name.is_absolute() or ".." in name.parts or "\\" in file_name:
+        raise DataError(
+            ann_path, f"image {image_id} has file_name {file_name!r}, which points outside the capture folder"
+        )
+    top = root.resolve()
+    for candidate in (root / name, root / "images" / name.name):
         if candidate.is_file():
+            if not candidate.resolve().is_relative_to(top):  # a symbolic link out of the capture
+                raise DataError(ann_path, f"image {image_id}: {candidate} links outside the capture folder")
             return candidate
     return None
 
 
+def _check_camera_image(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of an 8-bit colour PNG/JPEG, from its header (no pixel is decoded)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 18)  # JPEG EXIF blocks can push the frame header past 64 KiB
+    except OSError as e:
+        raise DataError(path, f"cannot read ({e.strerror})") from None
+    try:
+        fmt, w, h, channels, bits = image_header(head, source=path)
+    except DataError as e:
+        if "SOF" not in e.problem:
+            raise
+        fmt, w, h, channels, bits = image_header(path.read_bytes(), source=path)
+    if bits != 8 or channels < 3:
+        what = f"{bits}-bit" if bits != 8 else ("grey" if channels == 1 else "grey+alpha")
+        raise DataError(path, f"is a {what} {fmt}; a camera image must be 8-bit colour (RGB)")
+    return w, h
+
+
 def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
+    """Check a COCO detection file's structure and types; return it as read."""
     if not isinstance(coco, dict):
         raise DataError(path, "COCO JSON must be an object")
     for key in ("images", "annotations", "categories"):
         if not isinstance(coco.get(key), list):
             raise DataError(path, f"COCO JSON needs a list '{key}'")
+    if "info" in coco and not isinstance(coco["info"], dict):
+        raise DataError(path, "COCO 'info' must be an object")
+    if "licenses" in coco and not isinstance(coco["licenses"], list):
+        raise DataError(path, "COCO 'licenses' must be a list")
     cat_ids: set[int] = set()
     for c in coco["categories"]:
-        if not isinstance(c, dict) or "id" not in c or "name" not in c:
-            raise DataError(path, f"category {c!r} needs 'id' and 'name'")
+        if not isinstance(c, dict) or not _is_int(c.get("id")) or not isinstance(c.get("name"), str):
+            raise DataError(path, f"category {_short(c)} needs an integer 'id' and a string 'name'")
         if c["id"] in cat_ids:
             raise DataError(path, f"category id {c['id']} appears twice")
         cat_ids.add(c["id"])
     image_ids: set[int] = set()
     for img in coco["images"]:
-        for key in ("id", "file_name", "width", "height"):
-            if not isinstance(img, dict) or key not in img:
-                raise DataError(path, f"image {img!r} needs '{key}'")
+        if not isinstance(img, dict) or not _is_int(img.get("id")) or not isinstance(img.get("file_name"), str):
+            raise DataError(path, f"image {_short(img)} needs an integer 'id' and a string 'file_name'")
+        for key in ("width", "height"):
+            if not _is_int(img.get(key)) or img[key] <= 0:
+                raise DataError(path, f"image {img['id']} needs a positive integer '{key}', got {_short(img.get(key))}")
         if img["id"] in image_ids:
             raise DataError(path, f"image id {img['id']} appears twice")
         image_ids.add(img["id"])
     ann_ids: set[int] = set()
     for a in coco["annotations"]:
-        for key in ("id", "image_id", "category_id", "bbox"):
-            if not isinstance(a, dict) or key not in a:
-                raise DataError(path, f"annotation {a!r} needs '{key}'")
+        for key in ("id", "image_id", "category_id"):
+            if not isinstance(a, dict) or not _is_int(a.get(key)):
+                raise DataError(path, f"annotation {_short(a)} needs an integer '{key}'")
         if a["id"] in ann_ids:
             raise DataError(path, f"annotation id {a['id']} appears twice")
         ann_ids.add(a["id"])
@@ -398,14 +510,32 @@ def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
             )
         if a["image_id"] not in image_ids:
             raise DataError(path, f"annotation {a['id']} refers to image_id {a['image_id']}, which is not listed")
-        box = a["bbox"]
+        box = a.get("bbox")
         if (
             not isinstance(box, list)
             or len(box) != 4
-            or not all(isinstance(v, int | float) and math.isfinite(v) for v in box)
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in box)
+            or box[2] < 0
+            or box[3] < 0
         ):
-            raise DataError(path, f"annotation {a['id']} has bbox {box!r}; expected [x, y, width, height] in pixels")
+            raise DataError(
+                path,
+                f"annotation {a['id']} has bbox {_short(box)}; expected [x, y, width, height] in pixels "
+                "with width and height >= 0",
+            )
+        if not isinstance(a.get("iscrowd", 0), int | bool):
+            raise DataError(path, f"annotation {a['id']} has iscrowd {_short(a.get('iscrowd'))}; expected 0 or 1")
     return coco
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr`` cut to ``limit`` characters: error messages never echo a whole hostile input."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _as_int(value: Any, name: str) -> int:

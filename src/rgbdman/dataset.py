@@ -169,15 +169,19 @@ def build_dataset(
     capture = load_capture(capture_dir)
     out = Path(out_dir)
     splits = assign_splits([f.stem for f in capture.frames], seed=seed, fractions=split_fractions)
-    fingerprint = _fingerprint(capture, seed, split_fractions)
-    done = _prepare_out(out, fingerprint)
+    settings = _settings_fingerprint(capture, seed, split_fractions)
+    digests = {
+        f.stem: _frame_digests(f) for f in tqdm(capture.frames, desc="checksums", unit="img", disable=not progress)
+    }
+    fingerprint = _fingerprint(settings, digests)
+    done = _prepare_out(out, fingerprint, settings)
     if done is not None:
         return done
     stage = _staging_dir(out)
     build = stage / _BUILD_DIR
 
     frame_stats = [
-        _depth_pass(capture, frame, stage, build)
+        _depth_pass(capture, frame, stage, build, digests[frame.stem]["depth"])
         for frame in tqdm(capture.frames, desc="depth maps", unit="img", disable=not progress)
     ]
     valid = [s for s in frame_stats if s["valid_px"] > 0]
@@ -187,7 +191,7 @@ def build_dataset(
     d_max_mm = float(max(s["max_mm"] for s in valid))
 
     channel_sums = {
-        frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm)
+        frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem])
         for frame in tqdm(capture.frames, desc="RGB-D images", unit="img", disable=not progress)
     }
     mean, std = _mean_std([channel_sums[s] for s in splits["train"]])
@@ -247,7 +251,8 @@ def build_dataset(
     return manifest
 
 
-def _fingerprint(capture: Capture, seed: int, fractions: Sequence[float]) -> str:
+def _settings_fingerprint(capture: Capture, seed: int, fractions: Sequence[float]) -> str:
+    """What a build is of, apart from the pixel and point files: calibration, labels, split, folder."""
     h = hashlib.sha256()
     h.update(json.dumps(capture.calibration.to_json(), sort_keys=True).encode())
     h.update(json.dumps(capture.coco, sort_keys=True).encode())
@@ -256,12 +261,39 @@ def _fingerprint(capture: Capture, seed: int, fractions: Sequence[float]) -> str
     return h.hexdigest()[:16]
 
 
+def _fingerprint(settings: str, digests: dict[str, dict[str, str]]) -> str:
+    """The settings and the SHA-256 of every image, cloud and depth file: a dataset is of exactly these."""
+    h = hashlib.sha256(settings.encode())
+    h.update(json.dumps(digests, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def file_sha256(path: PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _frame_digests(frame: Frame) -> dict[str, str]:
+    source = frame.cloud_path if frame.cloud_path is not None else frame.depth_path
+    assert source is not None
+    return {"image": file_sha256(frame.image_path), "depth": file_sha256(source)}
+
+
 def _staging_dir(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
 
 
-def _prepare_out(out: Path, fingerprint: str) -> dict[str, Any] | None:
-    """Check ``out``; create or resume its staging folder; return the manifest if already built."""
+def _prepare_out(out: Path, fingerprint: str, settings: str) -> dict[str, Any] | None:
+    """Check ``out``; create or resume its staging folder; return the manifest if already built.
+
+    A finished ``out`` is reused only when every input file is unchanged (``fingerprint``); an
+    unfinished build resumes when the settings are the same (``settings``), and each frame is
+    then redone whose files changed (the passes compare their recorded checksums).
+    """
     if (out / "dataset.json").exists():
         manifest = load_manifest(out)
         if manifest.get("fingerprint") == fingerprint:
@@ -276,7 +308,7 @@ def _prepare_out(out: Path, fingerprint: str) -> dict[str, Any] | None:
     stage = _staging_dir(out)
     marker = stage / _BUILD_DIR / "fingerprint.json"
     if marker.exists():
-        if read_json(marker).get("fingerprint") != fingerprint:
+        if read_json(marker).get("fingerprint") != settings:
             raise DataError(
                 stage,
                 "holds an unfinished build of other inputs; delete it, or re-run that build to finish it",
@@ -286,19 +318,20 @@ def _prepare_out(out: Path, fingerprint: str) -> dict[str, Any] | None:
     if stage.exists() and any(stage.iterdir()):
         raise DataError(stage, "exists and is not an unfinished rgbdman build; delete it first")
     try:
-        atomic_write_json(marker, {"fingerprint": fingerprint})
+        atomic_write_json(marker, {"fingerprint": settings})
     except OSError as e:
         raise DataError(stage, f"cannot write the dataset here ({e.strerror})") from None
     return None
 
 
-def _depth_pass(capture: Capture, frame: Frame, out: Path, build: Path) -> dict[str, Any]:
-    """Depth map of one frame -> ``depth_mm/<stem>.png`` (skipped when already done)."""
+def _depth_pass(capture: Capture, frame: Frame, out: Path, build: Path, source_sha256: str) -> dict[str, Any]:
+    """Depth map of one frame -> ``depth_mm/<stem>.png`` (skipped when done from the same cloud or depth file)."""
     stats_path = build / f"{frame.stem}.depth.json"
     depth_path = out / "depth_mm" / f"{frame.stem}.png"
     if stats_path.exists() and depth_path.exists():
         stats: dict[str, Any] = read_json(stats_path)
-        return stats
+        if stats.get("source_sha256") == source_sha256:
+            return stats
     cal = capture.calibration
     if frame.cloud_path is not None:
         points, nonfinite = read_cloud(frame.cloud_path)
@@ -329,25 +362,38 @@ def _depth_pass(capture: Capture, frame: Frame, out: Path, build: Path) -> dict[
         "min_mm": int(valid.min()) if valid.size else 0,
         "max_mm": int(valid.max()) if valid.size else 0,
         "out_of_range_px": out_of_range,
+        "source_sha256": source_sha256,
     }
     atomic_write_json(stats_path, stats)
     return stats
 
 
-def _rgbd_pass(frame: Frame, out: Path, build: Path, d_min_mm: float, d_max_mm: float) -> dict[str, Any]:
-    """RGB + encoded depth -> ``rgbd/<stem>.png``; returns per-channel sums for mean/std."""
+def _rgbd_pass(
+    frame: Frame, out: Path, build: Path, d_min_mm: float, d_max_mm: float, digests: dict[str, str]
+) -> dict[str, Any]:
+    """RGB + encoded depth -> ``rgbd/<stem>.png``; returns per-channel sums for mean/std.
+
+    Skipped when done from the same image and depth files with the same depth range.
+    """
     sums_path = build / f"{frame.stem}.rgbd.json"
     rgbd_path = out / "rgbd" / f"{frame.stem}.png"
+    made_from = {"inputs": digests, "d_min_mm": d_min_mm, "d_max_mm": d_max_mm}
     if sums_path.exists() and rgbd_path.exists():
         sums: dict[str, Any] = read_json(sums_path)
-        return sums
+        if sums.get("made_from") == made_from:
+            return sums
     rgb = read_rgb(frame.image_path)
     depth_mm = read_png_unchanged(out / "depth_mm" / f"{frame.stem}.png")
     d8 = encode_depth(depth_mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)
     rgbd = np.dstack([rgb, d8])
     write_png(rgbd_path, rgbd, compression=1)
     x = rgbd.reshape(-1, 4).astype(np.float64) / 255.0
-    sums = {"n": int(x.shape[0]), "sum": x.sum(axis=0).tolist(), "sumsq": (x * x).sum(axis=0).tolist()}
+    sums = {
+        "n": int(x.shape[0]),
+        "sum": x.sum(axis=0).tolist(),
+        "sumsq": (x * x).sum(axis=0).tolist(),
+        "made_from": made_from,
+    }
     atomic_write_json(sums_path, sums)
     return sums
 
