@@ -49,14 +49,24 @@ from rgbdman.files import (
     write_png,
 )
 from rgbdman.projection import depth_map_from_points
+from rgbdman.splits import (
+    DEFAULT_SPLIT_FRACTIONS,
+    SPLITS,
+    SplitSpec,
+    classes_with_boxes,
+    dhash,
+    make_split,
+    near_duplicates,
+    split_warnings,
+)
+from rgbdman.splits import assign_splits as assign_splits  # re-exported: the split's old home
+from rgbdman.splits import split_sizes as split_sizes
 
 FORMAT = "rgbdman.dataset"
 FORMAT_VERSION = 1
 CHANNELS = ("R", "G", "B", "D")
 #: The one channel table: modality -> indices into the RGBA PNG's channels.
 MODALITY_CHANNELS: dict[str, tuple[int, ...]] = {"rgb": (0, 1, 2), "depth": (3,), "rgbd": (0, 1, 2, 3)}
-SPLITS = ("train", "val", "test")
-DEFAULT_SPLIT_FRACTIONS = (0.75, 0.15, 0.10)
 DEPTH_MM_SCALE_M = 0.001
 _BUILD_DIR = ".rgbdman-build"
 _UINT16_MAX = 65535
@@ -72,33 +82,6 @@ class BuildStats:
     depth_out_of_range_px: int
     boxes_clipped: int
     boxes_dropped: int
-
-
-def split_sizes(n: int, fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) -> tuple[int, int, int]:
-    """Sizes of train/val/test: val and test rounded from their fractions, train the rest.
-
-    Example:
-        >>> split_sizes(301)
-        (226, 45, 30)
-    """
-    if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
-        raise ValueError(f"split fractions must be 3 non-negative numbers summing to 1, got {fractions}")
-    n_val = round(n * fractions[1])
-    n_test = round(n * fractions[2])
-    if n_val + n_test > n:
-        raise ValueError(f"{n} images cannot be split as {fractions}")
-    return n - n_val - n_test, n_val, n_test
-
-
-def assign_splits(
-    stems: Sequence[str], *, seed: int, fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS
-) -> dict[str, list[str]]:
-    """Random, seeded split of ``stems`` into train/val/test (each list sorted)."""
-    n_train, n_val, _ = split_sizes(len(stems), fractions)
-    order = np.random.default_rng(seed).permutation(len(stems))
-    shuffled = [stems[i] for i in order]
-    parts = (shuffled[:n_train], shuffled[n_train : n_train + n_val], shuffled[n_train + n_val :])
-    return {name: sorted(part) for name, part in zip(SPLITS, parts, strict=True)}
 
 
 def encode_depth(depth_mm: NDArray[np.uint16], *, d_min_mm: float, d_max_mm: float) -> NDArray[np.uint8]:
@@ -151,6 +134,7 @@ def build_dataset(
     *,
     seed: int = 0,
     split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS,
+    split: SplitSpec | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Build the fused dataset of a capture into ``out_dir``; return its manifest.
@@ -159,8 +143,10 @@ def build_dataset(
         capture_dir: a capture folder (``docs/data-format.md``), checked up front.
         out_dir: the dataset folder; created, resumed (same inputs) or refused
             (holds something else). Nothing is written when the capture is bad.
-        seed: seeds the train/val/test split.
-        split_fractions: train/val/test fractions (default 75/15/10).
+        seed: seeds the train/val/test split (when ``split`` is not given).
+        split_fractions: train/val/test fractions (default 75/15/10; when ``split`` is not given).
+        split: how to split (:class:`~rgbdman.splits.SplitSpec`: fractions or counts, by group,
+            or from a file); overrides ``seed`` and ``split_fractions``.
         progress: show progress bars on stderr.
 
     Raises:
@@ -168,8 +154,16 @@ def build_dataset(
     """
     capture = load_capture(capture_dir)
     out = Path(out_dir)
-    splits = assign_splits([f.stem for f in capture.frames], seed=seed, fractions=split_fractions)
-    settings = _settings_fingerprint(capture, seed, split_fractions)
+    spec = split if split is not None else SplitSpec(sizes=tuple(split_fractions), seed=seed)  # type: ignore[arg-type]
+    image_by_id = {img["id"]: img for img in capture.coco["images"]}
+    splits, split_record = make_split(
+        [f.stem for f in capture.frames],
+        [image_by_id[f.image_id] for f in capture.frames],
+        spec,
+        source=capture.root / "annotations.json",
+    )
+    split_record.update(_split_checks(capture, splits))
+    settings = _settings_fingerprint(capture, spec, split_record)
     digests = {
         f.stem: _frame_digests(f) for f in tqdm(capture.frames, desc="checksums", unit="img", disable=not progress)
     }
@@ -214,7 +208,7 @@ def build_dataset(
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "capture": str(capture.root.resolve()),
         "fingerprint": fingerprint,
-        "seed": seed,
+        "seed": spec.seed,
         "image_size": {"width": cam.width_px, "height": cam.height_px},
         "channels": list(CHANNELS),
         "modality_channels": {k: list(v) for k, v in MODALITY_CHANNELS.items()},
@@ -238,7 +232,8 @@ def build_dataset(
             }
             for name in SPLITS
         },
-        "split_fractions": list(split_fractions),
+        "split_fractions": None if spec.counts or spec.file is not None else list(spec.sizes),
+        "split": split_record,
         "calibration": capture.calibration.to_json(),
         "stats": stats.__dict__,
         "clipped_boxes": box_report["examples"],
@@ -251,12 +246,32 @@ def build_dataset(
     return manifest
 
 
-def _settings_fingerprint(capture: Capture, seed: int, fractions: Sequence[float]) -> str:
+def _split_checks(capture: Capture, splits: dict[str, list[str]]) -> dict[str, Any]:
+    """Classes with boxes per split, near-copies of train frames in val/test, and the warnings they raise."""
+    names = {c["id"]: c["name"] for c in capture.categories}
+    stem_of = {f.image_id: f.stem for f in capture.frames}
+    boxes: dict[str, list[str]] = {}
+    for a in capture.coco["annotations"]:
+        if a["image_id"] in stem_of and a["category_id"] in names:
+            boxes.setdefault(stem_of[a["image_id"]], []).append(names[a["category_id"]])
+    coverage = classes_with_boxes(splits, boxes)
+    path_of = {f.stem: f.image_path for f in capture.frames}
+    hashes = {name: {st: dhash(path_of[st]) for st in stems} for name, stems in splits.items()}
+    dups = {name: near_duplicates(hashes["train"], hashes[name]) for name in ("val", "test")}
+    return {
+        "classes_with_boxes": coverage,
+        "near_duplicates": {name: len(found) for name, found in dups.items()},
+        "warnings": split_warnings(splits, coverage, dups),
+    }
+
+
+def _settings_fingerprint(capture: Capture, spec: SplitSpec, split_record: dict[str, Any]) -> str:
     """What a build is of, apart from the pixel and point files: calibration, labels, split, folder."""
     h = hashlib.sha256()
     h.update(json.dumps(capture.calibration.to_json(), sort_keys=True).encode())
     h.update(json.dumps(capture.coco, sort_keys=True).encode())
-    h.update(json.dumps({"seed": seed, "fractions": list(fractions), "v": FORMAT_VERSION}).encode())
+    split_json = {**spec.to_json(), "file": split_record.get("sha256"), "v": FORMAT_VERSION}
+    h.update(json.dumps(split_json, sort_keys=True).encode())
     h.update(str(capture.root.resolve()).encode())
     return h.hexdigest()[:16]
 
