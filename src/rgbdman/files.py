@@ -114,11 +114,13 @@ def decode_rgb(
     Raises:
         DataError: naming ``source``: see :func:`read_rgb`.
     """
-    fmt, w, h, channels, bit_depth = image_header(data, source=source, expected_size=expected_size)
+    fmt, _, _, channels, bit_depth = image_header(data, source=source, expected_size=expected_size)
     if bit_depth != 8:
         raise DataError(source, f"is a {bit_depth}-bit {fmt}; a camera image must be 8-bit colour")
     if channels < 3:
-        raise DataError(source, f"is a {'grey' if channels == 1 else 'grey+alpha'} {fmt}; a camera image must be colour")
+        raise DataError(
+            source, f"is a {'grey' if channels == 1 else 'grey+alpha'} {fmt}; a camera image must be colour"
+        )
     img = _decode(data, cv2.IMREAD_COLOR, source)
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
@@ -195,9 +197,7 @@ def _jpeg_sof(data: bytes, source: str | os.PathLike[str]) -> tuple[int, int, in
     raise DataError(source, "JPEG without a frame (SOF) header")
 
 
-def read_png_unchanged(
-    path: str | os.PathLike[str], *, expected_size: tuple[int, int] | None = None
-) -> NDArray[Any]:
+def read_png_unchanged(path: str | os.PathLike[str], *, expected_size: tuple[int, int] | None = None) -> NDArray[Any]:
     """Read an image as stored (uint16 depth stays uint16, RGBA stays 4 channels, in RGBA order).
 
     The header's size is checked before decoding, as in :func:`read_rgb`.
