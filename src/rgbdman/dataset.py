@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from rgbdman import __version__
 from rgbdman.capture import Capture, Frame, PathLike, load_capture, read_cloud
+from rgbdman.depth_fill import fill_depth, fill_params
 from rgbdman.files import (
     DataError,
     atomic_write_json,
@@ -79,6 +80,7 @@ class BuildStats:
     points_read: int
     points_nonfinite_dropped: int
     depth_valid_fraction: float
+    depth_channel_fraction: float
     depth_out_of_range_px: int
     boxes_clipped: int
     boxes_dropped: int
@@ -135,6 +137,8 @@ def build_dataset(
     seed: int = 0,
     split_fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS,
     split: SplitSpec | None = None,
+    depth_fill: str = "none",
+    depth_fill_params: dict[str, Any] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Build the fused dataset of a capture into ``out_dir``; return its manifest.
@@ -147,6 +151,10 @@ def build_dataset(
         split_fractions: train/val/test fractions (default 75/15/10; when ``split`` is not given).
         split: how to split (:class:`~rgbdman.splits.SplitSpec`: fractions or counts, by group,
             or from a file); overrides ``seed`` and ``split_fractions``.
+        depth_fill: ``"none"`` (the paper's sparse projection), ``"ipbasic"`` or ``"guided"``
+            (:mod:`rgbdman.depth_fill`): fills the holes of the 8-bit depth channel; ``depth_mm/``
+            keeps the measured depth as it is.
+        depth_fill_params: the fill's settings (its defaults when None).
         progress: show progress bars on stderr.
 
     Raises:
@@ -163,7 +171,8 @@ def build_dataset(
         source=capture.root / "annotations.json",
     )
     split_record.update(_split_checks(capture, splits))
-    settings = _settings_fingerprint(capture, spec, split_record)
+    fill = {"method": depth_fill, "params": fill_params(depth_fill, depth_fill_params)}
+    settings = _settings_fingerprint(capture, spec, split_record, fill)
     digests = {
         f.stem: _frame_digests(f) for f in tqdm(capture.frames, desc="checksums", unit="img", disable=not progress)
     }
@@ -185,7 +194,7 @@ def build_dataset(
     d_max_mm = float(max(s["max_mm"] for s in valid))
 
     channel_sums = {
-        frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem])
+        frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem], fill)
         for frame in tqdm(capture.frames, desc="RGB-D images", unit="img", disable=not progress)
     }
     mean, std = _mean_std([channel_sums[s] for s in splits["train"]])
@@ -197,6 +206,8 @@ def build_dataset(
         points_read=int(sum(s["points"] for s in frame_stats)),
         points_nonfinite_dropped=int(sum(s["nonfinite"] for s in frame_stats)),
         depth_valid_fraction=float(sum(s["valid_px"] for s in frame_stats) / (n_px * len(frame_stats))),
+        depth_channel_fraction=float(sum(channel_sums[f.stem]["d8_px"] for f in capture.frames))
+        / (n_px * len(capture.frames)),
         depth_out_of_range_px=int(sum(s["out_of_range_px"] for s in frame_stats)),
         boxes_clipped=box_report["clipped"],
         boxes_dropped=box_report["dropped"],
@@ -219,6 +230,7 @@ def build_dataset(
             "d_min_m": d_min_mm * DEPTH_MM_SCALE_M,
             "d_max_m": d_max_mm * DEPTH_MM_SCALE_M,
             "depth_mm_scale_m": DEPTH_MM_SCALE_M,
+            "fill": fill,
         },
         "mean": mean,
         "std": std,
@@ -265,12 +277,12 @@ def _split_checks(capture: Capture, splits: dict[str, list[str]]) -> dict[str, A
     }
 
 
-def _settings_fingerprint(capture: Capture, spec: SplitSpec, split_record: dict[str, Any]) -> str:
+def _settings_fingerprint(capture: Capture, spec: SplitSpec, split_record: dict[str, Any], fill: dict[str, Any]) -> str:
     """What a build is of, apart from the pixel and point files: calibration, labels, split, folder."""
     h = hashlib.sha256()
     h.update(json.dumps(capture.calibration.to_json(), sort_keys=True).encode())
     h.update(json.dumps(capture.coco, sort_keys=True).encode())
-    split_json = {**spec.to_json(), "file": split_record.get("sha256"), "v": FORMAT_VERSION}
+    split_json = {**spec.to_json(), "file": split_record.get("sha256"), "v": FORMAT_VERSION, "fill": fill}
     h.update(json.dumps(split_json, sort_keys=True).encode())
     h.update(str(capture.root.resolve()).encode())
     return h.hexdigest()[:16]
@@ -384,21 +396,28 @@ def _depth_pass(capture: Capture, frame: Frame, out: Path, build: Path, source_s
 
 
 def _rgbd_pass(
-    frame: Frame, out: Path, build: Path, d_min_mm: float, d_max_mm: float, digests: dict[str, str]
+    frame: Frame,
+    out: Path,
+    build: Path,
+    d_min_mm: float,
+    d_max_mm: float,
+    digests: dict[str, str],
+    fill: dict[str, Any],
 ) -> dict[str, Any]:
-    """RGB + encoded depth -> ``rgbd/<stem>.png``; returns per-channel sums for mean/std.
+    """RGB + encoded (optionally filled) depth -> ``rgbd/<stem>.png``; returns per-channel sums for mean/std.
 
-    Skipped when done from the same image and depth files with the same depth range.
+    Skipped when done from the same image and depth files with the same depth range and fill.
     """
     sums_path = build / f"{frame.stem}.rgbd.json"
     rgbd_path = out / "rgbd" / f"{frame.stem}.png"
-    made_from = {"inputs": digests, "d_min_mm": d_min_mm, "d_max_mm": d_max_mm}
+    made_from = {"inputs": digests, "d_min_mm": d_min_mm, "d_max_mm": d_max_mm, "fill": fill}
     if sums_path.exists() and rgbd_path.exists():
         sums: dict[str, Any] = read_json(sums_path)
         if sums.get("made_from") == made_from:
             return sums
     rgb = read_rgb(frame.image_path)
     depth_mm = read_png_unchanged(out / "depth_mm" / f"{frame.stem}.png")
+    depth_mm = fill_depth(depth_mm, fill["method"], fill["params"], rgb=rgb)
     d8 = encode_depth(depth_mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)
     rgbd = np.dstack([rgb, d8])
     write_png(rgbd_path, rgbd, compression=1)
@@ -407,6 +426,7 @@ def _rgbd_pass(
         "n": int(x.shape[0]),
         "sum": x.sum(axis=0).tolist(),
         "sumsq": (x * x).sum(axis=0).tolist(),
+        "d8_px": int(np.count_nonzero(depth_mm)),
         "made_from": made_from,
     }
     atomic_write_json(sums_path, sums)
