@@ -120,7 +120,7 @@ def _ipbasic(
 ) -> NDArray[np.float32]:
     valid = d > 0
     max_mm = float(d[valid].max()) + 100.0  # inverted depth stays > 0 for every measured pixel
-    inv = np.where(valid, max_mm - d, 0.0).astype(np.float32)
+    inv: Any = np.where(valid, max_mm - d, 0.0).astype(np.float32)
     inv = cv2.dilate(inv, _DIAMOND_5)
     inv = cv2.morphologyEx(inv, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     empty = inv < 0.5
@@ -179,7 +179,7 @@ def _guided_filter(guide: NDArray[np.float32], src: NDArray[np.float32], r: int,
     """He et al.'s guided filter with box windows of radius ``r`` (grey guide)."""
     k = (2 * r + 1, 2 * r + 1)
 
-    def box(x: NDArray[np.float32]) -> NDArray[np.float32]:
+    def box(x: NDArray[np.floating]) -> NDArray[np.float32]:
         return np.asarray(cv2.boxFilter(x, -1, k, normalize=True, borderType=cv2.BORDER_REFLECT), np.float32)
 
     mean_i, mean_p = box(guide), box(src)
