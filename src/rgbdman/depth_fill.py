@@ -13,7 +13,7 @@ on ``(H, W)`` depth in millimetres with 0 for "no return", both CPU-only:
   ``d_max + margin`` and the bilateral's range sigma is in millimetres.
 * ``guided``: normalised convolution (Knutsson and Westin 1993): Gaussian-weighted
   means of the measured pixels at growing scales, each scale filling only what the
-  finer ones left, then an edge-aware pass: a guided filter (He, Sun and Tang 2013)
+  finer ones left, then an edge-aware pass: a (fast) guided filter (He, Sun and Tang 2013; He and Sun 2015)
   with the camera's grey image as guide, so filled depth follows the image's edges.
 
 Both keep measured pixels as measured (``keep_measured=True``, the default): the fill
@@ -176,15 +176,19 @@ def _blur_at_scale(x: NDArray[np.float32], sigma: float, size: tuple[int, int]) 
 
 
 def _guided_filter(guide: NDArray[np.float32], src: NDArray[np.float32], r: int, eps: float) -> NDArray[np.float32]:
-    """He et al.'s guided filter with box windows of radius ``r`` (grey guide)."""
-    k = (2 * r + 1, 2 * r + 1)
+    """He et al.'s fast guided filter (grey guide, box windows of radius ``r``): coefficients at half resolution."""
+    h, w = guide.shape
+    size = (max(1, w // 2), max(1, h // 2))
+    g = cv2.resize(guide, size, interpolation=cv2.INTER_AREA)
+    p = cv2.resize(src, size, interpolation=cv2.INTER_AREA)
+    k = (max(1, r), max(1, r))  # radius r/2 at half resolution: a window of r x r pixels
 
-    def box(x: NDArray[np.floating]) -> NDArray[np.float32]:
-        return np.asarray(cv2.boxFilter(x, -1, k, normalize=True, borderType=cv2.BORDER_REFLECT), np.float32)
+    def box(x: Any) -> NDArray[np.float32]:
+        return np.asarray(cv2.blur(x, k, borderType=cv2.BORDER_REFLECT), np.float32)
 
-    mean_i, mean_p = box(guide), box(src)
-    cov_ip = box(guide * src) - mean_i * mean_p
-    var_i = box(guide * guide) - mean_i * mean_i
-    a = cov_ip / (var_i + eps)
+    mean_i, mean_p = box(g), box(p)
+    a = (box(g * p) - mean_i * mean_p) / (box(g * g) - mean_i * mean_i + eps)
     b = mean_p - a * mean_i
-    return box(a) * guide + box(b)
+    a_full = cv2.resize(box(a), (w, h), interpolation=cv2.INTER_LINEAR)
+    b_full = cv2.resize(box(b), (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.asarray(a_full * guide + b_full, np.float32)
