@@ -61,8 +61,11 @@ def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_pat
     assert len(run_experiment(tiny_dataset, exp, **kw)) == 4 and calls["n"] == 0
     with pytest.raises(DataError, match="another dataset, preset or overrides"):
         run_experiment(tiny_dataset, exp, **{**kw, "overrides": {**FAST, "lr": 0.1}})
-    report = write_report(exp)
+    report = write_report(exp, bootstrap_samples=50)
     assert "| RGB-D | 2 |" in report.read_text()
+    summary = json.loads((exp / "summary.json").read_text())
+    [c_map, c_mp] = summary["comparisons"]  # RGB-D - RGB, both metrics, paired over seeds 0 and 1
+    assert (c_map["a"], c_map["b"], c_map["n_seeds"], c_mp["metric"]) == ("rgbd", "rgb", 2, "mean_precision")
     assert (exp / "qualitative.png").is_file()
     lines = [json.loads(x) for x in (exp / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 4

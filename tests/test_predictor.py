@@ -127,6 +127,14 @@ def test_predictor_rejects_bad_input(twin_model: TwinModel, tmp_path: Path) -> N
         p.predict(rgb)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         p.predict(rgb, cloud=points[:, :2])
+    with pytest.raises(ValueError, match="real-valued"):
+        p.predict(rgb, cloud=points.astype(np.complex64))
+    depth = np.full(rgb.shape[:2], 0.5, np.float32)
+    depth[3, 4] = -0.2
+    with pytest.raises(ValueError, match="1 depth values are negative"):
+        p.predict(rgb, depth=depth)
+    with pytest.raises(ValueError, match="real numbers"):
+        p.predict(rgb, depth=depth.astype(np.complex64))
     with pytest.raises(ValueError, match="needs a calibration"):
         Predictor.from_checkpoint(twin_model.checkpoint, calibration=None)
     bad = tmp_path / "bad.ckpt"
@@ -212,6 +220,6 @@ def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) ->
     report = export_model(model.eval(), meta, tmp_path / "m.onnx")
     assert report.ok and report.detections > 0 and report.sample_source == "random"  # scores >= 0: boxes to compare
     backend, read_meta = onnx_backend(tmp_path / "m.onnx")
-    assert read_meta == meta
+    assert read_meta == {**meta, "depth_fill": None}  # the optional keys are written, as None when not given
     boxes, labels, scores = backend(np.random.default_rng(1).random((c, 64, 96), dtype=np.float32))
     assert boxes.shape[1] == 4 and len(labels) == len(scores)

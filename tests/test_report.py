@@ -8,7 +8,8 @@ import pytest
 from PIL import Image
 
 from rgbdman.files import DataError
-from rgbdman.report import summarize, welch, write_report
+from rgbdman.report import comparison_sentence, summarize, write_report
+from rgbdman.stats import read_summary
 
 # three seeds of each modality, written by hand
 RESULTS = {
@@ -59,11 +60,6 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert rgbd["map_50"]["mean"] == pytest.approx(0.48) and rgbd["map_50"]["std"] == pytest.approx(0.01)
     assert s["improvement_pct"]["rgbd_vs_rgb"]["map_50"] == pytest.approx(100 * (0.48 - 0.42) / 0.42)
     assert s["improvement_pct"]["rgbd_vs_depth"]["mean_precision"] == pytest.approx(100 * (0.48 - 0.30) / 0.30)
-    w = s["welch_rgbd_vs_rgb"]["map_50"]
-    # by hand: se = sqrt(0.01^2/3 + 0.02^2/3) = 0.012910; t = 0.06 / se = 4.648; df = 2.94
-    assert w["t"] == pytest.approx(4.6476, abs=1e-3)
-    assert w["df"] == pytest.approx(2.9412, abs=1e-3)
-    assert w["ci95_low"] < 0.06 < w["ci95_high"]
     path = write_report(exp)
     text = path.read_text()
     assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 |" in text
@@ -71,6 +67,23 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert "RGB-D vs RGB: mAP@0.5 +14.3 %, Mean Precision +14.3 %" in text
     assert "RGB-D vs Depth: mAP@0.5 +77.8 %, Mean Precision +60.0 %" in text
     assert "| hex_nut | 0.320 | 0.170 | 0.380 |" in text
+    # no test_predictions.json: the seed-level paired t-test, said so. By hand, RGB-D - RGB mAP@0.5: the
+    # seed differences 0.07, 0.05, 0.06 have mean 0.06, sd 0.01: t = 0.06 / (0.01 / sqrt 3) = 10.392 (df 2),
+    # p = 0.00913, 95 % CI 0.06 -+ 4.303 * 0.005774 = [0.0352, 0.0848]
+    summary = read_summary(exp)
+    c = next(c for c in summary["comparisons"] if (c["a"], c["b"], c["metric"]) == ("rgbd", "rgb", "map_50"))
+    assert c["diff"] == pytest.approx(0.06) and c["n_seeds"] == 3 and c["n_images"] is None
+    assert c["t_test"]["t"] == pytest.approx(10.392, abs=1e-3) and c["p"] == pytest.approx(0.00913, abs=1e-5)
+    assert c["ci95"] == pytest.approx([0.0352, 0.0848], abs=1e-4)
+    assert "seed-level paired t-test" in c["method"] and "no test_predictions.json" in c["method"]
+    assert len(summary["comparisons"]) == 6 and summary["variants"]["rgb"]["runs"][1] == {
+        "seed": 1, "map_50": 0.44, "mean_precision": 0.40}  # fmt: skip
+    assert "| RGB-D - RGB | mAP@0.5 | +0.060 | [+0.035, +0.085] | 0.00913 |" in text
+    assert (
+        "- Over 3 seeds (seed level only: the runs have no test_predictions.json), RGB-D scores 0.060 higher "
+        "mAP@0.5 than RGB (95 % CI +0.035 to +0.085): depth helps." in text
+    )
+    assert "Welch" not in text
     with Image.open(exp / "results_chart.png") as im:
         assert im.size == (800, 480)
     with Image.open(exp / "training_curves.png") as im:
@@ -78,10 +91,7 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert not (exp / "qualitative.png").exists()  # no checkpoints in a hand-written experiment
 
 
-def test_welch_edge_cases_and_bad_results(tmp_path: Path) -> None:
-    assert welch([0.5], [0.4, 0.6])["p"] is None
-    equal = welch([0.5, 0.5], [0.4, 0.4])
-    assert equal["diff"] == pytest.approx(0.1) and equal["t"] is None
+def test_bad_results(tmp_path: Path) -> None:
     exp = tmp_path / "e"
     exp.mkdir()
     (exp / "results.jsonl").write_text('{"modality": "rgb", "seed": 0, "map_50": 0.5}\n')
@@ -90,4 +100,74 @@ def test_welch_edge_cases_and_bad_results(tmp_path: Path) -> None:
     (exp / "results.jsonl").write_text("")
     with pytest.raises(DataError, match="no finished runs"):
         write_report(exp)
-    assert np.isfinite(welch([0.1, 0.2, 0.3], [0.3, 0.2, 0.5])["p"])
+
+
+W, H = 64, 48
+
+
+def _dataset(root: Path, n_images: int) -> tuple[Path, dict]:
+    """A hand-made dataset folder: the manifest and a test split of ``n_images`` with two boxes each."""
+    rng = np.random.default_rng(0)
+    images, anns = [], []
+    for i in range(n_images):
+        images.append({"id": 10 + i, "file_name": f"s{i}.png", "width": W, "height": H})
+        for k in range(2):
+            x, y = rng.uniform(0, 40), rng.uniform(0, 25)
+            anns.append({"id": len(anns) + 1, "image_id": 10 + i, "category_id": 1 + k, "bbox": [x, y, 15.0, 12.0],
+                         "area": 180.0, "iscrowd": 0})  # fmt: skip
+    coco = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "a"}, {"id": 2, "name": "b"}]}
+    (root / "annotations").mkdir(parents=True)
+    (root / "annotations" / "test.json").write_text(json.dumps(coco))
+    manifest = {
+        "format": "rgbdman.dataset", "format_version": 1, "capture": str(root / "capture"),
+        "classes": coco["categories"], "depth": {"d_min_m": 0.5, "d_max_m": 1.5},
+        "stats": {"depth_valid_fraction": 0.9},
+        "splits": {"train": {"images": 0}, "val": {"images": 0},
+                   "test": {"images": n_images, "annotations": "annotations/test.json"}},
+    }  # fmt: skip
+    (root / "dataset.json").write_text(json.dumps(manifest))
+    return root, coco
+
+
+def test_report_compares_runs_image_by_image_from_their_predictions(tmp_path: Path) -> None:
+    """RGB-D finds every box; RGB and Depth the same half of them (the others shifted off): the bootstrap puts
+    RGB-D - RGB and RGB-D - Depth above 0, Depth - RGB at exactly 0; the report says what each means."""
+    ds, coco = _dataset(tmp_path / "dataset", 20)
+    perfect = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 0.9}
+               for a in coco["annotations"]]  # fmt: skip
+    half = [{**p, "bbox": [p["bbox"][0] + 200, *p["bbox"][1:]]} if k % 2 else p for k, p in enumerate(perfect)]
+    exp = tmp_path / "exp"
+    lines = []
+    for m, preds in (("rgb", half), ("depth", half), ("rgbd", perfect)):
+        for seed in (0, 1, 2):
+            run = exp / "runs" / f"{m}_s{seed}"
+            run.mkdir(parents=True)
+            (run / "test_predictions.json").write_text(json.dumps(preds))
+            (run / "config.json").write_text(json.dumps({"dataset": str(ds), "dataset_fingerprint": "f",
+                                                         "config": {"score_threshold": 0.5}}))  # fmt: skip
+            value = 1.0 if preds is perfect else 0.5
+            lines.append(json.dumps({"modality": m, "seed": seed, "map_50": value, "mean_precision": value,
+                                     "run_dir": str(run)}))  # fmt: skip
+    (exp / "results.jsonl").write_text("\n".join(lines) + "\n")
+    text = write_report(exp, bootstrap_samples=200).read_text()
+    summary = read_summary(exp)
+    by = {(c["a"], c["b"], c["metric"]): c for c in summary["comparisons"]}
+    c = by[("rgbd", "rgb", "map_50")]
+    assert c["n_images"] == 20 and c["n_seeds"] == 3 and "bootstrap" in c["method"]
+    assert c["diff"] == pytest.approx(0.5, abs=0.03) and 0 < c["ci95"][0] <= c["diff"] <= c["ci95"][1]
+    assert c["p"] == pytest.approx(2 / 201) and c["t_test"]["t"] is None, "no seed variance: no t statistic"
+    same = by[("depth", "rgb", "mean_precision")]
+    assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and same["p"] == 1.0 and same["p_holm"] == 1.0
+    # Holm over the 6 comparisons: 4 with p = 2 / 201, 2 with p = 1; the smallest p times 6, the next ones 5, 4, 3
+    # times it, and the running maximum keeps all 4 at 6 * 2 / 201
+    assert [c["p_holm"] for c in summary["comparisons"]] == pytest.approx([1.0, 1.0] + [6 * 2 / 201] * 4)
+    assert "- On these 20 test images and 3 seeds, RGB-D scores " in text and "than RGB (95 % CI +0." in text
+    assert "): depth helps." in text and "): colour helps." in text
+    assert "Depth scores the same Mean Precision as RGB (95 % CI +0.000 to +0.000): the CI includes 0" in text
+    assert summary == json.loads((exp / "summary.json").read_text())
+    again = write_report(exp, bootstrap_samples=200)
+    assert again.read_text() == text, "a fixed rng seed: the same report"
+    sentence = comparison_sentence({**c, "diff": -0.02, "ci95": [-0.05, -0.01]})
+    assert sentence.endswith(
+        "RGB-D scores 0.020 lower mAP@0.5 than RGB (95 % CI -0.050 to -0.010): adding depth hurts."
+    )

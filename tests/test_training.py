@@ -1,6 +1,15 @@
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import lightning as L  # noqa: N812
@@ -11,7 +20,15 @@ from tiny_capture import write_tiny_capture
 from rgbdman.dataset import build_dataset
 from rgbdman.files import DataError
 from rgbdman.loader import FusedDetectionDataset
-from rgbdman.training import PRESETS, evaluate_run, read_metrics_csv, train
+from rgbdman.training import (
+    PRESETS,
+    TrainingInterrupted,
+    evaluate_run,
+    load_checkpoint,
+    read_checkpoint,
+    read_metrics_csv,
+    train,
+)
 
 TINY = PRESETS["cpu"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
@@ -79,7 +96,7 @@ def test_tiny_overfit_drives_the_loss_down(tiny_dataset: Path) -> None:
 def test_train_writes_the_run_folder(tiny_dataset: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     metrics = train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False)
-    for name in ("config.json", "best.ckpt", "last.ckpt", "metrics.csv", "test_metrics.json"):
+    for name in ("config.json", "best.ckpt", "last.ckpt", "metrics.csv", "test_metrics.json", "test_predictions.json"):
         assert (run / name).is_file(), name
     assert not list(run.glob("*.tmp")) and not list(run.glob(".*.tmp"))
     saved = json.loads((run / "test_metrics.json").read_text())
@@ -163,3 +180,89 @@ def test_same_seed_same_run_on_cpu(tiny_dataset: Path, tmp_path: Path) -> None:
     ra, rb = read_metrics_csv(tmp_path / "a" / "metrics.csv"), read_metrics_csv(tmp_path / "b" / "metrics.csv")
     assert [r["train_loss"] for r in ra] == [r["train_loss"] for r in rb]
     assert a["map_50"] == b["map_50"]
+
+
+def test_the_warmup_is_capped_at_a_quarter_of_the_run(tiny_dataset: Path, tmp_path: Path) -> None:
+    # the cpu preset's 100 warm-up steps on a run of 2 epochs x 4 steps: the lr would never reach its value
+    cfg = TINY.replace(modality="depth", warmup_steps=100)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        train(tiny_dataset, tmp_path / "run", cfg, progress=False)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["config"]["warmup_steps"] == 100, "the setting is kept as given (a re-run compares it)"
+    assert config["steps_per_epoch"] == 4 and config["warmup_steps_effective"] == 2  # 2 x 4 / 4
+    lines = [ln for ln in err.getvalue().splitlines() if "warm-up" in ln]
+    assert lines == ["lr warm-up: 2 steps of 8 (2 epochs x 4 steps); --warmup-steps 100 capped at 1/4 of the run"]
+    rows = read_metrics_csv(tmp_path / "run" / "metrics.csv")
+    assert [float(r["lr"]) for r in rows] == [cfg.lr, cfg.lr], "the warm-up ended within epoch 0"
+
+
+class _Signal(L.Callback):
+    """Sends this process ``signum`` as step ``batch`` of ``epoch`` begins."""
+
+    def __init__(self, signum: int, epoch: int, batch: int) -> None:
+        self.signum, self.epoch, self.batch = signum, epoch, batch
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if trainer.current_epoch == self.epoch and batch_idx == self.batch:
+            os.kill(os.getpid(), self.signum)
+
+
+@pytest.mark.slow
+def test_sigint_finishes_the_step_writes_last_ckpt_and_resume_continues(tiny_dataset: Path, tmp_path: Path) -> None:
+    cfg = TINY.replace(modality="rgb", max_epochs=3, patience=10)
+    run = tmp_path / "run"
+    handler = signal.getsignal(signal.SIGINT)
+    with pytest.raises(TrainingInterrupted) as stop:
+        train(tiny_dataset, run, cfg, progress=False, callbacks=[_Signal(signal.SIGINT, epoch=1, batch=1)])
+    assert signal.getsignal(signal.SIGINT) is handler, "the handler is restored"
+    e = stop.value
+    assert (e.signum, e.checkpoint) == (signal.SIGINT, run / "last.ckpt")
+    assert e.state == "epoch 1 after its step 2 of 4 (global step 6)"
+    ckpt = read_checkpoint(run / "last.ckpt")
+    assert (ckpt["epoch"], ckpt["global_step"]) == (1, 6), "the state after the step in progress"
+    assert [r["epoch"] for r in read_metrics_csv(run / "metrics.csv")] == ["0"]
+    train(tiny_dataset, run, cfg, progress=False, resume=True)
+    assert [r["epoch"] for r in read_metrics_csv(run / "metrics.csv")] == ["0", "1", "2"]
+    assert read_checkpoint(run / "last.ckpt")["global_step"] == 12, "3 epochs of 4 steps, none repeated"
+
+
+@pytest.mark.slow
+def test_sigterm_stops_rgbdman_train_with_143_and_its_resume_command_finishes(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    rgbdman = [sys.executable, "-m", "rgbdman.cli"]
+    cmd = ["train", str(tiny_dataset), "--modality", "rgb", "--preset", "cpu", "--out", str(run), "--quiet"]
+    cmd += ["--min-size", "48", "--max-size", "64", "--batch-size", "2", "--workers", "0", "--max-epochs", "4"]
+    proc = subprocess.Popen([*rgbdman, *cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (run / "metrics.csv").exists():  # epoch 0 is done: the signal comes in epoch 1 (or at its start)
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no epoch finished in 5 minutes"
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM == 143, err
+    said = [ln for ln in err.splitlines() if ln.startswith("rgbdman train:")]
+    assert len(said) == 1, err
+    found = re.fullmatch(
+        r"rgbdman train: stopped by SIGTERM; (\S+) holds (.+); continue with: (rgbdman train .+)", said[0]
+    )
+    assert found and found[1] == str(run / "last.ckpt"), said
+    resume = shlex.split(found[3])
+    assert resume[:2] == ["rgbdman", "train"] and resume[-1] == "--resume" and set(cmd[1:]) <= set(resume)
+    module = load_checkpoint(run / "last.ckpt")  # loadable, and its digest verified
+    assert module.checkpoint_info is not None and module.checkpoint_info["global_step"] >= 4
+    assert not (run / "test_metrics.json").exists()
+    # what a kill -9 in an atomic write leaves behind; --resume removes it
+    for stale in (run / ".last.ckpt.x1y2z3.tmp", run / ".metrics.csv.abc.tmp"):
+        stale.write_bytes(b"half written")
+    done = subprocess.run([*rgbdman, *resume[1:]], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert [r["epoch"] for r in read_metrics_csv(run / "metrics.csv")] == ["0", "1", "2", "3"]
+    assert (run / "test_metrics.json").is_file() and (run / "test_predictions.json").is_file()
+    assert not list(run.rglob(".*.tmp"))

@@ -6,6 +6,9 @@
     EXP/runs/<modality>_s<seed>/ one run folder each (see rgbdman.training)
     EXP/results.jsonl            one JSON line per finished run: modality, seed, map_50,
                                  mean_precision, map_50_95, ap_50_per_class, best_epoch, run_dir
+    EXP/summary.json, report.md  written by ``rgbdman report`` (rgbdman.report, rgbdman.stats): the
+                                 runs of one seed are paired (same augmentation draws and initial
+                                 weights) and compared image by image from their test_predictions.json
 
 Re-running the same command skips the finished runs and resumes an interrupted
 one from its ``last.ckpt``: a ``kill -9`` at any moment loses at most the epoch

@@ -13,16 +13,37 @@ as they are inside the PyTorch model. The file's ``metadata_props`` carry what
 range, image size), so ``Predictor.from_onnx`` runs with onnxruntime alone.
 
 The export uses PyTorch's TorchScript-based exporter (opset 17), the path
-torchvision tests its detection models with.
+torchvision tests its detection models with. Its resize is traced with the
+resized size PyTorch computes for the graph's (fixed) input size: the traced
+graph would otherwise compute it in float32 at run time, and ONNX Runtime then
+gets one pixel less (125 x 200 at ``min_size`` 100: 99 x 159 instead of 100 x 160),
+which shifts every feature.
+
+The parity check (:func:`export_model`) compares what is well defined whatever
+the weights, on the same inputs:
+
+1. the internals, each to a relative tolerance (:data:`INTERNAL_TOLERANCE`):
+   the backbone + FPN feature maps, the RPN head's objectness logits and box
+   deltas, and the ROI head's class logits and box regression on PyTorch's own
+   proposals and features (a sub-graph of the exported one, fed those). The
+   graph is traced once with these as extra outputs; the file written is the
+   same graph with only ``boxes, labels, scores`` as outputs.
+2. the final detections, matched by class and IoU (:data:`MATCH_IOU`): every
+   detection scoring at least :data:`CONFIDENT_SCORE` on either side must have a
+   match whose score is within :data:`SCORE_TOLERANCE`. Lower detections are
+   matched and measured but not required: which proposals survive the RPN's
+   top-k and NMS among near-equal objectness (an untrained or briefly trained
+   RPN's scores are nearly flat), or which of two near-equal boxes the final
+   NMS keeps, may legitimately differ between the runtimes.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import contextlib
 import time
 import warnings
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +57,22 @@ from rgbdman.predictor import Backend, checkpoint_metadata, metadata_to_strings,
 from rgbdman.training import load_checkpoint
 
 OPSET = 17
+#: largest difference of an internal tensor, relative to its largest magnitude (at least 1)
+INTERNAL_TOLERANCE = 1e-3
+#: detections scoring this or more (the Predictor's default threshold) must be in both runtimes' outputs
+CONFIDENT_SCORE = 0.5
+#: a match: same class, IoU at least this
+MATCH_IOU = 0.9
+#: and a score this close (for the confident detections)
+SCORE_TOLERANCE = 0.02
+#: at most this fraction of the confident detections may lack their match because the other runtime's final NMS
+#: kept an overlapping box of the same class instead (near-equal scores, or an IoU at its threshold)
+MAX_NMS_CHOICES = 0.1
+
+DETECTION_OUTPUTS = ("boxes", "labels", "scores")
+#: the parity graph's extra outputs of one tensor per proposal (after one tensor per FPN level for each of
+#: "features", "rpn_objectness", "rpn_deltas"; see :func:`parity_output_names`)
+PER_PROPOSAL = ("proposals", "roi_class_logits", "roi_box_regression")
 
 
 @dataclass(frozen=True)
@@ -44,10 +81,18 @@ class ParityReport:
 
     Attributes:
         samples: inputs compared.
-        detections: detections compared (score >= the comparison threshold, over all samples).
+        detections: matched detection pairs (same class, IoU >= ``match_iou``; PyTorch's score >= the
+            comparison floor), over all samples.
         max_box_diff_px: largest coordinate difference of matched boxes.
-        max_score_diff: largest score difference.
-        same_classes: every matched pair has the same label and both sides have as many detections.
+        max_score_diff: largest score difference of matched boxes.
+        confident: detections scoring >= ``confident_score`` (either runtime), each of which must be matched
+            with a score within ``score_tolerance`` (see :func:`compare_detections`).
+        unmatched: how many of those are not, without an excuse; ``mismatches`` describes the first few.
+        nms_choices: how many are not because the other runtime's NMS kept an overlapping box instead
+            (at most ``max_nms_choices`` of ``confident``).
+        internals: (stage, largest difference relative to the tensor's largest magnitude, at least 1): FPN
+            features, RPN objectness, RPN box deltas, ROI class logits, ROI box regression (empty when only
+            detections were compared).
         sample_source: where the inputs came from ("given", "the dataset's test split", "random":
             a trained model may detect nothing on random inputs, which then proves little).
         torch_ms, onnx_ms: median latency per image of each runtime (ms).
@@ -57,20 +102,52 @@ class ParityReport:
     detections: int
     max_box_diff_px: float
     max_score_diff: float
-    same_classes: bool
+    confident: int
+    unmatched: int
     torch_ms: float
     onnx_ms: float
-    box_tolerance_px: float = 1.0
-    score_tolerance: float = 1e-3
+    nms_choices: int = 0
+    internals: tuple[tuple[str, float], ...] = ()
+    mismatches: tuple[str, ...] = ()
+    internal_tolerance: float = INTERNAL_TOLERANCE
+    confident_score: float = CONFIDENT_SCORE
+    match_iou: float = MATCH_IOU
+    score_tolerance: float = SCORE_TOLERANCE
+    max_nms_choices: float = MAX_NMS_CHOICES
     sample_source: str = "given"
+
+    @property
+    def max_internal_diff(self) -> float:
+        return max((d for _, d in self.internals), default=0.0)
 
     @property
     def ok(self) -> bool:
         return (
-            self.same_classes
-            and self.max_box_diff_px <= self.box_tolerance_px
-            and self.max_score_diff <= self.score_tolerance
+            self.unmatched == 0
+            and self.nms_choices <= self.max_nms_choices * self.confident
+            and self.max_internal_diff <= self.internal_tolerance
         )
+
+    def problems(self) -> list[str]:
+        """What makes the report not ``ok``, in words (empty when it is)."""
+        out = [
+            f"{stage} differ by {d:.3g} (relative; tolerance {self.internal_tolerance:g})"
+            for stage, d in self.internals
+            if not d <= self.internal_tolerance
+        ]
+        if self.unmatched:
+            out.append(
+                f"{self.unmatched} of {self.confident} detections scoring >= {self.confident_score:g} have no match "
+                f"(same class, IoU >= {self.match_iou:g}, score within {self.score_tolerance:g}): "
+                + "; ".join(self.mismatches)
+            )
+        if self.nms_choices > self.max_nms_choices * self.confident:
+            out.append(
+                f"{self.nms_choices} of {self.confident} detections scoring >= {self.confident_score:g} have no match "
+                f"but an overlapping higher-scoring box of the other runtime (an NMS choice), more than the "
+                f"{self.max_nms_choices:.0%} that ties explain"
+            )
+        return out
 
 
 def export_onnx(
@@ -95,12 +172,11 @@ def export_onnx(
             that do not record it.
         depth_range_m: for checkpoints that do not record it (see ``Predictor.from_checkpoint``).
         dataset_dir: the fused dataset to take the samples from.
-        score_floor: detections below this score are not compared (near-ties at
-            the bottom of the list may legitimately reorder).
+        score_floor: matched detections below this score are not counted in the report.
 
     Raises:
-        DataError: the checkpoint cannot be read, or ONNX Runtime's detections
-            differ from PyTorch's beyond 1 px / 1e-3 (the file is not kept).
+        DataError: the checkpoint cannot be read, or ONNX Runtime differs from PyTorch
+            (see the module docstring; the file is not kept).
     """
     module = load_checkpoint(checkpoint)
     meta = checkpoint_metadata(module, source=checkpoint, depth_range_m=depth_range_m)
@@ -113,7 +189,7 @@ def export_onnx(
         samples = dataset_samples(checkpoint, module.cfg.modality, dataset_dir=dataset_dir)
         source = "the dataset's test split" if samples is not None else "random"
     report = export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor)
-    return dataclasses.replace(report, sample_source=source)
+    return replace(report, sample_source=source)
 
 
 def dataset_samples(
@@ -142,11 +218,12 @@ def export_model(
     samples: Sequence[NDArray[np.float32]] | None = None,
     score_floor: float = 0.05,
 ) -> ParityReport:
-    """:func:`export_onnx` for a model in memory.
+    """:func:`export_onnx` for a torchvision Faster R-CNN in memory.
 
     ``meta`` is :func:`rgbdman.predictor.checkpoint_metadata`'s dict with ``image_size_px`` set.
     """
     import onnx
+    import onnx.utils
 
     channels = len(model.transform.image_mean)  # type: ignore[union-attr, arg-type]
     w, h = meta["image_size_px"]
@@ -155,16 +232,27 @@ def export_model(
         rng = np.random.default_rng(0)
         samples = [rng.random((channels, h, w), dtype=np.float32) for _ in range(2)]
         source = "random"
+    if not samples:
+        raise ValueError("samples is empty: give at least one (C, H, W) input")
     for s in samples:
         if s.shape != (channels, h, w):
             raise ValueError(f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
 
-    wrapper = SingleImage(model).eval()
+    wrapper = WithInternals(model).eval()
+    reference, t_ref = [], []
+    with torch.inference_mode():
+        for image in samples:
+            t = time.perf_counter()
+            outs = wrapper(torch.from_numpy(image))
+            t_ref.append(time.perf_counter() - t)
+            reference.append([o.numpy() for o in outs])
+    levels = (len(reference[0]) - len(DETECTION_OUTPUTS) - 3) // 3
+    names = parity_output_names(levels)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        with torch.no_grad(), warnings.catch_warnings():
+        with torch.no_grad(), fixed_resize(model, samples[0]), warnings.catch_warnings():
             # the tracer's notes on torchvision's detection code (constants, advanced indexing):
             # the parity check below is what tells whether the graph is right
             warnings.simplefilter("ignore")
@@ -174,35 +262,79 @@ def export_model(
                 str(tmp),
                 opset_version=OPSET,
                 input_names=["image"],
-                output_names=["boxes", "labels", "scores"],
-                dynamic_axes={"boxes": {0: "n"}, "labels": {0: "n"}, "scores": {0: "n"}},
+                output_names=names,
+                dynamic_axes={n: {0: "n"} for n in DETECTION_OUTPUTS} | {n: {0: "proposals"} for n in PER_PROPOSAL},
                 dynamo=False,
             )
-        model = onnx.load(str(tmp))
+        graph = onnx.load(str(tmp))
+        parity = _session(graph.SerializeToString())
+        roi_inputs = [n for n in names if n.startswith(("features.", "proposals"))]
+        roi_outputs = [n for n in names if n.startswith("roi_")]
+        roi = _session(onnx.utils.Extractor(graph).extract_model(roi_inputs, roi_outputs).SerializeToString())
+        # the deployed file: the same nodes, only the detections as outputs
+        del graph.graph.output[len(DETECTION_OUTPUTS) :]
         for k, v in metadata_to_strings(meta).items():
-            entry = model.metadata_props.add()
+            entry = graph.metadata_props.add()
             entry.key, entry.value = k, v
-        onnx.save(model, str(tmp))
-        backend, _ = onnx_backend(tmp)
+        onnx.save(graph, str(tmp))
+        deployed, _ = onnx_backend(tmp)
 
-        def torch_backend(image: NDArray[np.float32]) -> Any:
-            with torch.inference_mode():
-                o = wrapper(torch.from_numpy(image))
-            return tuple(t.numpy() for t in o)
-
-        report = dataclasses.replace(
-            compare_backends(torch_backend, backend, samples, score_floor=score_floor), sample_source=source
+        candidate, t_cand = [], []
+        for image, ref in zip(samples, reference, strict=True):
+            t = time.perf_counter()
+            dets = list(deployed(image))
+            t_cand.append(time.perf_counter() - t)
+            internals = parity.run(names[len(DETECTION_OUTPUTS) :], {"image": image})
+            feed = {n: ref[names.index(n)] for n in (i.name for i in roi.get_inputs())}
+            roi_out = roi.run(roi_outputs, feed) if len(feed[roi_inputs[-1]]) else [ref[-2], ref[-1]]
+            candidate.append(dets + internals[:-2] + roi_out)
+        report = compare_outputs(
+            reference,
+            candidate,
+            levels,
+            score_floor=score_floor,
+            score_thresh=float(getattr(model.roi_heads, "score_thresh", 0.0)),
+            max_detections=int(getattr(model.roi_heads, "detections_per_img", 0)) or None,
+            nms_iou=float(getattr(model.roi_heads, "nms_thresh", 0.5)),
+        )
+        report = replace(
+            report,
+            torch_ms=1000 * float(np.median(t_ref)),
+            onnx_ms=1000 * float(np.median(t_cand)),
+            sample_source=source,
         )
         if not report.ok:
-            raise DataError(
-                out,
-                f"ONNX Runtime differs from PyTorch (boxes {report.max_box_diff_px:.3g} px, scores "
-                f"{report.max_score_diff:.3g}, same classes {report.same_classes}); not written",
-            )
+            raise DataError(out, f"ONNX Runtime differs from PyTorch: {'; '.join(report.problems())}; not written")
         tmp.replace(out)
         return report
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _session(model_bytes: bytes) -> Any:
+    import onnxruntime as ort
+
+    return ort.InferenceSession(model_bytes, providers=["CPUExecutionProvider"])
+
+
+def parity_output_names(levels: int) -> list[str]:
+    """The parity graph's outputs: the detections, then the internals of :class:`WithInternals`."""
+    per_level = [f"{kind}.{i}" for kind in ("features", "rpn_objectness", "rpn_deltas") for i in range(levels)]
+    return [*DETECTION_OUTPUTS, *per_level, *PER_PROPOSAL]
+
+
+@contextlib.contextmanager
+def fixed_resize(model: torch.nn.Module, image: NDArray[np.float32]) -> Iterator[None]:
+    """Within: the model's transform resizes to the size PyTorch computes for ``image``'s size (see the module doc)."""
+    transform: Any = model.transform
+    with torch.no_grad():
+        resized = transform([torch.from_numpy(image)])[0].image_sizes[0]
+    before = transform.fixed_size
+    transform.fixed_size = (int(resized[1]), int(resized[0]))  # (width, height)
+    try:
+        yield
+    finally:
+        transform.fixed_size = before
 
 
 class SingleImage(torch.nn.Module):
@@ -217,36 +349,229 @@ class SingleImage(torch.nn.Module):
         return o["boxes"], o["labels"], o["scores"]
 
 
-def compare_backends(
-    reference: Backend, candidate: Backend, samples: Sequence[NDArray[np.float32]], *, score_floor: float = 0.05
+class WithInternals(SingleImage):
+    """:class:`SingleImage`, then what the detector computed on the way (:func:`parity_output_names`).
+
+    The internals are the outputs of torchvision's Faster R-CNN modules, taken with forward hooks
+    (the same tensors the detections were computed from): ``backbone`` (the FPN maps),
+    ``rpn.head`` (objectness logits and box deltas per level), ``rpn`` (the proposals) and
+    ``roi_heads.box_predictor`` (class logits and box regression of each proposal).
+    """
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, ...]:  # type: ignore[override]
+        seen: dict[str, Any] = {}
+
+        def keep(name: str) -> Callable[[torch.nn.Module, Any, Any], None]:
+            def hook(_module: torch.nn.Module, _inputs: Any, output: Any) -> None:
+                seen[name] = output
+
+            return hook
+
+        m: Any = self.inner
+        modules = {"features": m.backbone, "rpn_head": m.rpn.head, "rpn": m.rpn, "roi": m.roi_heads.box_predictor}
+        handles = [mod.register_forward_hook(keep(name)) for name, mod in modules.items()]
+        try:
+            detections = super().forward(image)
+        finally:
+            for handle in handles:
+                handle.remove()
+        objectness, deltas = seen["rpn_head"]
+        class_logits, box_regression = seen["roi"]
+        return (
+            *detections,
+            *seen["features"].values(),
+            *objectness,
+            *deltas,
+            seen["rpn"][0][0],
+            class_logits,
+            box_regression,
+        )
+
+
+def compare_outputs(
+    reference: Sequence[Sequence[NDArray[Any]]],
+    candidate: Sequence[Sequence[NDArray[Any]]],
+    levels: int,
+    *,
+    score_floor: float = 0.05,
+    score_thresh: float = 0.0,
+    max_detections: int | None = None,
+    nms_iou: float = 0.5,
 ) -> ParityReport:
-    """Run both detectors on every sample; match detections in score order (see :class:`ParityReport`)."""
-    box_diff, score_diff, same, n_det = 0.0, 0.0, True, 0
-    t_ref, t_cand = [], []
+    """The parity report of two runs' :func:`parity_output_names` outputs, one list per sample.
+
+    The candidate's ROI outputs must be computed on the reference's features and proposals.
+    """
+    n_det = len(DETECTION_OUTPUTS)
+    groups = {
+        "FPN features": range(n_det, n_det + levels),
+        "RPN objectness": range(n_det + levels, n_det + 2 * levels),
+        "RPN box deltas": range(n_det + 2 * levels, n_det + 3 * levels),
+        "ROI class logits": [n_det + 3 * levels + 1],
+        "ROI box regression": [n_det + 3 * levels + 2],
+    }
+    diffs = dict.fromkeys(groups, 0.0)
+    for ref, cand in zip(reference, candidate, strict=True):
+        for stage, idx in groups.items():
+            diffs[stage] = max([diffs[stage]] + [relative_difference(ref[i], cand[i]) for i in idx])
+    report = compare_detections(
+        [tuple(r[:n_det]) for r in reference],
+        [tuple(c[:n_det]) for c in candidate],
+        score_floor=score_floor,
+        score_thresh=score_thresh,
+        max_detections=max_detections,
+        nms_iou=nms_iou,
+    )
+    return replace(report, internals=tuple(diffs.items()))
+
+
+def relative_difference(a: NDArray[Any], b: NDArray[Any]) -> float:
+    """``max |a - b| / max(1, max |a|)``: inf when the shapes differ or a value is not finite."""
+    if a.shape != b.shape:
+        return float("inf")
+    if a.size == 0:
+        return 0.0
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    d = float(np.abs(a64 - b64).max())
+    return d / max(1.0, float(np.abs(a64).max())) if np.isfinite(d) else float("inf")
+
+
+def compare_backends(
+    reference: Backend,
+    candidate: Backend,
+    samples: Sequence[NDArray[np.float32]],
+    *,
+    score_floor: float = 0.05,
+    score_thresh: float = 0.0,
+    max_detections: int | None = None,
+    nms_iou: float = 0.5,
+) -> ParityReport:
+    """Run both detectors on every sample and match their detections (:func:`compare_detections`)."""
+    ref, cand, t_ref, t_cand = [], [], [], []
     for image in samples:
         t = time.perf_counter()
-        rb, rl, rs = reference(image)
+        ref.append(tuple(np.asarray(x) for x in reference(image)))
         t_ref.append(time.perf_counter() - t)
         t = time.perf_counter()
-        cb, cl, cs = candidate(image)
+        cand.append(tuple(np.asarray(x) for x in candidate(image)))
         t_cand.append(time.perf_counter() - t)
-        keep_r, keep_c = np.asarray(rs) >= score_floor, np.asarray(cs) >= score_floor
-        rb, rl, rs = np.asarray(rb)[keep_r], np.asarray(rl)[keep_r], np.asarray(rs)[keep_r]
-        cb, cl, cs = np.asarray(cb)[keep_c], np.asarray(cl)[keep_c], np.asarray(cs)[keep_c]
-        if len(rs) != len(cs):
-            same = False
-        k = min(len(rs), len(cs))
-        n_det += k
-        if k:
-            same &= bool(np.array_equal(rl[:k], cl[:k]))
-            box_diff = max(box_diff, float(np.abs(rb[:k] - cb[:k]).max()))
-            score_diff = max(score_diff, float(np.abs(rs[:k] - cs[:k]).max()))
+    report = compare_detections(
+        ref, cand, score_floor=score_floor, score_thresh=score_thresh, max_detections=max_detections, nms_iou=nms_iou
+    )
+    return replace(report, torch_ms=1000 * float(np.median(t_ref)), onnx_ms=1000 * float(np.median(t_cand)))
+
+
+def compare_detections(
+    reference: Sequence[Sequence[NDArray[Any]]],
+    candidate: Sequence[Sequence[NDArray[Any]]],
+    *,
+    score_floor: float = 0.05,
+    score_thresh: float = 0.0,
+    max_detections: int | None = None,
+    nms_iou: float = 0.5,
+    confident_score: float = CONFIDENT_SCORE,
+    match_iou: float = MATCH_IOU,
+    score_tolerance: float = SCORE_TOLERANCE,
+) -> ParityReport:
+    """Match ``(boxes, labels, scores)`` of each sample by class and IoU; check the confident ones.
+
+    Every detection scoring >= ``confident_score`` on either side needs a match (same class,
+    IoU >= ``match_iou``) whose score is within ``score_tolerance``. Without a match it is excused when
+
+    - its counterpart may have been cut on the other side: its score is within ``score_tolerance``
+      of the other side's cut (``score_thresh``, the model's box score threshold, or the lowest
+      score when the other side returned ``max_detections``, the model's limit);
+    - the other side's final NMS may have suppressed it: the other side has a box of the same class
+      overlapping it by IoU >= ``nms_iou`` (the model's NMS threshold, less 0.01) whose score is not lower
+      (beyond ``score_tolerance``). One near-tie there (two near-equal scores, or an IoU at the threshold)
+      changes which box survives and what it suppresses in turn; these ``nms_choices`` are reported
+      and :attr:`ParityReport.ok` allows :data:`MAX_NMS_CHOICES` of them.
+
+    After the final per-class NMS two boxes of a class overlap by IoU <= ``nms_iou``, so a match at
+    ``match_iou`` is unique.
+    """
+    n_pairs, box_diff, score_diff, confident, unmatched, nms_choices = 0, 0.0, 0.0, 0, 0, 0
+    mismatches: list[str] = []
+    for k, (ref, cand) in enumerate(zip(reference, candidate, strict=True)):
+        rb, rl, rs = (np.asarray(x) for x in ref)
+        cb, cl, cs = (np.asarray(x) for x in cand)
+        iou = same_class_iou(rb, rl, cb, cl)
+        pairs = match_boxes(iou, match_iou)
+        for i, j in pairs:
+            if rs[i] >= score_floor:
+                n_pairs += 1
+                box_diff = max(box_diff, float(np.abs(rb[i].astype(np.float64) - cb[j]).max()))
+                score_diff = max(score_diff, abs(float(rs[i]) - float(cs[j])))
+        for side, (boxes, labels, scores), other, overlap, partner in (
+            ("PyTorch", (rb, rl, rs), cs, iou, dict(pairs)),
+            ("ONNX Runtime", (cb, cl, cs), rs, iou.T, {j: i for i, j in pairs}),
+        ):
+            cut = score_thresh
+            if max_detections is not None and len(other) >= max_detections:
+                cut = max(cut, float(np.min(other)))
+            for d in np.flatnonzero(scores >= confident_score):
+                confident += 1
+                m = partner.get(int(d))
+                if m is not None and abs(float(scores[d]) - float(other[m])) <= score_tolerance:
+                    continue
+                if m is None and scores[d] <= cut + score_tolerance:
+                    continue
+                suppressors = (overlap[d] >= nms_iou - 0.01) & (other >= scores[d] - score_tolerance)
+                if m is None and suppressors.any():
+                    nms_choices += 1
+                    continue
+                unmatched += 1
+                if len(mismatches) < 3:
+                    found = "no match" if m is None else f"matched at score {float(other[m]):.3f}"
+                    box = ", ".join(f"{v:.0f}" for v in boxes[d])
+                    mismatches.append(
+                        f"sample {k}: {side}'s class {int(labels[d])} at {float(scores[d]):.3f} ({box}): {found}"
+                    )
     return ParityReport(
-        samples=len(samples),
-        detections=n_det,
+        samples=len(reference),
+        detections=n_pairs,
         max_box_diff_px=box_diff,
         max_score_diff=score_diff,
-        same_classes=same,
-        torch_ms=1000 * float(np.median(t_ref)),
-        onnx_ms=1000 * float(np.median(t_cand)),
+        confident=confident,
+        unmatched=unmatched,
+        nms_choices=nms_choices,
+        torch_ms=0.0,
+        onnx_ms=0.0,
+        mismatches=tuple(mismatches),
+        confident_score=confident_score,
+        match_iou=match_iou,
+        score_tolerance=score_tolerance,
     )
+
+
+def same_class_iou(
+    boxes_a: NDArray[Any], labels_a: NDArray[Any], boxes_b: NDArray[Any], labels_b: NDArray[Any]
+) -> NDArray[np.float64]:
+    """``(len(a), len(b))`` IoU of x1, y1, x2, y2 boxes; -1 where the labels differ."""
+    a, b = boxes_a.astype(np.float64).reshape(-1, 4), boxes_b.astype(np.float64).reshape(-1, 4)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.clip(rb - lt, 0, None).prod(axis=2)
+    area_a = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(axis=1)
+    area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(axis=1)
+    union = area_a[:, None] + area_b[None, :] - inter
+    iou = np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+    iou[np.asarray(labels_a).reshape(-1)[:, None] != np.asarray(labels_b).reshape(-1)[None, :]] = -1.0
+    return iou
+
+
+def match_boxes(iou: NDArray[np.float64], min_iou: float) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)`` with ``iou[i, j] >= min_iou``, highest IoU first, each row and column in one pair at most."""
+    pairs: list[tuple[int, int]] = []
+    if not iou.size:
+        return pairs
+    used_a, used_b = set(), set()
+    for flat in np.argsort(-iou, axis=None, kind="stable"):
+        i, j = divmod(int(flat), iou.shape[1])
+        if iou[i, j] < min_iou:
+            break
+        if i not in used_a and j not in used_b:
+            pairs.append((i, j))
+            used_a.add(i)
+            used_b.add(j)
+    return pairs

@@ -11,29 +11,56 @@ Data contract (torchvision's detection models):
 
 Labels: the manifest's classes sorted by COCO id get 1..K (:func:`label_map`).
 
-Augmentation (training only) uses ``torchvision.transforms.v2`` so boxes follow
-the pixels: horizontal flip and a random affine scale/shift on all channels
-(depth rides along as a ``Mask``, so it is resampled nearest-neighbour and
-no-return zeros do not bleed into neighbours), colour jitter on the RGB
-channels only, and ``SanitizeBoundingBoxes`` last.
+Augmentation (training only, every modality) is *paired*: its random numbers
+are a pure function of ``(seed, epoch, COCO image id)`` (:func:`draw_augmentation`),
+never of the process, the worker or the modality, so the rgb, depth and rgbd
+runs of one seed see each image with the same flip, scale and shift in the
+same epoch, and the rgb and rgbd runs with the same colour jitter:
+
+* geometry, on every channel and the boxes: horizontal flip (p = 0.5), then an
+  affine scale 0.85-1.2 and shift up to 5 % of the side (whole pixels) about the
+  image centre; RGB is resampled bilinearly, depth nearest-neighbour (every
+  output depth value is one of the input's, or 0 = no return outside the
+  image: no depth is invented at part edges and no-return zeros do not bleed);
+* colour jitter on the RGB channels only (brightness, contrast, saturation 0.3,
+  hue 0.02, in a drawn order); depth gets geometry only;
+* boxes smaller than 2 px after the transform are dropped (``sanitize_bounding_boxes``).
+
+The epoch reaches the dataset inside the index: :class:`EpochSampler` yields
+``(epoch, index)`` pairs and ``dataset[(epoch, i)]`` uses that epoch, so it works
+in DataLoader worker processes (``num_workers >= 1``, ``persistent_workers=True``),
+whose copies of the dataset never see a ``set_epoch`` of the main process.
+A plain ``dataset[i]`` uses :meth:`FusedDetectionDataset.set_epoch`'s value.
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 from torchvision import tv_tensors
-from torchvision.transforms import v2
+from torchvision.transforms import InterpolationMode
+from torchvision.transforms.v2 import functional as tvf
 
 from rgbdman.capture import PathLike
 from rgbdman.dataset import MODALITY_CHANNELS, load_manifest
 from rgbdman.files import DataError, read_json, read_png_unchanged
 
 Target = dict[str, Any]
+Index = int | tuple[int, int]
+
+FLIP_P = 0.5
+SCALE = (0.85, 1.2)
+SHIFT = 0.05  # of the image side
+BRIGHTNESS = CONTRAST = SATURATION = 0.3
+HUE = 0.02
+MIN_BOX_PX = 2.0
 
 
 def coco_to_xyxy(bbox: list[float]) -> list[float]:
@@ -57,15 +84,118 @@ def class_names(manifest: dict[str, Any]) -> list[str]:
     return [str(c["name"]) for c in sorted(manifest["classes"], key=lambda c: c["id"])]
 
 
-def train_transforms() -> v2.Compose:
-    return v2.Compose(
-        [
-            v2.RandomHorizontalFlip(p=0.5),
-            v2.RandomAffine(degrees=0.0, translate=(0.05, 0.05), scale=(0.85, 1.2)),
-            v2.ColorJitter(brightness=0.3, contrast=0.3, saturation=0.3, hue=0.02),  # Image only, not Mask
-            v2.SanitizeBoundingBoxes(min_size=2.0),
-        ]
+def _rng(*key: int | str) -> np.random.Generator:
+    """A numpy generator that is a pure function of ``key`` (any ints and strings; no process state)."""
+    digest = hashlib.sha256("/".join(str(k) for k in key).encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:16], "little"))
+
+
+@dataclass(frozen=True)
+class AugmentDraw:
+    """The random numbers of one augmented sample.
+
+    ``flip``: mirror left-right first; then an affine map about the image centre with
+    ``scale`` and a shift of ``translate_px`` = (tx, ty) whole pixels. Colour jitter
+    (RGB only): ``jitter_order`` is a permutation of 0..3 = brightness, contrast,
+    saturation, hue, applied with the four factors (hue in turns, -0.5..0.5).
+    """
+
+    flip: bool = False
+    scale: float = 1.0
+    translate_px: tuple[int, int] = (0, 0)
+    brightness: float = 1.0
+    contrast: float = 1.0
+    saturation: float = 1.0
+    hue: float = 0.0
+    jitter_order: tuple[int, ...] = (0, 1, 2, 3)
+
+
+def draw_augmentation(seed: int, epoch: int, image_id: int, size_hw: tuple[int, int]) -> AugmentDraw:
+    """The augmentation of image ``image_id`` in ``epoch`` of a run seeded ``seed``: a pure function of its arguments.
+
+    Geometry and colour come from two separate streams of ``(seed, epoch, image_id)``, so the
+    geometric draw does not depend on whether the modality has colour.
+
+    Example:
+        >>> draw_augmentation(0, 3, 17, (400, 640)) == draw_augmentation(0, 3, 17, (400, 640))
+        True
+        >>> draw_augmentation(0, 3, 17, (400, 640)) == draw_augmentation(0, 4, 17, (400, 640))
+        False
+    """
+    h, w = size_hw
+    g = _rng("geometry", seed, epoch, image_id)
+    flip = bool(g.random() < FLIP_P)
+    tx = round(g.uniform(-SHIFT * w, SHIFT * w))
+    ty = round(g.uniform(-SHIFT * h, SHIFT * h))
+    scale = float(g.uniform(*SCALE))
+    c = _rng("colour", seed, epoch, image_id)
+    order = tuple(int(v) for v in c.permutation(4))
+    b, k, s = (float(c.uniform(max(0.0, 1 - v), 1 + v)) for v in (BRIGHTNESS, CONTRAST, SATURATION))
+    hue = float(c.uniform(-HUE, HUE))
+    return AugmentDraw(flip, scale, (tx, ty), b, k, s, hue, order)
+
+
+def augment_sample(
+    rgb: torch.Tensor | None, depth: torch.Tensor | None, boxes: torch.Tensor, labels: torch.Tensor, draw: AugmentDraw
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor, torch.Tensor]:
+    """Apply ``draw`` to one sample.
+
+    Args:
+        rgb: ``uint8 [3, H, W]`` or None; geometry (bilinear), then colour jitter.
+        depth: ``uint8 [1, H, W]`` or None; geometry only, nearest-neighbour (fill 0 = no return).
+        boxes: ``float [N, 4]`` x1, y1, x2, y2 pixels of an ``H x W`` image; labels ``int64 [N]``.
+
+    Returns:
+        ``(rgb, depth, boxes, labels)`` transformed; boxes under 2 px are dropped with their labels.
+
+    Example (a flip of a 4 x 2 px image):
+        >>> img = torch.arange(4, dtype=torch.uint8).expand(3, 2, 4).contiguous()
+        >>> out, _, b, _ = augment_sample(img, None, torch.tensor([[0.0, 0, 3, 2]]), torch.tensor([1]),
+        ...                               AugmentDraw(flip=True))
+        >>> out[0, 0].tolist(), b.tolist()
+        ([3, 2, 1, 0], [[1.0, 0.0, 4.0, 2.0]])
+    """
+    ref = rgb if rgb is not None else depth
+    if ref is None:
+        raise ValueError("augment_sample needs rgb or depth")
+    h, w = ref.shape[-2:]
+    bb = tv_tensors.BoundingBoxes(boxes.reshape(-1, 4), format="XYXY", canvas_size=(h, w))
+    identity_affine = draw.scale == 1.0 and draw.translate_px == (0, 0)
+
+    def geometry(x: torch.Tensor, interpolation: InterpolationMode) -> torch.Tensor:
+        if draw.flip:
+            x = tvf.horizontal_flip(x)
+        if not identity_affine:
+            x = tvf.affine(
+                x,
+                angle=0.0,
+                translate=[float(v) for v in draw.translate_px],
+                scale=draw.scale,
+                shear=[0.0, 0.0],
+                interpolation=interpolation,
+                fill=None,
+            )
+        return x
+
+    if rgb is not None:
+        rgb = geometry(rgb, InterpolationMode.BILINEAR)
+        jitter = (
+            (tvf.adjust_brightness, draw.brightness),
+            (tvf.adjust_contrast, draw.contrast),
+            (tvf.adjust_saturation, draw.saturation),
+            (tvf.adjust_hue, draw.hue),
+        )
+        for k in draw.jitter_order:
+            fn, factor = jitter[k]
+            if factor != (0.0 if k == 3 else 1.0):
+                rgb = fn(rgb, factor)
+    if depth is not None:
+        depth = geometry(depth, InterpolationMode.NEAREST)
+    out_boxes = geometry(bb, InterpolationMode.NEAREST)
+    out_boxes, valid = tvf.sanitize_bounding_boxes(
+        out_boxes.as_subclass(torch.Tensor), format="XYXY", canvas_size=(h, w), min_size=MIN_BOX_PX
     )
+    return rgb, depth, out_boxes.reshape(-1, 4), labels[valid]
 
 
 class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
@@ -75,10 +205,14 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         root: the dataset folder (with ``dataset.json``).
         split: "train", "val" or "test".
         modality: "rgb", "depth" or "rgbd".
-        augment: apply :func:`train_transforms` (training only).
+        augment: apply the paired training augmentation (module docstring).
+        seed: the run's seed; with the epoch and the image id it fixes every augmentation draw.
+
+    Indexing: ``dataset[i]`` (the epoch of :meth:`set_epoch`, 0 at first) or
+    ``dataset[(epoch, i)]`` (as :class:`EpochSampler` yields, for DataLoader workers).
     """
 
-    def __init__(self, root: PathLike, split: str, modality: str, *, augment: bool = False) -> None:
+    def __init__(self, root: PathLike, split: str, modality: str, *, augment: bool = False, seed: int = 0) -> None:
         if modality not in MODALITY_CHANNELS:
             raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
         self.root = Path(root)
@@ -98,12 +232,28 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
             if a.get("iscrowd", 0):
                 continue
             self.boxes[a["image_id"]].append((coco_to_xyxy(a["bbox"]), labels[a["category_id"]]))
-        self.transforms = train_transforms() if augment else None
+        self.augment = augment
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch of plain integer indices (in this process only: workers need :class:`EpochSampler`)."""
+        self.epoch = int(epoch)
+
+    def draw(self, epoch: int, i: int) -> AugmentDraw:
+        """The augmentation draw of sample ``i`` in ``epoch`` (what ``dataset[(epoch, i)]`` applies)."""
+        info = self.images[i]
+        if "height" in info and "width" in info:
+            size = (int(info["height"]), int(info["width"]))
+        else:
+            size = read_png_unchanged(self.root / self.manifest["rgbd_dir"] / info["file_name"]).shape[:2]
+        return draw_augmentation(self.seed, epoch, int(info["id"]), size)
 
     def __len__(self) -> int:
         return len(self.images)
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, Target]:
+    def __getitem__(self, index: Index) -> tuple[torch.Tensor, Target]:
+        epoch, i = (int(index[0]), int(index[1])) if isinstance(index, tuple) else (self.epoch, int(index))
         info = self.images[i]
         path = self.root / self.manifest["rgbd_dir"] / info["file_name"]
         rgbd = read_png_unchanged(path)
@@ -113,32 +263,53 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         pairs = self.boxes[info["id"]]
         boxes = torch.tensor([b for b, _ in pairs], dtype=torch.float32).reshape(-1, 4)
         labels = torch.tensor([lab for _, lab in pairs], dtype=torch.int64)
-        sample: dict[str, Any] = {
-            "boxes": tv_tensors.BoundingBoxes(boxes, format="XYXY", canvas_size=(h, w)),
-            "labels": labels,
-        }
         uses_rgb = any(c < 3 for c in self.channels)
         uses_depth = 3 in self.channels
-        if uses_rgb:
-            sample["image"] = tv_tensors.Image(torch.from_numpy(np.ascontiguousarray(rgbd[..., :3])).permute(2, 0, 1))
-        if uses_depth:
-            sample["depth"] = tv_tensors.Mask(torch.from_numpy(np.ascontiguousarray(rgbd[..., 3]))[None])
-        if not uses_rgb and self.transforms is not None:
-            # v2 takes the first plain tensor (the labels) for the image when there is none
-            sample["image"] = tv_tensors.Image(torch.zeros((1, h, w), dtype=torch.uint8))
-            sample = self.transforms(sample)
-        parts = []
-        if uses_rgb:
-            parts.append(sample["image"].as_subclass(torch.Tensor).float() / 255.0)
-        if uses_depth:
-            parts.append(sample["depth"].as_subclass(torch.Tensor).float() / 255.0)
-        image = torch.cat(parts, dim=0)
-        target = {
-            "boxes": sample["boxes"].as_subclass(torch.Tensor).float().reshape(-1, 4),
-            "labels": sample["labels"],
-            "image_id": int(info["id"]),
-        }
-        return image, target
+        rgb = torch.from_numpy(np.ascontiguousarray(rgbd[..., :3])).permute(2, 0, 1) if uses_rgb else None
+        depth = torch.from_numpy(np.ascontiguousarray(rgbd[..., 3]))[None] if uses_depth else None
+        if self.augment:
+            draw = draw_augmentation(self.seed, epoch, int(info["id"]), (h, w))
+            rgb, depth, boxes, labels = augment_sample(rgb, depth, boxes, labels, draw)
+        parts = [x.float() / 255.0 for x in (rgb, depth) if x is not None]
+        target = {"boxes": boxes.float().reshape(-1, 4), "labels": labels, "image_id": int(info["id"])}
+        return torch.cat(parts, dim=0), target
+
+
+class EpochSampler(Sampler[tuple[int, int]]):
+    """Yields ``(epoch, index)`` pairs for :class:`FusedDetectionDataset`, in an order fixed by ``(seed, epoch)``.
+
+    The order does not depend on the modality, so the runs of one seed see the same
+    batches. The epoch of an iteration is ``epoch_fn()`` when given (read when the
+    DataLoader starts the epoch, e.g. Lightning's ``trainer.fit_loop.epoch_progress.current.processed``,
+    right on a resumed run too, whose first DataLoader iterator Lightning creates before it calls
+    ``set_epoch``); else the last :meth:`set_epoch` value, each further iteration the next epoch.
+
+    Example:
+        >>> s = EpochSampler(4, seed=0)
+        >>> s.set_epoch(2)
+        >>> sorted(list(s)) == [(2, 0), (2, 1), (2, 2), (2, 3)] and list(s)[0][0] == 3
+        True
+        >>> {e for e, _ in EpochSampler(4, epoch_fn=lambda: 7)}
+        {7}
+    """
+
+    def __init__(
+        self, n: int, *, seed: int = 0, shuffle: bool = True, epoch_fn: Callable[[], int] | None = None
+    ) -> None:
+        self.n, self.seed, self.shuffle, self.epoch_fn = int(n), int(seed), shuffle, epoch_fn
+        self._next_epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self._next_epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = int(self.epoch_fn()) if self.epoch_fn is not None else self._next_epoch
+        self._next_epoch = epoch + 1
+        order = _rng("order", self.seed, epoch).permutation(self.n) if self.shuffle else np.arange(self.n)
+        return iter([(epoch, int(i)) for i in order])
 
 
 def collate(batch: list[tuple[torch.Tensor, Target]]) -> tuple[list[torch.Tensor], list[Target]]:

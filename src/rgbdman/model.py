@@ -8,6 +8,15 @@ its denormal floats made CPU steps 10x slower). The per-channel mean/std of
 the dataset (``dataset.json``) normalise the input inside the model
 (``GeneralizedRCNNTransform``), depth included, as the paper does.
 
+Paired initialisation (``init_seed``): every parameter is drawn from a generator
+seeded by ``(init_seed, parameter's module name)``, with torchvision's own rule for
+that module (ResNet/MobileNet convs Kaiming-normal fan-out, FPN convs Kaiming-uniform
+a = 1, RPN head normal std 0.01, linear layers PyTorch's default, norms 1 / 0). So the
+rgb, depth and rgbd detectors of one seed start from the same weights in every layer
+but the first convolution, and there each input channel's kernel slice is drawn from
+``(init_seed, name, channel)``: the rgbd model's R, G, B kernels are the rgb model's and
+its D kernel is the depth model's. The global torch RNG is left as it was.
+
 Input contract (torchvision's): a list of ``C x H x W`` float tensors in 0..1,
 ``C`` = 3 (rgb: R, G, B), 1 (depth: D8 / 255) or 4 (rgbd); targets
 ``{"boxes": FloatTensor[N, 4] (x1, y1, x2, y2, pixels), "labels": Int64Tensor[N]}``
@@ -16,7 +25,10 @@ with labels 1..num_classes (0 is background).
 
 from __future__ import annotations
 
+import hashlib
+import math
 from collections.abc import Callable, Sequence
+from functools import partial
 
 import torch
 from torch import nn
@@ -27,9 +39,10 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN, mobilen
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from rgbdman.dataset import MODALITY_CHANNELS
+from rgbdman.backbones import BN_EPS, EFFICIENTNET_LITE_NAMES, efficientnet_lite_fpn, pretrained_weights_path
+from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS
 
-BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large")
+BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
 NORMS = ("batch", "group")
 
 
@@ -66,6 +79,8 @@ def build_model(
     box_head_size: int = 1024,
     anchor_sizes: Sequence[int] = (32, 64, 128, 256, 512),
     activation_checkpointing: bool = False,
+    init_seed: int | None = None,
+    pretrained: bool = False,
 ) -> FasterRCNN:
     """Faster R-CNN for ``modality`` ("rgb", "depth" or "rgbd") and ``num_classes`` object classes.
 
@@ -88,6 +103,16 @@ def build_model(
             instead of keeping them (``torch.utils.checkpoint``): a paper-preset step on a CPU
             peaks at 5.5 GiB instead of 9.8 GiB. BatchNorm's running statistics are then
             updated twice per step (forward and recomputation), with the same batch statistics.
+        init_seed: draw every initial weight from ``(init_seed, module name)`` (module docstring):
+            the same seed gives the same weights across modalities except the first conv's
+            extra or missing channels, and builds without touching the global RNG. None: the
+            global RNG draws them in construction order (they then differ between modalities).
+        pretrained: start the backbone body from ImageNet weights shipped in a wheel, nothing
+            downloaded: efficientnet_lite0|1|2 with the ``pretrained`` extra (rgbdman.backbones;
+            the first conv's depth kernel is the mean of the RGB kernels). The FPN, RPN and box
+            head are new (seeded by ``init_seed``; the body keeps its weights). Other backbones
+            raise ``PretrainedWeightsUnavailableError`` (use ``--init-weights PATH``). A model
+            rebuilt to load a trained checkpoint needs ``pretrained=False`` (and no wheel).
 
     Example:
         >>> m = build_model("rgbd", 9, backbone="resnet18", image_mean=[0.5] * 4, image_std=[0.25] * 4)
@@ -105,10 +130,14 @@ def build_model(
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
     norm_layer = _norm_layer(norm)
+    rng_state = torch.random.get_rng_state()  # construction draws from it; a seeded build gives it back
     if fpn_channels < 1 or box_head_size < 1:
         raise ValueError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
     sizes = tuple(int(a) for a in anchor_sizes)
+    if pretrained and backbone in BACKBONES and backbone not in EFFICIENTNET_LITE_NAMES:
+        pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
     body: nn.Module
+    pretrained_body: nn.Module | None = None
     if backbone in ("resnet50", "resnet18"):
         if len(sizes) != 5:
             raise ValueError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
@@ -131,6 +160,22 @@ def build_model(
         )
         # its FPN returns 3 maps: every size on each map (as torchvision's own builder does)
         anchor_generator = AnchorGenerator((sizes,) * 3, ((0.5, 1.0, 2.0),) * 3)
+    elif backbone in EFFICIENTNET_LITE_NAMES:
+        if len(sizes) != 4:
+            raise ValueError(
+                f"the EfficientNet-Lite FPN has 4 maps (strides 8 to 64): give 4 anchor sizes, got {sizes}"
+            )
+        lite = efficientnet_lite_fpn(
+            backbone,
+            in_channels=channels,
+            fpn_channels=fpn_channels,
+            # the weights' epsilon 1e-3; PyTorch's momentum 0.1, not TF's 0.01: the running statistics
+            # must follow the new data (and depth) within a training of ~100 steps
+            norm_layer=partial(nn.BatchNorm2d, eps=BN_EPS) if norm == "batch" else norm_layer,
+            pretrained=pretrained,
+        )
+        body, pretrained_body = lite, (lite.body if pretrained else None)
+        anchor_generator = AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 4)
     else:
         raise ValueError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
     _set_in_channels(body, channels)
@@ -139,7 +184,7 @@ def build_model(
             raise ValueError("activation_checkpointing is implemented for the ResNet backbones")
         for stage in ("layer1", "layer2", "layer3", "layer4"):
             setattr(body.body, stage, _Checkpointed(getattr(body.body, stage)))
-    return FasterRCNN(
+    model = FasterRCNN(
         body,
         box_head=TwoMLPHead(fpn_channels * 7 * 7, box_head_size),
         box_predictor=FastRCNNPredictor(box_head_size, num_classes + 1),
@@ -155,6 +200,66 @@ def build_model(
         box_detections_per_img=box_detections_per_img,
         box_score_thresh=box_score_thresh,
     )
+    if init_seed is not None:
+        kept = None if pretrained_body is None else {k: v.clone() for k, v in pretrained_body.state_dict().items()}
+        seeded_init(model, init_seed, modality)
+        if pretrained_body is not None and kept is not None:  # seeded FPN and heads, pretrained body
+            pretrained_body.load_state_dict(kept)
+        torch.random.set_rng_state(rng_state)
+    return model
+
+
+def _generator(*key: int | str) -> torch.Generator:
+    digest = hashlib.sha256("/".join(str(k) for k in key).encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+
+
+@torch.no_grad()
+def seeded_init(model: FasterRCNN, seed: int, modality: str) -> None:
+    """Re-initialise every parameter of ``model`` from ``(seed, module name)`` with torchvision's rule.
+
+    The module name is the one without activation checkpointing's ``.inner`` (the same seed gives the
+    same weights with and without it). Norm layers get weight 1, bias 0 and fresh running statistics.
+
+    Raises:
+        ValueError: a module with parameters that no rule covers (a new layer type).
+    """
+    conv0 = first_conv(model)
+    channels = [CHANNELS[c] for c in MODALITY_CHANNELS[modality]]
+    for raw_name, m in model.named_modules():
+        if not any(True for _ in m.parameters(recurse=False)):
+            continue
+        name = raw_name.replace(".inner.", ".")
+        g = _generator(seed, name)
+        if isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
+            m.reset_parameters()
+        elif isinstance(m, nn.Conv2d) and name.startswith("backbone.body."):
+            if m is conv0:  # one kernel slice per input channel, by channel name
+                for k, ch in enumerate(channels):
+                    w = torch.empty_like(m.weight[:, :1], memory_format=torch.contiguous_format)  # one draw order
+                    nn.init.kaiming_normal_(
+                        w, mode="fan_out", nonlinearity="relu", generator=_generator(seed, name, ch)
+                    )
+                    m.weight[:, k : k + 1] = w
+            else:
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu", generator=g)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Conv2d) and name.startswith("backbone.fpn."):
+            nn.init.kaiming_uniform_(m.weight, a=1, generator=g)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Conv2d) and name.startswith("rpn.head."):
+            nn.init.normal_(m.weight, std=0.01, generator=g)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Linear) and name.startswith("roi_heads."):
+            nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5), generator=g)  # nn.Linear.reset_parameters
+            if m.bias is not None:
+                bound = 1 / math.sqrt(m.weight.shape[1])
+                nn.init.uniform_(m.bias, -bound, bound, generator=g)
+        else:
+            raise ValueError(f"seeded_init has no rule for {raw_name} ({type(m).__name__})")
 
 
 class _Checkpointed(nn.Module):

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, PathLike, load_calibration
 from rgbdman.dataset import MODALITY_CHANNELS, encode_depth, metres_to_depth_mm
+from rgbdman.depth_fill import fill_depth
 from rgbdman.files import DataError
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 
@@ -52,6 +53,8 @@ Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np
 
 #: Keys of the metadata an exported model carries (ONNX ``metadata_props``) and a checkpoint holds.
 METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
+#: Keys older checkpoints and exports lack (read when present).
+OPTIONAL_METADATA_KEYS = ("depth_fill",)
 
 
 class InputError(ValueError):
@@ -279,6 +282,8 @@ class Predictor:
         depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range.
         score_threshold: detections below it are dropped.
         T_robot_from_cam: optional ``(4, 4)`` rigid transform, camera frame to robot frame (metres).
+        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
+            :mod:`rgbdman.depth_fill`), applied as build-dataset applied it; None = none.
     """
 
     backend: Backend
@@ -289,6 +294,7 @@ class Predictor:
     score_threshold: float = 0.5
     T_robot_from_cam: NDArray[np.float64] | None = None
     min_depth_px: int = 5
+    depth_fill: dict[str, Any] | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _rays: NDArray[np.float32] | None = field(default=None, repr=False)
 
@@ -403,6 +409,7 @@ class Predictor:
             depth_range_m=(float(rng[0]), float(rng[1])) if rng is not None else None,
             score_threshold=score_threshold,
             T_robot_from_cam=None if T_robot_from_cam is None else np.asarray(T_robot_from_cam, np.float64),
+            depth_fill=meta.get("depth_fill"),
         )
 
     # ---------------------------------------------------------------- inputs
@@ -419,6 +426,10 @@ class Predictor:
             pts = np.asarray(cloud)
             if pts.ndim != 2 or pts.shape[1] < 3:
                 raise InputError("cloud", f"cloud must be (N, 3) points in metres, got shape {pts.shape}")
+            if pts.dtype == np.bool_ or not (
+                np.issubdtype(pts.dtype, np.integer) or np.issubdtype(pts.dtype, np.floating)
+            ):
+                raise InputError("cloud", f"cloud must be real-valued points in metres, got {pts.dtype}")
             return depth_map_from_points(pts[:, :3], cal.camera, cal.T_cam_from_depth)
         d = np.asarray(depth)
         if d.shape != (cal.camera.height_px, cal.camera.width_px):
@@ -427,6 +438,11 @@ class Predictor:
                 f"depth is {d.shape[1] if d.ndim > 1 else '?'}x{d.shape[0]} but the camera is "
                 f"{cal.camera.width_px}x{cal.camera.height_px} (it must be aligned to the camera image)",
             )
+        if d.dtype == np.bool_ or not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+            raise InputError("depth", f"depth must be real numbers (float metres or integer units), got {d.dtype}")
+        negative = int(np.count_nonzero(d < 0))
+        if negative:
+            raise InputError("depth", f"{negative} depth values are negative; depth is >= 0, with 0 for no return")
         if np.issubdtype(d.dtype, np.integer):
             if cal.depth_scale_m is None:
                 raise InputError("depth", "integer depth needs the calibration's depth_scale_m (metres per unit)")
@@ -455,6 +471,8 @@ class Predictor:
                 raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
             assert self.depth_range_m is not None
             mm, _ = metres_to_depth_mm(depth_m)
+            if self.depth_fill is not None:
+                mm = fill_depth(mm, self.depth_fill["method"], self.depth_fill["params"], rgb=rgb)
             d_min_mm, d_max_mm = (round(v * 1000.0) for v in self.depth_range_m)
             d8 = encode_depth(mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)
             parts.append(d8[None].astype(np.float32) / np.float32(255.0))
@@ -534,19 +552,21 @@ def checkpoint_metadata(
         "classes": list(module.classes),
         "depth_range_m": None if rng is None else [float(rng[0]), float(rng[1])],
         "image_size_px": getattr(module, "image_size_px", None),
+        "depth_fill": getattr(module, "depth_fill", None),
     }
 
 
 def metadata_to_strings(meta: dict[str, Any]) -> dict[str, str]:
     """ONNX metadata_props are strings: JSON-encode each value."""
-    return {f"rgbdman.{k}": json.dumps(meta.get(k)) for k in METADATA_KEYS}
+    return {f"rgbdman.{k}": json.dumps(meta.get(k)) for k in (*METADATA_KEYS, *OPTIONAL_METADATA_KEYS)}
 
 
 def metadata_from_strings(props: dict[str, str], *, source: PathLike) -> dict[str, Any]:
     missing = [k for k in METADATA_KEYS if f"rgbdman.{k}" not in props]
     if missing:
         raise DataError(source, f"is not an rgbdman export (metadata {missing} missing); use rgbdman export")
-    return {k: json.loads(props[f"rgbdman.{k}"]) for k in METADATA_KEYS}
+    keys = [*METADATA_KEYS, *(k for k in OPTIONAL_METADATA_KEYS if f"rgbdman.{k}" in props)]
+    return {k: json.loads(props[f"rgbdman.{k}"]) for k in keys}
 
 
 def onnx_backend(

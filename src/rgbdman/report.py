@@ -1,23 +1,29 @@
-"""The experiment report (``rgbdman report EXP``): the paper's table, chart and figure.
+"""The experiment report (``rgbdman report EXP``): the paper's table, chart and figure, and what they mean.
 
 Reads only result files (``results.jsonl``, each run's ``metrics.csv``,
-``config.json`` and ``best.ckpt``, the dataset's ``dataset.json`` and the
-capture's ``calibration_report.json``), so it can be rebuilt at any time. Writes::
+``config.json``, ``test_predictions.json`` and ``best.ckpt``, the dataset's
+``dataset.json`` and test annotations, and the capture's
+``calibration_report.json``), so it can be rebuilt at any time. Writes::
 
+    EXP/summary.json          machine-readable: per variant its runs, mean and std; the paired comparisons
     EXP/report.md
     EXP/results_chart.png     mAP@0.5 and Mean Precision per modality, mean with std error bars
     EXP/training_curves.png   validation mAP@0.5 per epoch, one line per run
     EXP/qualitative.png       the same test scenes: ground truth, RGB, RGB-D, Depth detections
 
 Statistics: mean and sample standard deviation (n - 1) over seeds; the relative
-improvements as the paper states them, ``100 * (a - b) / b``; Welch's t-test
-(unequal variances) of RGB-D against RGB with the 95 % confidence interval of
-the difference of means (Welch-Satterthwaite degrees of freedom).
+improvements as the paper states them, ``100 * (a - b) / b``; and, what the paper
+did not have, every variant against RGB (and RGB-D against Depth) paired by seed,
+with a 95 % confidence interval and p value from a two-level bootstrap over seeds
+and test images (``rgbdman.stats``), Holm-corrected over the report's comparisons,
+a paired t-test over seeds beside it, and one plain sentence each. Runs without
+``test_predictions.json`` get the seed-level paired t-test only, and the report
+says so. (Welch's unpaired t-test of earlier reports is gone: the runs of one
+seed are paired, and it ignored that.)
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,7 +32,8 @@ import numpy as np
 
 from rgbdman.capture import PathLike
 from rgbdman.experiments import read_results
-from rgbdman.files import DataError, atomic_write_bytes, read_json
+from rgbdman.files import DataError, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.stats import describe_variants, summarize_experiment
 
 ORDER = ("rgb", "depth", "rgbd")
 LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D"}
@@ -35,7 +42,7 @@ PAPER = {"rgbd": (0.480, 0.474), "rgb": (0.425, 0.424), "depth": (0.269, 0.301)}
 
 
 def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Per modality: n, mean and std of mAP@0.5 and Mean Precision; improvements; Welch's test.
+    """Per modality: n, mean and std of mAP@0.5 and Mean Precision (``stats.describe_variants``); improvements.
 
     Example:
         >>> recs = [{"modality": "rgb", "seed": 0, "map_50": 0.4, "mean_precision": 0.5},
@@ -44,20 +51,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         >>> round(s["map_50"]["mean"], 3), round(s["map_50"]["std"], 4)
         (0.5, 0.1414)
     """
-    per: dict[str, Any] = {}
-    for m in ORDER:
-        rs = [r for r in records if r["modality"] == m]
-        if not rs:
-            continue
-        per[m] = {"n": len(rs), "seeds": sorted(r["seed"] for r in rs)}
-        for key in ("map_50", "mean_precision"):
-            v = np.array([float(r[key]) for r in rs])
-            per[m][key] = {
-                "mean": float(v.mean()),
-                "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
-                "values": v.tolist(),
-            }
-    out: dict[str, Any] = {"per_modality": per, "improvement_pct": {}, "welch_rgbd_vs_rgb": {}}
+    per = describe_variants(records)
+    out: dict[str, Any] = {"per_modality": per, "improvement_pct": {}}
     for a, b in (("rgbd", "rgb"), ("rgbd", "depth")):
         if a in per and b in per:
             out["improvement_pct"][f"{a}_vs_{b}"] = {
@@ -66,29 +61,46 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 else None
                 for key in ("map_50", "mean_precision")
             }
-    if "rgbd" in per and "rgb" in per:
-        for key in ("map_50", "mean_precision"):
-            out["welch_rgbd_vs_rgb"][key] = welch(per["rgbd"][key]["values"], per["rgb"][key]["values"])
     return out
 
 
-def welch(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
-    """Welch's t-test of mean(a) - mean(b) with its 95 % confidence interval (None where n < 2 or no variance)."""
-    from scipy import stats
+METRIC_NAME = {"map_50": "mAP@0.5", "mean_precision": "Mean Precision"}
+#: what a difference a - b that the CI puts above (below) 0 means
+MEANING = {
+    ("rgbd", "rgb"): ("depth helps", "adding depth hurts"),
+    ("rgbd", "depth"): ("colour helps", "adding colour hurts"),
+    ("depth", "rgb"): ("depth alone beats RGB alone", "RGB alone beats depth alone"),
+}
 
-    x, y = np.asarray(a, float), np.asarray(b, float)
-    diff = float(x.mean() - y.mean())
-    if len(x) < 2 or len(y) < 2:
-        return {"diff": diff, "t": None, "df": None, "p": None, "ci95_low": None, "ci95_high": None}
-    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
-    se = math.sqrt(vx + vy)
-    if se == 0:
-        return {"diff": diff, "t": None, "df": None, "p": None, "ci95_low": diff, "ci95_high": diff}
-    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
-    t = diff / se
-    p = float(2 * stats.t.sf(abs(t), df))
-    half = float(stats.t.ppf(0.975, df) * se)
-    return {"diff": diff, "t": float(t), "df": float(df), "p": p, "ci95_low": diff - half, "ci95_high": diff + half}
+
+def comparison_sentence(c: dict[str, Any]) -> str:
+    """One plain sentence saying what a comparison of ``summary.json`` means.
+
+    Example:
+        >>> c = {"a": "rgbd", "b": "rgb", "metric": "map_50", "diff": 0.031, "ci95": [0.012, 0.05],
+        ...      "n_seeds": 10, "n_images": 30}
+        >>> for part in comparison_sentence(c).split(" (95 % CI "):
+        ...     print(part)
+        On these 30 test images and 10 seeds, RGB-D scores 0.031 higher mAP@0.5 than RGB
+        +0.012 to +0.050): depth helps.
+        >>> print(comparison_sentence({**c, "diff": 0.014, "ci95": [-0.06, 0.09]}).split(": ")[-1])
+        the CI includes 0, this experiment cannot tell them apart.
+    """
+    a, b, metric, diff = LABEL[c["a"]], LABEL[c["b"]], METRIC_NAME[c["metric"]], float(c["diff"])
+    seeds = f"{c['n_seeds']} seed{'s' if c['n_seeds'] != 1 else ''}"
+    if c.get("n_images") is not None:
+        where = f"On these {c['n_images']} test images and {seeds}"
+    else:
+        where = f"Over {seeds} (seed level only: the runs have no test_predictions.json)"
+    how = "the same" if diff == 0 else f"{abs(diff):.3f} {'higher' if diff > 0 else 'lower'}"
+    what = f"{where}, {a} scores {how} {metric} {'as' if diff == 0 else 'than'} {b}"
+    ci = c.get("ci95")
+    if ci is None:
+        return f"{what}; with so few seeds there is no confidence interval: this experiment cannot tell them apart."
+    helps, hurts = MEANING.get((c["a"], c["b"]), (f"{a} is better", f"{b} is better"))
+    lo, hi = float(ci[0]), float(ci[1])
+    verdict = helps if lo > 0 else hurts if hi < 0 else "the CI includes 0, this experiment cannot tell them apart"
+    return f"{what} (95 % CI {lo:+.3f} to {hi:+.3f}): {verdict}."
 
 
 def per_class_ap(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -180,7 +192,8 @@ def training_curves(records: Sequence[dict[str, Any]], path: Path) -> None:
     ax.set_ylabel("validation mAP@0.5", fontsize=11)
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=3)
+    if ax.lines:
+        ax.legend(fontsize=8, ncol=3)
     ax.set_title("Training curves", fontsize=12)
     fig.tight_layout()
     _save(fig, path)
@@ -277,14 +290,22 @@ def _fmt(v: float | None, spec: str = ".3f") -> str:
     return "-" if v is None else format(v, spec)
 
 
-def write_report(exp_dir: PathLike, *, qualitative_scenes: int = 3) -> Path:
-    """Write ``report.md`` and the figures of an experiment; return the report's path."""
+def write_report(
+    exp_dir: PathLike, *, qualitative_scenes: int = 3, bootstrap_samples: int = 1000, bootstrap_seed: int = 0
+) -> Path:
+    """Write ``summary.json``, ``report.md`` and the figures of an experiment; return the report's path.
+
+    ``bootstrap_samples`` replicates of the paired bootstrap, drawn from ``bootstrap_seed``
+    (the same files give the same report).
+    """
     exp = Path(exp_dir)
     records = read_results(exp)
     if not records:
         raise DataError(exp / "results.jsonl", "no finished runs to report")
     s = summarize(records)
     per = s["per_modality"]
+    summary = summarize_experiment(records, samples=bootstrap_samples, rng_seed=bootstrap_seed)
+    atomic_write_json(exp / "summary.json", summary)
     results_chart(s, exp / "results_chart.png")
     training_curves(records, exp / "training_curves.png")
     has_qual = qualitative(records, exp / "qualitative.png", scenes=qualitative_scenes)
@@ -312,14 +333,7 @@ def write_report(exp_dir: PathLike, *, qualitative_scenes: int = 3) -> Path:
                 f"- {a} vs {b}: mAP@0.5 {_fmt(imp['map_50'], '+.1f')} %, "
                 f"Mean Precision {_fmt(imp['mean_precision'], '+.1f')} % (paper: {paper_pct[key]})"
             )
-    for key, name in (("map_50", "mAP@0.5"), ("mean_precision", "Mean Precision")):
-        w = s["welch_rgbd_vs_rgb"].get(key)
-        if w:
-            lines.append(
-                f"- Welch's t-test, RGB-D vs RGB, {name}: difference {w['diff']:+.3f}, 95 % CI "
-                f"[{_fmt(w['ci95_low'], '+.3f')}, {_fmt(w['ci95_high'], '+.3f')}], t = {_fmt(w['t'], '.2f')}, "
-                f"df = {_fmt(w['df'], '.1f')}, p = {_fmt(w['p'], '.3g')}"
-            )
+    lines += _comparison_lines(summary)
     lines += ["", "![results](results_chart.png)", ""]
     table = per_class_ap(records)
     if table:
@@ -357,6 +371,40 @@ def write_report(exp_dir: PathLike, *, qualitative_scenes: int = 3) -> Path:
     path = exp / "report.md"
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path
+
+
+def _comparison_lines(summary: dict[str, Any]) -> list[str]:
+    """The comparisons table of ``summary.json`` and one sentence each."""
+    cs = summary["comparisons"]
+    if not cs:
+        return []
+    lines = [
+        "",
+        "### Paired comparisons (a - b, the same seeds)",
+        "",
+        "| a - b | metric | difference | 95 % CI | p | Holm p | paired t p | seeds | test images | method |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for c in cs:
+        ci = c["ci95"]
+        t = c.get("t_test") or {}
+        boot = c["n_images"] is not None
+        lines.append(
+            f"| {LABEL[c['a']]} - {LABEL[c['b']]} | {METRIC_NAME[c['metric']]} | {c['diff']:+.3f} | "
+            + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "-")
+            + f" | {_fmt(c['p'], '.3g')} | {_fmt(c['p_holm'], '.3g')} | {_fmt(t.get('p'), '.3g')} | {c['n_seeds']} | "
+            f"{c['n_images'] if boot else '-'} | {'bootstrap' if boot else 'seed-level t'} |"
+        )
+    lines.append("")
+    lines += [f"- {comparison_sentence(c)}" for c in cs]
+    methods = sorted({c["method"] for c in cs})
+    lines += [
+        "",
+        "Method: " + "; ".join(methods) + ". The CI is the 2.5-97.5 percentile interval; p is two-sided; Holm p "
+        f"corrects for the {len(cs)} comparisons of this report; the paired t-test over seeds (>= 3 seeds) is "
+        "shown beside it. Details in `summary.json` and docs/experiments.md.",
+    ]
+    return lines
 
 
 def _provenance(records: Sequence[dict[str, Any]]) -> list[str]:

@@ -8,33 +8,52 @@ epochs without improvement, the best checkpoint scored on the test split.
 
 ``RUN/`` holds::
 
-    config.json          the TrainConfig, dataset manifest summary, git revision
+    config.json          the TrainConfig, dataset manifest summary, git revision,
+                         steps an epoch and the effective lr warm-up
     best.ckpt last.ckpt  Lightning checkpoints (written atomically); they embed
-                         modality, classes and the normalisation
+                         modality, classes, the normalisation and the SHA-256 of
+                         their weights (verified on every load)
     metrics.csv          one row per epoch (train loss, val mAP@0.5, val Mean Precision, lr, seconds)
     test_metrics.json    the best checkpoint on the test split (evaluation.detection_metrics)
+    test_predictions.json  its detections on the test split, COCO results format
     logs/                Lightning's CSV logs
 
-``--resume`` continues from ``last.ckpt``: a killed run loses at most the epoch in progress.
+Checkpoints are read with ``torch.load(weights_only=True)`` only (tensors and
+plain data; a pickle that would run code is refused), by :func:`read_checkpoint`
+for inference and by :class:`AtomicCheckpointIO` when Lightning resumes.
+
+``--resume`` continues from ``last.ckpt``: a ``kill -9`` loses at most the epoch
+in progress; SIGTERM or SIGINT (Ctrl-C) lose nothing: the step in progress
+finishes, ``last.ckpt`` is written and :class:`TrainingInterrupted` is raised
+(``rgbdman train`` exits 128 + the signal number).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
+import math
+import os
+import pickle
+import re
+import signal
 import subprocess
+import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import lightning as L  # noqa: N812 - Lightning's own convention
 import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
-from lightning.pytorch.callbacks import Callback, EarlyStopping, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, Checkpoint, EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
@@ -43,8 +62,8 @@ from rgbdman import __version__
 from rgbdman.capture import PathLike
 from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS, load_manifest, normalization
 from rgbdman.evaluation import detection_metrics
-from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json
-from rgbdman.loader import FusedDetectionDataset, class_names, collate
+from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
+from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
 from rgbdman.model import build_model, load_init_weights
 
 
@@ -78,6 +97,7 @@ class TrainConfig:
     num_workers: int = 1
     seed: int = 0
     init_weights: str | None = None
+    pretrained: bool = False
     limit_train_batches: float | int = 1.0
 
     def __post_init__(self) -> None:  # JSON gives lists back: keep the field hashable and comparable
@@ -120,9 +140,19 @@ PRESETS: dict[str, TrainConfig] = {
 
 
 def model_from_config(
-    config: TrainConfig, num_classes: int, *, image_mean: Sequence[float], image_std: Sequence[float]
+    config: TrainConfig,
+    num_classes: int,
+    *,
+    image_mean: Sequence[float],
+    image_std: Sequence[float],
+    pretrained: bool = False,
 ) -> FasterRCNN:
-    """The untrained detector of a TrainConfig (``build_model`` with the config's model fields)."""
+    """The untrained detector of a TrainConfig (``build_model`` with the config's model fields).
+
+    Its initial weights are drawn from the config's seed (the same for every modality except the
+    first conv's extra or missing channels). ``pretrained`` loads the body's shipped ImageNet weights
+    (``config.pretrained`` at the start of training; a model rebuilt for a checkpoint needs none).
+    """
     c = config
     return build_model(
         c.modality, num_classes, backbone=c.backbone, norm=c.norm, image_mean=image_mean, image_std=image_std,
@@ -130,7 +160,7 @@ def model_from_config(
         rpn_post_nms_top_n_train=c.rpn_post_nms_top_n_train, rpn_post_nms_top_n_test=c.rpn_post_nms_top_n_test,
         box_batch_size_per_image=c.box_batch_size_per_image, box_detections_per_img=c.box_detections_per_img,
         fpn_channels=c.fpn_channels, box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
-        activation_checkpointing=c.activation_checkpointing,
+        activation_checkpointing=c.activation_checkpointing, init_seed=c.seed, pretrained=pretrained,
     )  # fmt: skip
 
 
@@ -146,6 +176,8 @@ class DetectorModule(L.LightningModule):
         image_std: list[float],
         depth_range_m: list[float] | None = None,
         image_size_px: list[int] | None = None,
+        depth_fill: dict[str, Any] | None = None,
+        pretrained: bool = False,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -155,10 +187,18 @@ class DetectorModule(L.LightningModule):
         #: what inference needs to prepare an input as build-dataset did (rgbdman.predictor)
         self.depth_range_m = depth_range_m
         self.image_size_px = image_size_px
-        self.model = model_from_config(self.cfg, num_classes, image_mean=image_mean, image_std=image_std)
+        #: the dataset's hole fill of the depth channel ({"method", "params"}; None = none)
+        self.depth_fill = depth_fill
+        self.model = model_from_config(
+            self.cfg, num_classes, image_mean=image_mean, image_std=image_std, pretrained=pretrained
+        )
         self._val: list[tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]] = []
         self._loss_sum, self._loss_n, self._t0 = 0.0, 0, time.perf_counter()
         self.metrics_csv: Path | None = None  # set by train(): one row per epoch
+        #: linear lr warm-up steps; train() caps the config's at a fraction of the run (effective_warmup_steps)
+        self.warmup_steps = self.cfg.warmup_steps
+        #: what load_checkpoint read besides the weights: epoch, global_step, weights_sha256 (None: not loaded)
+        self.checkpoint_info: dict[str, Any] | None = None
 
     def forward(self, images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
         return self.model(images)
@@ -211,21 +251,250 @@ class DetectorModule(L.LightningModule):
             nesterov=self.cfg.nesterov,
             weight_decay=self.cfg.weight_decay,
         )
-        if not self.cfg.warmup_steps:
+        if not self.warmup_steps:
             return opt
-        warm = self.cfg.warmup_steps
+        warm = self.warmup_steps
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: min(1.0, (step + 1) / warm))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
+#: The key of rgbdman's own record in a checkpoint: the SHA-256 of its weights and of its settings.
+CHECKPOINT_RECORD = "rgbdman"
+
+
+def weights_sha256(state_dict: Mapping[str, Any]) -> str:
+    """SHA-256 of a state dict: every tensor's name, dtype, shape and bytes, in name order.
+
+    It does not depend on the device, the pickle or the zip layout of the file, so it
+    survives copying and re-saving; any changed byte of any tensor changes it.
+
+    Example:
+        >>> a = {"w": torch.zeros(2, 3), "b": torch.ones(3)}
+        >>> weights_sha256(a) == weights_sha256({"b": torch.ones(3), "w": torch.zeros(2, 3)})
+        True
+        >>> weights_sha256(a) == weights_sha256({"w": torch.zeros(3, 2), "b": torch.ones(3)})
+        False
+    """
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"state_dict entry {name!r} is a {type(t).__name__}, not a tensor")
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"{name}\0{str(t.dtype).removeprefix('torch.')}\0{list(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    return h.hexdigest()
+
+
+def _settings_sha256(hyper_parameters: Any) -> str:
+    text = json.dumps(hyper_parameters, sort_keys=True, default=str)  # tuples and lists hash alike
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def checkpoint_record(checkpoint: Mapping[str, Any]) -> dict[str, Any]:
+    """What :class:`AtomicCheckpointIO` stores under :data:`CHECKPOINT_RECORD` and every load verifies."""
+    return {
+        "format_version": 1,
+        "weights_sha256": weights_sha256(checkpoint["state_dict"]),
+        "hyper_parameters_sha256": _settings_sha256(checkpoint.get("hyper_parameters")),
+    }
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    return " ".join(text.split())[:limit]
+
+
+def read_checkpoint(path: PathLike) -> dict[str, Any]:
+    """A checkpoint's contents, read safely and verified.
+
+    ``torch.load(weights_only=True)``: tensors and plain data only, so a crafted
+    file cannot run code; then the SHA-256 of the weights (and of the settings)
+    recorded when the file was written is checked. Checkpoints of rgbdman
+    versions that recorded no digest load unverified.
+
+    Raises:
+        DataError: naming the file: missing, unreadable, holding other objects, or damaged.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(p, "checkpoint not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        text = str(e)
+        detail = text.split("WeightsUnpickler error:")[-1].split("Check the documentation of torch.load")[0]
+        if re.search(r"GLOBAL|unrecognized function|Can only (create|build)", detail):
+            found = re.search(r"GLOBAL ([\w.]+)", detail)
+            what = found.group(1) if found else _one_line(detail, 100)
+            raise DataError(
+                p,
+                f"refused: it holds Python objects ({what}) besides tensors and plain data, which could run code "
+                "when loaded; rgbdman reads checkpoints with torch.load(weights_only=True) only",
+            ) from None
+        raise DataError(p, f"not a readable rgbdman checkpoint (UnpicklingError: {_one_line(detail)})") from None
+    except Exception as e:  # torch raises many kinds on a damaged file
+        raise DataError(p, f"not a readable rgbdman checkpoint ({type(e).__name__}: {_one_line(str(e))})") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+        raise DataError(p, "not an rgbdman checkpoint (no state_dict)")
+    verify_checkpoint(ckpt, p)
+    return ckpt
+
+
+def verify_checkpoint(checkpoint: Mapping[str, Any], source: PathLike) -> bool:
+    """Check the weights (and settings) against the SHA-256 recorded in the checkpoint.
+
+    Returns False for a checkpoint without a record (written before rgbdman recorded one).
+
+    Raises:
+        DataError: naming ``source`` when a digest does not match.
+    """
+    record = checkpoint.get(CHECKPOINT_RECORD)
+    if record is None:
+        return False
+    if not isinstance(record, dict) or not isinstance(record.get("weights_sha256"), str):
+        raise DataError(source, f"its {CHECKPOINT_RECORD!r} record is damaged (no weights_sha256)")
+    try:
+        got = weights_sha256(checkpoint["state_dict"])
+    except TypeError as e:
+        raise DataError(source, f"damaged weights ({e})") from None
+    if got != record["weights_sha256"]:
+        raise DataError(
+            source,
+            f"damaged: the SHA-256 of its model weights is {got[:16]}..., not the {record['weights_sha256'][:16]}... "
+            "recorded when it was written; use another copy of the file",
+        )
+    want = record.get("hyper_parameters_sha256")
+    if want is not None and _settings_sha256(checkpoint.get("hyper_parameters")) != want:
+        raise DataError(
+            source, "damaged: its settings (hyper_parameters) differ from those recorded when it was written"
+        )
+    return True
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """Checkpoints go to a temporary file first and are renamed into place."""
+    """Checkpoints go to a temporary file first and are renamed into place; loads are safe and verified.
+
+    Every checkpoint written gets :func:`checkpoint_record` (the SHA-256 of its
+    weights); Lightning's resume (``trainer.fit(ckpt_path=...)``) reads through
+    :func:`read_checkpoint`, whatever ``weights_only`` it asks for.
+    """
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any = None) -> None:
+        checkpoint = {**checkpoint, CHECKPOINT_RECORD: checkpoint_record(checkpoint)}
         buf = io.BytesIO()
         torch.save(checkpoint, buf)
         with atomic_open(path) as f:
             f.write(buf.getvalue())
+
+    def load_checkpoint(self, path: Any, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        return read_checkpoint(path)  # always weights_only=True, on the CPU (Lightning moves it)
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """:func:`train` was stopped by SIGTERM or SIGINT.
+
+    ``checkpoint`` (``RUN/last.ckpt``, or None when no step had finished) holds
+    ``state``; ``train(..., resume=True)`` continues from it. A KeyboardInterrupt,
+    so code that stops on Ctrl-C stops on it too.
+    """
+
+    def __init__(self, signum: int, checkpoint: Path | None, state: str) -> None:
+        self.signum, self.checkpoint, self.state = int(signum), checkpoint, state
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+
+
+class _StopError(Exception):
+    """Raised inside Lightning's loop (which turns a KeyboardInterrupt into ``sys.exit(1)``); train() converts it."""
+
+
+class _LastCheckpoint(Checkpoint):
+    """Writes ``last.ckpt`` at every epoch end, and on SIGTERM / SIGINT after the step in progress, then stops.
+
+    Lightning 2.6's ``ModelCheckpoint(save_last=True)`` writes ``last`` only in the
+    epochs whose validation improved (a killed run would lose every epoch since), so
+    this callback writes it; being a :class:`Checkpoint`, it runs after ModelCheckpoint
+    and EarlyStopping, and its ``last.ckpt`` holds their state of the epoch.
+
+    Inside ``trainer.fit`` a signal only sets a flag, acted on at the next safe
+    point: the end of a training step (``last.ckpt`` is then the state after that
+    step), or, when it came during the epoch's last step or its validation, the end
+    of the epoch (after that epoch's ``last.ckpt``). Outside the loop (setting up,
+    scoring the test split) and on a second signal it stops at once. Lightning's
+    own SIGTERM handler is replaced (it would stop in the middle of a validation and
+    exit 0), except with DDP, where each rank follows Lightning's.
+    """
+
+    def __init__(self, last: Path) -> None:
+        self.last = last
+        self.signum: int | None = None
+        self.defer = False
+        self.state: str | None = None  # what last.ckpt holds, once this process wrote or resumed from it
+        self.distributed = False
+        self._previous: dict[int, Any] = {}
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers can only be set from the main thread
+        for s in (signal.SIGTERM, signal.SIGINT):
+            self._previous[s] = signal.getsignal(s)
+            signal.signal(s, self._handle)
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        first = self.signum is None
+        if first:
+            self.signum = signum
+        if not (self.defer and first):
+            raise _StopError()
+
+    def stop_if_asked(self) -> None:
+        if self.signum is not None:
+            raise _StopError()
+
+    def checkpoint_and_state(self) -> tuple[Path | None, str]:
+        if not self.last.is_file():
+            return None, "nothing: no training step had finished"
+        return self.last, self.state or "the state it was last saved in"
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.world_size > 1:  # DDP: Lightning's SIGTERM handling, and Ctrl-C as it was
+            self.distributed = True
+            if signal.SIGINT in self._previous:
+                signal.signal(signal.SIGINT, self._previous[signal.SIGINT])
+            return
+        if self._previous:  # Lightning registered its own SIGTERM handler (around ours) just before
+            signal.signal(signal.SIGTERM, self._handle)
+        if trainer.global_step > 0:
+            self.state = f"epoch {trainer.current_epoch} at global step {trainer.global_step} (as resumed)"
+        self.stop_if_asked()
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self.distributed:
+            self.stop_if_asked()  # last.ckpt, if any, is the current state
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if self.distributed or self.signum is None or batch_idx + 1 >= trainer.num_training_batches:
+            return  # the epoch's last step: its validation runs, then on_train_epoch_end
+        trainer.save_checkpoint(self.last)
+        self.state = (
+            f"epoch {trainer.current_epoch} after its step {batch_idx + 1} of {trainer.num_training_batches} "
+            f"(global step {trainer.global_step})"
+        )
+        raise _StopError()
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        trainer.save_checkpoint(self.last)
+        self.state = f"the end of epoch {trainer.current_epoch} (global step {trainer.global_step})"
+        if not self.distributed:
+            self.stop_if_asked()
 
 
 def append_metrics_row(path: Path, row: dict[str, Any]) -> None:
@@ -268,6 +537,7 @@ def _quiet_lightning() -> None:
         r".*LeafSpec.*",
         r".*log_every_n_steps.*",
         r".*does not have many workers.*",
+        r".*resuming from a checkpoint that ended before the epoch ended.*",  # a SIGTERM's last.ckpt (documented)
     ):
         warnings.filterwarnings("ignore", message=pattern)
 
@@ -286,14 +556,30 @@ def _check_dataset(dataset_dir: Path, modality: str) -> dict[str, Any]:
 
 
 def load_checkpoint(path: PathLike) -> DetectorModule:
-    """A trained detector from a checkpoint; a damaged file is a clear error."""
+    """A trained detector from a checkpoint (read by :func:`read_checkpoint`: safe and verified).
+
+    The DetectorModule is built from the checkpoint's settings (``hyper_parameters``)
+    and its weights loaded strictly; a damaged or foreign file is a clear error.
+    """
     p = Path(path)
-    if not p.is_file():
-        raise DataError(p, "checkpoint not found")
+    ckpt = read_checkpoint(p)
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict) or not isinstance(hp.get("config"), dict):
+        raise DataError(p, "not an rgbdman checkpoint (no hyper_parameters with a config)")
     try:
-        module = DetectorModule.load_from_checkpoint(str(p), map_location="cpu", weights_only=False)
-    except Exception as e:  # torch raises many kinds on a damaged file
-        raise DataError(p, f"not a readable rgbdman checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
+        module = DetectorModule(**hp)
+    except (TypeError, ValueError, KeyError) as e:
+        raise DataError(p, f"holds settings this rgbdman cannot build a detector from ({_one_line(str(e))})") from None
+    try:
+        module.load_state_dict(ckpt["state_dict"], strict=True)
+    except RuntimeError as e:
+        raise DataError(p, f"its weights do not fit the detector its settings describe ({_one_line(str(e))})") from None
+    record = ckpt.get(CHECKPOINT_RECORD)
+    module.checkpoint_info = {
+        "epoch": ckpt.get("epoch"),
+        "global_step": ckpt.get("global_step"),
+        "weights_sha256": record.get("weights_sha256") if isinstance(record, dict) else None,
+    }
     module.eval()
     return module
 
@@ -303,6 +589,41 @@ def check_compatible(module: DetectorModule, manifest: dict[str, Any], source: P
     names = class_names(manifest)
     if module.classes != names:
         raise DataError(source, f"the checkpoint's classes {module.classes} differ from the dataset's {names}")
+
+
+#: The lr warm-up takes at most this fraction of a run's steps (max_epochs x steps an epoch).
+WARMUP_MAX_FRACTION = 0.25
+
+
+def steps_per_epoch(n_images: int, config: TrainConfig, world_size: int = 1) -> int:
+    """Optimiser steps an epoch: batches of ``batch_size`` per device (the last one partial), then the limit."""
+    batches = math.ceil(math.ceil(n_images / max(world_size, 1)) / config.batch_size)
+    limit = config.limit_train_batches
+    if isinstance(limit, float):
+        return max(1, int(batches * limit)) if batches else 0
+    return min(batches, int(limit))
+
+
+def effective_warmup_steps(config: TrainConfig, steps_an_epoch: int) -> int:
+    """The config's warm-up, capped at :data:`WARMUP_MAX_FRACTION` of the run's steps (at least 1 step).
+
+    The cpu preset's 100 steps are 1/11 of its 6 epochs on the paper's twin (190
+    steps an epoch), but would never end on a small dataset (12 steps in all).
+
+    Example:
+        >>> effective_warmup_steps(PRESETS["cpu"].replace(max_epochs=2), 6)
+        3
+        >>> effective_warmup_steps(PRESETS["cpu"], 190)
+        100
+    """
+    if config.warmup_steps <= 0:
+        return 0
+    total = config.max_epochs * steps_an_epoch
+    return max(1, min(config.warmup_steps, int(total * WARMUP_MAX_FRACTION)))
+
+
+def _local_rank() -> int:
+    return int(os.environ.get("LOCAL_RANK", "0") or 0)
 
 
 def train(
@@ -320,8 +641,15 @@ def train(
 
     ``callbacks`` are extra Lightning callbacks (e.g. to watch or stop a run).
 
+    SIGTERM and SIGINT (in the main thread) stop it cleanly: the training step in
+    progress finishes, ``RUN/last.ckpt`` is written (the state after that step;
+    after the epoch's validation if it was the epoch's last step or the signal
+    came during validation) and :class:`TrainingInterrupted` is raised;
+    ``resume=True`` continues. A second signal stops at once.
+
     Raises:
         DataError: a bad dataset, or a run folder that holds another run (without ``resume``).
+        TrainingInterrupted: SIGTERM or SIGINT.
     """
     _quiet_lightning()
     ds_dir, run = Path(dataset_dir), Path(run_dir)
@@ -349,39 +677,70 @@ def train(
         if not resume and last.exists():
             raise DataError(run, "holds an unfinished run; pass --resume to continue it")
     run.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg_path, record)
+    if _local_rank() == 0:
+        remove_stale_temporaries(run)  # what a kill -9 left half-written (.last.ckpt.*.tmp, ...)
+    stopper = _LastCheckpoint(last)
+    stopper.install()
+    try:
+        return _train(ds_dir, run, config, manifest, record, resume, progress, accelerator, devices, callbacks, stopper)
+    except BaseException as e:
+        if stopper.signum is None or isinstance(e, TrainingInterrupted):
+            raise
+        # our stop, or what the signal caused on its way (Lightning's SIGTERMException, a worker's exit)
+        ckpt, state = stopper.checkpoint_and_state()
+        raise TrainingInterrupted(stopper.signum, ckpt, state) from None
+    finally:
+        stopper.restore()
 
+
+def _train(
+    ds_dir: Path,
+    run: Path,
+    config: TrainConfig,
+    manifest: dict[str, Any],
+    record: dict[str, Any],
+    resume: bool,
+    progress: bool,
+    accelerator: str,
+    devices: int | str,
+    callbacks: Sequence[Callback],
+    stopper: _LastCheckpoint,
+) -> dict[str, Any]:
+    last = run / "last.ckpt"
     L.seed_everything(config.seed, workers=True, verbose=False)
     torch.set_flush_denormal(True)
     camera = manifest.get("calibration", {}).get("camera", {})
     module = DetectorModule(
         dataclasses.asdict(config),
-        len(names),
-        names,
-        mean,
-        std,
+        len(record["classes"]),
+        record["classes"],
+        record["image_mean"],
+        record["image_std"],
         depth_range_m=[float(manifest["depth"]["d_min_m"]), float(manifest["depth"]["d_max_m"])],
         image_size_px=[int(camera["width"]), int(camera["height"])] if "width" in camera else None,
+        depth_fill=manifest["depth"].get("fill"),
+        pretrained=config.pretrained,
     )
+    module.hparams["pretrained"] = False  # the weights are in the checkpoint: rebuilding needs no wheel
     module.metrics_csv = run / "metrics.csv"
     if config.init_weights:
         sd = torch.load(config.init_weights, map_location="cpu", weights_only=True)
         load_init_weights(module.model, sd, config.modality)
-    train_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True)
+    train_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True, seed=config.seed)
     val_ds = FusedDetectionDataset(ds_dir, "val", config.modality)
     loader_kw: dict[str, Any] = {
         "collate_fn": collate,
         "num_workers": config.num_workers,
         "persistent_workers": config.num_workers > 0,
     }
-    train_dl = DataLoader(
-        train_ds,
-        batch_size=config.batch_size,
-        shuffle=True,
-        drop_last=False,
-        generator=torch.Generator().manual_seed(config.seed),
-        **loader_kw,
+    # (epoch, index) pairs carry the epoch into worker processes: the same seed gives every modality the
+    # same batches and augmentation (docs/experiments.md); the epoch is read when its iterator is made
+    sampler = EpochSampler(
+        len(train_ds),
+        seed=config.seed,
+        epoch_fn=lambda: trainer.fit_loop.epoch_progress.current.processed,  # type: ignore[attr-defined]
     )
+    train_dl = DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, drop_last=False, **loader_kw)
     val_dl = DataLoader(val_ds, batch_size=config.batch_size, **loader_kw)
     ckpt = ModelCheckpoint(
         dirpath=run,
@@ -389,14 +748,19 @@ def train(
         monitor="val_map_50",
         mode="max",
         save_top_k=1,
-        save_last=True,
+        save_last=False,  # _LastCheckpoint writes last.ckpt, every epoch
         enable_version_counter=False,
     )
     trainer = L.Trainer(
         max_epochs=config.max_epochs,
         accelerator=accelerator,
         devices=devices,
-        callbacks=[ckpt, EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience), *callbacks],
+        callbacks=[
+            ckpt,
+            EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience),
+            stopper,
+            *callbacks,
+        ],
         plugins=[AtomicCheckpointIO()],
         logger=CSVLogger(run, name="logs"),
         enable_progress_bar=progress,
@@ -406,7 +770,31 @@ def train(
         deterministic=True,
         limit_train_batches=config.limit_train_batches,
     )
-    trainer.fit(module, train_dl, val_dl, ckpt_path=str(last) if resume and last.exists() else None)
+    steps = steps_per_epoch(len(train_ds), config, trainer.world_size)
+    module.warmup_steps = effective_warmup_steps(config, steps)
+    record = {**record, "steps_per_epoch": steps, "warmup_steps_effective": module.warmup_steps}
+    atomic_write_json(run / "config.json", record)
+    if config.warmup_steps and trainer.global_rank == 0:
+        capped = module.warmup_steps < config.warmup_steps
+        print(
+            f"lr warm-up: {module.warmup_steps} steps of {config.max_epochs * steps} "
+            f"({config.max_epochs} epochs x {steps} steps)"
+            + (
+                f"; --warmup-steps {config.warmup_steps} capped at 1/{round(1 / WARMUP_MAX_FRACTION)} of the run"
+                if capped
+                else ""
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
+    stopper.defer = True
+    try:
+        trainer.fit(
+            module, train_dl, val_dl, ckpt_path=str(last) if resume and last.exists() else None, weights_only=True
+        )
+    finally:
+        stopper.defer = False
+    stopper.stop_if_asked()  # a signal while Lightning tore down: last.ckpt is the end of training
     if trainer.global_rank != 0:
         return {}
     return evaluate_run(run, split="test", dataset_dir=ds_dir)
@@ -426,24 +814,125 @@ def predict(
     return preds, targets
 
 
+def xyxy_to_coco(box: Sequence[float]) -> list[float]:
+    """``[x1, y1, x2, y2]`` to COCO ``[x, y, w, h]`` (pixels): the inverse of :func:`rgbdman.loader.coco_to_xyxy`.
+
+    Example:
+        >>> xyxy_to_coco([10.0, 20.0, 15.0, 28.0])
+        [10.0, 20.0, 5.0, 8.0]
+    """
+    x1, y1, x2, y2 = (float(v) for v in box)
+    return [x1, y1, x2 - x1, y2 - y1]
+
+
+def coco_results(preds: Sequence[Any], targets: Sequence[Any], manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
+
+    ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
+    dataset's COCO category id of the model's label; every detection, no threshold.
+    """
+    category_of = {label: cat for cat, label in label_map(manifest).items()}
+    out: list[dict[str, Any]] = []
+    for p, t in zip(preds, targets, strict=True):
+        image_id = int(t["image_id"])
+        for box, label, score in zip(p["boxes"].tolist(), p["labels"].tolist(), p["scores"].tolist(), strict=True):
+            out.append(
+                {
+                    "image_id": image_id,
+                    "category_id": category_of[int(label)],
+                    "bbox": xyxy_to_coco(box),
+                    "score": float(score),
+                }
+            )
+    return out
+
+
+def evaluation_outputs(
+    run_dir: PathLike,
+    *,
+    split: str = "test",
+    checkpoint: PathLike | None = None,
+    dataset_dir: PathLike | None = None,
+    out: PathLike | None = None,
+) -> tuple[Path, Path]:
+    """Where :func:`evaluate_run` writes its metrics and its detections.
+
+    The run's own record, ``RUN/<split>_metrics.json`` and ``RUN/<split>_predictions.json``,
+    is for the run's ``best.ckpt`` on the run's dataset only. Any other checkpoint or
+    dataset goes to ``out`` or, by default, beside the checkpoint:
+    ``<checkpoint stem>_<split>_metrics.json`` and ``..._predictions.json``. The
+    detections always sit beside the metrics file (``X_metrics.json`` -> ``X_predictions.json``).
+    """
+    run = Path(run_dir)
+    ckpt = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
+    if out is not None:
+        metrics = Path(out)
+    elif _is_run_record(run, ckpt, dataset_dir):
+        metrics = run / f"{split}_metrics.json"
+    else:
+        metrics = ckpt.with_name(f"{ckpt.stem}_{split}_metrics.json")
+    stem = metrics.name.removesuffix(".json").removesuffix("_metrics")
+    return metrics, metrics.with_name(f"{stem}_predictions.json")
+
+
+def _is_run_record(run: Path, checkpoint: Path, dataset_dir: PathLike | None) -> bool:
+    """Is this the evaluation the run records (its best.ckpt on its own dataset)?"""
+    if checkpoint.resolve() != (run / "best.ckpt").resolve():
+        return False
+    if dataset_dir is None:
+        return True
+    return Path(dataset_dir).resolve() == Path(read_json(run / "config.json")["dataset"]).resolve()
+
+
 def evaluate_run(
-    run_dir: PathLike, *, split: str = "test", dataset_dir: PathLike | None = None, checkpoint: str = "best.ckpt"
+    run_dir: PathLike,
+    *,
+    split: str = "test",
+    dataset_dir: PathLike | None = None,
+    checkpoint: PathLike | None = None,
+    out: PathLike | None = None,
 ) -> dict[str, Any]:
-    """Score a run's checkpoint on a split; writes ``RUN/<split>_metrics.json``."""
+    """Score a checkpoint on a split of the run's dataset (or ``dataset_dir``); write metrics and detections.
+
+    ``checkpoint`` defaults to ``RUN/best.ckpt``; a relative path is relative to the
+    working directory. Where the files go: :func:`evaluation_outputs` (the run's
+    ``RUN/test_metrics.json`` is only ever written for its own best checkpoint and dataset).
+    The detections are a COCO results list (:func:`coco_results`), written atomically.
+    """
     run = Path(run_dir)
     record = read_json(run / "config.json")
     ds_dir = Path(dataset_dir or record["dataset"])
     manifest = load_manifest(ds_dir)
-    ckpt_path = run / checkpoint
+    ckpt_path = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
+    if not ckpt_path.is_file() and not ckpt_path.is_absolute() and (run / ckpt_path).is_file():
+        raise DataError(
+            ckpt_path,
+            f"checkpoint not found (paths are relative to the working directory: did you mean {run / ckpt_path}?)",
+        )
+    own = _is_run_record(run, ckpt_path, dataset_dir)
+    metrics_path, predictions_path = evaluation_outputs(
+        run, split=split, checkpoint=ckpt_path, dataset_dir=dataset_dir, out=out
+    )
     module = load_checkpoint(ckpt_path)
     check_compatible(module, manifest, ckpt_path)
     ds = FusedDetectionDataset(ds_dir, split, module.cfg.modality)
     preds, targets = predict(module, ds)
     metrics = detection_metrics(preds, targets, class_names=module.classes, score_threshold=module.cfg.score_threshold)
+    info = module.checkpoint_info or {}
     metrics.update(
-        {"split": split, "checkpoint": checkpoint, "modality": module.cfg.modality, "best_epoch": _best_epoch(run)}
+        {
+            "split": split,
+            "checkpoint": "best.ckpt" if own else str(ckpt_path.resolve()),
+            "modality": module.cfg.modality,
+            "best_epoch": _best_epoch(run) if own else None,
+            "checkpoint_epoch": info.get("epoch"),
+            "weights_sha256": info.get("weights_sha256"),
+            "dataset": str(ds_dir.resolve()),
+            "predictions": predictions_path.name,
+        }
     )
-    atomic_write_json(run / f"{split}_metrics.json", metrics)
+    atomic_write_json(predictions_path, coco_results(preds, targets, manifest))
+    atomic_write_json(metrics_path, metrics)
     return metrics
 
 

@@ -1,0 +1,692 @@
+"""Statistics of an experiment: paired comparisons of variants with confidence intervals (``EXP/summary.json``).
+
+The question the paper left open: is RGB-D really better than RGB, given that
+both the seeds (training noise) and the few test images (test-set noise) vary?
+
+Method: a **paired two-level bootstrap**. Every run of a variant is paired with
+the run of the same seed of the other variant (the paired design of
+``rgbdman.loader`` / ``rgbdman.model``: same images, augmentation draws and
+initial weights). One bootstrap replicate draws the seeds with replacement and,
+once, the test images with replacement; every drawn seed's runs of both
+variants are scored on that same multiset of images, and the replicate is the
+mean over the drawn seeds of ``metric(a) - metric(b)``. The image draw is shared
+by the seeds because every seed is tested on the same images (seeds and images
+are crossed, not nested): an independent image draw per seed would average the
+test-set noise away over the seeds and give too narrow an interval.
+
+* ``diff``: the mean over the paired seeds of ``metric(a) - metric(b)`` on all test images;
+* ``ci95``: the 2.5 / 97.5 percentiles of the replicates;
+* ``p``: two-sided bootstrap p, ``min(1, 2 min((1 + #{d* <= 0}), (1 + #{d* >= 0})) / (B + 1))``;
+* ``p_holm``: Holm's step-down correction over all comparisons of one summary;
+* ``t_test``: beside it, the paired t-test over seeds (``scipy.stats.ttest_rel``) with >= 3 seeds.
+
+Runs without ``test_predictions.json`` (experiments older than it) can only be
+compared at the seed level: the paired t-test over seeds gives ``diff``, its
+t-interval and ``p`` (``method`` says so; ``n_images`` is None).
+
+Speed: the metrics are recomputed for every replicate, so they are computed
+here in numpy, not with torchmetrics. Matching is per image, so it is done once
+(:func:`match_run`): for every detection, its score and whether it is a true
+positive at IoU 0.5 under COCO's greedy matching within its image. A replicate
+is then an image weight vector (how often each image was drawn): the detections
+keep their precomputed order and flags and each counts ``weight`` times, so an
+AP is a weighted cumulative sum (:func:`map_50`), equal to recomputing it on the
+explicit list of drawn images (a twice-drawn image counts twice).
+
+:func:`map_50` is what :func:`rgbdman.evaluation.detection_metrics` reports
+(torchmetrics, faster-coco-eval back end): per class, COCO's 101-point
+interpolated AP at IoU 0.5 over the first 100 detections of each image (by
+score), the mean over the classes that have ground truth. Crowd annotations are
+dropped, as the loader drops them from the targets that training scores.
+:func:`mean_precision` is evaluation's Mean Precision (detections scoring >= the
+run's threshold). Exact ties of scores are broken by image order (torchmetrics
+may order them otherwise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rgbdman.capture import PathLike
+from rgbdman.dataset import load_manifest
+from rgbdman.files import DataError, atomic_write_json, read_json
+
+VARIANTS = ("rgb", "depth", "rgbd")
+METRICS = ("map_50", "mean_precision")
+#: (a, b) pairs compared, a - b: every variant against RGB, and RGB-D against Depth
+PAIRS = (("depth", "rgb"), ("rgbd", "rgb"), ("rgbd", "depth"))
+MAX_DETECTIONS = 100  # per image and class, COCO's maxDets[-1]
+IOU_THRESHOLD = 0.5
+SUMMARY_FORMAT = "rgbdman.summary"
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """One split's non-crowd ground truth: ``boxes[i]`` of image ``image_ids[i]`` as ``(category_id, [x, y, w, h])``."""
+
+    image_ids: list[int]
+    boxes: list[list[tuple[int, list[float]]]]
+
+
+@dataclass(frozen=True)
+class MatchTable:
+    """One run's detections on one split, matched once, in the compact form the bootstrap needs.
+
+    ``classes``: the COCO category ids seen (ground truth or detections), sorted; ``n_gt``:
+    ``[n_images, n_classes]`` ground-truth boxes. AP uses the first 100 detections of each image
+    and class by score, ordered by class, then score (descending), then image. Of that list only
+    the true positives (TP) are kept, with what AP needs between them: ``tp_image [T]`` (image index
+    of each TP, class ``k``'s between ``tp_start[k]`` and ``tp_start[k + 1]``) and ``fp_before``, a
+    sparse ``[n_images, T]`` count of each image's false positives (FP) since the previous TP of that
+    class. FPs after a class's last TP are dropped: they never change an AP (the precision envelope
+    is a maximum to the right, and recall does not grow after them). Mean Precision (score >=
+    ``score_threshold``, no cap): ``mp_n`` and ``mp_tp``, ``[n_images, n_classes]`` detections and TPs.
+    """
+
+    image_ids: list[int]
+    classes: list[int]
+    n_gt: IntArray
+    tp_image: IntArray
+    tp_start: IntArray
+    fp_before: Any  # scipy.sparse.csr_matrix [n_images, T]
+    mp_n: IntArray
+    mp_tp: IntArray
+    score_threshold: float
+
+    @property
+    def n_images(self) -> int:
+        return len(self.image_ids)
+
+
+def read_ground_truth(dataset_dir: PathLike, split: str = "test") -> GroundTruth:
+    """The split's COCO file (``DATASET/<manifest splits[split] annotations>``), crowd boxes dropped (as the loader)."""
+    root = Path(dataset_dir)
+    manifest = load_manifest(root)
+    if split not in manifest["splits"]:
+        raise ValueError(f"split must be one of {sorted(manifest['splits'])}, got {split!r}")
+    coco = read_json(root / manifest["splits"][split]["annotations"])
+    return ground_truth_from_coco(coco)
+
+
+def ground_truth_from_coco(coco: dict[str, Any]) -> GroundTruth:
+    """:class:`GroundTruth` of a COCO dict: images in id order, crowd annotations dropped.
+
+    Example:
+        >>> gt = ground_truth_from_coco({"images": [{"id": 7}, {"id": 3}], "annotations": [
+        ...     {"image_id": 7, "category_id": 1, "bbox": [0, 0, 4, 4]},
+        ...     {"image_id": 7, "category_id": 1, "bbox": [9, 9, 4, 4], "iscrowd": 1}]})
+        >>> gt.image_ids, gt.boxes
+        ([3, 7], [[], [(1, [0.0, 0.0, 4.0, 4.0])]])
+    """
+    ids = sorted(int(im["id"]) for im in coco["images"])
+    index = {image_id: i for i, image_id in enumerate(ids)}
+    boxes: list[list[tuple[int, list[float]]]] = [[] for _ in ids]
+    for a in coco["annotations"]:
+        if not a.get("iscrowd", 0):
+            boxes[index[int(a["image_id"])]].append((int(a["category_id"]), [float(v) for v in a["bbox"]]))
+    return GroundTruth(ids, boxes)
+
+
+def _iou_xywh(d: FloatArray, g: FloatArray) -> FloatArray:
+    """IoU ``[len(d), len(g)]`` of ``[x, y, w, h]`` boxes, as COCO computes it (pixel edges, no +1)."""
+    d_lo, d_hi = d[:, None, :2], d[:, None, :2] + d[:, None, 2:]  # [len(d), 1, 2] corners
+    g_lo, g_hi = g[None, :, :2], g[None, :, :2] + g[None, :, 2:]
+    iw, ih = np.moveaxis(np.minimum(d_hi, g_hi) - np.maximum(d_lo, g_lo), -1, 0)
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    union = (d[:, 2] * d[:, 3])[:, None] + (g[:, 2] * g[:, 3])[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def _greedy_tp(d: FloatArray, g: FloatArray) -> NDArray[np.bool_]:
+    """COCO's matching of detections ``d`` (sorted by score, descending) to ground truth ``g`` of one image and class.
+
+    Each detection takes the unmatched ground-truth box of highest IoU >= 0.5 (ties: the later box).
+    """
+    tp = np.zeros(len(d), dtype=bool)
+    if not len(d) or not len(g):
+        return tp
+    ious = _iou_xywh(d, g)
+    free = np.ones(len(g), dtype=bool)
+    for k in range(len(d)):
+        cand = np.where(free, ious[k], -1.0)
+        j = len(g) - 1 - int(np.argmax(cand[::-1]))
+        if cand[j] >= IOU_THRESHOLD:
+            free[j] = False
+            tp[k] = True
+    return tp
+
+
+def match_run(gt: GroundTruth, predictions: Sequence[dict[str, Any]], *, score_threshold: float = 0.5) -> MatchTable:
+    """Match a run's detections (COCO results: image_id, category_id, bbox xywh, score) to ``gt`` once.
+
+    Raises:
+        ValueError: a detection of an image that is not in ``gt``.
+    """
+    index = {image_id: i for i, image_id in enumerate(gt.image_ids)}
+    dets: dict[tuple[int, int], list[tuple[float, list[float]]]] = {}
+    for p in predictions:
+        image_id = int(p["image_id"])
+        if image_id not in index:
+            raise ValueError(f"a detection of image {image_id}, which is not in the split's annotations")
+        dets.setdefault((index[image_id], int(p["category_id"])), []).append(
+            (float(p["score"]), [float(v) for v in p["bbox"]])
+        )
+    gts: dict[tuple[int, int], list[list[float]]] = {}
+    for i, image_boxes in enumerate(gt.boxes):
+        for cat, box in image_boxes:
+            gts.setdefault((i, cat), []).append(box)
+    classes = sorted({c for _, c in dets} | {c for _, c in gts})
+    col = {c: k for k, c in enumerate(classes)}
+    n_gt = np.zeros((len(gt.image_ids), len(classes)), dtype=np.int64)
+    for (i, c), gt_boxes in gts.items():
+        n_gt[i, col[c]] = len(gt_boxes)
+    # per (class, image): scores, tp flags, ranks; then one stable sort per class by descending score
+    rows: list[tuple[int, int, int, float, bool]] = []  # class index, image, rank in image, score, tp
+    for (i, c), items in sorted(dets.items()):
+        scores = np.array([s for s, _ in items])
+        order = np.argsort(-scores, kind="mergesort")
+        det_boxes = np.array([items[k][1] for k in order], dtype=np.float64).reshape(-1, 4)
+        tp = _greedy_tp(det_boxes, np.array(gts.get((i, c), []), dtype=np.float64).reshape(-1, 4))
+        rows += [(col[c], i, r, float(scores[k]), bool(tp[r])) for r, k in enumerate(order)]
+    from scipy import sparse
+
+    cls = np.array([r[0] for r in rows], dtype=np.int64)
+    img = np.array([r[1] for r in rows], dtype=np.int64)
+    rank = np.array([r[2] for r in rows], dtype=np.int64)
+    score = np.array([r[3] for r in rows], dtype=np.float64)
+    tps = np.array([r[4] for r in rows], dtype=bool)
+    n_img, n_cls = len(gt.image_ids), len(classes)
+    ap = np.flatnonzero(rank < MAX_DETECTIONS)
+    ap = ap[np.lexsort((rank[ap], img[ap], -score[ap], cls[ap]))]
+    a_cls, a_img, a_tp = cls[ap], img[ap], tps[ap]
+    tp_pos = np.flatnonzero(a_tp)
+    n_tp = len(tp_pos)
+    nxt = np.cumsum(a_tp) - a_tp  # for each position, the index of the next TP (in the whole list)
+    fp = np.flatnonzero(~a_tp & (nxt < n_tp))
+    fp = fp[a_cls[tp_pos[np.minimum(nxt[fp], max(n_tp - 1, 0))]] == a_cls[fp]] if n_tp else fp[:0]
+    fp_before = sparse.csr_matrix(
+        (np.ones(len(fp)), (a_img[fp], nxt[fp])), shape=(n_img, n_tp), dtype=np.float64
+    )  # duplicate entries add up
+    mp = score >= score_threshold
+    mp_n = np.zeros((n_img, n_cls), dtype=np.int64)
+    mp_tp = np.zeros((n_img, n_cls), dtype=np.int64)
+    np.add.at(mp_n, (img[mp], cls[mp]), 1)
+    np.add.at(mp_tp, (img[mp & tps], cls[mp & tps]), 1)
+    return MatchTable(
+        image_ids=list(gt.image_ids),
+        classes=classes,
+        n_gt=n_gt,
+        tp_image=a_img[tp_pos],
+        tp_start=np.searchsorted(a_cls[tp_pos], np.arange(n_cls + 1)).astype(np.int64),
+        fp_before=fp_before,
+        mp_n=mp_n,
+        mp_tp=mp_tp,
+        score_threshold=float(score_threshold),
+    )
+
+
+@functools.cache
+def recall_thresholds() -> FloatArray:
+    """COCO's 101 recall thresholds 0, 0.01, ..., 1 as torchmetrics passes them: ``torch.linspace``'s float32 values.
+
+    They are not the float64 ``np.linspace(0, 1, 101)`` of pycocotools: a recall of exactly
+    k / n (e.g. 1 / 25 = 0.04) lies above the float32 threshold 0.0399999991 and below the
+    float64 one, which changes the AP by up to 1 / 101 of a precision step.
+    """
+    import torch
+
+    return np.asarray(torch.linspace(0.0, 1.0, 101).tolist(), dtype=np.float64)
+
+
+def _weights(table: MatchTable, weights: FloatArray | None) -> FloatArray:
+    """``weights`` as ``[rows, n_images]`` (one row when given ``[n_images]`` or None = every image once)."""
+    if weights is None:
+        return np.ones((1, table.n_images))
+    w = np.asarray(weights, dtype=np.float64)
+    w = w[None] if w.ndim == 1 else w
+    if w.ndim != 2 or w.shape[1] != table.n_images:
+        raise ValueError(f"weights must have one value per image ({table.n_images}), got shape {w.shape}")
+    return w
+
+
+def _min_true_positives(npig: FloatArray, thresholds: FloatArray) -> FloatArray:
+    """Per row and threshold the least whole ``k >= 0`` with ``k / npig >= threshold``, in float64 as COCO divides."""
+    k = np.ceil(thresholds[None, :] * npig[:, None])
+    n = npig[:, None]
+    k = np.where((k >= 1) & ((k - 1) / n >= thresholds[None, :]), k - 1, k)
+    return np.where(k / n < thresholds[None, :], k + 1, k)
+
+
+def _segment_cumsum(x: FloatArray, start: IntArray) -> FloatArray:
+    """Cumulative sums along axis 1 that restart at every ``start[k]`` (segments ``start[k]:start[k + 1]``)."""
+    cum = np.cumsum(x, axis=1)
+    pad = np.concatenate([np.zeros((len(x), 1)), cum], axis=1)
+    return cum - np.repeat(pad[:, start[:-1]], np.diff(start), axis=1)
+
+
+def ap_50_rows(table: MatchTable, weights: FloatArray | None = None) -> FloatArray:
+    """COCO AP@0.5 ``[rows, n_classes]`` for each row of image weights ``[rows, n_images]`` (NaN: no ground truth).
+
+    Weights are counts (whole numbers): how often each image is in the sample. Per class: the
+    precision after each TP (TPs and FPs counted with their image's weight), its running maximum
+    from the right; the mean over the 101 recall thresholds of that envelope at the first TP whose
+    recall reaches the threshold (0 past the last). The search is on whole TP counts: exact.
+    """
+    w = _weights(table, weights)
+    rows, n_cls = w.shape[0], len(table.classes)
+    thr = recall_thresholds()
+    npig = w @ table.n_gt  # [rows, classes]
+    out = np.full((rows, n_cls), np.nan)
+    ctp = _segment_cumsum(w[:, table.tp_image], table.tp_start)  # [rows, T]
+    cfp = _segment_cumsum(np.asarray((table.fp_before.T @ w.T).T), table.tp_start)
+    for k in range(n_cls):
+        has = npig[:, k] > 0
+        if not has.any():
+            continue
+        s, e = int(table.tp_start[k]), int(table.tp_start[k + 1])
+        if e == s:
+            out[has, k] = 0.0
+            continue
+        tp, n = ctp[:, s:e], ctp[:, s:e] + cfp[:, s:e]
+        pr = np.divide(tp, n, out=np.zeros_like(n), where=n > 0)  # faster-coco-eval's (no pycocotools eps)
+        env = np.maximum.accumulate(pr[:, ::-1], axis=1)[:, ::-1]
+        need = _min_true_positives(np.where(has, npig[:, k], 1.0), thr)  # [rows, 101]
+        # the first TP whose count reaches `need`: one search over all rows, kept apart by row offsets
+        seg, big = e - s, float(npig[:, k].max() + 2)
+        offs = big * np.arange(rows, dtype=np.float64)[:, None]
+        idx = np.searchsorted((tp + offs).ravel(), (need + offs).ravel(), side="left").reshape(rows, -1)
+        idx -= (np.arange(rows) * seg)[:, None]
+        q = np.where(idx < seg, np.take_along_axis(env, np.minimum(idx, seg - 1), axis=1), 0.0)
+        out[has, k] = q[has].mean(axis=1)
+    return out
+
+
+def ap_50_per_class(table: MatchTable, weights: FloatArray | None = None) -> dict[int, float]:
+    """COCO AP@0.5 (101-point) per category id with ground truth, each image counted ``weights[i]`` times."""
+    ap = ap_50_rows(table, weights)[0]
+    return {c: float(v) for c, v in zip(table.classes, ap, strict=True) if not np.isnan(v)}
+
+
+def map_50_rows(table: MatchTable, weights: FloatArray | None = None) -> FloatArray:
+    """mAP@0.5 ``[rows]``: the mean AP over the classes with ground truth (0 where none has)."""
+    ap = ap_50_rows(table, weights)
+    valid = ~np.isnan(ap)
+    count = valid.sum(axis=1)
+    return np.divide(np.where(valid, ap, 0.0).sum(axis=1), count, out=np.zeros(len(ap)), where=count > 0)
+
+
+def map_50(table: MatchTable, weights: FloatArray | None = None) -> float:
+    """mAP@0.5 as :func:`rgbdman.evaluation.detection_metrics` reports it, images weighted by ``weights``.
+
+    Example (one image, one box found, a false positive above it: AP 0.5):
+        >>> gt = GroundTruth([1], [[(3, [0.0, 0.0, 10.0, 10.0])]])
+        >>> t = match_run(gt, [{"image_id": 1, "category_id": 3, "bbox": [0, 0, 10, 10], "score": 0.8},
+        ...                    {"image_id": 1, "category_id": 3, "bbox": [50, 50, 10, 10], "score": 0.9}])
+        >>> map_50(t), mean_precision(t)
+        (0.5, 0.5)
+    """
+    return float(map_50_rows(table, weights)[0])
+
+
+def mean_precision_rows(table: MatchTable, weights: FloatArray | None = None) -> FloatArray:
+    """Mean Precision ``[rows]`` for each row of image weights (see :func:`mean_precision`)."""
+    w = _weights(table, weights)
+    n, tp = w @ table.mp_n, w @ table.mp_tp
+    present = ((w @ table.n_gt) > 0) | (n > 0)
+    prec = np.divide(tp, n, out=np.zeros_like(n), where=n > 0)
+    count = present.sum(axis=1)
+    return np.divide(np.where(present, prec, 0.0).sum(axis=1), count, out=np.zeros(len(w)), where=count > 0)
+
+
+def mean_precision(table: MatchTable, weights: FloatArray | None = None) -> float:
+    """Mean Precision as :func:`rgbdman.evaluation.mean_precision` computes it, images weighted by ``weights``."""
+    return float(mean_precision_rows(table, weights)[0])
+
+
+METRIC_FUNCTIONS = {"map_50": map_50, "mean_precision": mean_precision}
+METRIC_ROWS = {"map_50": map_50_rows, "mean_precision": mean_precision_rows}
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """``a - b`` of one metric, paired by seed (``summary.json``'s ``comparisons``)."""
+
+    a: str
+    b: str
+    metric: str
+    diff: float
+    ci95: tuple[float, float] | None
+    p: float | None
+    method: str
+    n_seeds: int
+    n_images: int | None
+    seeds: list[int]
+    t_test: dict[str, float | None] | None
+    p_holm: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "a": self.a,
+            "b": self.b,
+            "metric": self.metric,
+            "diff": self.diff,
+            "ci95": list(self.ci95) if self.ci95 is not None else None,
+            "p": self.p,
+            "p_holm": self.p_holm,
+            "method": self.method,
+            "n_seeds": self.n_seeds,
+            "n_images": self.n_images,
+            "seeds": self.seeds,
+            "t_test": self.t_test,
+        }
+
+
+def draw_replicates(n_seeds: int, n_images: int, samples: int, rng_seed: int) -> tuple[IntArray, FloatArray]:
+    """The bootstrap draws: ``seed_counts [samples, n_seeds]`` and ``image_weights [samples, n_images]``.
+
+    Each replicate draws ``n_seeds`` seeds and ``n_images`` images with replacement; a count is how
+    often each was drawn. The same arguments give the same draws.
+
+    Example:
+        >>> c, w = draw_replicates(3, 5, 2, 0)
+        >>> c.sum(axis=1).tolist(), w.sum(axis=1).tolist()
+        ([3, 3], [5.0, 5.0])
+    """
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    rng = np.random.default_rng(rng_seed)
+    seeds = rng.integers(0, n_seeds, (samples, n_seeds))
+    images = rng.integers(0, n_images, (samples, n_images))
+    counts = np.stack([np.bincount(r, minlength=n_seeds) for r in seeds]).astype(np.int64)
+    weights = np.stack([np.bincount(r, minlength=n_images) for r in images]).astype(np.float64)
+    return counts, weights
+
+
+def replicate_values(table: MatchTable, image_weights: FloatArray, metric: str, *, chunk: int = 250) -> FloatArray:
+    """``metric`` of one run under every row of ``image_weights`` ``[samples, n_images]`` -> ``[samples]``."""
+    fn = METRIC_ROWS[metric]
+    return np.concatenate([fn(table, image_weights[i : i + chunk]) for i in range(0, len(image_weights), chunk)])
+
+
+def paired_bootstrap(
+    a: Sequence[MatchTable],
+    b: Sequence[MatchTable],
+    *,
+    metric: str = "map_50",
+    samples: int = 1000,
+    rng_seed: int = 0,
+    cache: dict[tuple[Any, ...], FloatArray] | None = None,
+) -> tuple[float, tuple[float, float], float, FloatArray]:
+    """The paired two-level bootstrap of ``metric(a) - metric(b)`` (module docstring).
+
+    Args:
+        a, b: the runs of the paired seeds, ``a[k]`` and ``b[k]`` of the same seed, all on the same images.
+        metric: "map_50" or "mean_precision".
+        samples: bootstrap replicates; ``rng_seed`` fixes them (a report is reproducible).
+        cache: reuse a run's replicate values between comparisons of the same draws (keyed by the run's id).
+
+    Returns:
+        ``(diff, (ci_low, ci_high), p, replicates)``; replicate ``r`` is
+        ``sum_k count[r, k] (metric(a[k], w_r) - metric(b[k], w_r)) / n_seeds``.
+    """
+    if len(a) != len(b) or not a:
+        raise ValueError(f"need the same number (>= 1) of runs of a and b, got {len(a)} and {len(b)}")
+    if any(t.image_ids != a[0].image_ids for t in (*a, *b)):
+        raise ValueError("the runs were tested on different images")
+    fn = METRIC_FUNCTIONS[metric]
+    s, n = len(a), a[0].n_images
+    diff = float(np.mean([fn(x) - fn(y) for x, y in zip(a, b, strict=True)]))
+    counts, weights = draw_replicates(s, n, samples, rng_seed)
+    cache = {} if cache is None else cache
+
+    def values(t: MatchTable) -> FloatArray:
+        key = (id(t), metric, s, n, samples, rng_seed)
+        if key not in cache:
+            cache[key] = replicate_values(t, weights, metric)
+        return cache[key]
+
+    va = np.stack([values(t) for t in a], axis=1)  # [samples, seeds]
+    vb = np.stack([values(t) for t in b], axis=1)
+    reps = (counts * (va - vb)).sum(axis=1) / s
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    return diff, (float(lo), float(hi)), bootstrap_p(reps), reps
+
+
+def bootstrap_p(replicates: FloatArray) -> float:
+    """Two-sided bootstrap p of "the difference is 0": ``min(1, 2 min(1 + #{d* <= 0}, 1 + #{d* >= 0}) / (B + 1))``.
+
+    Example:
+        >>> bootstrap_p(np.array([0.1, 0.2, 0.3])), bootstrap_p(np.zeros(3))
+        (0.5, 1.0)
+    """
+    b = len(replicates)
+    low, high = int((replicates <= 0).sum()), int((replicates >= 0).sum())
+    return float(min(1.0, 2 * (1 + min(low, high)) / (b + 1)))
+
+
+def paired_t(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
+    """Paired t-test of ``a - b`` over seeds (``scipy.stats.ttest_rel``) and the t-interval of the mean difference.
+
+    ``t``, ``p``, ``ci95_low`` / ``ci95_high`` are None with fewer than 2 pairs or no variance.
+
+    Example:
+        >>> r = paired_t([0.5, 0.6, 0.7], [0.4, 0.4, 0.6])
+        >>> round(r["diff"], 4), r["df"], round(r["t"], 3)
+        (0.1333, 2.0, 4.0)
+    """
+    from scipy import stats
+
+    x, y = np.asarray(a, float), np.asarray(b, float)
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have the same length, got {len(x)} and {len(y)}")
+    d = x - y
+    out: dict[str, float | None] = {"diff": float(d.mean()) if len(d) else math.nan, "df": float(len(d) - 1)}
+    sd = float(d.std(ddof=1)) if len(d) > 1 else 0.0
+    if len(d) < 2 or sd <= 1e-12 * max(1.0, float(np.abs(d).max())):  # equal differences, up to rounding
+        return {**out, "t": None, "p": None, "ci95_low": None, "ci95_high": None}
+    res = stats.ttest_rel(x, y)
+    half = float(stats.t.ppf(0.975, len(d) - 1) * sd / math.sqrt(len(d)))
+    mean = float(d.mean())
+    return {**out, "t": float(res.statistic), "p": float(res.pvalue), "ci95_low": mean - half, "ci95_high": mean + half}
+
+
+def holm(p_values: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjusted p values (None stays None and does not count in the family).
+
+    Example (hand-worked: sorted 0.01, 0.03, 0.04 times 3, 2, 1, then the running maximum):
+        >>> holm([0.04, 0.01, None, 0.03])
+        [0.06, 0.03, None, 0.06]
+    """
+    valid = [(p, i) for i, p in enumerate(p_values) if p is not None]
+    m = len(valid)
+    out: list[float | None] = [None] * len(p_values)
+    running = 0.0
+    for rank, (p, i) in enumerate(sorted(valid)):
+        running = max(running, min(1.0, (m - rank) * p))
+        out[i] = round(running, 15)
+    return out
+
+
+def describe_variants(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Per variant: its runs (seed, map_50, mean_precision), n, seeds, mean and sample std (n - 1) of both metrics.
+
+    Example:
+        >>> recs = [{"modality": "rgb", "seed": 0, "map_50": 0.4, "mean_precision": 0.5},
+        ...         {"modality": "rgb", "seed": 1, "map_50": 0.6, "mean_precision": 0.5}]
+        >>> v = describe_variants(recs)["rgb"]
+        >>> v["n"], round(v["map_50"]["mean"], 3), round(v["map_50"]["std"], 4)
+        (2, 0.5, 0.1414)
+    """
+    out: dict[str, Any] = {}
+    for m in VARIANTS:
+        rs = sorted((r for r in records if r["modality"] == m), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        out[m] = {
+            "n": len(rs),
+            "seeds": [int(r["seed"]) for r in rs],
+            "runs": [
+                {"seed": int(r["seed"]), "map_50": float(r["map_50"]), "mean_precision": float(r["mean_precision"])}
+                for r in rs
+            ],
+        }
+        for key in METRICS:
+            v = np.array([float(r[key]) for r in rs])
+            out[m][key] = {
+                "mean": float(v.mean()),
+                "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                "values": v.tolist(),
+            }
+    return out
+
+
+def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[str, int], MatchTable], dict[str, str]]:
+    """The match table of every run that has ``<split>_predictions.json``; why the others have none."""
+    tables: dict[tuple[str, int], MatchTable] = {}
+    missing: dict[str, str] = {}
+    gts: dict[str, GroundTruth] = {}
+    fingerprints: set[Any] = set()
+    for r in records:
+        run = Path(r["run_dir"])
+        pred_path = run / f"{split}_predictions.json"
+        key = f"{r['modality']}_s{r['seed']}"
+        if not pred_path.is_file():
+            missing[key] = f"no {pred_path.name}"
+            continue
+        cfg_path = run / "config.json"
+        if not cfg_path.is_file():
+            missing[key] = "no config.json (which dataset?)"
+            continue
+        cfg = read_json(cfg_path)
+        ds = str(cfg["dataset"])
+        if not (Path(ds) / "dataset.json").is_file():
+            missing[key] = f"its dataset {ds} is not there"
+            continue
+        fingerprints.add(cfg.get("dataset_fingerprint"))
+        if ds not in gts:
+            gts[ds] = read_ground_truth(ds, split)
+        preds = json.loads(pred_path.read_text())
+        if not isinstance(preds, list):
+            raise DataError(pred_path, "is not a JSON list of COCO detections")
+        threshold = float((cfg.get("config") or {}).get("score_threshold", 0.5))
+        try:
+            tables[(r["modality"], int(r["seed"]))] = match_run(gts[ds], preds, score_threshold=threshold)
+        except (KeyError, TypeError, ValueError) as e:
+            raise DataError(pred_path, f"is not a list of COCO detections of the {split} split ({e})") from None
+    if len(fingerprints) > 1:  # runs of different datasets cannot be paired image by image
+        return {}, {
+            k: "the runs were tested on different datasets" for k in (*missing, *(f"{m}_s{s}" for m, s in tables))
+        }
+    return tables, missing
+
+
+def compare(
+    records: Sequence[dict[str, Any]],
+    *,
+    samples: int = 1000,
+    rng_seed: int = 0,
+    split: str = "test",
+    pairs: Sequence[tuple[str, str]] = PAIRS,
+    metrics: Sequence[str] = METRICS,
+) -> list[Comparison]:
+    """Every ``a - b`` of ``pairs`` present in ``records`` and each metric, Holm-corrected together.
+
+    Paired by seed (the seeds both variants ran). Bootstrap when every paired run has its
+    ``<split>_predictions.json``, else the seed-level paired t-test (``method`` says which and why).
+    """
+    tables, missing = _tables(records, split)
+    cache: dict[tuple[Any, ...], FloatArray] = {}
+    value = {(r["modality"], int(r["seed"])): r for r in records}
+    out: list[Comparison] = []
+    for a, b in pairs:
+        seeds = sorted({s for m, s in value if m == a} & {s for m, s in value if m == b})
+        if not seeds:
+            continue
+        have = all((m, s) in tables for m in (a, b) for s in seeds)
+        for metric in metrics:
+            va = [float(value[(a, s)][metric]) for s in seeds]
+            vb = [float(value[(b, s)][metric]) for s in seeds]
+            ci: tuple[float, float] | None
+            if have:
+                ta, tb = [tables[(a, s)] for s in seeds], [tables[(b, s)] for s in seeds]
+                fa = [METRIC_FUNCTIONS[metric](t) for t in ta]
+                fb = [METRIC_FUNCTIONS[metric](t) for t in tb]
+                diff, ci, p, _ = paired_bootstrap(
+                    ta, tb, metric=metric, samples=samples, rng_seed=rng_seed, cache=cache
+                )
+                t = paired_t(fa, fb) if len(seeds) >= 3 else None
+                method = (
+                    f"paired two-level bootstrap over seeds and test images ({samples} resamples, rng seed {rng_seed})"
+                )
+                out.append(Comparison(a, b, metric, diff, ci, p, method, len(seeds), ta[0].n_images, seeds, t))
+            else:
+                why = sorted({missing[k] for k in (f"{m}_s{s}" for m in (a, b) for s in seeds) if k in missing})
+                t = paired_t(va, vb)
+                t3 = t if len(seeds) >= 3 else None
+                lo, hi = t["ci95_low"], t["ci95_high"]
+                method = f"seed-level paired t-test (no image-level bootstrap: {'; '.join(why)})"
+                ci = (lo, hi) if lo is not None and hi is not None else None
+                diff = float(np.mean(va) - np.mean(vb))
+                out.append(Comparison(a, b, metric, diff, ci, t["p"], method, len(seeds), None, seeds, t3))
+    adjusted = holm([c.p for c in out])
+    return [dataclasses.replace(c, p_holm=ph) for c, ph in zip(out, adjusted, strict=True)]
+
+
+def summarize_experiment(
+    records: Sequence[dict[str, Any]], *, samples: int = 1000, rng_seed: int = 0, split: str = "test"
+) -> dict[str, Any]:
+    """What ``EXP/summary.json`` holds: per variant its runs and their mean / std; the paired comparisons."""
+    variants = describe_variants(records)
+    improvement: dict[str, Any] = {}
+    for a, b in (("rgbd", "rgb"), ("rgbd", "depth")):
+        if a in variants and b in variants:
+            improvement[f"{a}_vs_{b}"] = {
+                key: 100 * (variants[a][key]["mean"] - variants[b][key]["mean"]) / variants[b][key]["mean"]
+                if variants[b][key]["mean"] > 0
+                else None
+                for key in METRICS
+            }
+    return {
+        "format": SUMMARY_FORMAT,
+        "format_version": 1,
+        "split": split,
+        "variants": variants,
+        "improvement_pct": improvement,
+        "comparisons": [c.as_dict() for c in compare(records, samples=samples, rng_seed=rng_seed, split=split)],
+        "bootstrap": {"samples": samples, "rng_seed": rng_seed},
+    }
+
+
+def write_summary(exp_dir: PathLike, *, samples: int = 1000, rng_seed: int = 0) -> dict[str, Any]:
+    """Compute and write ``EXP/summary.json`` from ``EXP/results.jsonl`` and the runs' files; return it."""
+    from rgbdman.experiments import read_results
+
+    exp = Path(exp_dir)
+    records = read_results(exp)
+    if not records:
+        raise DataError(exp / "results.jsonl", "no finished runs to summarise")
+    summary = summarize_experiment(records, samples=samples, rng_seed=rng_seed)
+    atomic_write_json(exp / "summary.json", summary)
+    return summary
+
+
+def read_summary(exp_dir: PathLike) -> dict[str, Any]:
+    """``EXP/summary.json``, checked to be one."""
+    path = Path(exp_dir) / "summary.json"
+    data = read_json(path)
+    if data.get("format") != SUMMARY_FORMAT:
+        raise DataError(path, f"not an rgbdman summary (format must be {SUMMARY_FORMAT!r})")
+    return dict(data)

@@ -1,0 +1,219 @@
+"""The experiment's statistics: the fast mAP@0.5 against torchmetrics, the paired bootstrap, Holm, the fallbacks."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from rgbdman.evaluation import detection_metrics
+from rgbdman.stats import (
+    GroundTruth,
+    compare,
+    ground_truth_from_coco,
+    holm,
+    map_50,
+    match_run,
+    mean_precision,
+    paired_bootstrap,
+    paired_t,
+)
+
+W, H = 200, 150
+
+
+def _random_split(seed: int, n_images: int = 40) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A COCO split (3 classes with ground truth, 1 without) and 'random-ish' detections of it.
+
+    Detections: jittered copies of the ground truth (some below IoU 0.5), duplicates, wrong classes, random
+    boxes, continuous scores; one image has 130 detections of one class (COCO keeps its best 100).
+    """
+    rng = np.random.default_rng(seed)
+    images, anns, preds = [], [], []
+    for i in range(n_images):
+        image_id = 100 + 3 * i
+        images.append({"id": image_id, "width": W, "height": H, "file_name": f"{i}.png"})
+        for _ in range(int(rng.integers(0, 5))):
+            w, h = rng.uniform(8, 60, 2)
+            x, y = rng.uniform(0, W - w), rng.uniform(0, H - h)
+            cat = int(rng.integers(1, 4))
+            anns.append({"id": len(anns) + 1, "image_id": image_id, "category_id": cat, "bbox": [x, y, w, h]})
+            for _ in range(int(rng.integers(0, 3))):  # 0-2 detections of it, jittered
+                jx, jy = rng.normal(0, 0.25 * w), rng.normal(0, 0.25 * h)
+                c = cat if rng.random() < 0.85 else int(rng.integers(1, 5))
+                preds.append({"image_id": image_id, "category_id": c, "bbox": [x + jx, y + jy, w, h],
+                              "score": float(rng.uniform(0.05, 1.0))})  # fmt: skip
+        for _ in range(int(rng.integers(0, 4))):  # background detections
+            w, h = rng.uniform(8, 60, 2)
+            preds.append({"image_id": image_id, "category_id": int(rng.integers(1, 5)),
+                          "bbox": [rng.uniform(0, W - w), rng.uniform(0, H - h), w, h],
+                          "score": float(rng.uniform(0.05, 0.9))})  # fmt: skip
+    crowded = images[1]["id"]
+    for _ in range(130):
+        w, h = rng.uniform(8, 60, 2)
+        preds.append({"image_id": crowded, "category_id": 2, "bbox": [rng.uniform(0, W - w), rng.uniform(0, H - h),
+                      w, h], "score": float(rng.uniform(0.05, 1.0))})  # fmt: skip
+    anns.append({"id": len(anns) + 1, "image_id": crowded, "category_id": 2, "bbox": [5.0, 5.0, 30.0, 30.0]})
+    coco = {"images": images, "annotations": anns, "categories": [{"id": c} for c in (1, 2, 3, 4)]}
+    return coco, preds
+
+
+def _torch_lists(
+    gt: GroundTruth, preds: list[dict[str, Any]], order: list[int]
+) -> tuple[list[dict[str, torch.Tensor]], list[dict[str, torch.Tensor]]]:
+    """The explicit list of images ``order`` (an image drawn twice appears twice) as detection_metrics takes them."""
+    by_image: dict[int, list[dict[str, Any]]] = {}
+    for p in preds:
+        by_image.setdefault(p["image_id"], []).append(p)
+
+    def xyxy(b: list[float]) -> list[float]:
+        return [b[0], b[1], b[0] + b[2], b[1] + b[3]]
+
+    p_list, t_list = [], []
+    for i in order:
+        ps = by_image.get(gt.image_ids[i], [])
+        p_list.append({
+            "boxes": torch.tensor([xyxy(p["bbox"]) for p in ps], dtype=torch.float64).reshape(-1, 4).float(),
+            "scores": torch.tensor([p["score"] for p in ps], dtype=torch.float32),
+            "labels": torch.tensor([p["category_id"] for p in ps], dtype=torch.int64),
+        })  # fmt: skip
+        t_list.append({
+            "boxes": torch.tensor([xyxy(b) for _, b in gt.boxes[i]], dtype=torch.float64).reshape(-1, 4).float(),
+            "labels": torch.tensor([c for c, _ in gt.boxes[i]], dtype=torch.int64),
+        })  # fmt: skip
+    return p_list, t_list
+
+
+@pytest.mark.filterwarnings("ignore:Encountered more than 100 detections")  # on purpose: COCO keeps 100
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fast_map_matches_torchmetrics_on_a_bootstrap_sample(seed: int) -> None:
+    coco, preds = _random_split(seed)
+    gt = ground_truth_from_coco(coco)
+    table = match_run(gt, preds)
+    names = ["c1", "c2", "c3", "c4"]
+    full = detection_metrics(*_torch_lists(gt, preds, list(range(len(gt.image_ids)))), class_names=names)
+    assert 0.05 < full["map_50"] < 0.95, "a non-trivial case"
+    assert map_50(table) == pytest.approx(full["map_50"], abs=1e-6)
+    assert mean_precision(table) == pytest.approx(full["mean_precision"], abs=1e-12)
+    rng = np.random.default_rng(10 + seed)
+    order = sorted(rng.integers(0, len(gt.image_ids), len(gt.image_ids)).tolist())  # with repeats
+    assert len(set(order)) < len(order)
+    w = np.bincount(order, minlength=len(gt.image_ids)).astype(float)
+    sample = detection_metrics(*_torch_lists(gt, preds, order), class_names=names)
+    assert map_50(table, w) == pytest.approx(sample["map_50"], abs=1e-6)
+    assert mean_precision(table, w) == pytest.approx(sample["mean_precision"], abs=1e-12)
+    assert abs(map_50(table, w) - full["map_50"]) > 1e-3, "the resample is another sample"
+
+
+def test_crowd_boxes_are_dropped_as_the_loader_drops_them() -> None:
+    coco = {"images": [{"id": 1}], "annotations": [
+        {"image_id": 1, "category_id": 1, "bbox": [0, 0, 10, 10]},
+        {"image_id": 1, "category_id": 1, "bbox": [50, 50, 10, 10], "iscrowd": 1}]}  # fmt: skip
+    table = match_run(ground_truth_from_coco(coco), [{"image_id": 1, "category_id": 1, "bbox": [0, 0, 10, 10],
+                                                     "score": 0.9}])  # fmt: skip
+    assert map_50(table) == 1.0 and mean_precision(table) == 1.0
+
+
+def _perfect_and_half_shifted(n_images: int = 30, seed: int = 0) -> tuple[list[dict[str, Any]], ...]:
+    coco, _ = _random_split(seed, n_images)
+    truth = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 1.0}
+             for a in coco["annotations"]]  # fmt: skip
+    shifted = [
+        {**p, "bbox": [p["bbox"][0] + 500.0, *p["bbox"][1:]]} if k % 2 else p for k, p in enumerate(truth)
+    ]  # half the boxes moved away: a false positive and a miss each
+    return coco, truth, shifted
+
+
+def test_identical_prediction_sets_give_zero_with_a_zero_width_interval() -> None:
+    coco, preds = _random_split(3)
+    gt = ground_truth_from_coco(coco)
+    a = [match_run(gt, preds) for _ in range(3)]
+    diff, (lo, hi), p, reps = paired_bootstrap(a, list(a), samples=200, rng_seed=1)
+    assert diff == 0.0 and lo == hi == 0.0 and p == 1.0 and (reps == 0).all()
+
+
+def test_a_known_advantage_gives_an_interval_that_excludes_zero() -> None:
+    coco, truth, shifted = _perfect_and_half_shifted()
+    gt = ground_truth_from_coco(coco)
+    good, bad = match_run(gt, truth), match_run(gt, shifted)
+    assert map_50(good) == 1.0 and map_50(bad) < 0.7
+    for metric in ("map_50", "mean_precision"):
+        diff, (lo, hi), p, _ = paired_bootstrap([good] * 3, [bad] * 3, metric=metric, samples=300, rng_seed=0)
+        assert 0 < lo <= diff <= hi and p == pytest.approx(2 / 301)
+        diff, (lo, hi), _, _ = paired_bootstrap([bad] * 3, [good] * 3, metric=metric, samples=300, rng_seed=0)
+        assert lo <= diff <= hi < 0
+    # reproducible: the rng seed fixes the replicates; another seed gives other ones
+    r1 = paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=4)[3]
+    assert np.array_equal(r1, paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=4)[3])
+    assert not np.array_equal(r1, paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=5)[3])
+
+
+def test_seed_noise_widens_the_interval() -> None:
+    """Seeds that disagree (one seed's a is better, the other's worse) give an interval that includes 0."""
+    coco, truth, shifted = _perfect_and_half_shifted()
+    gt = ground_truth_from_coco(coco)
+    good, bad = match_run(gt, truth), match_run(gt, shifted)
+    diff, (lo, hi), p, _ = paired_bootstrap([good, bad], [bad, good], samples=300, rng_seed=0)
+    assert diff == 0.0 and lo < 0 < hi and p > 0.2
+
+
+def test_holm_on_hand_worked_p_values() -> None:
+    # sorted 0.01, 0.02, 0.03, 0.04 -> x4, x3, x2, x1 = 0.04, 0.06, 0.06, 0.04 -> running max 0.04, 0.06, 0.06, 0.06
+    assert holm([0.03, 0.01, 0.04, 0.02]) == pytest.approx([0.06, 0.04, 0.06, 0.06])
+    assert holm([0.5, 0.001]) == pytest.approx([0.5, 0.002])
+    assert holm([0.6, 0.4]) == pytest.approx([0.8, 0.8])  # capped by the running max, at most 1
+    assert holm([0.9, 0.8, 0.7]) == [1.0, 1.0, 1.0]
+    assert holm([None, 0.2]) == [None, 0.2]
+
+
+def test_paired_t_test_known_answers() -> None:
+    from scipy import stats
+
+    a, b = [0.52, 0.47, 0.55, 0.50], [0.45, 0.46, 0.49, 0.47]
+    r = paired_t(a, b)
+    d = np.subtract(a, b)
+    assert r["t"] == pytest.approx(d.mean() / (d.std(ddof=1) / 2)) and r["df"] == 3
+    assert r["p"] == pytest.approx(stats.ttest_rel(a, b).pvalue)
+    assert r["ci95_low"] == pytest.approx(d.mean() - stats.t.ppf(0.975, 3) * d.std(ddof=1) / 2)
+    assert paired_t([0.5], [0.4])["p"] is None and paired_t([0.5, 0.6], [0.4, 0.5])["t"] is None
+
+
+def _records(tmp_path, values: dict[str, list[float]]) -> list[dict[str, Any]]:
+    recs = []
+    for m, vs in values.items():
+        for seed, v in enumerate(vs):
+            run = tmp_path / f"{m}_s{seed}"
+            run.mkdir()
+            recs.append({"modality": m, "seed": seed, "map_50": v, "mean_precision": v / 2, "run_dir": str(run)})
+    return recs
+
+
+def test_runs_without_predictions_fall_back_to_seeds_and_say_so(tmp_path) -> None:
+    recs = _records(tmp_path, {"rgb": [0.40, 0.44, 0.42], "rgbd": [0.47, 0.49, 0.48], "depth": [0.3, 0.2, 0.25]})
+    cs = compare(recs)
+    assert [(c.a, c.b, c.metric) for c in cs] == [
+        ("depth", "rgb", "map_50"), ("depth", "rgb", "mean_precision"), ("rgbd", "rgb", "map_50"),
+        ("rgbd", "rgb", "mean_precision"), ("rgbd", "depth", "map_50"), ("rgbd", "depth", "mean_precision"),
+    ]  # fmt: skip
+    c = cs[2]
+    assert c.diff == pytest.approx(0.06) and c.n_seeds == 3 and c.n_images is None
+    assert "seed-level paired t-test" in c.method and "no test_predictions.json" in c.method
+    t = paired_t([0.47, 0.49, 0.48], [0.40, 0.44, 0.42])
+    assert c.p == pytest.approx(t["p"]) and c.ci95 == pytest.approx((t["ci95_low"], t["ci95_high"]))
+    assert [x.p_holm for x in cs] == pytest.approx(holm([x.p for x in cs]))
+
+
+def test_bootstrap_speed_1000_resamples() -> None:
+    """1000 replicates x 200 images x 5 paired seeds of one comparison in a few seconds (printed with -s)."""
+    coco, preds = _random_split(7, n_images=200)
+    gt = ground_truth_from_coco(coco)
+    rng = np.random.default_rng(0)
+    runs = [match_run(gt, [{**p, "score": float(rng.uniform())} for p in preds]) for _ in range(10)]
+    t0 = time.perf_counter()
+    paired_bootstrap(runs[:5], runs[5:], samples=1000, rng_seed=0)
+    seconds = time.perf_counter() - t0
+    print(f"bootstrap: 1000 resamples x 200 images x 5 seeds x 2 variants in {seconds:.2f} s")
+    assert seconds < 60
