@@ -21,7 +21,9 @@ from rgbdman.capture import PathLike
 class DemoConfig:
     """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores."""
 
-    scenes: int = 100
+    scenes: int = 290
+    #: train / val / test images: the paper's training size, a test split big enough to decide
+    split: tuple[int, int, int] = (75, 15, 200)
     calibration_pairs: int = 24
     seeds: int = 2
     max_epochs: int = 5
@@ -32,7 +34,9 @@ class DemoConfig:
     warmup_steps: int = 20
 
 
-QUICK = DemoConfig(scenes=12, calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2)
+QUICK = DemoConfig(
+    scenes=12, split=(8, 2, 2), calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2
+)
 
 
 def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int = 0) -> Path:
@@ -42,6 +46,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     from rgbdman.experiments import run_experiment
     from rgbdman.files import read_json
     from rgbdman.report import write_report
+    from rgbdman.splits import SplitSpec
     from rgbdman.synth import synthesize
 
     out = Path(out_dir)
@@ -59,8 +64,9 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
         cal, report, draw = calibrate(capture / "calibration", board=board)
         write_outputs(cal, report, draw, capture / "calibration.json", board=board)
     dataset = out / "dataset"
-    stage(3, f"build-dataset: {capture} -> {dataset}")
-    build_dataset(capture, dataset, seed=seed)
+    n_train, n_val, n_test = config.split
+    stage(3, f"build-dataset: {capture} -> {dataset} ({n_train} train, {n_val} val, {n_test} test images)")
+    build_dataset(capture, dataset, split=SplitSpec(sizes=config.split, counts=True, by="scene", seed=seed))
     exp = out / "experiment"
     stage(
         4,

@@ -691,6 +691,7 @@ def train(
         raise TrainingInterrupted(stopper.signum, ckpt, state) from None
     finally:
         stopper.restore()
+        torch.set_flush_denormal(False)  # _train turns it on for speed; it is process-wide (numpy's floats too)
 
 
 def _train(
