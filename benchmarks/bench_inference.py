@@ -5,10 +5,9 @@
 Per frame, end to end: the cloud -> depth map (projection) -> detector -> 3D
 positions, for the cpu preset (the ``--checkpoint``'s trained model, e.g. the
 demo's rgbd run; random weights without one) and the paper preset (ResNet-50,
-random weights: its cost does not depend on what it learned). Then, with
-``--checkpoint``, the cpu model exported to ONNX, timed against PyTorch on the
-same inputs in the same run (random weights do not export to a matching graph:
-an untrained RPN's near-tied scores pick other proposals in each runtime), and
+random weights: its cost does not depend on what it learned). Then the cpu model
+exported to ONNX (trained or random: export checks the well-defined outputs),
+timed against PyTorch on the same inputs in the same run, and
 the HTTP service under uvicorn on loopback with concurrent clients (bounded:
 ``--requests`` in all, at most ``--max-seconds``). Frames come from a small twin
 capture written to a temporary folder (its true calibration).
@@ -157,24 +156,22 @@ def main() -> None:
         results["paper_torch"] = time_frames(paper_p, frames[:2], 1)
         print("paper preset (random weights), PyTorch:", json.dumps(results["paper_torch"]))
 
-        if args.checkpoint:
-            samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
-            report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
-            onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)
-            results["cpu_onnx"] = time_frames(onnx_p, frames, args.repeats)
-            results["onnx_parity"] = {
-                "max_box_diff_px": report.max_box_diff_px,
-                "max_score_diff": report.max_score_diff,
-            }
-            ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]
-            results["onnx_over_torch_end_to_end"] = ratio
-            print(
-                "cpu preset, ONNX Runtime:",
-                json.dumps(results["cpu_onnx"]),
-                f"(ONNX / PyTorch end to end: {ratio:.2f}x)",
-            )
-        else:  # an untrained RPN's near-tied objectness makes the runtimes pick other proposals: no parity
-            print("cpu preset, ONNX Runtime: skipped (random weights; give --checkpoint for the ONNX comparison)")
+        # any valid model exports (rgbdman.export compares internals and confident detections)
+        samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
+        report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
+        onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)
+        results["cpu_onnx"] = time_frames(onnx_p, frames, args.repeats)
+        results["onnx_parity"] = {
+            "max_box_diff_px": report.max_box_diff_px,
+            "max_score_diff": report.max_score_diff,
+        }
+        ratio = results["cpu_onnx"]["end_to_end_ms"] / results["cpu_torch"]["end_to_end_ms"]
+        results["onnx_over_torch_end_to_end"] = ratio
+        print(
+            "cpu preset, ONNX Runtime:",
+            json.dumps(results["cpu_onnx"]),
+            f"(ONNX / PyTorch end to end: {ratio:.2f}x)",
+        )
 
         results["service"] = service_throughput(cpu_p, cap, stems, args.clients, args.requests, args.max_seconds)
         print("service (cpu preset, loopback):", json.dumps(results["service"]))
