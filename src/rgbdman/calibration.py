@@ -40,8 +40,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, Calibration, PathLike, read_cloud
-from rgbdman.files import DataError, read_json
+from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, Calibration, read_cloud
+from rgbdman.files import DataError, PathLike, read_json
 from rgbdman.projection import Camera, project_points, transform_points, undistort_pixels
 
 MIN_PAIRS = 4

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,14 +26,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.files import DataError, atomic_write_json, image_header, read_json
+from rgbdman.files import DataError, PathLike, atomic_write_json, image_header, read_json
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
 CLOUD_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
 #: The most points a cloud file may declare (a VLP-128 sweep is ~0.25 M, a 1920x1200 depth camera 2.3 M).
 MAX_CLOUD_POINTS = 20_000_000
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-PathLike = str | os.PathLike[str]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman import __version__
-from rgbdman.files import DataError, read_json
+from rgbdman.errors import DataError, RgbdmanError
+from rgbdman.files import read_json
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -82,7 +83,7 @@ def _synth(args: argparse.Namespace) -> int:
             progress=not args.quiet,
         )
     except ValueError as e:
-        if isinstance(e, DataError):
+        if isinstance(e, RgbdmanError):
             raise
         print(f"rgbdman synth: error: {e}", file=sys.stderr)
         return 2
@@ -155,7 +156,7 @@ def _calibrate(args: argparse.Namespace) -> int:
             roi=roi,  # type: ignore[arg-type]
         )
     except (CalibrationError, ValueError) as e:
-        if isinstance(e, DataError):
+        if isinstance(e, DataError):  # names its file: main prints it
             raise
         print(f"rgbdman calibrate: error: {e}", file=sys.stderr)
         return 2
@@ -685,7 +686,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return handlers[args.command](args)
-    except DataError as e:
+    except RgbdmanError as e:  # bad input or settings, said in one line (DataError names the file)
         print(f"rgbdman {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -38,10 +38,11 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman import __version__
-from rgbdman.capture import Capture, Frame, PathLike, load_capture, read_cloud
+from rgbdman.capture import Capture, Frame, load_capture, read_cloud
 from rgbdman.depth_fill import fill_depth, fill_params
 from rgbdman.files import (
     DataError,
+    PathLike,
     atomic_write_json,
     read_json,
     read_png_unchanged,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rgbdman.capture import PathLike
+from rgbdman.files import PathLike
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, PathLike, read_cloud
-from rgbdman.files import DataError, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
+from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
+from rgbdman.files import DataError, PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.predictor import Detection, Predictor
 from rgbdman.projection import check_rigid
 

@@ -33,9 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from rgbdman.capture import PathLike
 from rgbdman.dataset import MODALITY_CHANNELS
-from rgbdman.files import DataError, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.training import PRESETS, TrainConfig, train
 
 

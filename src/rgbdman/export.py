@@ -51,8 +51,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rgbdman.capture import PathLike
-from rgbdman.files import DataError
+from rgbdman.files import DataError, PathLike
 from rgbdman.predictor import Backend, checkpoint_metadata, metadata_to_strings, onnx_backend
 from rgbdman.training import load_checkpoint
 

@@ -22,24 +22,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.errors import DataError as DataError  # re-exported: its home before rgbdman.errors
+
+#: A file-system path as the public functions take it.
+PathLike = str | os.PathLike[str]
+
 TMP_SUFFIX = ".tmp"
 
 #: The most pixels an image may declare before it is decoded (a 4K frame is 8.3 M; the paper's camera 2.3 M).
 MAX_IMAGE_PIXELS = 50_000_000
-
-
-class DataError(ValueError):
-    """Bad input: names the offending file and what is wrong with it.
-
-    Example:
-        >>> print(DataError("capture/calibration.json", "missing field 'K'"))
-        capture/calibration.json: missing field 'K'
-    """
-
-    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{path}: {problem}")
 
 
 @contextmanager

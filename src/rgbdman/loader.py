@@ -48,9 +48,8 @@ from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
-from rgbdman.capture import PathLike
 from rgbdman.dataset import MODALITY_CHANNELS, load_manifest
-from rgbdman.files import DataError, read_json, read_png_unchanged
+from rgbdman.files import DataError, PathLike, read_json, read_png_unchanged
 
 Target = dict[str, Any]
 Index = int | tuple[int, int]

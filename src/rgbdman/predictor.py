@@ -42,10 +42,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.capture import Calibration, PathLike, load_calibration
+from rgbdman.capture import Calibration, load_calibration
 from rgbdman.dataset import MODALITY_CHANNELS, encode_depth, metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
-from rgbdman.files import DataError
+from rgbdman.errors import DataError, InputError
+from rgbdman.files import PathLike
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 
 #: A detector backend: ``(C, H, W)`` float32 image in 0..1 -> boxes ``(N, 4)``, labels ``(N,)``, scores ``(N,)``.
@@ -55,18 +56,6 @@ Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np
 METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
 #: Keys older checkpoints and exports lack (read when present).
 OPTIONAL_METADATA_KEYS = ("depth_fill",)
-
-
-class InputError(ValueError):
-    """A frame :meth:`Predictor.predict` cannot use; ``argument`` names the input at fault.
-
-    ``argument`` is ``"rgb"``, ``"cloud"``, ``"depth"`` or None (the combination, not one
-    input). The HTTP service reports it as the multipart field.
-    """
-
-    def __init__(self, argument: str | None, message: str) -> None:
-        super().__init__(message)
-        self.argument = argument
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from rgbdman.capture import PathLike
 from rgbdman.experiments import read_results
-from rgbdman.files import DataError, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.stats import describe_variants, summarize_experiment
 
 ORDER = ("rgb", "depth", "rgbd")

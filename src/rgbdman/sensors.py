@@ -35,8 +35,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, PathLike, read_cloud
-from rgbdman.files import DataError, atomic_open, read_rgb, write_png
+from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
+from rgbdman.files import DataError, PathLike, atomic_open, read_rgb, write_png
 
 
 class ImageSource(Protocol):

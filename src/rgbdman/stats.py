@@ -57,9 +57,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.capture import PathLike
 from rgbdman.dataset import load_manifest
-from rgbdman.files import DataError, atomic_write_json, read_json
+from rgbdman.files import DataError, PathLike, atomic_write_json, read_json
 
 VARIANTS = ("rgb", "depth", "rgbd")
 METRICS = ("map_50", "mean_precision")

@@ -472,9 +472,7 @@ def _write_annotations(out: Path, scenes: int) -> None:
     w, h = camera["width"], camera["height"]
     for i in range(scenes):
         truth = read_json(out / "truth" / "scenes" / f"scene_{i:04d}.json")
-        images.append(
-            {"id": i + 1, "file_name": f"images/{truth['stem']}.png", "width": w, "height": h, "scene": i}
-        )
+        images.append({"id": i + 1, "file_name": f"images/{truth['stem']}.png", "width": w, "height": h, "scene": i})
         for lab in truth["labels"]:
             x, y, bw, bh = lab["bbox"]
             annotations.append(

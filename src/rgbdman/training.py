@@ -59,10 +59,10 @@ from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
-from rgbdman.capture import PathLike
 from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS, load_manifest, normalization
+from rgbdman.errors import ConfigError
 from rgbdman.evaluation import detection_metrics
-from rgbdman.files import DataError, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
+from rgbdman.files import DataError, PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
 from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
 from rgbdman.model import build_model, load_init_weights
 
@@ -110,7 +110,7 @@ class TrainConfig:
 
             names = [f.name for f in dataclasses.fields(self)]
             hints = {u: difflib.get_close_matches(u, names, n=1) for u in unknown}
-            raise ValueError(
+            raise ConfigError(
                 "unknown setting(s): " + ", ".join(f"{u} (did you mean {h[0]}?)" if h else u for u, h in hints.items())
             )
         return dataclasses.replace(self, **changes)

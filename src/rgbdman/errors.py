@@ -1,0 +1,56 @@
+"""rgbdman's errors: one base, three kinds.
+
+Every error rgbdman raises on purpose is an :class:`RgbdmanError`, so a caller (the CLI, the
+HTTP service, a user's script) tells "bad input or settings, said clearly" from a bug with one
+``except``. Each kind is also a ``ValueError``, as it was before the base existed.
+
+* :class:`DataError`: a file or folder is bad; names it and the problem.
+* :class:`InputError`: an in-memory input of the Predictor is bad; names the argument.
+* :class:`ConfigError`: a setting is unknown or out of range; names it (and the closest valid one).
+
+Example:
+    >>> try:
+    ...     raise DataError("capture/calibration.json", "missing field 'K'")
+    ... except RgbdmanError as e:
+    ...     print(e)
+    capture/calibration.json: missing field 'K'
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+class RgbdmanError(ValueError):
+    """Base of every error rgbdman raises on purpose (bad input or settings, not a bug)."""
+
+
+class DataError(RgbdmanError):
+    """Bad input: names the offending file and what is wrong with it.
+
+    Example:
+        >>> print(DataError("capture/calibration.json", "missing field 'K'"))
+        capture/calibration.json: missing field 'K'
+    """
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{path}: {problem}")
+
+
+class InputError(RgbdmanError):
+    """A frame :meth:`rgbdman.predictor.Predictor.predict` cannot use; ``argument`` names the input at fault.
+
+    ``argument`` is ``"rgb"``, ``"cloud"``, ``"depth"`` or None (the combination, not one
+    input). The HTTP service reports it as the multipart field.
+    """
+
+    def __init__(self, argument: str | None, message: str) -> None:
+        super().__init__(message)
+        self.argument = argument
+
+
+class ConfigError(RgbdmanError):
+    """A setting that does not exist or cannot be used; the message names it."""
