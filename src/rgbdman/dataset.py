@@ -50,6 +50,9 @@ from rgbdman.files import (
     remove_stale_temporaries,
     write_png,
 )
+from rgbdman.modality import CHANNELS as CHANNELS  # re-exported: the table's old home
+from rgbdman.modality import MODALITY_CHANNELS as MODALITY_CHANNELS
+from rgbdman.modality import check_modality
 from rgbdman.projection import depth_map_from_points
 from rgbdman.splits import (
     DEFAULT_SPLIT_FRACTIONS,
@@ -66,9 +69,6 @@ from rgbdman.splits import split_sizes as split_sizes
 
 FORMAT = "rgbdman.dataset"
 FORMAT_VERSION = 1
-CHANNELS = ("R", "G", "B", "D")
-#: The one channel table: modality -> indices into the RGBA PNG's channels.
-MODALITY_CHANNELS: dict[str, tuple[int, ...]] = {"rgb": (0, 1, 2), "depth": (3,), "rgbd": (0, 1, 2, 3)}
 DEPTH_MM_SCALE_M = 0.001
 _BUILD_DIR = ".rgbdman-build"
 _UINT16_MAX = 65535
@@ -114,8 +114,7 @@ def metres_to_depth_mm(depth_m: NDArray[np.floating]) -> tuple[NDArray[np.uint16
 
 def normalization(manifest: dict[str, Any], modality: str) -> tuple[list[float], list[float]]:
     """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1) from a ``dataset.json``."""
-    if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+    check_modality(modality)
     idx = MODALITY_CHANNELS[modality]
     return [manifest["mean"][i] for i in idx], [manifest["std"][i] for i in idx]
 

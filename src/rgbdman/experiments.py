@@ -33,8 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.modality import MODALITY_CHANNELS, check_modality
 from rgbdman.training import PRESETS, TrainConfig, train
 
 
@@ -94,8 +94,7 @@ def run_experiment(
         ValueError: unknown modality or preset, or a bad override.
     """
     for m in modalities:
-        if m not in MODALITY_CHANNELS:
-            raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {m!r}")
+        check_modality(m)
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     overrides = dict(overrides or {})

@@ -48,8 +48,9 @@ from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
-from rgbdman.dataset import MODALITY_CHANNELS, load_manifest
+from rgbdman.dataset import load_manifest
 from rgbdman.files import DataError, PathLike, read_json, read_png_unchanged
+from rgbdman.modality import MODALITY_CHANNELS, check_modality
 
 Target = dict[str, Any]
 Index = int | tuple[int, int]
@@ -212,8 +213,7 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
     """
 
     def __init__(self, root: PathLike, split: str, modality: str, *, augment: bool = False, seed: int = 0) -> None:
-        if modality not in MODALITY_CHANNELS:
-            raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+        check_modality(modality)
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
         if split not in self.manifest["splits"]:

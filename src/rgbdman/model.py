@@ -40,7 +40,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from rgbdman.backbones import BN_EPS, EFFICIENTNET_LITE_NAMES, efficientnet_lite_fpn, pretrained_weights_path
-from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS
+from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
 BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
 NORMS = ("batch", "group")
@@ -119,8 +119,7 @@ def build_model(
         >>> first_conv(m).in_channels, len(m.transform.image_mean)
         (4, 4)
     """
-    if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+    check_modality(modality)
     channels = len(MODALITY_CHANNELS[modality])
     if len(image_mean) != channels or len(image_std) != channels:
         raise ValueError(

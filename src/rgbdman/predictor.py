@@ -43,10 +43,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
-from rgbdman.dataset import MODALITY_CHANNELS, encode_depth, metres_to_depth_mm
+from rgbdman.dataset import encode_depth, metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
 from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike
+from rgbdman.modality import check_modality, uses_depth, uses_rgb
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 
 #: A detector backend: ``(C, H, W)`` float32 image in 0..1 -> boxes ``(N, 4)``, labels ``(N,)``, scores ``(N,)``.
@@ -288,8 +289,7 @@ class Predictor:
     _rays: NDArray[np.float32] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if self.modality not in MODALITY_CHANNELS:
-            raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {self.modality!r}")
+        check_modality(self.modality)
         if self.modality != "rgb" and self.depth_range_m is None:
             raise ValueError(f"a {self.modality} model needs the dataset's depth range (depth_range_m)")
         if self.T_robot_from_cam is not None:
@@ -441,7 +441,7 @@ class Predictor:
     def model_input(self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.float32] | None) -> NDArray[np.float32]:
         """The ``(C, H, W)`` float32 0..1 tensor the detector sees (channels as in ``MODALITY_CHANNELS``)."""
         parts = []
-        if self.modality in ("rgb", "rgbd"):
+        if uses_rgb(self.modality):
             if rgb is None:
                 raise InputError("rgb", f"a {self.modality} model needs the rgb image")
             img = np.asarray(rgb)
@@ -455,7 +455,7 @@ class Predictor:
                     f"{cam.width_px}x{cam.height_px}",
                 )
             parts.append(img.transpose(2, 0, 1).astype(np.float32) / np.float32(255.0))
-        if self.modality in ("depth", "rgbd"):
+        if uses_depth(self.modality):
             if depth_m is None:
                 raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
             assert self.depth_range_m is not None

@@ -59,11 +59,12 @@ from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
-from rgbdman.dataset import CHANNELS, MODALITY_CHANNELS, load_manifest, normalization
+from rgbdman.dataset import load_manifest, normalization
 from rgbdman.errors import ConfigError
 from rgbdman.evaluation import detection_metrics
 from rgbdman.files import DataError, PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
 from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
+from rgbdman.modality import CHANNELS, check_modality
 from rgbdman.model import build_model, load_init_weights
 
 
@@ -550,8 +551,7 @@ def _check_dataset(dataset_dir: Path, modality: str) -> dict[str, Any]:
             f"channels {manifest.get('channels')} are not {list(CHANNELS)}; "
             "rebuild it with this version of `rgbdman build-dataset`",
         )
-    if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+    check_modality(modality)
     return manifest
 
 
