@@ -72,8 +72,9 @@ def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_pat
 
 
 def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path, monkeypatch) -> None:
-    """One `rgbdman train` per GPU: every override becomes a flag that `rgbdman train` parses back to it."""
-    from rgbdman.cli import _TRAIN_FLAGS, _parser
+    """One `rgbdman train` per GPU, each with a config file that `rgbdman train` reads back to the same settings."""
+    from rgbdman.cli import _parser
+    from rgbdman.config import PRESETS, config_from_args
 
     calls: list[tuple[list[str], str]] = []
 
@@ -89,13 +90,13 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
                  "activation_checkpointing": False, "fpn_channels": 128}  # fmt: skip
     exp = tmp_path / "exp"
     experiments_module._run_on_gpus(tmp_path / "ds", exp, [("rgb", 0), ("rgbd", 1)], "cpu", overrides, 2)
-    assert sorted(c[0][c[0].index("--modality") + 1] for c in calls) == ["rgb", "rgbd"]
     assert sorted(gpu for _, gpu in calls) == ["0", "1"]
     parser, _ = _parser()
-    field_of = {v: k for k, v in _TRAIN_FLAGS.items()}
+    seen = set()
     for cmd, _ in calls:
         args = parser.parse_args(cmd[cmd.index("train") :])
-        for field, value in overrides.items():
-            parsed = getattr(args, field_of[field])
-            assert (tuple(parsed) if isinstance(value, tuple) else parsed) == value, field
+        config = config_from_args(args, base=PRESETS[args.preset], exclude=("modality", "seed"))
+        seen.add((config.modality, config.seed))
+        assert config == PRESETS["cpu"].replace(**overrides, modality=config.modality, seed=config.seed)
+    assert seen == {("rgb", 0), ("rgbd", 1)}
     assert len(read_results(exp)) == 2

@@ -142,10 +142,10 @@ def test_init_seed_is_the_same_with_activation_checkpointing() -> None:
 
 
 def test_cli_backbone_choices_are_the_models() -> None:
-    from rgbdman.cli import BACKBONE_CHOICES
+    from rgbdman.config import BACKBONES as CONFIG_BACKBONES
     from rgbdman.model import BACKBONES
 
-    assert list(BACKBONE_CHOICES) == list(BACKBONES)
+    assert list(CONFIG_BACKBONES) == list(BACKBONES)
 
 
 def test_build_model_with_a_pretrained_lite_backbone_keeps_the_wheels_body() -> None:

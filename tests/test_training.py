@@ -254,7 +254,8 @@ def test_sigterm_stops_rgbdman_train_with_143_and_its_resume_command_finishes(
     )
     assert found and found[1] == str(run / "last.ckpt"), said
     resume = shlex.split(found[3])
-    assert resume[:2] == ["rgbdman", "train"] and resume[-1] == "--resume" and set(cmd[1:]) <= set(resume)
+    assert resume[:3] == ["rgbdman", "train", str(tiny_dataset)] and resume[-1] == "--resume"
+    assert {"--config", str(run / "config.yaml"), "--out", str(run), "--quiet"} <= set(resume)  # the run's own settings
     module = load_checkpoint(run / "last.ckpt")  # loadable, and its digest verified
     assert module.checkpoint_info is not None and module.checkpoint_info["global_step"] >= 4
     assert not (run / "test_metrics.json").exists()

@@ -33,9 +33,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from rgbdman.config import PRESETS, TrainConfig, write_config_yaml
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
-from rgbdman.training import PRESETS, TrainConfig, train
+from rgbdman.training import train
 
 
 def read_results(exp_dir: PathLike) -> list[dict[str, Any]]:
@@ -176,41 +177,15 @@ def _run_on_gpus(
     for g in range(n_gpus):
         gpus.put(g)
 
-    def flag(field: str) -> str:  # the CLI spells each TrainConfig field as a flag (cli._TRAIN_FLAGS)
-        return "--workers" if field == "num_workers" else "--" + field.replace("_", "-")
-
     def job(item: tuple[str, int]) -> None:
         m, s = item
         g = gpus.get()
         try:
             run = run_dir_of(exp, m, s)
-            cmd = [
-                sys.executable,
-                "-m",
-                "rgbdman.cli",
-                "train",
-                str(dataset_dir),
-                "--modality",
-                m,
-                "--preset",
-                preset,
-                "--seed",
-                str(s),
-                "--out",
-                str(run),
-                "--quiet",
-                "--devices",
-                "1",
-            ]
-            for k, v in overrides.items():
-                if k in ("modality", "seed", "init_weights", "limit_train_batches"):
-                    raise ValueError(f"override {k!r} has no CLI flag for multi-GPU runs")
-                if isinstance(v, bool):  # a BooleanOptionalAction flag
-                    cmd.append(flag(k) if v else flag(k).replace("--", "--no-", 1))
-                elif isinstance(v, (tuple, list)):
-                    cmd += [flag(k), ",".join(str(x) for x in v)]
-                else:
-                    cmd += [flag(k), str(v)]
+            config_file = exp / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
+            write_config_yaml(PRESETS[preset].replace(**overrides, modality=m, seed=s), config_file)
+            cmd = [sys.executable, "-m", "rgbdman.cli", "train", str(dataset_dir), "--preset", preset]
+            cmd += ["--config", str(config_file), "--out", str(run), "--quiet", "--devices", "1"]
             if (run / "last.ckpt").exists():
                 cmd.append("--resume")
             subprocess.run(cmd, check=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": str(g)})

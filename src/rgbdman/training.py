@@ -45,7 +45,6 @@ import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -59,6 +58,8 @@ from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
+from rgbdman.config import PRESETS as PRESETS  # re-exported: their home before rgbdman.config
+from rgbdman.config import TrainConfig, write_config_yaml
 from rgbdman.dataset import load_manifest, normalization
 from rgbdman.errors import ConfigError
 from rgbdman.evaluation import detection_metrics
@@ -66,78 +67,6 @@ from rgbdman.files import DataError, PathLike, atomic_open, atomic_write_json, r
 from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
 from rgbdman.modality import CHANNELS, check_modality
 from rgbdman.model import build_model, load_init_weights
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every number of a training run (CLI flags map one to one)."""
-
-    modality: str = "rgbd"
-    backbone: str = "resnet50"
-    norm: str = "batch"
-    batch_size: int = 4
-    lr: float = 0.001
-    momentum: float = 0.9
-    nesterov: bool = True
-    weight_decay: float = 1e-4
-    warmup_steps: int = 0
-    max_epochs: int = 100
-    patience: int = 10
-    min_size: int = 800
-    max_size: int = 1333
-    rpn_pre_nms_top_n_train: int = 2000
-    rpn_post_nms_top_n_train: int = 2000
-    rpn_post_nms_top_n_test: int = 1000
-    box_batch_size_per_image: int = 512
-    box_detections_per_img: int = 100
-    fpn_channels: int = 256
-    box_head_size: int = 1024
-    anchor_sizes: tuple[int, ...] = (32, 64, 128, 256, 512)
-    activation_checkpointing: bool = False
-    score_threshold: float = 0.5
-    num_workers: int = 1
-    seed: int = 0
-    init_weights: str | None = None
-    pretrained: bool = False
-    limit_train_batches: float | int = 1.0
-
-    def __post_init__(self) -> None:  # JSON gives lists back: keep the field hashable and comparable
-        object.__setattr__(self, "anchor_sizes", tuple(int(a) for a in self.anchor_sizes))
-
-    def replace(self, **changes: Any) -> TrainConfig:
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            import difflib
-
-            names = [f.name for f in dataclasses.fields(self)]
-            hints = {u: difflib.get_close_matches(u, names, n=1) for u in unknown}
-            raise ConfigError(
-                "unknown setting(s): " + ", ".join(f"{u} (did you mean {h[0]}?)" if h else u for u, h in hints.items())
-            )
-        return dataclasses.replace(self, **changes)
-
-
-#: The paper's protocol, and one that trains in minutes on a 2-core CPU (a small backbone, small images).
-PRESETS: dict[str, TrainConfig] = {
-    "paper": TrainConfig(activation_checkpointing=True),
-    "cpu": TrainConfig(
-        backbone="resnet18",
-        lr=0.005,
-        warmup_steps=100,
-        max_epochs=6,
-        patience=3,
-        min_size=240,
-        max_size=384,
-        rpn_pre_nms_top_n_train=1000,
-        rpn_post_nms_top_n_train=500,
-        rpn_post_nms_top_n_test=300,
-        box_batch_size_per_image=64,
-        box_detections_per_img=50,
-        fpn_channels=128,
-        box_head_size=512,
-        anchor_sizes=(16, 32, 64, 128, 256),
-    ),
-}
 
 
 def model_from_config(
@@ -518,6 +447,31 @@ def read_metrics_csv(path: PathLike) -> list[dict[str, Any]]:
         return list(csv.DictReader(f))
 
 
+def make_logger(kind: str, run: Path) -> Any:
+    """Lightning's logger of ``kind``: csv (``RUN/logs``), tensorboard (``RUN/logs``) or mlflow (``RUN/mlruns``).
+
+    MLflow writes to a local folder (a ``file:`` tracking URI), never to a server. A logger
+    whose package is not installed is a :class:`~rgbdman.errors.ConfigError` saying which.
+    """
+    if kind == "csv":
+        return CSVLogger(run, name="logs")
+    if kind == "tensorboard":
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        try:
+            return TensorBoardLogger(run, name="logs")
+        except ModuleNotFoundError:
+            raise ConfigError("--logger tensorboard needs the tensorboard package (pip install tensorboard)") from None
+    if kind == "mlflow":
+        from lightning.pytorch.loggers import MLFlowLogger
+
+        try:
+            return MLFlowLogger(experiment_name="rgbdman", run_name=run.name, tracking_uri=f"file:{run / 'mlruns'}")
+        except ModuleNotFoundError:
+            raise ConfigError("--logger mlflow needs the mlflow package (pip install mlflow)") from None
+    raise ConfigError(f"logger must be one of csv, tensorboard, mlflow; got {kind!r}")
+
+
 def _git_revision() -> str | None:
     try:
         here = Path(__file__).resolve().parent
@@ -679,6 +633,7 @@ def train(
     run.mkdir(parents=True, exist_ok=True)
     if _local_rank() == 0:
         remove_stale_temporaries(run)  # what a kill -9 left half-written (.last.ckpt.*.tmp, ...)
+        write_config_yaml(config, run / "config.yaml")  # `rgbdman train --config RUN/config.yaml` takes it back
     stopper = _LastCheckpoint(last)
     stopper.install()
     try:
@@ -763,7 +718,7 @@ def _train(
             *callbacks,
         ],
         plugins=[AtomicCheckpointIO()],
-        logger=CSVLogger(run, name="logs"),
+        logger=make_logger(config.logger, run),
         enable_progress_bar=progress,
         enable_model_summary=False,
         log_every_n_steps=5,
