@@ -10,10 +10,7 @@ never a 5xx, and every error is ``{"detail": "<str>"}`` of bounded length.
 from __future__ import annotations
 
 import io
-import socket
 import struct
-import threading
-import time
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,10 +21,10 @@ import numpy as np
 import pytest
 import schemathesis
 import torch
-import uvicorn
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from schemathesis.checks import not_a_server_error
+from test_service import running
 from tiny_capture import TINY_H, TINY_W, write_tiny_capture
 
 from rgbdman.predictor import Predictor
@@ -73,19 +70,8 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def url(capture: Path) -> Iterator[str]:
     app = create_app(tiny_predictor(capture), model_name="tiny", max_request_bytes=LIMIT, token=TOKEN)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(timeout=10)
+    with running(app) as base:
+        yield base
 
 
 def _schema() -> schemathesis.BaseSchema:

@@ -26,7 +26,7 @@ class DemoConfig:
     split: tuple[int, int, int] = (75, 15, 200)
     calibration_pairs: int = 24
     seeds: int = 2
-    max_epochs: int = 5
+    max_epochs: int = 4
     backbone: str = "resnet18"
     min_size: int = 200
     max_size: int = 320
