@@ -108,3 +108,35 @@ def test_loggers(tmp_path: Path) -> None:
                 make_logger(kind, tmp_path)
         else:
             assert make_logger(kind, tmp_path) is not None
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"backbone": "resnet99"}, "backbone must be one of"),
+        ({"norm": "layer"}, "norm must be one of"),
+        ({"batch_size": 0}, "batch_size must be >= 1"),
+        ({"num_workers": -1}, "num_workers must be >= 0"),
+        ({"lr": 0.0}, "lr must be > 0"),
+    ],
+)
+def test_values_a_run_cannot_use_are_refused_up_front(change: dict, message: str, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=message):
+        PRESETS["cpu"].replace(**change)
+    import yaml
+
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(change))
+    with pytest.raises(ConfigError, match=rf"c\.yaml: {message}"):
+        read_config_file(tmp_path / "c.yaml", base=PRESETS["cpu"])
+
+
+def test_model_settings_errors_are_config_errors() -> None:
+    from rgbdman.training import model_from_config
+
+    lite = PRESETS["paper"].replace(backbone="efficientnet_lite0")
+    with pytest.raises(ConfigError, match="give 4 anchor sizes"):
+        model_from_config(lite, 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)
+    with pytest.raises(ConfigError, match="activation_checkpointing is implemented for the ResNet"):
+        model_from_config(lite.replace(anchor_sizes=(16, 32, 64, 128)), 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)
+    with pytest.raises(ConfigError, match="--init-weights"):
+        model_from_config(PRESETS["cpu"], 3, image_mean=[0.5] * 4, image_std=[0.25] * 4, pretrained=True)

@@ -92,3 +92,20 @@ def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture:
     x = predictor.model_input(rgb, depth_map_from_points(points, cal.camera, cal.T_cam_from_depth))
     rgbd = read_png_unchanged(tmp_path / "filled" / "rgbd" / f"{stem}.png")
     np.testing.assert_array_equal(np.rint(x[3] * 255).astype(np.uint8), rgbd[..., 3])
+
+
+def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> None:
+    cal = load_calibration(tiny_capture / "calibration.json")
+    predictor = Predictor(
+        backend=lambda image: (np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0)),
+        modality="depth",
+        classes=["hex_nut", "small_gear"],
+        calibration=cal,
+        depth_range_m=(0.8, 1.4),
+        depth_fill={"method": "guided", "params": fill_params("guided")},
+    )
+    depth = np.full((cal.camera.height_px, cal.camera.width_px), 0.9, np.float32)
+    with pytest.raises(ValueError, match="guided by the camera image: give rgb too"):
+        predictor.model_input(None, depth)
+    rgb = np.zeros((cal.camera.height_px, cal.camera.width_px, 3), np.uint8)
+    assert predictor.model_input(rgb, depth).shape == (1, *depth.shape)

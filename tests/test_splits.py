@@ -121,3 +121,19 @@ def test_near_duplicate_check_flags_a_copied_image_and_passes_distinct_ones(tiny
         "1 of 3 test frame(s) are near-copies of a train frame (e.g. scene_008 ~ scene_002)" in w
         for w in m["split"]["warnings"]
     )
+
+
+def test_split_file_stems_with_dots_and_duplicates(tmp_path: Path) -> None:
+    from rgbdman.splits import read_split_file
+
+    stems = ["scene.001", "scene.002", "a"]
+    (tmp_path / "s.csv").write_text("scene.001,train\nscene.002,val\na.png,test\n")
+    assert read_split_file(tmp_path / "s.csv", stems) == {"train": ["scene.001"], "val": ["scene.002"], "test": ["a"]}
+    (tmp_path / "d.csv").write_text("scene.001,train\nscene.002,val\na,train\na.png,val\n")
+    with pytest.raises(DataError, match="stem 'a' appears twice"):
+        read_split_file(tmp_path / "d.csv", stems)
+    (tmp_path / "d.json").write_text(
+        json.dumps({"scene.001": "train", "scene.002": "val", "a": "test", "a.png": "val"})
+    )
+    with pytest.raises(DataError, match="stem 'a' appears twice"):
+        read_split_file(tmp_path / "d.json", stems)

@@ -61,6 +61,8 @@ from torch import nn
 from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 from torchvision.ops.misc import FrozenBatchNorm2d
 
+from rgbdman.errors import ConfigError
+
 EFFICIENTNET_LITE_NAMES = ("efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
 
 PRETRAINED_WEIGHTS: dict[str, tuple[str, str]] = {
@@ -124,7 +126,7 @@ NormLayer = Callable[[int], nn.Module]
 _IN_CHANNELS_MODALITY = {1: "depth", 3: "rgb", 4: "rgbd"}
 
 
-class PretrainedWeightsUnavailableError(RuntimeError):
+class PretrainedWeightsUnavailableError(ConfigError):
     """No offline pretrained weights for a backbone (unknown name, or its weight wheel is not installed)."""
 
 

@@ -247,7 +247,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     base = PRESETS[args.preset]
     wanted = config_from_args(args, base=base, exclude=("modality", "seed")).to_dict()
-    overrides = {k: v for k, v in wanted.items() if v != base.to_dict()[k]}
+    overrides = {k: v for k, v in wanted.items() if v != base.to_dict()[k] and k not in ("modality", "seed")}
     seeds = list(range(args.seeds)) if args.seed_list is None else [int(s) for s in args.seed_list.split(",")]
     records = run_experiment(
         args.dataset,

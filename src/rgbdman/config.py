@@ -91,8 +91,24 @@ class TrainConfig:
     logger: str = _f("csv", "experiment tracking: csv (RUN/logs), tensorboard or mlflow (RUN/mlruns)", choices=LOGGERS)
     limit_train_batches: float | int = _f(1.0, "fraction (or number) of training batches an epoch (for tests)")
 
-    def __post_init__(self) -> None:  # JSON and YAML give lists back: keep the field hashable and comparable
+    def __post_init__(self) -> None:
+        # JSON and YAML give lists back: keep the field hashable and comparable
         object.__setattr__(self, "anchor_sizes", tuple(int(a) for a in self.anchor_sizes))
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            if choices and getattr(self, f.name) not in choices:
+                raise ConfigError(f"{f.name} must be one of {list(choices)}, got {getattr(self, f.name)!r}")
+        for name in _AT_LEAST_ONE:
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("patience", "warmup_steps", "num_workers"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.lr > 0 or not 0 <= self.score_threshold <= 1 or not self.anchor_sizes:
+            raise ConfigError(
+                f"lr must be > 0, score_threshold within 0..1 and anchor_sizes not empty; got {self.lr}, "
+                f"{self.score_threshold}, {list(self.anchor_sizes)}"
+            )
 
     def replace(self, **changes: Any) -> TrainConfig:
         """A copy with ``changes``; an unknown name is a :class:`~rgbdman.errors.ConfigError` naming the closest."""
@@ -103,6 +119,11 @@ class TrainConfig:
         """JSON/YAML-ready values (tuples as lists)."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
+
+_AT_LEAST_ONE = (
+    "batch_size", "max_epochs", "min_size", "max_size", "rpn_pre_nms_top_n_train", "rpn_post_nms_top_n_train",
+    "rpn_post_nms_top_n_test", "box_batch_size_per_image", "box_detections_per_img", "fpn_channels", "box_head_size",
+)  # fmt: skip
 
 #: The paper's protocol, and one that trains in minutes on a 2-core CPU (a small backbone, small images).
 PRESETS: dict[str, TrainConfig] = {
@@ -154,7 +175,10 @@ def config_from_mapping(values: Mapping[str, Any], *, base: TrainConfig, source:
     _check_names(values, source=source)
     hints = typing.get_type_hints(TrainConfig)
     checked = {k: _coerce(v, hints[k], name=k, source=source) for k, v in values.items()}
-    return dataclasses.replace(base, **checked)
+    try:
+        return dataclasses.replace(base, **checked)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
 
 
 def _coerce(value: Any, hint: Any, *, name: str, source: PathLike) -> Any:

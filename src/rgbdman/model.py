@@ -40,6 +40,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from rgbdman.backbones import BN_EPS, EFFICIENTNET_LITE_NAMES, efficientnet_lite_fpn, pretrained_weights_path
+from rgbdman.errors import ConfigError
 from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
 BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
@@ -56,7 +57,7 @@ def _norm_layer(norm: str) -> Callable[[int], nn.Module]:
             return nn.GroupNorm(groups, c)
 
         return group_norm
-    raise ValueError(f"norm must be one of {NORMS}, got {norm!r}")
+    raise ConfigError(f"norm must be one of {NORMS}, got {norm!r}")
 
 
 def build_model(
@@ -131,7 +132,7 @@ def build_model(
     norm_layer = _norm_layer(norm)
     rng_state = torch.random.get_rng_state()  # construction draws from it; a seeded build gives it back
     if fpn_channels < 1 or box_head_size < 1:
-        raise ValueError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
+        raise ConfigError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
     sizes = tuple(int(a) for a in anchor_sizes)
     if pretrained and backbone in BACKBONES and backbone not in EFFICIENTNET_LITE_NAMES:
         pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
@@ -139,7 +140,7 @@ def build_model(
     pretrained_body: nn.Module | None = None
     if backbone in ("resnet50", "resnet18"):
         if len(sizes) != 5:
-            raise ValueError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
+            raise ConfigError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
         # resnet_fpn_backbone with a choice of FPN width (same module names, so weights load alike)
         net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
         stage2 = net.inplanes // 8
@@ -153,7 +154,7 @@ def build_model(
         anchor_generator = AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 5)
     elif backbone == "mobilenet_v3_large":
         if fpn_channels != 256:
-            raise ValueError("torchvision's MobileNet FPN has 256 channels: fpn_channels must be 256 with it")
+            raise ConfigError("torchvision's MobileNet FPN has 256 channels: fpn_channels must be 256 with it")
         body = mobilenet_backbone(
             backbone_name=backbone, weights=None, fpn=True, norm_layer=norm_layer, trainable_layers=6
         )
@@ -161,7 +162,7 @@ def build_model(
         anchor_generator = AnchorGenerator((sizes,) * 3, ((0.5, 1.0, 2.0),) * 3)
     elif backbone in EFFICIENTNET_LITE_NAMES:
         if len(sizes) != 4:
-            raise ValueError(
+            raise ConfigError(
                 f"the EfficientNet-Lite FPN has 4 maps (strides 8 to 64): give 4 anchor sizes, got {sizes}"
             )
         lite = efficientnet_lite_fpn(
@@ -176,11 +177,11 @@ def build_model(
         body, pretrained_body = lite, (lite.body if pretrained else None)
         anchor_generator = AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 4)
     else:
-        raise ValueError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
+        raise ConfigError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
     _set_in_channels(body, channels)
     if activation_checkpointing:
         if backbone not in ("resnet50", "resnet18"):
-            raise ValueError("activation_checkpointing is implemented for the ResNet backbones")
+            raise ConfigError("activation_checkpointing is implemented for the ResNet backbones")
         for stage in ("layer1", "layer2", "layer3", "layer4"):
             setattr(body.body, stage, _Checkpointed(getattr(body.body, stage)))
     model = FasterRCNN(

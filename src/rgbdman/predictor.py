@@ -461,6 +461,11 @@ class Predictor:
             assert self.depth_range_m is not None
             mm, _ = metres_to_depth_mm(depth_m)
             if self.depth_fill is not None:
+                if self.depth_fill["method"] == "guided":  # the dataset's fill was guided by the camera image
+                    if rgb is None:
+                        raise InputError("rgb", "this model's depth fill is guided by the camera image: give rgb too")
+                    if np.asarray(rgb).shape[:2] != mm.shape:
+                        raise InputError("rgb", f"the rgb image is {np.asarray(rgb).shape[:2]}, the depth {mm.shape}")
                 mm = fill_depth(mm, self.depth_fill["method"], self.depth_fill["params"], rgb=rgb)
             d_min_mm, d_max_mm = (round(v * 1000.0) for v in self.depth_range_m)
             d8 = encode_depth(mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)

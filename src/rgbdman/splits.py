@@ -217,7 +217,11 @@ def read_split_file(path: Path, stems: Sequence[str]) -> dict[str, list[str]]:
             raise DataError(path, f"not valid JSON ({e})") from None
         if not isinstance(obj, dict) or not all(isinstance(v, str) for v in obj.values()):
             raise DataError(path, 'a JSON split file must be an object {"<stem>": "train" | "val" | "test"}')
-        mapping = {str(k): v for k, v in obj.items()}
+        for k, v in obj.items():
+            key = _stem_of(str(k), stems)
+            if key in mapping:
+                raise DataError(path, f"stem {key!r} appears twice")
+            mapping[key] = v
     else:
         for i, row in enumerate(csv.reader(io.StringIO(text))):
             if not row or not "".join(row).strip():
@@ -227,9 +231,10 @@ def read_split_file(path: Path, stems: Sequence[str]) -> dict[str, list[str]]:
             stem, split = row[0].strip(), row[1].strip()
             if i == 0 and split.lower() not in SPLITS:
                 continue  # a header
-            if stem in mapping:
-                raise DataError(path, f"stem {stem!r} appears twice")
-            mapping[Path(stem).stem if "." in stem else stem] = split
+            key = _stem_of(stem, stems)
+            if key in mapping:
+                raise DataError(path, f"stem {key!r} appears twice")
+            mapping[key] = split
     bad = sorted({v for v in mapping.values() if v not in SPLITS})
     if bad:
         raise DataError(path, f"split names must be train, val or test; found {bad}")
@@ -243,6 +248,11 @@ def read_split_file(path: Path, stems: Sequence[str]) -> dict[str, list[str]]:
             parts.append(f"{len(extra)} stem(s) are not in the capture: {_few(extra)}")
         raise DataError(path, "; ".join(parts))
     return {s: sorted(k for k, v in mapping.items() if v == s) for s in SPLITS}
+
+
+def _stem_of(name: str, stems: Sequence[str]) -> str:
+    """A split file's entry as a stem: as written when the capture has it (a stem may hold dots), else unsuffixed."""
+    return name if name in stems or "." not in name else Path(name).stem
 
 
 def _few(items: Sequence[str], n: int = 8) -> str:

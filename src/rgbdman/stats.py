@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -577,7 +576,7 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
         fingerprints.add(cfg.get("dataset_fingerprint"))
         if ds not in gts:
             gts[ds] = read_ground_truth(ds, split)
-        preds = json.loads(pred_path.read_text())
+        preds = read_json(pred_path)
         if not isinstance(preds, list):
             raise DataError(pred_path, "is not a JSON list of COCO detections")
         threshold = float((cfg.get("config") or {}).get("score_threshold", 0.5))
