@@ -64,6 +64,18 @@ def test_ipbasic_keeps_the_nearer_surface_at_an_edge() -> None:
     assert filled[15:25, 15:25].max() <= 720 and filled[2:6, 2:6].min() >= 980
 
 
+def _no_detector_predictor(modality: str, cal, depth_range_m, depth_fill) -> Predictor:
+    """A Predictor whose backend detects nothing: for checking the input it prepares."""
+    return Predictor(
+        backend=lambda image: (np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0)),
+        modality=modality,
+        classes=["hex_nut", "small_gear"],
+        calibration=cal,
+        depth_range_m=depth_range_m,
+        depth_fill=depth_fill,
+    )
+
+
 def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture: Path, tmp_path: Path) -> None:
     # thin the tiny capture's clouds so that the projection leaves holes to fill
     for p in sorted((tiny_capture / "clouds").glob("*.npy")):
@@ -79,14 +91,8 @@ def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture:
         read_png_unchanged(tmp_path / "filled" / "depth_mm" / f"{stem}.png"),
     )
     cal = load_calibration(tiny_capture / "calibration.json")
-    predictor = Predictor(
-        backend=lambda image: (np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0)),
-        modality="rgbd",
-        classes=["hex_nut", "small_gear"],
-        calibration=cal,
-        depth_range_m=(filled["depth"]["d_min_m"], filled["depth"]["d_max_m"]),
-        depth_fill=json.loads(json.dumps(filled["depth"]["fill"])),
-    )
+    depth_range_m = (filled["depth"]["d_min_m"], filled["depth"]["d_max_m"])
+    predictor = _no_detector_predictor("rgbd", cal, depth_range_m, json.loads(json.dumps(filled["depth"]["fill"])))
     points, _ = read_cloud(tiny_capture / "clouds" / f"{stem}.npy")
     rgb = read_rgb(tiny_capture / "images" / f"{stem}.png")
     x = predictor.model_input(rgb, depth_map_from_points(points, cal.camera, cal.T_cam_from_depth))
@@ -96,14 +102,7 @@ def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture:
 
 def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> None:
     cal = load_calibration(tiny_capture / "calibration.json")
-    predictor = Predictor(
-        backend=lambda image: (np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0)),
-        modality="depth",
-        classes=["hex_nut", "small_gear"],
-        calibration=cal,
-        depth_range_m=(0.8, 1.4),
-        depth_fill={"method": "guided", "params": fill_params("guided")},
-    )
+    predictor = _no_detector_predictor("depth", cal, (0.8, 1.4), {"method": "guided", "params": fill_params("guided")})
     depth = np.full((cal.camera.height_px, cal.camera.width_px), 0.9, np.float32)
     with pytest.raises(ValueError, match="guided by the camera image: give rgb too"):
         predictor.model_input(None, depth)

@@ -193,9 +193,19 @@ def read_png_unchanged(path: str | os.PathLike[str], *, expected_size: tuple[int
 
     The header's size is checked before decoding, as in :func:`read_rgb`.
     """
-    data = _read_bytes(path)
-    image_header(data, source=path, expected_size=expected_size)
-    img = _decode(data, cv2.IMREAD_UNCHANGED, path)
+    return decode_unchanged(_read_bytes(path), source=path, expected_size=expected_size)
+
+
+def decode_unchanged(
+    data: bytes, *, source: str | os.PathLike[str], expected_size: tuple[int, int] | None = None
+) -> NDArray[Any]:
+    """Decode PNG or JPEG bytes as stored (see :func:`read_png_unchanged`), the header checked first.
+
+    Raises:
+        DataError: naming ``source``: see :func:`image_header`, or undecodable data.
+    """
+    image_header(data, source=source, expected_size=expected_size)
+    img = _decode(data, cv2.IMREAD_UNCHANGED, source)
     if img.ndim == 3 and img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
     elif img.ndim == 3 and img.shape[2] == 3:

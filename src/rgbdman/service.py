@@ -36,7 +36,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
-import cv2
 import numpy as np
 from fastapi import Depends, FastAPI, File, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
@@ -51,7 +50,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from rgbdman import __version__
 from rgbdman.capture import CLOUD_SUFFIXES, read_cloud
 from rgbdman.detect import FrameInput, document, image_record
-from rgbdman.files import MAX_IMAGE_PIXELS, DataError, _decode, decode_rgb, image_header
+from rgbdman.files import MAX_IMAGE_PIXELS, DataError, decode_rgb, decode_unchanged, image_header
 from rgbdman.predictor import InputError, Predictor
 
 DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024
@@ -396,7 +395,7 @@ def _read_depth(upload: UploadFile, data: bytes, camera_size: tuple[int, int] | 
                 )
             if camera_size is not None and (w, h) != camera_size:
                 raise HTTPException(422, f"depth: the PNG is {w}x{h} but the calibration's camera is {want}")
-            d = _decode(data, cv2.IMREAD_UNCHANGED, "depth")  # libpng's own lines kept off stderr
+            d = decode_unchanged(data, source="depth")  # libpng's own lines kept off stderr
         except DataError as e:
             raise HTTPException(422, f"depth: {e.problem}") from None
         if d.dtype != np.uint16 or d.ndim != 2:
