@@ -171,3 +171,53 @@ def test_report_compares_runs_image_by_image_from_their_predictions(tmp_path: Pa
     assert sentence.endswith(
         "RGB-D scores 0.020 lower mAP@0.5 than RGB (95 % CI -0.050 to -0.010): adding depth hurts."
     )
+
+
+def _experiment(exp: Path, ds: Path, modality: str, preds_by_seed: dict[int, list[dict]]) -> None:
+    lines = []
+    for seed, preds in preds_by_seed.items():
+        run = exp / "runs" / f"{modality}_s{seed}"
+        run.mkdir(parents=True)
+        (run / "test_predictions.json").write_text(json.dumps(preds))
+        (run / "config.json").write_text(json.dumps({"dataset": str(ds), "config": {"score_threshold": 0.5}}))
+        lines.append(json.dumps({"modality": modality, "seed": seed, "map_50": 0.0, "mean_precision": 0.0,
+                                 "run_dir": str(run)}))  # fmt: skip
+    (exp / "results.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def test_compare_pairs_two_experiments_on_the_same_test_images(tmp_path: Path, capsys) -> None:
+    """A lever across experiments (e.g. raw vs filled depth): two datasets with the same test split pair image
+    by image; a dataset whose test labels differ cannot be paired and the comparison says so."""
+    from rgbdman.cli import main
+
+    raw, coco = _dataset(tmp_path / "raw", 20)
+    filled, _ = _dataset(tmp_path / "filled", 20)  # the same images and labels, another folder (another depth)
+    perfect = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 0.9}
+               for a in coco["annotations"]]  # fmt: skip
+    half = [{**p, "bbox": [p["bbox"][0] + 200, *p["bbox"][1:]]} if k % 2 else p for k, p in enumerate(perfect)]
+    _experiment(tmp_path / "exp_raw", raw, "rgbd", {0: half, 1: half, 2: half})
+    _experiment(tmp_path / "exp_filled", filled, "rgbd", {0: perfect, 1: perfect, 2: perfect, 3: perfect})
+    out = tmp_path / "lever.json"
+    argv = ["compare", f"filled={tmp_path / 'exp_filled'}:rgbd", f"raw={tmp_path / 'exp_raw'}:rgbd",
+            "--samples", "200", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["format"] == "rgbdman.comparison" and result["variants"]["filled"]["n"] == 4
+    c = result["comparisons"][0]
+    assert (c["a"], c["b"], c["metric"], c["seeds"]) == ("filled", "raw", "map_50", [0, 1, 2]), "paired seeds only"
+    assert "bootstrap" in c["method"] and c["n_images"] == 20 and 0 < c["ci95"][0] <= c["diff"] <= c["ci95"][1]
+    text = capsys.readouterr().out
+    assert "filled scores 0.5" in text and "than raw (95 % CI +0." in text and "): filled is better." in text
+
+    other, coco2 = _dataset(tmp_path / "other", 20)
+    coco2["annotations"][0]["bbox"] = [1.0, 1.0, 5.0, 5.0]  # one label differs
+    (other / "annotations" / "test.json").write_text(json.dumps(coco2))
+    _experiment(tmp_path / "exp_other", other, "rgbd", {0: perfect, 1: perfect, 2: perfect})
+    argv[1] = f"other={tmp_path / 'exp_other'}:rgbd"
+    assert main(argv) == 0
+    c = json.loads(out.read_text())["comparisons"][0]
+    assert c["n_images"] is None and "different test images or labels" in c["method"]
+
+    assert main(["compare", f"{tmp_path / 'exp_raw'}:rgbd"]) == 2, "an unpaired variant"
+    assert main(["compare", f"{tmp_path / 'exp_raw'}:rgbx", f"{tmp_path / 'exp_raw'}:rgbd"]) == 2
+    assert "MODALITY" in capsys.readouterr().err

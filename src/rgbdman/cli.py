@@ -271,6 +271,32 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from rgbdman.files import atomic_write_json
+    from rgbdman.report import comparison_sentence
+    from rgbdman.stats import VariantSpec, compare_experiments
+
+    try:
+        if len(args.variants) % 2:
+            raise ValueError(f"variants come in pairs A B (a - b is compared), got {len(args.variants)}")
+        specs = [VariantSpec.parse(v) for v in args.variants]
+    except ValueError as e:
+        print(f"rgbdman compare: error: {e}", file=sys.stderr)
+        return 2
+    pairs = list(zip(specs[::2], specs[1::2], strict=True))
+    result = compare_experiments(pairs, samples=args.samples, split=args.split)
+    for label, v in result["variants"].items():
+        m = v["map_50"]
+        print(f"{label}: {v['n']} runs (seeds {v['seeds']}), mAP@0.5 {m['mean']:.3f} +- {m['std']:.3f}")
+    for c in result["comparisons"]:
+        print(f"- {comparison_sentence(c)} (p = {c['p']:.3g}, Holm {c['p_holm']:.3g})" if c["p"] is not None
+              else f"- {comparison_sentence(c)}")  # fmt: skip
+    if args.out is not None:
+        atomic_write_json(args.out, result)
+        print(f"comparison: {args.out}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from rgbdman.demo import QUICK, DemoConfig, run_demo
 
@@ -557,6 +583,18 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p = sub.add_parser("report", help="write EXP/report.md and its figures from EXP/results.jsonl")
     p.add_argument("exp", type=Path)
     handlers["report"] = _report
+
+    p = sub.add_parser(
+        "compare",
+        help="paired comparison of variants of different experiments (a lever: pretrained, filled depth, ...)",
+        description="A - B for each pair of variants, each [LABEL=]EXP_DIR:MODALITY, paired by seed and test "
+        "image (the experiments' datasets must hold the same test images and labels); Holm over all pairs.",
+    )
+    p.add_argument("variants", nargs="+", metavar="VARIANT", help="A B [A B ...], e.g. pretrained=exp_pre:rgbd")
+    p.add_argument("--split", default="test", choices=["val", "test"])
+    p.add_argument("--samples", type=int, default=1000, help="bootstrap resamples (default 1000)")
+    p.add_argument("--out", type=Path, default=None, help="JSON file for the comparisons")
+    handlers["compare"] = _compare
 
     p = sub.add_parser("demo", help="the whole pipeline on the digital twin: synth, calibrate, build, train, report")
     p.add_argument("--out", type=Path, default=Path("demo"), help="folder for every stage's files (default ./demo)")

@@ -85,12 +85,16 @@ def comparison_sentence(c: dict[str, Any]) -> str:
         >>> print(comparison_sentence({**c, "diff": 0.014, "ci95": [-0.06, 0.09]}).split(": ")[-1])
         the CI includes 0, this experiment cannot tell them apart.
     """
-    a, b, metric, diff = LABEL[c["a"]], LABEL[c["b"]], METRIC_NAME[c["metric"]], float(c["diff"])
+    a, b = LABEL.get(c["a"], c["a"]), LABEL.get(c["b"], c["b"])
+    metric, diff = METRIC_NAME[c["metric"]], float(c["diff"])
     seeds = f"{c['n_seeds']} seed{'s' if c['n_seeds'] != 1 else ''}"
     if c.get("n_images") is not None:
         where = f"On these {c['n_images']} test images and {seeds}"
     else:
-        where = f"Over {seeds} (seed level only: the runs have no test_predictions.json)"
+        why = str(c.get("method", "")).partition("no image-level bootstrap: ")[2].rstrip(")")
+        if why in ("", "no test_predictions.json"):
+            why = "the runs have no test_predictions.json"
+        where = f"Over {seeds} (seed level only: {why})"
     how = "the same" if diff == 0 else f"{abs(diff):.3f} {'higher' if diff > 0 else 'lower'}"
     what = f"{where}, {a} scores {how} {metric} {'as' if diff == 0 else 'than'} {b}"
     ci = c.get("ci95")

@@ -518,7 +518,7 @@ def holm(p_values: Sequence[float | None]) -> list[float | None]:
     return out
 
 
-def describe_variants(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def describe_variants(records: Sequence[dict[str, Any]], variants: Sequence[str] = VARIANTS) -> dict[str, Any]:
     """Per variant: its runs (seed, map_50, mean_precision), n, seeds, mean and sample std (n - 1) of both metrics.
 
     Example:
@@ -529,7 +529,7 @@ def describe_variants(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         (2, 0.5, 0.1414)
     """
     out: dict[str, Any] = {}
-    for m in VARIANTS:
+    for m in variants:
         rs = sorted((r for r in records if r["modality"] == m), key=lambda r: r["seed"])
         if not rs:
             continue
@@ -556,7 +556,6 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
     tables: dict[tuple[str, int], MatchTable] = {}
     missing: dict[str, str] = {}
     gts: dict[str, GroundTruth] = {}
-    fingerprints: set[Any] = set()
     for r in records:
         run = Path(r["run_dir"])
         pred_path = run / f"{split}_predictions.json"
@@ -573,7 +572,6 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
         if not (Path(ds) / "dataset.json").is_file():
             missing[key] = f"its dataset {ds} is not there"
             continue
-        fingerprints.add(cfg.get("dataset_fingerprint"))
         if ds not in gts:
             gts[ds] = read_ground_truth(ds, split)
         preds = read_json(pred_path)
@@ -584,9 +582,11 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
             tables[(r["modality"], int(r["seed"]))] = match_run(gts[ds], preds, score_threshold=threshold)
         except (KeyError, TypeError, ValueError) as e:
             raise DataError(pred_path, f"is not a list of COCO detections of the {split} split ({e})") from None
-    if len(fingerprints) > 1:  # runs of different datasets cannot be paired image by image
+    truths = list(gts.values())
+    if any(g != truths[0] for g in truths[1:]):  # only the same images and labels pair image by image
         return {}, {
-            k: "the runs were tested on different datasets" for k in (*missing, *(f"{m}_s{s}" for m, s in tables))
+            k: f"the runs were tested on different {split} images or labels"
+            for k in (*missing, *(f"{m}_s{s}" for m, s in tables))
         }
     return tables, missing
 
@@ -688,3 +688,85 @@ def read_summary(exp_dir: PathLike) -> dict[str, Any]:
     if data.get("format") != SUMMARY_FORMAT:
         raise DataError(path, f"not an rgbdman summary (format must be {SUMMARY_FORMAT!r})")
     return dict(data)
+
+
+COMPARISON_FORMAT = "rgbdman.comparison"
+
+
+@dataclass(frozen=True)
+class VariantSpec:
+    """One side of a comparison across experiments: the runs of ``modality`` in ``exp_dir``, called ``label``.
+
+    Example:
+        >>> VariantSpec.parse("pretrained=runs/exp_pre:rgbd")
+        VariantSpec(label='pretrained', exp_dir=PosixPath('runs/exp_pre'), modality='rgbd')
+        >>> VariantSpec.parse("runs/exp:depth").label
+        'exp:depth'
+    """
+
+    label: str
+    exp_dir: Path
+    modality: str
+
+    @classmethod
+    def parse(cls, text: str) -> VariantSpec:
+        """``[LABEL=]EXP_DIR:MODALITY``; the label defaults to ``EXP_DIR_NAME:MODALITY``."""
+        label, sep, rest = text.partition("=")
+        if not sep:
+            label, rest = "", text
+        exp, colon, modality = rest.rpartition(":")
+        if not colon or not exp or modality not in VARIANTS:
+            raise ValueError(f"a variant is [LABEL=]EXP_DIR:MODALITY with a modality of {list(VARIANTS)}, got {text!r}")
+        return cls(label or f"{Path(exp).name}:{modality}", Path(exp), modality)
+
+
+def compare_experiments(
+    pairs: Sequence[tuple[VariantSpec, VariantSpec]],
+    *,
+    samples: int = 1000,
+    rng_seed: int = 0,
+    split: str = "test",
+) -> dict[str, Any]:
+    """``a - b`` for each pair of variants of (possibly) different experiments, Holm-corrected together.
+
+    This is how a lever is measured (a pretrained backbone, filled depth): two experiments with
+    the same seeds whose datasets hold the same ``split`` images and labels (e.g. one capture built
+    twice, with and without ``--depth-fill``). Runs pair by seed and test image as in
+    :func:`compare`; ground truth that differs between the two is refused (the comparison falls
+    back to the seed level and ``method`` says why).
+
+    Returns:
+        ``{"format", "format_version", "split", "variants": {label: {"exp", "modality", runs ...}},
+        "comparisons": [Comparison.as_dict(), ...]}`` (what ``rgbdman compare --out`` writes).
+
+    Raises:
+        DataError: an experiment has no finished runs of the modality.
+        ValueError: one label names two different variants.
+    """
+    from rgbdman.experiments import read_results
+
+    specs: dict[str, VariantSpec] = {}
+    for spec in (s for pair in pairs for s in pair):
+        if specs.setdefault(spec.label, spec) != spec:
+            raise ValueError(f"the label {spec.label!r} names two variants: {specs[spec.label]} and {spec}")
+    records: list[dict[str, Any]] = []
+    for spec in specs.values():
+        rs = [r for r in read_results(spec.exp_dir) if r["modality"] == spec.modality]
+        if not rs:
+            raise DataError(spec.exp_dir / "results.jsonl", f"has no finished {spec.modality} runs")
+        records += [{**r, "modality": spec.label} for r in rs]
+    labels = list(specs)
+    variants = describe_variants(records, labels)
+    for label, spec in specs.items():
+        variants[label] = {"exp": str(spec.exp_dir), "modality": spec.modality, **variants[label]}
+    found = compare(
+        records, samples=samples, rng_seed=rng_seed, split=split, pairs=[(a.label, b.label) for a, b in pairs]
+    )
+    return {
+        "format": COMPARISON_FORMAT,
+        "format_version": 1,
+        "split": split,
+        "variants": variants,
+        "comparisons": [c.as_dict() for c in found],
+        "bootstrap": {"samples": samples, "rng_seed": rng_seed},
+    }
