@@ -18,9 +18,9 @@ from scipy.spatial.transform import Rotation
 
 from rgbdman.calibration import Board, calibrate, write_outputs
 from rgbdman.capture import Calibration, save_calibration
-from rgbdman.checkerboard import write_calibration_pairs
 from rgbdman.files import read_json
-from rgbdman.synth import default_rig
+from rgbdman.twin.checkerboard import write_calibration_pairs
+from rgbdman.twin.synth import default_rig
 
 
 def main() -> None:

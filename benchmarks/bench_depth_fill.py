@@ -30,8 +30,8 @@ from rgbdman.dataset import metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
 from rgbdman.files import read_json, read_rgb
 from rgbdman.projection import depth_map_from_points
-from rgbdman.render import make_renderer
-from rgbdman.synth import default_rig, sample_scene, synthesize
+from rgbdman.twin.render import make_renderer
+from rgbdman.twin.synth import default_rig, sample_scene, synthesize
 
 
 def _cpu_name() -> str:

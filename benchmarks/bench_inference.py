@@ -34,8 +34,8 @@ from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.export import export_model
 from rgbdman.files import read_rgb
 from rgbdman.predictor import Predictor
-from rgbdman.synth import synthesize
 from rgbdman.training import PRESETS, model_from_config
+from rgbdman.twin.synth import synthesize
 
 
 def random_model(preset: str, classes: int) -> torch.nn.Module:

@@ -254,7 +254,7 @@ def main() -> None:
     try:
         cap = args.capture
         if cap is None:
-            from rgbdman.synth import synthesize
+            from rgbdman.twin.synth import synthesize
 
             cap = synthesize(tmp / "capture", scenes=args.frames, seed=11, calibration_pairs=0, progress=False)
             shutil.copy(cap / "truth" / "calibration.json", cap / "calibration.json")

@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rgbdman.synth import synthesize
+from rgbdman.twin.synth import synthesize
 
 
 def folder_mb(path: Path) -> float:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from rgbdman.parts import Material
 from rgbdman.projection import Camera
-from rgbdman.render import Light, Scene, SceneObject, make_renderer
+from rgbdman.twin.parts import Material
+from rgbdman.twin.render import Light, Scene, SceneObject, make_renderer
 
 WHITE = Material((0.9, 0.9, 0.9), metal=False, specular=0.0)
 BLACK = Material((0.02, 0.02, 0.02), metal=False, specular=0.0)

@@ -10,14 +10,14 @@ import pytest
 import trimesh
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.checkerboard import TWIN_BOARD, write_calibration_pairs
 from rgbdman.cli import main
-from rgbdman.depth_sensor import DepthSensorModel, sense
 from rgbdman.files import DataError, read_json
-from rgbdman.parts import PART_NAMES, STEEL, TABLE, part_mesh
 from rgbdman.projection import Camera, pixel_rays
-from rgbdman.render import Scene, SceneObject, TinyRenderer, make_renderer
-from rgbdman.synth import PlacedPart, class_deck, default_rig, labels_from_render, sample_scene, synthesize
+from rgbdman.twin.checkerboard import TWIN_BOARD, write_calibration_pairs
+from rgbdman.twin.depth_sensor import DepthSensorModel, sense
+from rgbdman.twin.parts import PART_NAMES, STEEL, TABLE, part_mesh
+from rgbdman.twin.render import Scene, SceneObject, TinyRenderer, make_renderer
+from rgbdman.twin.synth import PlacedPart, class_deck, default_rig, labels_from_render, sample_scene, synthesize
 
 
 def _pose(t: list[float]) -> np.ndarray:
@@ -67,7 +67,7 @@ def test_tiny_renderer_depth_and_box_are_exact(renderer: TinyRenderer) -> None:
     assert cols[0] == int(np.ceil(159.5 - u_half)) and cols[-1] == int(np.floor(159.5 + u_half))
     placed = [
         PlacedPart(
-            spec=next(p for p in __import__("rgbdman.parts").parts.PARTS if p.name == "hex_nut"),
+            spec=next(p for p in __import__("rgbdman.twin.parts").twin.parts.PARTS if p.name == "hex_nut"),
             instance_id=1,
             T_world_from_obj=_pose([0.0, 0.0, 0.005]),
             placement="on_table",

@@ -14,8 +14,8 @@ from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.dataset import build_dataset
 from rgbdman.files import read_png_unchanged
 from rgbdman.projection import pixel_rays
-from rgbdman.synth import synthesize
 from rgbdman.training import PRESETS, train
+from rgbdman.twin.synth import synthesize
 
 #: a tiny over-fit: a few twin scenes, a small input, many epochs (~90 s on 2 cores; 12 right boxes in 4 scenes)
 TINY_TWIN = PRESETS["cpu"].replace(
@@ -68,7 +68,7 @@ def surface_truth(twin: TwinModel, stem: str, instance_id: int) -> tuple[np.ndar
 
     Returns the per-axis median of the first hits (camera frame, metres) and how many pixels hit.
     """
-    from rgbdman.parts import part_mesh
+    from rgbdman.twin.parts import part_mesh
 
     cal = load_calibration(twin.calibration)
     rig = json.loads((twin.capture / "truth" / "rig.json").read_text())

@@ -59,7 +59,7 @@ def _build_dataset(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from rgbdman.synth import format_report, synth_report, synthesize
+    from rgbdman.twin.synth import format_report, synth_report, synthesize
 
     if args.report:
         print(format_report(synth_report(args.out, progress=not args.quiet)))
@@ -415,15 +415,8 @@ def _add_training_flags(p: argparse.ArgumentParser) -> None:
     add_config_flags(p, exclude=("modality", "seed"))
 
 
-def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
-    parser = argparse.ArgumentParser(
-        prog="rgbdman",
-        description="RGB + point-cloud detection of manufacturing parts (see README.md).",
-    )
-    parser.add_argument("--version", action="version", version=f"rgbdman {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    handlers: dict[str, Handler] = {}
-
+def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The commands synth, calibrate and build-dataset: from the sensors' files to the fused dataset."""
     p = sub.add_parser(
         "build-dataset",
         help="project clouds into the camera and write the fused RGB-D dataset",
@@ -488,6 +481,11 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["synth"] = _synth
 
+    _add_calibrate_command(sub, handlers)
+
+
+def _add_calibrate_command(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The calibrate command (camera intrinsics, then T_cam_from_depth)."""
     p = sub.add_parser(
         "calibrate",
         help="camera intrinsics and T_cam_from_depth from checkerboard image/cloud pairs",
@@ -524,6 +522,9 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--out", type=Path, required=True, help="calibration.json to write (reports go beside it)")
     handlers["calibrate"] = _calibrate
 
+
+def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The commands train, evaluate, experiment, report, compare and demo."""
     p = sub.add_parser(
         "train",
         help="train Faster R-CNN on RGB, Depth or RGB-D with the paper's protocol",
@@ -602,6 +603,9 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--quick", action="store_true", help="a few scenes and one epoch (a smoke test, ~2 minutes)")
     handlers["demo"] = _demo
 
+
+def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The commands detect, export, serve and capture: using a trained model."""
     p = sub.add_parser(
         "detect",
         help="detect parts (with 3D positions) in images + clouds; writes detections.json and overlays",
@@ -647,6 +651,20 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     p.add_argument("--count", type=int, help="pairs to grab (default: until stopped)")
     p.add_argument("--interval", type=float, default=1.0, help="seconds between pairs with --trigger count")
     handlers["capture"] = _capture
+
+
+def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
+    parser = argparse.ArgumentParser(
+        prog="rgbdman",
+        description="RGB + point-cloud detection of manufacturing parts (see README.md).",
+    )
+    parser.add_argument("--version", action="version", version=f"rgbdman {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    handlers: dict[str, Handler] = {}
+
+    _add_data_commands(sub, handlers)
+    _add_training_commands(sub, handlers)
+    _add_deploy_commands(sub, handlers)
     return parser, handlers
 
 

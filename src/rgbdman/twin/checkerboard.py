@@ -19,7 +19,6 @@ rows, z out of the printed face (towards the cameras); metres.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -27,13 +26,10 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.calibration import Board
-from rgbdman.depth_sensor import sense
 from rgbdman.files import atomic_open, atomic_write_json, write_png
 from rgbdman.projection import Camera, pixel_rays, undistort_pixels
-
-if TYPE_CHECKING:
-    from rgbdman.synth import Rig
-
+from rgbdman.twin.depth_sensor import sense
+from rgbdman.twin.rig import Rig
 
 #: The twin's board: 10x7 squares (9x6 inner corners) of 25 mm on a 300 x 225 mm plate.
 TWIN_BOARD = Board((9, 6), 0.025, (0.30, 0.225))

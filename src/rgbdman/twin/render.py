@@ -2,7 +2,7 @@
 
 A renderer turns a :class:`Scene` seen from a camera pose into an RGB image,
 exact metric depth (z in the camera frame, metres) and an instance map. The
-sensor noise model (:mod:`rgbdman.depth_sensor`) is renderer-independent.
+sensor noise model (:mod:`rgbdman.twin.depth_sensor`) is renderer-independent.
 
 ``RENDERERS`` names them:
 
@@ -32,8 +32,8 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from rgbdman.parts import Material
 from rgbdman.projection import Camera, pixel_rays
+from rgbdman.twin.parts import Material
 
 NEAR_M, FAR_M = 0.05, 10.0
 

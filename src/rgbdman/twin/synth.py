@@ -36,7 +36,6 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.capture import Calibration, save_calibration
-from rgbdman.depth_sensor import DepthSensorModel, sense
 from rgbdman.files import (
     DataError,
     atomic_open,
@@ -46,78 +45,18 @@ from rgbdman.files import (
     read_rgb,
     write_png,
 )
-from rgbdman.parts import BOARD, PART_NAMES, PARTS, TABLE, Material, PartSpec, part_mesh
 from rgbdman.projection import Camera, project_points, transform_points
-from rgbdman.render import Light, RenderOutput, Scene, SceneObject, check_renderer, make_renderer
+from rgbdman.twin.checkerboard import write_calibration_pairs
+from rgbdman.twin.depth_sensor import DepthSensorModel, sense
+from rgbdman.twin.parts import BOARD, PART_NAMES, PARTS, TABLE, Material, PartSpec, part_mesh
+from rgbdman.twin.render import Light, RenderOutput, Scene, SceneObject, check_renderer, make_renderer
+from rgbdman.twin.rig import Rig, default_rig, pose, rot_xyz, rot_z
 
-SIZES = {"cpu": (640, 400), "full": (1920, 1200)}
 BOARD_DIMS_M = (0.32, 0.24, 0.012)
 HOLES_BOARD_XY_M = ((-0.10, 0.07), (-0.03, 0.07), (0.04, 0.07), (0.11, 0.07), (-0.10, -0.07), (0.11, -0.07))
 MIN_VISIBLE_PX = 12
 #: instance id of the task board in the truth masks (parts are 1..n, the table 0)
 BOARD_INSTANCE = 255
-
-
-@dataclass(frozen=True)
-class Rig:
-    """The two sensors, fixed for a dataset."""
-
-    camera: Camera
-    depth_camera: Camera
-    T_world_from_cam: NDArray[np.float64]
-    T_cam_from_depth: NDArray[np.float64]
-
-    @property
-    def T_world_from_depth(self) -> NDArray[np.float64]:
-        return self.T_world_from_cam @ self.T_cam_from_depth
-
-
-def default_rig(size: str = "cpu") -> Rig:
-    """A Basler ace-like camera (1920x1200, f = 2050 px, mild barrel distortion; ``cpu``: 640x400)
-    0.62 m above the table, and a RealSense D435-like depth sensor (its 480x270 mode, 87 deg)
-    12 cm beside it."""
-    if size not in SIZES:
-        raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
-    w, h = SIZES[size]
-    s = w / 1920
-    K = np.array([[2050.0 * s, 0.0, (963.2 + 0.5) * s - 0.5], [0.0, 2050.0 * s, (603.1 + 0.5) * s - 0.5], [0, 0, 1]])
-    camera = Camera("pinhole", w, h, K, np.array([-0.09, 0.11, 4e-4, -3e-4, 0.0]))
-    Kd = np.array([[250.0, 0.0, 239.5], [0.0, 250.0, 134.5], [0.0, 0.0, 1.0]])
-    depth_camera = Camera("pinhole", 480, 270, Kd)
-    T_world_from_cam = _look_at(eye=np.array([0.0, -0.16, 0.60]), target=np.array([0.0, 0.01, 0.0]))
-    T_cam_from_depth = np.eye(4)
-    T_cam_from_depth[:3, :3] = _rot_xyz(0.012, np.deg2rad(9.0), -0.008)
-    T_cam_from_depth[:3, 3] = [-0.12, 0.015, 0.01]
-    return Rig(camera, depth_camera, T_world_from_cam, T_cam_from_depth)
-
-
-def _look_at(eye: NDArray[np.float64], target: NDArray[np.float64]) -> NDArray[np.float64]:
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
-
-
-def _rot_xyz(rx: float, ry: float, rz: float) -> NDArray[np.float64]:
-    from scipy.spatial.transform import Rotation
-
-    return np.asarray(Rotation.from_euler("xyz", [rx, ry, rz]).as_matrix())
-
-
-def _rot_z(a: float) -> NDArray[np.float64]:
-    return _rot_xyz(0.0, 0.0, a)
-
-
-def _pose(R: NDArray[np.float64], t: Sequence[float]) -> NDArray[np.float64]:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
 
 
 # ---------------------------------------------------------------- scenes
@@ -176,16 +115,29 @@ def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, 
     """Board, parts, textures and light of scene ``index``, seeded by ``(seed, index)`` only."""
     rng = np.random.default_rng([seed, index])
     textures = {"table": _texture("wood", rng, TABLE), "board": _texture("alu", rng, BOARD)}
+    objects, T_world_from_board = _table_and_board(rng)
+    placed = _place_parts(rng, classes, T_world_from_board)
+    for part in placed:
+        objects.append(
+            SceneObject(part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id)
+        )
+    light = _sample_light(rng)
+    meta = {"board_pose": T_world_from_board.tolist(), "light": light.__dict__}
+    return Scene(tuple(objects), light, textures), placed, meta
+
+
+def _table_and_board(rng: np.random.Generator) -> tuple[list[SceneObject], NDArray[np.float64]]:
+    """The table, the task board at a random pose on it (``T_world_from_board``, metres) and its holes."""
     table = SceneObject(
         trimesh.creation.box(extents=[1.6, 1.2, 0.02]),
-        _pose(np.eye(3), [0, 0, -0.01]),
+        pose(np.eye(3), [0, 0, -0.01]),
         TABLE,
         box_half_extents_m=(0.8, 0.6, 0.01),
         texture_key="table",
     )
     bx, by, bz = BOARD_DIMS_M
     board_yaw = rng.uniform(-0.6, 0.6)
-    T_world_from_board = _pose(_rot_z(board_yaw), [rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.04), bz / 2])
+    T_world_from_board = pose(rot_z(board_yaw), [rng.uniform(-0.05, 0.05), rng.uniform(-0.03, 0.04), bz / 2])
     board = SceneObject(
         trimesh.creation.box(extents=BOARD_DIMS_M),
         T_world_from_board,
@@ -198,8 +150,16 @@ def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, 
     hole_mat = Material((0.03, 0.03, 0.03), metal=False, specular=0.0)
     for hx, hy in HOLES_BOARD_XY_M:  # the holes: dark discs flush with the top
         disc = trimesh.creation.cylinder(radius=0.0095, height=0.0004, sections=24)
-        objects.append(SceneObject(disc, T_world_from_board @ _pose(np.eye(3), [hx, hy, bz / 2 - 0.0001]), hole_mat))
+        objects.append(SceneObject(disc, T_world_from_board @ pose(np.eye(3), [hx, hy, bz / 2 - 0.0001]), hole_mat))
+    return objects, T_world_from_board
 
+
+def _place_parts(
+    rng: np.random.Generator, classes: Sequence[str], T_world_from_board: NDArray[np.float64]
+) -> list[PlacedPart]:
+    """Each part of ``classes`` in a free hole (insertable parts, 55 %), or lying on the board or the
+    table where it does not overlap the others; a part with no room after 60 tries is left out."""
+    bz = BOARD_DIMS_M[2]
     free_holes = list(rng.permutation(len(HOLES_BOARD_XY_M)))
     footprints: list[tuple[float, float, float]] = []  # world x, y, radius
     placed: list[PlacedPart] = []
@@ -211,52 +171,62 @@ def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, 
         if spec.insertable and free_holes and rng.random() < 0.55:
             hx, hy = HOLES_BOARD_XY_M[int(free_holes.pop())]
             sink = 0.35 * mesh.extents[2]
-            T_board_from_obj = _pose(_rot_z(rng.uniform(0, 2 * np.pi)), [hx, hy, bz / 2 + mesh.extents[2] / 2 - sink])
+            T_board_from_obj = pose(rot_z(rng.uniform(0, 2 * np.pi)), [hx, hy, bz / 2 + mesh.extents[2] / 2 - sink])
             T = T_world_from_board @ T_board_from_obj
             footprints.append((T[0, 3], T[1, 3], 0.012))
             placed.append(PlacedPart(spec, inst, T, "in_hole"))
             continue
         rest = _REST_POSES.get(name, _LYING)
-        R = _rot_z(rng.uniform(0, 2 * np.pi)) @ _rot_xyz(*rest[int(rng.integers(len(rest)))])
+        R = rot_z(rng.uniform(0, 2 * np.pi)) @ rot_xyz(*rest[int(rng.integers(len(rest)))])
         verts = mesh.vertices @ R.T
         half_height = -verts[:, 2].min()
         radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
         on_board = rng.random() < 0.5
-        for _attempt in range(60):
-            if on_board:
-                local = np.array(
-                    [
-                        rng.uniform(-bx / 2 + radius, bx / 2 - radius),
-                        rng.uniform(-by / 2 + radius, by / 2 - radius),
-                        0,
-                    ]
-                )
-                xy = (T_world_from_board[:3, :3] @ local + T_world_from_board[:3, 3])[:2]
-                z = bz
-            else:
-                xy = np.array([rng.uniform(-0.30, 0.30), rng.uniform(-0.21, 0.24)])
-                local = T_world_from_board[:3, :3].T @ (np.r_[xy, 0] - T_world_from_board[:3, 3])
-                if abs(local[0]) < bx / 2 + radius and abs(local[1]) < by / 2 + radius:
-                    continue
-                z = 0.0
-            # 0.85: neighbours may touch
-            if all(np.hypot(xy[0] - fx, xy[1] - fy) > 0.85 * (radius + fr) for fx, fy, fr in footprints):
-                break
-        else:
+        spot = _free_spot(rng, on_board, radius, T_world_from_board, footprints)
+        if spot is None:
             continue  # no room: leave this part out
+        xy, z = spot
         footprints.append((float(xy[0]), float(xy[1]), radius))
         placed.append(
-            PlacedPart(spec, inst, _pose(R, [xy[0], xy[1], z + half_height]), "on_board" if on_board else "on_table")
+            PlacedPart(spec, inst, pose(R, [xy[0], xy[1], z + half_height]), "on_board" if on_board else "on_table")
         )
-    for part in placed:
-        objects.append(
-            SceneObject(part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id)
-        )
+    return placed
 
+
+def _free_spot(
+    rng: np.random.Generator,
+    on_board: bool,
+    radius: float,
+    T_world_from_board: NDArray[np.float64],
+    footprints: Sequence[tuple[float, float, float]],
+) -> tuple[NDArray[np.float64], float] | None:
+    """World ``(xy, z)`` (metres) of a spot of ``radius`` on the board (or the table off it) that keeps
+    clear of ``footprints`` (neighbours may touch: 0.85 of the radii); None after 60 tries."""
+    bx, by, bz = BOARD_DIMS_M
+    for _attempt in range(60):
+        if on_board:
+            local = np.array(
+                [rng.uniform(-bx / 2 + radius, bx / 2 - radius), rng.uniform(-by / 2 + radius, by / 2 - radius), 0]
+            )
+            xy = (T_world_from_board[:3, :3] @ local + T_world_from_board[:3, 3])[:2]
+            z = bz
+        else:
+            xy = np.array([rng.uniform(-0.30, 0.30), rng.uniform(-0.21, 0.24)])
+            local = T_world_from_board[:3, :3].T @ (np.r_[xy, 0] - T_world_from_board[:3, 3])
+            if abs(local[0]) < bx / 2 + radius and abs(local[1]) < by / 2 + radius:
+                continue
+            z = 0.0
+        if all(np.hypot(xy[0] - fx, xy[1] - fy) > 0.85 * (radius + fr) for fx, fy, fr in footprints):
+            return xy, z
+    return None
+
+
+def _sample_light(rng: np.random.Generator) -> Light:
+    """A directional light 35-80 deg above the table, slightly tinted."""
     elevation = rng.uniform(np.deg2rad(35), np.deg2rad(80))
     azimuth = rng.uniform(0, 2 * np.pi)
     tint = 1.0 - rng.uniform(0, 0.22, size=3)
-    light = Light(
+    return Light(
         direction=(
             float(np.cos(elevation) * np.cos(azimuth)),
             float(np.cos(elevation) * np.sin(azimuth)),
@@ -267,8 +237,6 @@ def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, 
         diffuse=float(rng.uniform(0.4, 0.75)),
         specular=float(rng.uniform(0.3, 0.8)),
     )
-    meta = {"board_pose": T_world_from_board.tolist(), "light": light.__dict__}
-    return Scene(tuple(objects), light, textures), placed, meta
 
 
 def labels_from_render(
@@ -444,8 +412,6 @@ def synthesize(
     pairs_truth = out / "truth" / "calibration_pairs.json"
     pairs_done = pairs_truth.exists() and len(read_json(pairs_truth)["pairs"]) == calibration_pairs
     if calibration_pairs and not pairs_done:
-        from rgbdman.checkerboard import write_calibration_pairs
-
         write_calibration_pairs(
             out / "calibration",
             rig,
