@@ -1,6 +1,8 @@
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -12,18 +14,23 @@ from rgbdman.calibration import (
     Board,
     BoardNotFound,
     CalibrationError,
+    CalibrationResult,
     Pair,
     board_pose,
+    calibrate,
     calibrate_extrinsics,
     calibrate_intrinsics,
     find_board_in_cloud,
     find_board_size,
+    resolve_board,
 )
+from rgbdman.calibration_report import summary_lines, write_outputs
 from rgbdman.capture import load_calibration
-from rgbdman.checkerboard import write_calibration_pairs
 from rgbdman.cli import main
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.projection import Camera
-from rgbdman.synth import default_rig
+from rgbdman.twin.checkerboard import write_calibration_pairs
+from rgbdman.twin.synth import default_rig
 
 BOARD = Board((9, 6), 0.025, (0.30, 0.225))
 K = np.array([[700.0, 0.0, 322.0], [0.0, 702.0, 198.0], [0.0, 0.0, 1.0]])
@@ -119,7 +126,7 @@ def test_known_poses_give_back_T() -> None:
 
 def test_pruning_removes_exactly_the_corrupted_pairs() -> None:
     result = calibrate_extrinsics(_pairs(_poses(14, 4), shifted=(2, 7, 11)), BOARD, CAMERA)
-    assert sorted(r["stem"] for r in result.removed) == ["p02", "p07", "p11"]
+    assert sorted(r.stem for r in result.removed) == ["p02", "p07", "p11"]
     assert np.linalg.norm(result.T_cam_from_depth[:3, 3] - T_CAM_FROM_DEPTH[:3, 3]) < 0.001
     assert all(e.translation_m < 0.0045 for e in result.errors.values())
 
@@ -207,6 +214,70 @@ def test_cli_bad_input_writes_nothing(twin_pairs, tmp_path: Path, capsys) -> Non
     assert main([*args[:-1], str(tmp_path / "o2" / "c.json")]) == 2
     assert "pair_001.npy: cannot parse NPY" in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()
+
+
+def _copy_pairs(calib_dir: Path, dst: Path, n: int) -> Path:
+    """The first ``n`` pairs of a calibration folder, and its board.json, copied to ``dst``."""
+    for sub, ext in (("images", "png"), ("clouds", "npy")):
+        (dst / sub).mkdir(parents=True)
+        for i in range(n):
+            shutil.copy(calib_dir / sub / f"pair_{i:03d}.{ext}", dst / sub)
+    shutil.copy(calib_dir / "board.json", dst)
+    return dst
+
+
+def test_calibrate_returns_a_typed_result_that_still_unpacks(twin_pairs, tmp_path: Path) -> None:
+    small = _copy_pairs(twin_pairs[0], tmp_path / "small", 6)
+    board = resolve_board(small)
+    result = calibrate(small, board=board)
+    assert isinstance(result, CalibrationResult)
+    ext, intr = result.extrinsics, result.intrinsics
+    assert ext is not None and intr is not None and result.extrinsics_skipped == ""
+    report = result.to_dict()
+    assert report["intrinsics"]["rms_px"] == intr.rms_px and report["images"] == len(result.images) == 6
+    rep = report["extrinsics"]
+    assert rep["kept"] == list(ext.kept) and rep["pairs"] == ext.pairs == 6 and rep["usable"] == ext.usable
+    assert [r["stem"] for r in rep["removed"]] == [r.stem for r in ext.removed]
+    assert [r["stem"] for r in rep["rejected"]] == [r.stem for r in ext.rejected]
+    assert len(ext.kept) + len(ext.removed) + len(ext.rejected) == 6
+    assert 1000 * max(e["translation_m"] for e in rep["errors"].values()) == 1000 * ext.largest_errors.translation_m
+    np.testing.assert_array_equal(result.calibration.T_cam_from_depth, ext.T_cam_from_depth)
+    assert result.calibration.extra["rgbdman_calibrate"]["pairs_used"] == len(ext.kept)
+    assert summary_lines(result)[1].startswith(f"extrinsics: {len(ext.kept)} pairs kept of 6 (")
+    # the old tuple form, and write_outputs' old call with it, give the same files
+    cal, old_report, draw = result
+    assert cal is result.calibration and old_report == report and set(draw["pairs"]) == set(ext.kept)
+    new = write_outputs(result, tmp_path / "new" / "calibration.json")
+    old = write_outputs(cal, old_report, draw, tmp_path / "old" / "calibration.json", board=board)
+    assert [p.relative_to(tmp_path / "new") for p in new] == [p.relative_to(tmp_path / "old") for p in old]
+    assert len(new) == len(ext.kept) + 4 and new[-1].name == "calibration.json"
+    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(new, old, strict=True))
+    assert json.loads((tmp_path / "new" / "calibration_report.json").read_text()) == report
+    with pytest.raises(TypeError):
+        write_outputs(result, tmp_path / "x.json", board=board)  # type: ignore[call-overload]
+    # without the plate's size: the intrinsics only, and the report says why
+    intrinsics_only = calibrate(small, board=dataclasses.replace(board, board_size_m=None))
+    assert intrinsics_only.extrinsics is None and intrinsics_only.extrinsics_skipped == "no board size given"
+    assert intrinsics_only.to_dict()["extrinsics"] == {"estimated": False, "why": "no board size given"}
+    assert summary_lines(intrinsics_only)[-1] == "extrinsics: not estimated (no board size given)"
+
+
+def test_resolve_board_from_flags_or_board_json(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"give --board COLSxROWS and --square-mm, or put board\.json in"):
+        resolve_board(tmp_path)
+    with pytest.raises(ConfigError, match="--square-mm is needed with --board"):
+        resolve_board(tmp_path, board="9x6")
+    with pytest.raises(ValueError, match="--board must look like WxH"):
+        resolve_board(tmp_path, board="9-6", square_mm=25)
+    board = resolve_board(tmp_path, board="9x6", square_mm=25, board_size_mm="300x225")
+    assert board.inner_corners == (9, 6) and board.square_m == pytest.approx(0.025)
+    assert board.board_size_m == pytest.approx((0.30, 0.225))
+    (tmp_path / "board.json").write_text(json.dumps({"inner_corners": [7, 5], "square_mm": 40}))
+    assert resolve_board(tmp_path) == Board((7, 5), 0.04)
+    assert resolve_board(tmp_path, board="9x6", square_mm=25).inner_corners == (9, 6)  # flags win
+    (tmp_path / "board.json").write_text("{}")
+    with pytest.raises(DataError, match=r"board\.json: not a board spec"):
+        resolve_board(tmp_path)
 
 
 # ---------------------------------------------------------------- real data

@@ -12,7 +12,9 @@ from tiny_capture import TINY_H, TINY_W
 import rgbdman.dataset as dataset_module
 from rgbdman.cli import main
 from rgbdman.dataset import (
+    FORMAT_VERSION,
     MODALITY_CHANNELS,
+    DatasetManifest,
     build_dataset,
     encode_depth,
     load_manifest,
@@ -278,3 +280,92 @@ def test_cli_build_dataset(tiny_capture: Path, tmp_path: Path, capsys) -> None:
     assert "dataset.json" in capsys.readouterr().out
     assert main(["build-dataset", str(tmp_path / "nowhere"), str(tmp_path / "ds2")]) == 2
     assert "capture folder not found" in capsys.readouterr().err
+
+
+def test_manifest_round_trips_byte_for_byte(tiny_capture: Path, tmp_path: Path) -> None:
+    """load -> save writes the JSON build-dataset wrote; the typed fields are the JSON's values."""
+    out = tmp_path / "ds"
+    built = build_dataset(tiny_capture, out, seed=3, progress=False)
+    m = DatasetManifest.load(out)
+    assert m.to_dict() == built == load_manifest(out)
+    assert m.save(tmp_path / "copy") == tmp_path / "copy" / "dataset.json"
+    assert (tmp_path / "copy" / "dataset.json").read_bytes() == (out / "dataset.json").read_bytes()
+    assert DatasetManifest.load(tmp_path / "copy") == m
+    assert m.splits["train"].images == built["splits"]["train"]["images"] == 7
+    assert m.splits["test"].annotations == "annotations/test.json" and m.rgbd_dir == "rgbd"
+    assert (m.depth.d_min_m, m.depth.d_max_m) == (built["depth"]["d_min_m"], built["depth"]["d_max_m"])
+    assert m.depth.fill == {"method": "none", "params": {}} and m.split is not None and m.split.method == "random"
+    assert m.stats.boxes_clipped == 0 and m.image_size.width == TINY_W and m.channels == ("R", "G", "B", "D")
+    assert m.normalization("depth") == normalization(built, "depth") == normalization(m, "depth")
+    changed = m.to_dict()
+    changed["splits"]["train"]["images"] = -1
+    assert m.splits["train"].images == 7, "to_dict is a copy"
+
+
+def test_manifest_keeps_unknown_keys_and_reads_older_version_1_datasets(tiny_capture: Path, tmp_path: Path) -> None:
+    """Keys of a later version survive load -> save; a version-1 manifest from before the split record, the depth
+    fill and the depth channel fraction loads with those fields None and saves without them."""
+    out = tmp_path / "ds"
+    build_dataset(tiny_capture, out, progress=False)
+    obj = json.loads((out / "dataset.json").read_text())
+    obj["depth"]["future"] = {"a": 1}
+    obj["splits"]["val"]["future"] = [1, 2]
+    obj["future"] = "kept"
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "dataset.json").write_text(json.dumps(obj, indent=2, ensure_ascii=False) + "\n")
+    DatasetManifest.load(older).save(tmp_path / "copy")
+    assert (tmp_path / "copy" / "dataset.json").read_bytes() == (older / "dataset.json").read_bytes()
+
+    del obj["split"], obj["depth"]["fill"], obj["stats"]["depth_channel_fraction"]
+    (older / "dataset.json").write_text(json.dumps(obj))
+    m = DatasetManifest.load(older)
+    assert m.split is None and m.depth.fill is None and m.stats.depth_channel_fraction is None
+    assert m.extra == {"future": "kept"} and m.depth.extra == {"future": {"a": 1}}
+    assert m.to_dict() == obj
+
+
+@pytest.mark.parametrize(
+    ("edit", "problem"),
+    [
+        (lambda m: m["depth"].pop("d_min_m"), "missing field 'depth.d_min_m'"),
+        (lambda m: m.pop("classes"), "missing field 'classes'"),
+        (lambda m: m["splits"]["test"].pop("annotations"), "missing field 'splits.test.annotations'"),
+        (lambda m: m["stats"].pop("boxes_dropped"), "missing field 'stats.boxes_dropped'"),
+        (lambda m: m["splits"]["train"].update(images="seven"), "field 'splits.train.images' must be an integer"),
+        (lambda m: m["depth"].update(d_max_m=None), "field 'depth.d_max_m' must be a number, got null"),
+        (lambda m: m.update(rgbd_dir=["rgbd"]), "field 'rgbd_dir' must be a string"),
+        (lambda m: m.update(mean=[0.5, "x"]), "field 'mean' must be a list of numbers"),
+        (lambda m: m["classes"][0].pop("id"), "field 'classes' must be a list of {id: integer, name: string}"),
+        (lambda m: m.update(image_size=[64, 48]), "field 'image_size' must be an object"),
+        (lambda m: m.update(split=None), "field 'split' must be an object, got null"),
+        (lambda m: m["split"].update(warnings="none"), "field 'split.warnings' must be a list of strings"),
+    ],
+)
+def test_a_missing_or_mistyped_field_is_a_data_error_naming_file_and_field(
+    tiny_capture: Path, tmp_path: Path, edit, problem: str
+) -> None:
+    out = tmp_path / "ds"
+    build_dataset(tiny_capture, out, progress=False)
+    _edit_json(out / "dataset.json", edit)
+    with pytest.raises(DataError, match=r"dataset\.json: ") as e:
+        DatasetManifest.load(out)
+    assert e.value.path == out / "dataset.json" and e.value.problem.startswith(problem), e.value.problem
+    with pytest.raises(DataError, match=r"dataset\.json: "):
+        load_manifest(out)
+
+
+def test_another_format_or_format_version_is_refused(tiny_capture: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    build_dataset(tiny_capture, out, progress=False)
+    _edit_json(out / "dataset.json", lambda m: m.update(format_version=FORMAT_VERSION + 1))
+    with pytest.raises(DataError, match=rf"dataset\.json: format_version {FORMAT_VERSION + 1} is not {FORMAT_VERSION}"):
+        DatasetManifest.load(out)
+    with pytest.raises(DataError, match="is not 1"):
+        load_manifest(out)
+    _edit_json(out / "dataset.json", lambda m: m.update(format_version=FORMAT_VERSION, format="coco"))
+    with pytest.raises(DataError, match="not an rgbdman dataset manifest"):
+        DatasetManifest.load(out)
+    (out / "dataset.json").write_text("[1, 2]")
+    with pytest.raises(DataError, match="not an rgbdman dataset manifest"):
+        DatasetManifest.load(out)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from rgbdman.dataset import BuildStats, DatasetManifest, DepthInfo, ImageSize, SplitInfo
 from rgbdman.files import DataError
 from rgbdman.report import comparison_sentence, summarize, write_report
 from rgbdman.stats import read_summary
@@ -106,7 +107,7 @@ W, H = 64, 48
 
 
 def _dataset(root: Path, n_images: int) -> tuple[Path, dict]:
-    """A hand-made dataset folder: the manifest and a test split of ``n_images`` with two boxes each."""
+    """A hand-made dataset folder: a complete manifest and a test split of ``n_images`` with two boxes each."""
     rng = np.random.default_rng(0)
     images, anns = [], []
     for i in range(n_images):
@@ -118,14 +119,18 @@ def _dataset(root: Path, n_images: int) -> tuple[Path, dict]:
     coco = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "a"}, {"id": 2, "name": "b"}]}
     (root / "annotations").mkdir(parents=True)
     (root / "annotations" / "test.json").write_text(json.dumps(coco))
-    manifest = {
-        "format": "rgbdman.dataset", "format_version": 1, "capture": str(root / "capture"),
-        "classes": coco["categories"], "depth": {"d_min_m": 0.5, "d_max_m": 1.5},
-        "stats": {"depth_valid_fraction": 0.9},
-        "splits": {"train": {"images": 0}, "val": {"images": 0},
-                   "test": {"images": n_images, "annotations": "annotations/test.json"}},
-    }  # fmt: skip
-    (root / "dataset.json").write_text(json.dumps(manifest))
+    sizes = {"train": 0, "val": 0, "test": n_images}
+    DatasetManifest(
+        tool_version="test", created_utc="2026-01-01T00:00:00Z", capture=str(root / "capture"), fingerprint="by hand",
+        seed=0, image_size=ImageSize(width=W, height=H), channels=("R", "G", "B", "D"),
+        modality_channels={"rgb": (0, 1, 2), "depth": (3,), "rgbd": (0, 1, 2, 3)}, rgbd_dir="rgbd",
+        depth_mm_dir="depth_mm", depth=DepthInfo(encoding="D8", d_min_m=0.5, d_max_m=1.5, depth_mm_scale_m=0.001),
+        mean=(0.5,) * 4, std=(0.25,) * 4, normalization_split="train", classes=tuple(coco["categories"]),
+        splits={s: SplitInfo(annotations=f"annotations/{s}.json", images=n, boxes=2 * n) for s, n in sizes.items()},
+        split_fractions=None, calibration={}, clipped_boxes=(),
+        stats=BuildStats(points_read=0, points_nonfinite_dropped=0, depth_valid_fraction=0.9, depth_out_of_range_px=0,
+                         boxes_clipped=0, boxes_dropped=0),
+    ).save(root)  # fmt: skip
     return root, coco
 
 

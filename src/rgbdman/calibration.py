@@ -20,6 +20,10 @@
    image). The worst pair is removed and ``T`` re-estimated until the largest
    errors are under the limits (0.0045 m, 4.5 deg by default), keeping >= 4.
 
+:func:`calibrate` returns a :class:`CalibrationResult`; :func:`resolve_board` finds the board
+the way the command does. The report (``calibration_report.{md,json}``) and the overlay pictures
+are written by :mod:`rgbdman.calibration_report` (``write_outputs``, also importable from here).
+
 Frames: the board frame has its origin at the centre of the printed pattern,
 x along the pattern's columns, y along its rows, z out of the printed face.
 The plate (``board_size_m``) is centred on the pattern unless
@@ -30,9 +34,10 @@ from __future__ import annotations
 
 import glob
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -41,8 +46,14 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, Calibration, read_cloud
-from rgbdman.files import DataError, PathLike, read_json
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import PathLike, read_json
 from rgbdman.projection import Camera, project_points, transform_points, undistort_pixels
+
+if TYPE_CHECKING:  # moved to calibration_report; re-exported lazily below (that module imports this one)
+    from rgbdman.calibration_report import overlay as overlay
+    from rgbdman.calibration_report import report_markdown as report_markdown
+    from rgbdman.calibration_report import write_outputs as write_outputs
 
 MIN_PAIRS = 4
 
@@ -434,9 +445,51 @@ class Pair:
 
 @dataclass
 class PairErrors:
+    """One pair's errors under an estimate of ``T_cam_from_depth``, as MATLAB reports them.
+
+    Attributes:
+        translation_m: between the board centres from the cloud (through ``T``) and from the image, metres.
+        rotation_deg: between the board normals, degrees.
+        reprojection_px: between the plate corners from the cloud projected into the image and
+            from the image, pixels (mean over the 4 corners).
+    """
+
     translation_m: float
     rotation_deg: float
     reprojection_px: float
+
+
+@dataclass(frozen=True)
+class RejectedPair:
+    """An image/cloud pair left out before the extrinsics: the board was not found in one of them."""
+
+    stem: str
+    why: str
+
+    def to_dict(self) -> dict[str, str]:
+        """Its entry in ``calibration_report.json``'s ``extrinsics.rejected``."""
+        return {"stem": self.stem, "why": self.why}
+
+
+@dataclass(frozen=True)
+class RemovedPair:
+    """A pair the pruning removed: its errors under the estimate from ``pairs_before`` pairs, and why."""
+
+    stem: str
+    errors: PairErrors
+    pairs_before: int
+    why: str
+
+    def to_dict(self) -> dict[str, Any]:
+        """Its entry in ``calibration_report.json``'s ``extrinsics.removed``."""
+        return {
+            "stem": self.stem,
+            "translation_error_m": self.errors.translation_m,
+            "rotation_error_deg": self.errors.rotation_deg,
+            "reprojection_error_px": self.errors.reprojection_px,
+            "pairs_before": self.pairs_before,
+            "why": self.why,
+        }
 
 
 def _camera_board(pair: Pair, board: Board) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -531,9 +584,12 @@ def pair_errors(T: NDArray[np.float64], pair: Pair, board: Board, camera: Camera
 
 @dataclass
 class ExtrinsicResult:
+    """What :func:`calibrate_extrinsics` found: ``T_cam_from_depth`` ``(4, 4)`` (metres), the stems
+    kept, the pairs removed (worst first), the kept pairs' errors and whether the limits were met."""
+
     T_cam_from_depth: NDArray[np.float64]
     kept: list[str]
-    removed: list[dict[str, Any]] = field(default_factory=list)
+    removed: list[RemovedPair] = field(default_factory=list)
     errors: dict[str, PairErrors] = field(default_factory=dict)
     limits_met: bool = True
 
@@ -550,7 +606,7 @@ def calibrate_extrinsics(
     if len(pairs) < MIN_PAIRS:
         raise CalibrationError(f"only {len(pairs)} usable pairs; at least {MIN_PAIRS} are needed")
     active = list(pairs)
-    removed: list[dict[str, Any]] = []
+    removed: list[RemovedPair] = []
     while True:
         T = refine_extrinsics(initial_extrinsics(active, board), active, board)
         errs = {p.stem: pair_errors(T, p, board, camera) for p in active}
@@ -564,17 +620,11 @@ def calibrate_extrinsics(
         met = e.translation_m < max_translation_m and e.rotation_deg < max_rotation_deg
         if met or len(active) <= MIN_PAIRS:
             return ExtrinsicResult(T, [p.stem for p in active], removed, errs, met)
-        removed.append(
-            {
-                "stem": worst.stem,
-                "translation_error_m": e.translation_m,
-                "rotation_error_deg": e.rotation_deg,
-                "reprojection_error_px": e.reprojection_px,
-                "pairs_before": len(active),
-                "why": f"largest error: translation {e.translation_m * 1000:.1f} mm, rotation {e.rotation_deg:.2f} deg "
-                f"(limits {max_translation_m * 1000:.1f} mm, {max_rotation_deg:.1f} deg)",
-            }
+        why = (
+            f"largest error: translation {e.translation_m * 1000:.1f} mm, rotation {e.rotation_deg:.2f} deg "
+            f"(limits {max_translation_m * 1000:.1f} mm, {max_rotation_deg:.1f} deg)"
         )
+        removed.append(RemovedPair(worst.stem, e, len(active), why))
         active = [p for p in active if p.stem != worst.stem]
 
 
@@ -588,11 +638,185 @@ def _pose_matrix(rvec: NDArray[Any], tvec: NDArray[Any]) -> NDArray[np.float64]:
 # ---------------------------------------------------------------- the whole job
 
 
+@dataclass(frozen=True)
+class ExtrinsicsSummary:
+    """The extrinsics step of :func:`calibrate`: which pairs were used, ``T`` and its errors.
+
+    Attributes:
+        pairs: image/cloud pairs found (the same stem in ``images/`` and ``clouds/``).
+        usable: pairs with the board found in both the image and the cloud.
+        rejected: the other pairs, each with why.
+        removed: the pairs the pruning removed, worst first.
+        kept_pairs: the pairs ``T`` was estimated from, by stem (in stem order).
+        errors: the kept pairs' errors under ``T``, by stem.
+        T_cam_from_depth: ``(4, 4)``, metres; maps depth-sensor points into the camera frame.
+        max_translation_m, max_rotation_deg: the pruning's limits.
+        limits_met: the largest kept errors are under the limits (False: stopped at the minimum of pairs).
+    """
+
+    pairs: int
+    usable: int
+    rejected: tuple[RejectedPair, ...]
+    removed: tuple[RemovedPair, ...]
+    kept_pairs: Mapping[str, Pair]
+    errors: Mapping[str, PairErrors]
+    T_cam_from_depth: NDArray[np.float64]
+    max_translation_m: float
+    max_rotation_deg: float
+    limits_met: bool
+
+    @property
+    def kept(self) -> tuple[str, ...]:
+        """The kept pairs' stems."""
+        return tuple(self.kept_pairs)
+
+    @property
+    def largest_errors(self) -> PairErrors:
+        """The largest kept error of each kind (each may come from a different pair)."""
+        errs = self.errors.values()
+        return PairErrors(
+            max(e.translation_m for e in errs), max(e.rotation_deg for e in errs), max(e.reprojection_px for e in errs)
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """``calibration_report.json``'s ``extrinsics`` object."""
+        return {
+            "estimated": True,
+            "pairs": self.pairs,
+            "usable": self.usable,
+            "rejected": [r.to_dict() for r in self.rejected],
+            "removed": [r.to_dict() for r in self.removed],
+            "kept": list(self.kept),
+            "limits": {"max_translation_m": self.max_translation_m, "max_rotation_deg": self.max_rotation_deg},
+            "limits_met": self.limits_met,
+            "errors": {s: asdict(e) for s, e in self.errors.items()},
+            "T_cam_from_depth": np.asarray(self.T_cam_from_depth).tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What :func:`calibrate` found: the calibration and what its report says about how.
+
+    Attributes:
+        calibration: the camera and ``T_cam_from_depth`` (identity when the extrinsics were not estimated).
+        board: the checkerboard used.
+        images, clouds: the calibration folder's files by stem.
+        corners: the checkerboard's inner corners found in each image, ``(rows * cols, 2)`` px, by stem.
+        board_not_found_in_images: stems of the images without a checkerboard found.
+        intrinsics: the intrinsics solve; None when the camera was given (``intrinsics=``).
+        extrinsics: the extrinsics step; None when not estimated (``extrinsics_skipped`` says why).
+        extrinsics_skipped: why the extrinsics were not estimated ("" when they were).
+
+    ``to_dict()`` is ``calibration_report.json``. The old tuple form still unpacks:
+    ``cal, report, draw = calibrate(...)`` gives ``(calibration, to_dict(), drawing data)``, the
+    form :func:`rgbdman.calibration_report.write_outputs` also still takes.
+    """
+
+    calibration: Calibration
+    board: Board
+    images: Mapping[str, Path]
+    clouds: Mapping[str, Path]
+    corners: Mapping[str, NDArray[np.float32]]
+    board_not_found_in_images: tuple[str, ...]
+    intrinsics: Intrinsics | None
+    extrinsics: ExtrinsicsSummary | None
+    extrinsics_skipped: str = ""
+
+    @property
+    def images_without_cloud(self) -> tuple[str, ...]:
+        """Stems of images with no cloud (none listed when there are no clouds at all)."""
+        return tuple(sorted(set(self.images) - set(self.clouds))) if self.clouds else ()
+
+    @property
+    def clouds_without_image(self) -> tuple[str, ...]:
+        """Stems of clouds with no image."""
+        return tuple(sorted(set(self.clouds) - set(self.images)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The content of ``calibration_report.json``."""
+        cam = self.calibration.camera
+        intr: dict[str, Any] = {"estimated": False}
+        if self.intrinsics is not None:
+            intr = {
+                "estimated": True,
+                "rms_px": self.intrinsics.rms_px,
+                "per_image_rms_px": dict(self.intrinsics.per_image_rms_px),
+                "outliers_left_out": dict(self.intrinsics.outliers),
+            }
+        ext = self.extrinsics
+        return {
+            "board": self.board.to_json(),
+            "images": len(self.images),
+            "board_not_found_in_images": list(self.board_not_found_in_images),
+            "intrinsics": {**intr, "model": cam.model, "K": cam.K_px.tolist(), "dist": cam.dist.tolist()},
+            "images_without_cloud": list(self.images_without_cloud),
+            "clouds_without_image": list(self.clouds_without_image),
+            "extrinsics": {"estimated": False, "why": self.extrinsics_skipped} if ext is None else ext.to_dict(),
+        }
+
+    def __iter__(self) -> Iterator[Any]:
+        """The old return value ``(calibration, report, draw)``; ``draw`` holds ``corners``,
+        ``images``, ``clouds`` and (when the extrinsics were estimated) the kept ``pairs``, by stem."""
+        draw: dict[str, Any] = {"corners": dict(self.corners), "images": dict(self.images), "clouds": dict(self.clouds)}
+        if self.extrinsics is not None:
+            draw["pairs"] = dict(self.extrinsics.kept_pairs)
+        return iter((self.calibration, self.to_dict(), draw))
+
+
 def list_pairs(calib_dir: Path) -> tuple[dict[str, Path], dict[str, Path]]:
     """Images and clouds of a calibration folder by stem."""
     images = {Path(p).stem: Path(p) for s in IMAGE_SUFFIXES for p in glob.glob(str(calib_dir / "images" / f"*{s}"))}
     clouds = {Path(p).stem: Path(p) for s in CLOUD_SUFFIXES for p in glob.glob(str(calib_dir / "clouds" / f"*{s}"))}
     return images, clouds
+
+
+def resolve_board(
+    calib_dir: PathLike,
+    *,
+    board: str | None = None,
+    square_mm: float | None = None,
+    board_size_mm: str | None = None,
+) -> Board:
+    """The board ``rgbdman calibrate`` uses: ``CALIB_DIR/board.json`` when ``board`` is None.
+
+    Args:
+        calib_dir: the calibration folder (``images/``, ``clouds/``, optionally ``board.json``).
+        board: inner corners ``"COLSxROWS"``, or ``"auto"``: the count found in ``images/``
+            by :func:`find_board_size`.
+        square_mm: square side, millimetres; needed with ``board``.
+        board_size_mm: the plate ``"WxH"``, millimetres, W along the columns (used with ``board``).
+
+    Raises:
+        ConfigError: neither ``board`` nor ``board.json``; ``board`` without ``square_mm``.
+        ValueError: a size that is not ``WxH``, a board smaller than its pattern.
+        DataError: an unreadable or malformed ``board.json``.
+        CalibrationError: ``"auto"`` found no checkerboard in any image.
+
+    Example:
+        >>> resolve_board("calib", board="9x6", square_mm=25, board_size_mm="300x225")
+        Board(inner_corners=(9, 6), square_m=0.025, board_size_m=(0.3, 0.225), pattern_offset_m=(0.0, 0.0))
+    """
+    root = Path(calib_dir)
+    if board is None:
+        spec = root / "board.json"
+        if not spec.exists():
+            raise ConfigError(f"give --board COLSxROWS and --square-mm, or put board.json in {root}")
+        return Board.from_json(read_json(spec), source=spec)
+    if square_mm is None:
+        raise ConfigError("--square-mm is needed with --board")
+    if board == "auto":
+        images, _ = list_pairs(root)
+        grays = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(images.values())]
+        cols, rows = find_board_size([g for g in grays if g is not None])
+    else:
+        c, r = parse_size(board, "--board")
+        cols, rows = int(c), int(r)
+    size = None
+    if board_size_mm:
+        w, h = parse_size(board_size_mm, "--board-size-mm")
+        size = (w / 1000, h / 1000)
+    return Board((cols, rows), square_mm / 1000, size)
 
 
 def calibrate(
@@ -605,8 +829,20 @@ def calibrate(
     max_rotation_deg: float = 4.5,
     plane_threshold_m: float = 0.01,
     roi: tuple[float, float, float, float, float, float] | None = None,
-) -> tuple[Calibration, dict[str, Any], dict[str, Any]]:
-    """Calibrate from a folder of pairs; return the calibration, the report and drawing data.
+) -> CalibrationResult:
+    """Calibrate from a folder of pairs (see the module's docstring for the method).
+
+    Args:
+        calib_dir: ``images/<stem>.*`` and ``clouds/<stem>.*``.
+        board: the checkerboard; without ``board_size_m`` only the intrinsics are estimated.
+        camera_model: ``"pinhole"`` or ``"fisheye"``.
+        intrinsics: a known camera (then not estimated).
+        max_translation_m, max_rotation_deg: the pruning's limits on the largest kept errors.
+        plane_threshold_m, roi: see :func:`find_board_in_cloud`.
+
+    Returns:
+        the calibration with everything its report says (``to_dict()``); it still unpacks as
+        the old ``(calibration, report, draw)`` tuple.
 
     Raises:
         DataError: missing folder or unreadable file.
@@ -614,6 +850,21 @@ def calibrate(
     """
     root = Path(calib_dir)
     images, clouds = list_pairs(root)
+    grays, image_size = _read_grays(root, images)
+    corners, not_found = _detect_all_corners(grays, board)
+    camera, intr = _solve_camera(root, corners, board, image_size, camera_model, intrinsics)
+    paired = sorted(set(images) & set(clouds))
+    skipped = "no image/cloud pairs" if not paired else "no board size given" if board.board_size_m is None else ""
+    ext = None
+    if not skipped:
+        usable, rejected = _boards_in_clouds(paired, corners, clouds, camera, board, plane_threshold_m, roi)
+        ext = _solve_extrinsics(len(paired), usable, rejected, board, camera, max_translation_m, max_rotation_deg)
+    cal = _calibration(camera, intr, ext)
+    return CalibrationResult(cal, board, images, clouds, corners, tuple(sorted(not_found)), intr, ext, skipped)
+
+
+def _read_grays(root: Path, images: dict[str, Path]) -> tuple[dict[str, NDArray[Any]], tuple[int, int]]:
+    """The images in grey by stem (in stem order) and their common ``(width, height)``, px."""
     if not images:
         raise DataError(root / "images", "no images (.png/.jpg) found")
     grays = {}
@@ -626,6 +877,13 @@ def calibrate(
     if len(sizes) != 1:
         raise DataError(root / "images", f"images have different sizes {sorted(sizes)}")
     (image_size,) = sizes
+    return grays, image_size
+
+
+def _detect_all_corners(
+    grays: dict[str, NDArray[Any]], board: Board
+) -> tuple[dict[str, NDArray[np.float32]], list[str]]:
+    """The checkerboard's corners in each image by stem, and the stems where it was not found."""
     corners: dict[str, NDArray[np.float32]] = {}
     not_found: list[str] = []
     for stem, g in grays.items():
@@ -634,90 +892,107 @@ def calibrate(
             not_found.append(stem)
         else:
             corners[stem] = c
-    if intrinsics is None:
+    return corners, not_found
+
+
+def _solve_camera(
+    root: Path,
+    corners: dict[str, NDArray[np.float32]],
+    board: Board,
+    image_size: tuple[int, int],
+    camera_model: str,
+    given: Camera | None,
+) -> tuple[Camera, Intrinsics | None]:
+    """The camera: estimated from the corners, or the ``given`` one (then checked against the images' size)."""
+    if given is None:
         intr = calibrate_intrinsics(corners, board, image_size, model=camera_model)
-        camera = intr.camera
-        intr_report = {
-            "estimated": True,
-            "rms_px": intr.rms_px,
-            "per_image_rms_px": intr.per_image_rms_px,
-            "outliers_left_out": intr.outliers,
-        }
-    else:
-        if intrinsics.size != image_size:
-            raise DataError(
-                root / "images",
-                f"images are {image_size[0]}x{image_size[1]} but the given intrinsics are "
-                f"{intrinsics.width_px}x{intrinsics.height_px}",
-            )
-        camera = intrinsics
-        intr_report = {"estimated": False}
-    report: dict[str, Any] = {
-        "board": board.to_json(),
-        "images": len(images),
-        "board_not_found_in_images": sorted(not_found),
-        "intrinsics": {
-            **intr_report,
-            "model": camera.model,
-            "K": camera.K_px.tolist(),
-            "dist": camera.dist.tolist(),
-        },
-        "images_without_cloud": sorted(set(images) - set(clouds)) if clouds else [],
-        "clouds_without_image": sorted(set(clouds) - set(images)),
-    }
-    draw: dict[str, Any] = {"corners": corners, "images": images, "clouds": clouds}
-    paired = sorted(set(images) & set(clouds))
-    if not paired or board.board_size_m is None:
-        why = "no image/cloud pairs" if not paired else "no board size given"
-        report["extrinsics"] = {"estimated": False, "why": why}
-        cal = Calibration(camera, np.eye(4), extra={"rgbdman_calibrate": {"extrinsics_calibrated": False}})
-        return cal, report, draw
+        return intr.camera, intr
+    if given.size != image_size:
+        raise DataError(
+            root / "images",
+            f"images are {image_size[0]}x{image_size[1]} but the given intrinsics are "
+            f"{given.width_px}x{given.height_px}",
+        )
+    return given, None
+
+
+def _boards_in_clouds(
+    paired: list[str],
+    corners: dict[str, NDArray[np.float32]],
+    clouds: dict[str, Path],
+    camera: Camera,
+    board: Board,
+    plane_threshold_m: float,
+    roi: tuple[float, float, float, float, float, float] | None,
+) -> tuple[list[Pair], list[RejectedPair]]:
+    """The pairs with the board found in the image (PnP pose) and in the cloud, and the others with why.
+
+    Raises:
+        CalibrationError: fewer than ``MIN_PAIRS`` usable pairs (the first reasons in the message).
+    """
     usable: list[Pair] = []
-    rejected: list[dict[str, str]] = []
+    rejected: list[RejectedPair] = []
     for stem in paired:
         if stem not in corners:
-            rejected.append({"stem": stem, "why": "checkerboard not found in the image"})
+            rejected.append(RejectedPair(stem, "checkerboard not found in the image"))
             continue
         points, _ = read_cloud(clouds[stem])
         try:
             cb = find_board_in_cloud(points, board, plane_threshold_m=plane_threshold_m, roi=roi)
         except BoardNotFound as e:
-            rejected.append({"stem": stem, "why": f"board not found in the cloud: {e}"})
+            rejected.append(RejectedPair(stem, f"board not found in the cloud: {e}"))
             continue
         usable.append(Pair(stem, board_pose(camera, corners[stem], board), cb, corners[stem]))
     if len(usable) < MIN_PAIRS:
-        reasons = "; ".join(f"{r['stem']}: {r['why']}" for r in rejected[:8])
+        reasons = "; ".join(f"{r.stem}: {r.why}" for r in rejected[:8])
         raise CalibrationError(
             f"only {len(usable)} of {len(paired)} pairs are usable (at least {MIN_PAIRS} needed). {reasons}"
         )
-    result = calibrate_extrinsics(
+    return usable, rejected
+
+
+def _solve_extrinsics(
+    n_pairs: int,
+    usable: list[Pair],
+    rejected: list[RejectedPair],
+    board: Board,
+    camera: Camera,
+    max_translation_m: float,
+    max_rotation_deg: float,
+) -> ExtrinsicsSummary:
+    """``T_cam_from_depth`` from the usable pairs, pruned to the limits (:func:`calibrate_extrinsics`)."""
+    solve = calibrate_extrinsics(
         usable, board, camera, max_translation_m=max_translation_m, max_rotation_deg=max_rotation_deg
     )
-    report["extrinsics"] = {
-        "estimated": True,
-        "pairs": len(paired),
-        "usable": len(usable),
-        "rejected": rejected,
-        "removed": result.removed,
-        "kept": result.kept,
-        "limits": {"max_translation_m": max_translation_m, "max_rotation_deg": max_rotation_deg},
-        "limits_met": result.limits_met,
-        "errors": {s: e.__dict__ for s, e in result.errors.items()},
-        "T_cam_from_depth": result.T_cam_from_depth.tolist(),
-    }
-    draw["pairs"] = {p.stem: p for p in usable if p.stem in result.kept}
-    cal = Calibration(
+    return ExtrinsicsSummary(
+        pairs=n_pairs,
+        usable=len(usable),
+        rejected=tuple(rejected),
+        removed=tuple(solve.removed),
+        kept_pairs={p.stem: p for p in usable if p.stem in solve.kept},
+        errors=solve.errors,
+        T_cam_from_depth=solve.T_cam_from_depth,
+        max_translation_m=max_translation_m,
+        max_rotation_deg=max_rotation_deg,
+        limits_met=solve.limits_met,
+    )
+
+
+def _calibration(camera: Camera, intr: Intrinsics | None, ext: ExtrinsicsSummary | None) -> Calibration:
+    """The ``calibration.json`` content, with what ``rgbdman calibrate`` did under ``rgbdman_calibrate``."""
+    if ext is None:
+        return Calibration(camera, np.eye(4), extra={"rgbdman_calibrate": {"extrinsics_calibrated": False}})
+    return Calibration(
         camera,
-        result.T_cam_from_depth,
+        ext.T_cam_from_depth,
         extra={
             "rgbdman_calibrate": {
-                "pairs_used": len(result.kept),
-                "limits_met": result.limits_met,
-                "intrinsic_rms_px": intr_report.get("rms_px"),
+                "pairs_used": len(ext.kept),
+                "limits_met": ext.limits_met,
+                "intrinsic_rms_px": None if intr is None else intr.rms_px,
             }
         },
     )
-    return cal, report, draw
 
 
 def load_intrinsics(path: PathLike) -> Camera:
@@ -729,158 +1004,16 @@ def load_intrinsics(path: PathLike) -> Camera:
     return Calibration.from_json(obj, source=path).camera
 
 
-# ---------------------------------------------------------------- outputs
+# ---------------------------------------------------------------- moved names
+
+_MOVED_TO_REPORT = ("write_outputs", "overlay", "report_markdown")
 
 
-def write_outputs(
-    cal: Calibration, report: dict[str, Any], draw: dict[str, Any], out_path: PathLike, *, board: Board
-) -> list[Path]:
-    """Write ``calibration.json``, ``calibration_report.{md,json}`` and the overlay PNGs beside it.
+def __getattr__(name: str) -> Any:
+    """``write_outputs``, ``overlay`` and ``report_markdown`` now live in :mod:`rgbdman.calibration_report`;
+    imported from here on first use, as that module imports this one."""
+    if name in _MOVED_TO_REPORT:
+        from rgbdman import calibration_report
 
-    The overlays (``calibration_overlays/<stem>.png``, one per kept pair, and
-    ``summary.png``) show the cloud projected into the image, coloured by depth,
-    the plate's outline from the image (green) and from the cloud (magenta).
-    """
-    from rgbdman.capture import save_calibration
-    from rgbdman.files import atomic_write_bytes, atomic_write_json, write_png
-
-    out = Path(out_path)
-    folder = out.parent
-    overlay_dir = folder / "calibration_overlays"
-    written = []
-    thumbs = []
-    pairs: dict[str, Pair] = draw.get("pairs", {})
-    for stem in sorted(pairs):
-        img = overlay(cal, draw["images"][stem], draw["clouds"][stem], pairs[stem], board)
-        write_png(overlay_dir / f"{stem}.png", img)
-        written.append(overlay_dir / f"{stem}.png")
-        thumbs.append((stem, img))
-    if thumbs:
-        write_png(overlay_dir / "summary.png", _mosaic(thumbs, report))
-        written.append(overlay_dir / "summary.png")
-    atomic_write_json(folder / "calibration_report.json", report)
-    atomic_write_bytes(folder / "calibration_report.md", report_markdown(report).encode())
-    save_calibration(cal, out)  # last: its presence means success
-    return [*written, folder / "calibration_report.json", folder / "calibration_report.md", out]
-
-
-def overlay(cal: Calibration, image_path: Path, cloud_path: Path, pair: Pair, board: Board) -> NDArray[np.uint8]:
-    """The image with the cloud projected through the calibration (colour = depth) and the board outlines."""
-    from rgbdman.files import read_rgb
-    from rgbdman.projection import depth_map_from_points
-
-    rgb = read_rgb(image_path)
-    pts, _ = read_cloud(cloud_path)
-    depth = depth_map_from_points(pts, cal.camera, cal.T_cam_from_depth)
-    valid = depth > 0
-    out = (0.6 * rgb).astype(np.uint8)
-    if valid.any():
-        lo, hi = np.percentile(depth[valid], [2, 98])
-        norm = np.clip((depth - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-        colour = cv2.cvtColor(cv2.applyColorMap(norm, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-        grown = cv2.dilate(valid.astype(np.uint8), np.ones((2, 2), np.uint8)) > 0
-        colour = cv2.dilate(colour, np.ones((2, 2), np.uint8))
-        out[grown] = colour[grown]
-    _, _, corners_c = _camera_board(pair, board)
-    T = cal.T_cam_from_depth
-    corners_l = pair.cloud_board.corners @ T[:3, :3].T + T[:3, 3]
-    thick = max(1, round(rgb.shape[1] / 640))
-    for pts3, col in ((corners_c, (0, 255, 0)), (corners_l, (255, 0, 255))):
-        uv, _, _ = project_points(cal.camera, pts3)
-        cv2.polylines(out, [np.round(uv).astype(np.int32).reshape(-1, 1, 2)], True, col, thick, cv2.LINE_AA)
-    return out
-
-
-def _mosaic(thumbs: list[tuple[str, NDArray[np.uint8]]], report: dict[str, Any], cols: int = 4) -> NDArray[np.uint8]:
-    tw = 400
-    tiles = []
-    errs = report.get("extrinsics", {}).get("errors", {})
-    for stem, img in thumbs[:16]:
-        h, w = img.shape[:2]
-        t = cv2.resize(img, (tw, round(h * tw / w)), interpolation=cv2.INTER_AREA)
-        e = errs.get(stem)
-        label = stem if e is None else f"{stem}  {e['translation_m'] * 1000:.1f} mm  {e['rotation_deg']:.2f} deg"
-        cv2.rectangle(t, (0, 0), (tw, 22), (0, 0, 0), -1)
-        cv2.putText(t, label, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        tiles.append(t)
-    while len(tiles) % cols:
-        tiles.append(np.zeros_like(tiles[0]))
-    rows = [np.hstack(tiles[i : i + cols]) for i in range(0, len(tiles), cols)]
-    return np.vstack(rows)
-
-
-def report_markdown(report: dict[str, Any]) -> str:
-    """``calibration_report.md``: what a person checks after calibrating."""
-    intr = report["intrinsics"]
-    K = np.array(intr["K"])
-    lines = ["# Calibration report", "", "## Camera intrinsics", ""]
-    lines.append(
-        f"- model: {intr['model']}; fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, cx {K[0, 2]:.2f}, cy {K[1, 2]:.2f} px; "
-        f"dist {[round(v, 5) for v in intr['dist']]}"
-    )
-    if intr.get("estimated"):
-        lines.append(f"- RMS reprojection error: {intr['rms_px']:.3f} px over {len(intr['per_image_rms_px'])} images")
-        worst = sorted(intr["per_image_rms_px"].items(), key=lambda kv: -kv[1])[:5]
-        lines.append("- worst images: " + ", ".join(f"{s} {v:.3f} px" for s, v in worst))
-        if intr.get("outliers_left_out"):
-            lines.append(
-                "- left out of the intrinsics (RMS over 3x the median): "
-                + ", ".join(f"{s} {v:.2f} px" for s, v in intr["outliers_left_out"].items())
-            )
-    else:
-        lines.append("- given (--intrinsics), not estimated")
-    if report["board_not_found_in_images"]:
-        lines.append(f"- board not found in: {', '.join(report['board_not_found_in_images'])}")
-    for key, what in (
-        ("images_without_cloud", "images without a cloud"),
-        ("clouds_without_image", "clouds without an image"),
-    ):
-        if report[key]:
-            lines.append(f"- {what} (stems do not match): {', '.join(report[key])}")
-    ext = report["extrinsics"]
-    lines += ["", "## Extrinsics: T_cam_from_depth", ""]
-    if not ext["estimated"]:
-        lines.append(f"not estimated: {ext['why']}")
-        return "\n".join(lines) + "\n"
-    T = np.array(ext["T_cam_from_depth"])
-    rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
-    lines.append(
-        f"- translation (m): {T[0, 3]:.4f}, {T[1, 3]:.4f}, {T[2, 3]:.4f}; rotation (xyz Euler, deg): "
-        f"{rpy[0]:.2f}, {rpy[1]:.2f}, {rpy[2]:.2f}"
-    )
-    lim = ext["limits"]
-    lines.append(
-        f"- pairs: {ext['pairs']} found, {ext['usable']} usable, {len(ext['removed'])} removed, "
-        f"{len(ext['kept'])} kept; limits {lim['max_translation_m'] * 1000:.1f} mm / {lim['max_rotation_deg']:.1f} deg "
-        f"{'met' if ext['limits_met'] else 'NOT met (stopped at the minimum number of pairs)'}"
-    )
-    errs = ext["errors"]
-    lines.append(
-        "- largest kept errors: translation {:.2f} mm, rotation {:.3f} deg, reprojection {:.2f} px".format(
-            1000 * max(e["translation_m"] for e in errs.values()),
-            max(e["rotation_deg"] for e in errs.values()),
-            max(e["reprojection_px"] for e in errs.values()),
-        )
-    )
-    if ext["rejected"]:
-        lines += ["", "### Rejected pairs", ""] + [f"- {r['stem']}: {r['why']}" for r in ext["rejected"]]
-    if ext["removed"]:
-        lines += ["", "### Removed pairs (worst first)", ""] + [f"- {r['stem']}: {r['why']}" for r in ext["removed"]]
-    lines += [
-        "",
-        "### Kept pairs",
-        "",
-        "| pair | translation (mm) | rotation (deg) | reprojection (px) |",
-        "| --- | --- | --- | --- |",
-    ]
-    for s in sorted(errs):
-        e = errs[s]
-        lines.append(
-            f"| {s} | {e['translation_m'] * 1000:.2f} | {e['rotation_deg']:.3f} | {e['reprojection_px']:.2f} |"
-        )
-    lines += [
-        "",
-        "Overlays: `calibration_overlays/` (cloud coloured by depth; plate outline from the image in green, "
-        "from the cloud in magenta).",
-    ]
-    return "\n".join(lines) + "\n"
+        return getattr(calibration_report, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -15,13 +15,13 @@ from typing import Any
 
 from rgbdman import __version__
 from rgbdman.errors import DataError, RgbdmanError
-from rgbdman.files import read_json
+from rgbdman.files import atomic_write_json, read_json
 
 Handler = Callable[[argparse.Namespace], int]
 
 
 def _build_dataset(args: argparse.Namespace) -> int:
-    from rgbdman.dataset import build_dataset
+    from rgbdman.dataset import MANIFEST_NAME, DatasetManifest, build_dataset
     from rgbdman.splits import SplitSpec
 
     if args.split_file is not None and (args.split is not None or args.split_by is not None):
@@ -34,26 +34,30 @@ def _build_dataset(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"rgbdman build-dataset: error: {e}", file=sys.stderr)
         return 2
-    manifest = build_dataset(args.capture, args.out, split=spec, depth_fill=args.depth_fill, progress=not args.quiet)
-    splits = ", ".join(f"{k} {v['images']}" for k, v in manifest["splits"].items())
-    depth = manifest["depth"]
-    print(f"dataset: {Path(args.out) / 'dataset.json'}")
-    record = manifest["split"]
-    n_groups = sum(len(g) for g in record.get("groups", {}).values())
-    how = {"random": f"random, seed {manifest['seed']}", "file": f"from {args.split_file}"}.get(
-        record["method"], f"by {record.get('key')}, {n_groups} groups"
+    path = Path(args.out) / MANIFEST_NAME
+    manifest = DatasetManifest.from_dict(
+        build_dataset(args.capture, args.out, split=spec, depth_fill=args.depth_fill, progress=not args.quiet),
+        source=path,
     )
-    print(f"  images: {splits} ({how}); classes: {len(manifest['classes'])}")
-    for line in manifest["split"]["warnings"]:
+    splits = ", ".join(f"{k} {v.images}" for k, v in manifest.splits.items())
+    depth, stats, record = manifest.depth, manifest.stats, manifest.split
+    assert record is not None, "build_dataset records how it split"
+    print(f"dataset: {path}")
+    n_groups = sum(len(g) for g in (record.groups or {}).values())
+    how = {"random": f"random, seed {manifest.seed}", "file": f"from {args.split_file}"}.get(
+        record.method, f"by {record.key}, {n_groups} groups"
+    )
+    print(f"  images: {splits} ({how}); classes: {len(manifest.classes)}")
+    for line in record.warnings:
         print(f"warning: {line}", file=sys.stderr)
     print(
-        f"  depth range: {depth['d_min_m']:.3f} .. {depth['d_max_m']:.3f} m; "
-        f"valid depth pixels: {100 * manifest['stats']['depth_valid_fraction']:.1f} %"
+        f"  depth range: {depth.d_min_m:.3f} .. {depth.d_max_m:.3f} m; "
+        f"valid depth pixels: {100 * stats.depth_valid_fraction:.1f} %"
     )
     print(
-        f"  boxes clipped: {manifest['stats']['boxes_clipped']}, "
-        f"dropped: {manifest['stats']['boxes_dropped']}; "
-        f"NaN/inf points dropped: {manifest['stats']['points_nonfinite_dropped']}"
+        f"  boxes clipped: {stats.boxes_clipped}, "
+        f"dropped: {stats.boxes_dropped}; "
+        f"NaN/inf points dropped: {stats.points_nonfinite_dropped}"
     )
     return 0
 
@@ -93,91 +97,44 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from rgbdman.calibration import (
-        Board,
-        CalibrationError,
-        calibrate,
-        find_board_size,
-        parse_size,
-        write_outputs,
-    )
+    from rgbdman.calibration import CalibrationError, calibrate, load_intrinsics, resolve_board
+    from rgbdman.calibration_report import summary_lines, write_outputs
 
     calib_dir = Path(args.calib_dir)
     try:
-        if args.board is None:
-            spec = calib_dir / "board.json"
-            if not spec.exists():
-                print(
-                    "rgbdman calibrate: error: give --board COLSxROWS and --square-mm, or put board.json in "
-                    f"{calib_dir}",
-                    file=sys.stderr,
-                )
-                return 2
-            board = Board.from_json(read_json(spec), source=spec)
-        else:
-            if args.square_mm is None:
-                print("rgbdman calibrate: error: --square-mm is needed with --board", file=sys.stderr)
-                return 2
-            if args.board == "auto":
-                import cv2
-
-                from rgbdman.calibration import list_pairs
-
-                images, _ = list_pairs(calib_dir)
-                grays = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted(images.values())]
-                cols, rows = find_board_size([g for g in grays if g is not None])
-                print(f"board: {cols}x{rows} inner corners (found by --board auto)")
-            else:
-                c, r = parse_size(args.board, "--board")
-                cols, rows = int(c), int(r)
-            size = None
-            if args.board_size_mm:
-                w, h = parse_size(args.board_size_mm, "--board-size-mm")
-                size = (w / 1000, h / 1000)
-            board = Board((cols, rows), args.square_mm / 1000, size)
-        intrinsics = None
-        if args.intrinsics:
-            from rgbdman.calibration import load_intrinsics
-
-            intrinsics = load_intrinsics(args.intrinsics)
-        roi = None
-        if args.cloud_roi:
-            roi = tuple(float(v) for v in args.cloud_roi.split(","))
-            if len(roi) != 6:
-                raise ValueError("--cloud-roi takes xmin,xmax,ymin,ymax,zmin,zmax (metres, depth-sensor frame)")
-        cal, report, draw = calibrate(
+        board = resolve_board(calib_dir, board=args.board, square_mm=args.square_mm, board_size_mm=args.board_size_mm)
+        if args.board == "auto":
+            print(f"board: {board.inner_corners[0]}x{board.inner_corners[1]} inner corners (found by --board auto)")
+        result = calibrate(
             calib_dir,
             board=board,
             camera_model=args.camera_model,
-            intrinsics=intrinsics,
+            intrinsics=load_intrinsics(args.intrinsics) if args.intrinsics else None,
             max_translation_m=args.max_translation_m,
             max_rotation_deg=args.max_rotation_deg,
             plane_threshold_m=args.plane_threshold_m,
-            roi=roi,  # type: ignore[arg-type]
+            roi=_cloud_roi(args.cloud_roi),
         )
     except (CalibrationError, ValueError) as e:
         if isinstance(e, DataError):  # names its file: main prints it
             raise
         print(f"rgbdman calibrate: error: {e}", file=sys.stderr)
         return 2
-    write_outputs(cal, report, draw, args.out, board=board)
-    ext = report["extrinsics"]
-    if report["intrinsics"].get("estimated"):
-        print(
-            f"intrinsics: RMS {report['intrinsics']['rms_px']:.3f} px; board not found in "
-            f"{len(report['board_not_found_in_images'])} of {report['images']} images"
-        )
-    if ext["estimated"]:
-        errs = ext["errors"].values()
-        print(
-            f"extrinsics: {len(ext['kept'])} pairs kept of {ext['pairs']} ({len(ext['rejected'])} rejected, "
-            f"{len(ext['removed'])} removed); largest errors {1000 * max(e['translation_m'] for e in errs):.2f} mm, "
-            f"{max(e['rotation_deg'] for e in errs):.3f} deg"
-        )
-    else:
-        print(f"extrinsics: not estimated ({ext['why']})")
+    write_outputs(result, args.out)
+    for line in summary_lines(result):
+        print(line)
     print(f"calibration: {args.out}; report: {Path(args.out).parent / 'calibration_report.md'}")
     return 0
+
+
+def _cloud_roi(text: str | None) -> tuple[float, float, float, float, float, float] | None:
+    """``--cloud-roi xmin,xmax,ymin,ymax,zmin,zmax`` (metres, depth-sensor frame) as a tuple, or None."""
+    if not text:
+        return None
+    roi = tuple(float(v) for v in text.split(","))
+    if len(roi) != 6:
+        raise ValueError("--cloud-roi takes xmin,xmax,ymin,ymax,zmin,zmax (metres, depth-sensor frame)")
+    return roi[0], roi[1], roi[2], roi[3], roi[4], roi[5]
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -272,7 +229,6 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from rgbdman.files import atomic_write_json
     from rgbdman.report import comparison_sentence
     from rgbdman.stats import VariantSpec, compare_experiments
 
@@ -294,6 +250,28 @@ def _compare(args: argparse.Namespace) -> int:
     if args.out is not None:
         atomic_write_json(args.out, result)
         print(f"comparison: {args.out}")
+    return 0
+
+
+def _export_dataset(args: argparse.Namespace) -> int:
+    from rgbdman.interchange import export_dataset
+
+    out = export_dataset(args.dataset, args.out, fmt=args.format, modality=args.modality, progress=not args.quiet)
+    print(f"exported: {out}" + (f" (Ultralytics: data={out / 'data.yaml'})" if args.format == "yolo" else ""))
+    return 0
+
+
+def _evaluate_predictions(args: argparse.Namespace) -> int:
+    from rgbdman.interchange import evaluate_predictions
+
+    m = evaluate_predictions(args.dataset, args.predictions, split=args.split, score_threshold=args.score_threshold)
+    print(
+        f"{args.split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
+        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
+    )
+    out = args.out or args.predictions.with_name(f"{args.predictions.stem}_metrics.json")
+    atomic_write_json(out, m)
+    print(f"metrics: {out}")
     return 0
 
 
@@ -604,6 +582,32 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     handlers["demo"] = _demo
 
 
+def _add_interchange_commands(sub: Any, handlers: dict[str, Handler]) -> None:
+    """export-dataset and evaluate-predictions: the dataset to other detectors, their detections back."""
+    p = sub.add_parser(
+        "export-dataset",
+        help="write the dataset in YOLO (Ultralytics) or plain COCO layout, for other detectors",
+        description="Export all splits with the channels of --modality (docs/data-format.md, 'Other tools').",
+    )
+    p.add_argument("dataset", type=Path)
+    p.add_argument("out", type=Path, help="folder to create (refused if it exists)")
+    p.add_argument("--format", required=True, choices=["yolo", "coco"])
+    p.add_argument("--modality", required=True, choices=["rgb", "depth", "rgbd"])
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    handlers["export-dataset"] = _export_dataset
+
+    p = sub.add_parser(
+        "evaluate-predictions",
+        help="score any detector's COCO results file on a split with rgbdman's evaluator",
+    )
+    p.add_argument("dataset", type=Path)
+    p.add_argument("predictions", type=Path, help='COCO results JSON: [{"image_id", "category_id", "bbox", "score"}]')
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--score-threshold", type=float, default=0.5, help="for Mean Precision (default 0.5)")
+    p.add_argument("--out", type=Path, default=None, help="metrics JSON (default: PRED_metrics.json beside it)")
+    handlers["evaluate-predictions"] = _evaluate_predictions
+
+
 def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     """The commands detect, export, serve and capture: using a trained model."""
     p = sub.add_parser(
@@ -664,6 +668,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
 
     _add_data_commands(sub, handlers)
     _add_training_commands(sub, handlers)
+    _add_interchange_commands(sub, handlers)
     _add_deploy_commands(sub, handlers)
     return parser, handlers
 

@@ -19,6 +19,10 @@ the build happens in ``OUT.partial/`` beside ``OUT``, renamed to ``OUT`` when co
 half-written. A build that was stopped (or failed on a bad file) resumes from
 ``OUT.partial/`` when re-run with the same inputs; an ``OUT`` or
 ``OUT.partial`` holding another build is refused.
+
+The manifest is a typed contract, :class:`DatasetManifest` (``DatasetManifest.load(OUT)``,
+``.save(OUT)``, ``.to_dict()``); every reader of ``dataset.json`` goes through it, so a missing
+or mistyped field is one :class:`~rgbdman.errors.DataError` naming the file and the field.
 """
 
 from __future__ import annotations
@@ -28,10 +32,10 @@ import hashlib
 import json
 import shutil
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,24 +71,365 @@ from rgbdman.splits import (
 from rgbdman.splits import assign_splits as assign_splits  # re-exported: the split's old home
 from rgbdman.splits import split_sizes as split_sizes
 
+#: ``dataset.json``'s ``format`` and ``format_version``: a reader refuses any other.
 FORMAT = "rgbdman.dataset"
 FORMAT_VERSION = 1
+#: The manifest's file name in a dataset folder (written last: its presence means "complete").
+MANIFEST_NAME = "dataset.json"
 DEPTH_MM_SCALE_M = 0.001
 _BUILD_DIR = ".rgbdman-build"
 _UINT16_MAX = 65535
 
 
-@dataclass(frozen=True)
+#: The metadata of a manifest field added during format version 1: None when absent (older datasets), and
+#: then not written. Every manifest record keeps the keys this version does not know in ``extra``, as read
+#: (written after the known ones), so a manifest round-trips.
+_ADDED_IN_V1 = {"omit_if_none": True}
+_T = TypeVar("_T")
+
+
+@dataclass(frozen=True, kw_only=True)
 class BuildStats:
-    """What a build dropped, clipped or found, for the manifest's ``stats``."""
+    """What a build dropped, clipped or found (``dataset.json``'s ``stats``).
+
+    ``depth_valid_fraction``: pixels with measured depth; ``depth_channel_fraction``: pixels with
+    depth in the ``D`` channel after the fill (None in datasets built before the fill existed).
+    """
 
     points_read: int
     points_nonfinite_dropped: int
     depth_valid_fraction: float
-    depth_channel_fraction: float
+    depth_channel_fraction: float | None = field(default=None, metadata=_ADDED_IN_V1)
     depth_out_of_range_px: int
     boxes_clipped: int
     boxes_dropped: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _read(cls, r: _Reader) -> BuildStats:
+        return cls(
+            points_read=r.integer("points_read"),
+            points_nonfinite_dropped=r.integer("points_nonfinite_dropped"),
+            depth_valid_fraction=r.number("depth_valid_fraction"),
+            depth_channel_fraction=r.number("depth_channel_fraction", optional=True),
+            depth_out_of_range_px=r.integer("depth_out_of_range_px"),
+            boxes_clipped=r.integer("boxes_clipped"),
+            boxes_dropped=r.integer("boxes_dropped"),
+            extra=r.extra(),
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImageSize:
+    """The size of every image of the dataset (the camera's), pixels (``dataset.json``'s ``image_size``)."""
+
+    width: int
+    height: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _read(cls, r: _Reader) -> ImageSize:
+        return cls(width=r.integer("width"), height=r.integer("height"), extra=r.extra())
+
+
+@dataclass(frozen=True, kw_only=True)
+class DepthInfo:
+    """The 8-bit depth encoding ``D8 = round(255 * (D - d_min) / (d_max - d_min))`` (``dataset.json``'s ``depth``).
+
+    ``d_min_m``, ``d_max_m``: metres; ``depth_mm_scale_m``: metres per unit of ``depth_mm/``
+    (0.001); ``fill``: ``{"method", "params"}`` of the hole fill of the ``D`` channel (None in
+    datasets built before the fill existed).
+    """
+
+    encoding: str
+    d_min_m: float
+    d_max_m: float
+    depth_mm_scale_m: float
+    fill: dict[str, Any] | None = field(default=None, metadata=_ADDED_IN_V1)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _read(cls, r: _Reader) -> DepthInfo:
+        return cls(
+            encoding=r.string("encoding"),
+            d_min_m=r.number("d_min_m"),
+            d_max_m=r.number("d_max_m"),
+            depth_mm_scale_m=r.number("depth_mm_scale_m"),
+            fill=r.mapping("fill", optional=True),
+            extra=r.extra(),
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class SplitInfo:
+    """One split of ``dataset.json``'s ``splits``: its COCO file (relative to the dataset folder), images and boxes."""
+
+    annotations: str
+    images: int
+    boxes: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _read(cls, r: _Reader) -> SplitInfo:
+        return cls(
+            annotations=r.string("annotations"), images=r.integer("images"), boxes=r.integer("boxes"), extra=r.extra()
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class SplitRecord:
+    """How the split was made (``dataset.json``'s ``split``, :func:`rgbdman.splits.make_split` and the checks).
+
+    ``method`` is ``"random"`` (with ``seed``, ``requested``), ``"group"`` (with ``key``,
+    ``seed``, ``requested``, ``groups``) or ``"file"`` (with ``file``, ``sha256``); the
+    fields another method has are None. Then the achieved ``images`` per split, the
+    ``classes_with_boxes`` per split, the ``near_duplicates`` count of val and test and the
+    ``warnings`` the build printed.
+    """
+
+    method: str
+    key: str | None = field(default=None, metadata=_ADDED_IN_V1)
+    file: str | None = field(default=None, metadata=_ADDED_IN_V1)
+    sha256: str | None = field(default=None, metadata=_ADDED_IN_V1)
+    seed: int | None = field(default=None, metadata=_ADDED_IN_V1)
+    requested: tuple[int, ...] | None = field(default=None, metadata=_ADDED_IN_V1)
+    groups: dict[str, Any] | None = field(default=None, metadata=_ADDED_IN_V1)
+    images: dict[str, Any]
+    classes_with_boxes: dict[str, Any]
+    near_duplicates: dict[str, Any]
+    warnings: tuple[str, ...]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _read(cls, r: _Reader) -> SplitRecord:
+        return cls(
+            method=r.string("method"),
+            key=r.string("key", optional=True),
+            file=r.string("file", optional=True),
+            sha256=r.string("sha256", optional=True),
+            seed=r.integer("seed", optional=True),
+            requested=r.items("requested", _is_int, "a list of integers", optional=True),
+            groups=r.mapping("groups", optional=True),
+            images=r.mapping("images"),
+            classes_with_boxes=r.mapping("classes_with_boxes"),
+            near_duplicates=r.mapping("near_duplicates"),
+            warnings=r.items("warnings", _is_str, "a list of strings"),
+            extra=r.extra(),
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetManifest:
+    """``OUT/dataset.json``, the manifest of a fused dataset (docs/data-format.md), as a typed record.
+
+    Field by field the JSON's keys, in the file's order (``format`` and ``format_version``
+    are :data:`FORMAT` and :data:`FORMAT_VERSION`, written first). Fields added during format
+    version 1 (``split``, ``depth.fill``, ``stats.depth_channel_fraction``) are None in older
+    datasets and then not written; keys this version does not know are kept in ``extra``.
+    So ``DatasetManifest.load(d).save(d2)`` writes the same JSON as ``d``'s (byte for byte for
+    a manifest this version wrote). ``classes``, ``calibration`` and ``clipped_boxes`` are the
+    JSON as written (the capture's COCO categories, its ``calibration.json``, the examples).
+
+    Example:
+        >>> DatasetManifest.from_dict({"format": FORMAT, "format_version": FORMAT_VERSION})
+        Traceback (most recent call last):
+        ...
+        rgbdman.errors.DataError: dataset.json: missing field 'tool_version'
+    """
+
+    tool_version: str
+    created_utc: str
+    capture: str
+    fingerprint: str
+    seed: int
+    image_size: ImageSize
+    channels: tuple[str, ...]
+    modality_channels: dict[str, tuple[int, ...]]
+    rgbd_dir: str
+    depth_mm_dir: str
+    depth: DepthInfo
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+    normalization_split: str
+    classes: tuple[dict[str, Any], ...]
+    splits: dict[str, SplitInfo]
+    split_fractions: tuple[float, ...] | None
+    split: SplitRecord | None = field(default=None, metadata=_ADDED_IN_V1)
+    calibration: dict[str, Any]
+    stats: BuildStats
+    clipped_boxes: tuple[dict[str, Any], ...]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, dataset_dir: PathLike) -> DatasetManifest:
+        """Read and check ``dataset_dir/dataset.json``.
+
+        Raises:
+            DataError: naming the file: not JSON, not an rgbdman dataset, another
+                ``format_version``, or a field missing or of the wrong type (named, e.g.
+                ``depth.d_min_m``).
+        """
+        path = Path(dataset_dir) / MANIFEST_NAME
+        return cls.from_dict(read_json(path), source=path)
+
+    @classmethod
+    def from_dict(cls, obj: Any, *, source: PathLike = MANIFEST_NAME) -> DatasetManifest:
+        """Check a parsed ``dataset.json`` (``source`` is the file named in errors); as :meth:`load`."""
+        path = Path(source)
+        if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+            raise DataError(path, f"not an rgbdman dataset manifest (format must be {FORMAT!r})")
+        if obj.get("format_version") != FORMAT_VERSION:
+            raise DataError(path, f"format_version {obj.get('format_version')} is not {FORMAT_VERSION}")
+        r = _Reader(obj, path, "", known=("format", "format_version"))
+        return cls(
+            tool_version=r.string("tool_version"),
+            created_utc=r.string("created_utc"),
+            capture=r.string("capture"),
+            fingerprint=r.string("fingerprint"),
+            seed=r.integer("seed"),
+            image_size=ImageSize._read(r.sub("image_size")),
+            channels=r.items("channels", _is_str, "a list of strings"),
+            modality_channels=r.each(
+                "modality_channels", lambda mc, name: mc.items(name, _is_int, "a list of integers")
+            ),
+            rgbd_dir=r.string("rgbd_dir"),
+            depth_mm_dir=r.string("depth_mm_dir"),
+            depth=DepthInfo._read(r.sub("depth")),
+            mean=r.items("mean", _is_num, "a list of numbers"),
+            std=r.items("std", _is_num, "a list of numbers"),
+            normalization_split=r.string("normalization_split"),
+            classes=r.items("classes", _is_category, "a list of {id: integer, name: string} objects"),
+            splits=r.each("splits", lambda sp, name: SplitInfo._read(sp.sub(name))),
+            split_fractions=r.items("split_fractions", _is_num, "a list of numbers or null", nullable=True),
+            split=None if r.absent("split") else SplitRecord._read(r.sub("split")),
+            calibration=r.mapping("calibration"),
+            stats=BuildStats._read(r.sub("stats")),
+            clipped_boxes=r.items("clipped_boxes", _is_object, "a list of objects"),
+            extra=r.extra(),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The manifest as ``dataset.json`` holds it (a new dict: changing it leaves the manifest as it is)."""
+        return {"format": FORMAT, "format_version": FORMAT_VERSION, **_json_of(self)}
+
+    def save(self, dataset_dir: PathLike) -> Path:
+        """Write ``dataset_dir/dataset.json`` atomically (:meth:`to_dict`, indented JSON); return its path."""
+        path = Path(dataset_dir) / MANIFEST_NAME
+        atomic_write_json(path, self.to_dict())
+        return path
+
+    def normalization(self, modality: str) -> tuple[list[float], list[float]]:
+        """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1), over the train split."""
+        check_modality(modality)
+        idx = MODALITY_CHANNELS[modality]
+        return [self.mean[i] for i in idx], [self.std[i] for i in idx]
+
+
+def _json_of(value: Any) -> Any:
+    """A manifest record (or what it holds) as new JSON values: fields in order, absent ones left out, extras last."""
+    if is_dataclass(value) and not isinstance(value, type):
+        out: dict[str, Any] = {}
+        for f in fields(value):
+            v = getattr(value, f.name)
+            if f.name != "extra" and not (v is None and f.metadata.get("omit_if_none")):
+                out[f.name] = _json_of(v)
+        out.update({k: _json_of(v) for k, v in getattr(value, "extra", {}).items() if k not in out})
+        return out
+    if isinstance(value, dict):
+        return {k: _json_of(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_of(v) for v in value]
+    return value
+
+
+def _is_str(v: Any) -> bool:
+    return isinstance(v, str)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _is_object(v: Any) -> bool:
+    return isinstance(v, dict)
+
+
+def _is_category(v: Any) -> bool:
+    return isinstance(v, dict) and _is_int(v.get("id")) and _is_str(v.get("name"))
+
+
+def _show(v: Any) -> str:
+    try:
+        text = json.dumps(v)
+    except (TypeError, ValueError):
+        text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class _Reader:
+    """Typed reads of one JSON object of ``dataset.json``; an error names the file and the field (``depth.d_min_m``).
+
+    Values are copied (:func:`_json_of`), so a manifest never shares a dict with what it was read from.
+    """
+
+    def __init__(self, obj: Any, path: Path, where: str, *, known: Sequence[str] = ()) -> None:
+        if not isinstance(obj, dict):
+            raise DataError(path, f"field {where!r} must be an object, got {_show(obj)}")
+        self.obj, self.path, self.where = obj, path, where
+        self.read: set[str] = set(known)
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def _get(self, key: str, is_ok: Callable[[Any], bool], what: str, optional: bool, nullable: bool = False) -> Any:
+        self.read.add(key)
+        if key not in self.obj:
+            if optional:
+                return None
+            raise DataError(self.path, f"missing field {self._name(key)!r}")
+        v = self.obj[key]
+        if not (is_ok(v) or (nullable and v is None)):
+            raise DataError(self.path, f"field {self._name(key)!r} must be {what}, got {_show(v)}")
+        return _json_of(v)
+
+    def absent(self, key: str) -> bool:
+        return key not in self.obj
+
+    def string(self, key: str, *, optional: bool = False) -> Any:
+        return self._get(key, _is_str, "a string", optional)
+
+    def integer(self, key: str, *, optional: bool = False) -> Any:
+        return self._get(key, _is_int, "an integer", optional)
+
+    def number(self, key: str, *, optional: bool = False) -> Any:
+        return self._get(key, _is_num, "a number", optional)
+
+    def mapping(self, key: str, *, optional: bool = False) -> Any:
+        return self._get(key, _is_object, "an object", optional)
+
+    def items(
+        self, key: str, is_ok: Callable[[Any], bool], what: str, *, optional: bool = False, nullable: bool = False
+    ) -> Any:
+        """A list whose every item passes ``is_ok``, as a tuple (None when absent or null and allowed)."""
+        v = self._get(key, lambda x: isinstance(x, list) and all(is_ok(i) for i in x), what, optional, nullable)
+        return None if v is None else tuple(v)
+
+    def sub(self, key: str) -> _Reader:
+        """The reader of the object at ``key``."""
+        return _Reader(self._get(key, _is_object, "an object", False), self.path, self._name(key))
+
+    def each(self, key: str, read: Callable[[_Reader, str], _T]) -> dict[str, _T]:
+        """The object at ``key`` entry by entry: ``{name: read(its reader, name)}``."""
+        sub = self.sub(key)
+        return {name: read(sub, name) for name in list(sub.obj)}
+
+    def extra(self) -> dict[str, Any]:
+        """The keys not read (yet): what this version does not know."""
+        return {k: _json_of(v) for k, v in self.obj.items() if k not in self.read}
 
 
 def encode_depth(depth_mm: NDArray[np.uint16], *, d_min_mm: float, d_max_mm: float) -> NDArray[np.uint8]:
@@ -112,22 +457,21 @@ def metres_to_depth_mm(depth_m: NDArray[np.floating]) -> tuple[NDArray[np.uint16
     return mm.astype(np.uint16), int(np.count_nonzero(far))
 
 
-def normalization(manifest: dict[str, Any], modality: str) -> tuple[list[float], list[float]]:
-    """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1) from a ``dataset.json``."""
-    check_modality(modality)
-    idx = MODALITY_CHANNELS[modality]
-    return [manifest["mean"][i] for i in idx], [manifest["std"][i] for i in idx]
+def normalization(manifest: DatasetManifest | Mapping[str, Any], modality: str) -> tuple[list[float], list[float]]:
+    """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1) of a manifest (or its dict)."""
+    if not isinstance(manifest, DatasetManifest):
+        check_modality(modality)
+        idx = MODALITY_CHANNELS[modality]
+        return [manifest["mean"][i] for i in idx], [manifest["std"][i] for i in idx]
+    return manifest.normalization(modality)
 
 
 def load_manifest(out_dir: PathLike) -> dict[str, Any]:
-    """Read and check ``OUT/dataset.json``."""
-    path = Path(out_dir) / "dataset.json"
-    manifest = read_json(path)
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DataError(path, f"not an rgbdman dataset manifest (format must be {FORMAT!r})")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DataError(path, f"format_version {manifest.get('format_version')} is not {FORMAT_VERSION}")
-    return manifest
+    """Read and check ``OUT/dataset.json``; its JSON as a dict (``DatasetManifest.load(out_dir).to_dict()``).
+
+    Kept for callers of the dict; new code uses :meth:`DatasetManifest.load`.
+    """
+    return DatasetManifest.load(out_dir).to_dict()
 
 
 def build_dataset(
@@ -163,14 +507,7 @@ def build_dataset(
     capture = load_capture(capture_dir)
     out = Path(out_dir)
     spec = split if split is not None else SplitSpec(sizes=tuple(split_fractions), seed=seed)  # type: ignore[arg-type]
-    image_by_id = {img["id"]: img for img in capture.coco["images"]}
-    splits, split_record = make_split(
-        [f.stem for f in capture.frames],
-        [image_by_id[f.image_id] for f in capture.frames],
-        spec,
-        source=capture.root / "annotations.json",
-    )
-    split_record.update(_split_checks(capture, splits))
+    splits, split_record = _plan_split(capture, spec)
     fill = {"method": depth_fill, "params": fill_params(depth_fill, depth_fill_params)}
     settings = _settings_fingerprint(capture, spec, split_record, fill)
     digests = {
@@ -179,7 +516,7 @@ def build_dataset(
     fingerprint = _fingerprint(settings, digests)
     done = _prepare_out(out, fingerprint, settings)
     if done is not None:
-        return done
+        return done.to_dict()
     stage = _staging_dir(out)
     build = stage / _BUILD_DIR
 
@@ -187,22 +524,83 @@ def build_dataset(
         _depth_pass(capture, frame, stage, build, digests[frame.stem]["depth"])
         for frame in tqdm(capture.frames, desc="depth maps", unit="img", disable=not progress)
     ]
-    valid = [s for s in frame_stats if s["valid_px"] > 0]
-    if not valid:
-        raise DataError(capture.root, "no cloud has a single point inside the camera image; check T_cam_from_depth")
-    d_min_mm = float(min(s["min_mm"] for s in valid))
-    d_max_mm = float(max(s["max_mm"] for s in valid))
-
+    d_min_mm, d_max_mm = _depth_range_mm(capture, frame_stats)
     channel_sums = {
         frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem], fill)
         for frame in tqdm(capture.frames, desc="RGB-D images", unit="img", disable=not progress)
     }
     mean, std = _mean_std([channel_sums[s] for s in splits["train"]])
-
     box_report = _write_split_annotations(capture, splits, stage)
     cam = capture.calibration.camera
+    manifest = DatasetManifest(
+        tool_version=__version__,
+        created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        capture=str(capture.root.resolve()),
+        fingerprint=fingerprint,
+        seed=spec.seed,
+        image_size=ImageSize(width=cam.width_px, height=cam.height_px),
+        channels=tuple(CHANNELS),
+        modality_channels={k: tuple(v) for k, v in MODALITY_CHANNELS.items()},
+        rgbd_dir="rgbd",
+        depth_mm_dir="depth_mm",
+        depth=DepthInfo(
+            encoding="D8 = round(255 * (D - d_min) / (d_max - d_min)); 0 where no return",
+            d_min_m=d_min_mm * DEPTH_MM_SCALE_M,
+            d_max_m=d_max_mm * DEPTH_MM_SCALE_M,
+            depth_mm_scale_m=DEPTH_MM_SCALE_M,
+            fill=fill,
+        ),
+        mean=tuple(mean),
+        std=tuple(std),
+        normalization_split="train",
+        classes=tuple(capture.categories),
+        splits={
+            name: SplitInfo(
+                annotations=f"annotations/{name}.json", images=len(splits[name]), boxes=box_report["per_split"][name]
+            )
+            for name in SPLITS
+        },
+        split_fractions=None if spec.counts or spec.file is not None else tuple(spec.sizes),
+        split=SplitRecord._read(_Reader(split_record, stage / MANIFEST_NAME, "split")),
+        calibration=capture.calibration.to_json(),
+        stats=_build_stats(capture, frame_stats, channel_sums, box_report),
+        clipped_boxes=tuple(box_report["examples"]),
+    )
+    _finish(out, stage, manifest)
+    return manifest.to_dict()
+
+
+def _plan_split(capture: Capture, spec: SplitSpec) -> tuple[dict[str, list[str]], dict[str, Any]]:
+    """The stems of each split and the split's record for the manifest (how it was made, its checks)."""
+    image_by_id = {img["id"]: img for img in capture.coco["images"]}
+    splits, split_record = make_split(
+        [f.stem for f in capture.frames],
+        [image_by_id[f.image_id] for f in capture.frames],
+        spec,
+        source=capture.root / "annotations.json",
+    )
+    split_record.update(_split_checks(capture, splits))
+    return splits, split_record
+
+
+def _depth_range_mm(capture: Capture, frame_stats: Sequence[dict[str, Any]]) -> tuple[float, float]:
+    """``D_min``, ``D_max`` of the encoding: the smallest and largest valid depth of every frame, millimetres."""
+    valid = [s for s in frame_stats if s["valid_px"] > 0]
+    if not valid:
+        raise DataError(capture.root, "no cloud has a single point inside the camera image; check T_cam_from_depth")
+    return float(min(s["min_mm"] for s in valid)), float(max(s["max_mm"] for s in valid))
+
+
+def _build_stats(
+    capture: Capture,
+    frame_stats: Sequence[dict[str, Any]],
+    channel_sums: Mapping[str, dict[str, Any]],
+    box_report: dict[str, Any],
+) -> BuildStats:
+    """The manifest's ``stats`` from the two passes' per-frame records and the box report."""
+    cam = capture.calibration.camera
     n_px = cam.width_px * cam.height_px
-    stats = BuildStats(
+    return BuildStats(
         points_read=int(sum(s["points"] for s in frame_stats)),
         points_nonfinite_dropped=int(sum(s["nonfinite"] for s in frame_stats)),
         depth_valid_fraction=float(sum(s["valid_px"] for s in frame_stats) / (n_px * len(frame_stats))),
@@ -212,50 +610,15 @@ def build_dataset(
         boxes_clipped=box_report["clipped"],
         boxes_dropped=box_report["dropped"],
     )
-    manifest: dict[str, Any] = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "tool_version": __version__,
-        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "capture": str(capture.root.resolve()),
-        "fingerprint": fingerprint,
-        "seed": spec.seed,
-        "image_size": {"width": cam.width_px, "height": cam.height_px},
-        "channels": list(CHANNELS),
-        "modality_channels": {k: list(v) for k, v in MODALITY_CHANNELS.items()},
-        "rgbd_dir": "rgbd",
-        "depth_mm_dir": "depth_mm",
-        "depth": {
-            "encoding": "D8 = round(255 * (D - d_min) / (d_max - d_min)); 0 where no return",
-            "d_min_m": d_min_mm * DEPTH_MM_SCALE_M,
-            "d_max_m": d_max_mm * DEPTH_MM_SCALE_M,
-            "depth_mm_scale_m": DEPTH_MM_SCALE_M,
-            "fill": fill,
-        },
-        "mean": mean,
-        "std": std,
-        "normalization_split": "train",
-        "classes": list(capture.categories),
-        "splits": {
-            name: {
-                "annotations": f"annotations/{name}.json",
-                "images": len(splits[name]),
-                "boxes": box_report["per_split"][name],
-            }
-            for name in SPLITS
-        },
-        "split_fractions": None if spec.counts or spec.file is not None else list(spec.sizes),
-        "split": split_record,
-        "calibration": capture.calibration.to_json(),
-        "stats": stats.__dict__,
-        "clipped_boxes": box_report["examples"],
-    }
-    atomic_write_json(stage / "dataset.json", manifest)
-    shutil.rmtree(build, ignore_errors=True)
+
+
+def _finish(out: Path, stage: Path, manifest: DatasetManifest) -> None:
+    """Write the manifest (last: it marks the build complete), drop the build records, rename the stage to ``out``."""
+    manifest.save(stage)
+    shutil.rmtree(stage / _BUILD_DIR, ignore_errors=True)
     if out.is_dir():
         out.rmdir()  # empty (checked by _prepare_out); rename cannot replace a folder
     stage.rename(out)
-    return manifest
 
 
 def _split_checks(capture: Capture, splits: dict[str, list[str]]) -> dict[str, Any]:
@@ -314,21 +677,21 @@ def _staging_dir(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
 
 
-def _prepare_out(out: Path, fingerprint: str, settings: str) -> dict[str, Any] | None:
+def _prepare_out(out: Path, fingerprint: str, settings: str) -> DatasetManifest | None:
     """Check ``out``; create or resume its staging folder; return the manifest if already built.
 
     A finished ``out`` is reused only when every input file is unchanged (``fingerprint``); an
     unfinished build resumes when the settings are the same (``settings``), and each frame is
     then redone whose files changed (the passes compare their recorded checksums).
     """
-    if (out / "dataset.json").exists():
-        manifest = load_manifest(out)
-        if manifest.get("fingerprint") == fingerprint:
+    if (out / MANIFEST_NAME).exists():
+        manifest = DatasetManifest.load(out)
+        if manifest.fingerprint == fingerprint:
             return manifest
         raise DataError(
             out,
-            f"already holds a dataset built from other inputs ({manifest.get('capture')}, seed "
-            f"{manifest.get('seed')}); choose another output folder or delete this one",
+            f"already holds a dataset built from other inputs ({manifest.capture}, seed "
+            f"{manifest.seed}); choose another output folder or delete this one",
         )
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DataError(out, "exists and is not an empty folder; refusing to mix it with a new dataset")

@@ -61,8 +61,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     stage(2, f"calibrate: from {capture / 'calibration'} -> {capture / 'calibration.json'}")
     if not (capture / "calibration.json").exists():
         board = Board.from_json(read_json(capture / "calibration" / "board.json"))
-        cal, report, draw = calibrate(capture / "calibration", board=board)
-        write_outputs(cal, report, draw, capture / "calibration.json", board=board)
+        write_outputs(calibrate(capture / "calibration", board=board), capture / "calibration.json")
     dataset = out / "dataset"
     n_train, n_val, n_test = config.split
     stage(3, f"build-dataset: {capture} -> {dataset} ({n_train} train, {n_val} val, {n_test} test images)")

@@ -36,7 +36,7 @@ A plain ``dataset[i]`` uses :meth:`FusedDetectionDataset.set_epoch`'s value.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,7 +48,7 @@ from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
-from rgbdman.dataset import load_manifest
+from rgbdman.dataset import DatasetManifest
 from rgbdman.files import DataError, PathLike, read_json, read_png_unchanged
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
 
@@ -74,14 +74,22 @@ def coco_to_xyxy(bbox: list[float]) -> list[float]:
     return [x, y, x + w, y + h]
 
 
-def label_map(manifest: dict[str, Any]) -> dict[int, int]:
+def _classes_by_id(manifest: DatasetManifest | Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """The manifest's COCO categories (``{"id", "name", ...}``) sorted by id; a manifest's dict works too."""
+    classes: Sequence[Mapping[str, Any]] = (
+        manifest.classes if isinstance(manifest, DatasetManifest) else manifest["classes"]
+    )
+    return sorted(classes, key=lambda c: c["id"])
+
+
+def label_map(manifest: DatasetManifest | Mapping[str, Any]) -> dict[int, int]:
     """COCO category id -> training label 1..K (classes sorted by id)."""
-    return {int(c["id"]): i + 1 for i, c in enumerate(sorted(manifest["classes"], key=lambda c: c["id"]))}
+    return {int(c["id"]): i + 1 for i, c in enumerate(_classes_by_id(manifest))}
 
 
-def class_names(manifest: dict[str, Any]) -> list[str]:
+def class_names(manifest: DatasetManifest | Mapping[str, Any]) -> list[str]:
     """Names of labels 1..K, in order."""
-    return [str(c["name"]) for c in sorted(manifest["classes"], key=lambda c: c["id"])]
+    return [str(c["name"]) for c in _classes_by_id(manifest)]
 
 
 def _rng(*key: int | str) -> np.random.Generator:
@@ -215,12 +223,12 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
     def __init__(self, root: PathLike, split: str, modality: str, *, augment: bool = False, seed: int = 0) -> None:
         check_modality(modality)
         self.root = Path(root)
-        self.manifest = load_manifest(self.root)
-        if split not in self.manifest["splits"]:
-            raise ValueError(f"split must be one of {sorted(self.manifest['splits'])}, got {split!r}")
+        self.manifest = DatasetManifest.load(self.root)
+        if split not in self.manifest.splits:
+            raise ValueError(f"split must be one of {sorted(self.manifest.splits)}, got {split!r}")
         self.modality = modality
         self.channels = MODALITY_CHANNELS[modality]
-        ann_path = self.root / self.manifest["splits"][split]["annotations"]
+        ann_path = self.root / self.manifest.splits[split].annotations
         coco = read_json(ann_path)
         labels = label_map(self.manifest)
         self.images = sorted(coco["images"], key=lambda im: im["id"])
@@ -245,7 +253,7 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         if "height" in info and "width" in info:
             size = (int(info["height"]), int(info["width"]))
         else:
-            size = read_png_unchanged(self.root / self.manifest["rgbd_dir"] / info["file_name"]).shape[:2]
+            size = read_png_unchanged(self.root / self.manifest.rgbd_dir / info["file_name"]).shape[:2]
         return draw_augmentation(self.seed, epoch, int(info["id"]), size)
 
     def __len__(self) -> int:
@@ -254,7 +262,7 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
     def __getitem__(self, index: Index) -> tuple[torch.Tensor, Target]:
         epoch, i = (int(index[0]), int(index[1])) if isinstance(index, tuple) else (self.epoch, int(index))
         info = self.images[i]
-        path = self.root / self.manifest["rgbd_dir"] / info["file_name"]
+        path = self.root / self.manifest.rgbd_dir / info["file_name"]
         rgbd = read_png_unchanged(path)
         if rgbd.ndim != 3 or rgbd.shape[2] != 4:
             raise DataError(path, f"expected a 4-channel RGBA PNG, got shape {rgbd.shape}")

@@ -412,23 +412,25 @@ def _comparison_lines(summary: dict[str, Any]) -> list[str]:
 
 def _provenance(records: Sequence[dict[str, Any]]) -> list[str]:
     """The dataset's manifest and the calibration report summary."""
+    from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
+
     cfg_path = Path(records[0]["run_dir"]) / "config.json"
     if not cfg_path.exists():
         return []
     cfg = read_json(cfg_path)
     lines = ["## Data", "", f"- training settings: `{cfg_path}` (preset values: {cfg['config']})"]
     ds = Path(cfg["dataset"])
-    if (ds / "dataset.json").exists():
-        man = read_json(ds / "dataset.json")
-        sp = man["splits"]
+    if (ds / MANIFEST_NAME).exists():
+        man = DatasetManifest.load(ds)
+        sp = man.splits
         lines.append(
-            f"- dataset `{ds}`: {sp['train']['images']} / {sp['val']['images']} / {sp['test']['images']} "
-            f"images (train / val / test), {len(man['classes'])} classes, depth "
-            f"{man['depth']['d_min_m']:.3f}..{man['depth']['d_max_m']:.3f} m, "
-            f"{100 * man['stats']['depth_valid_fraction']:.1f} % of pixels with depth, "
-            f"capture `{man['capture']}`"
+            f"- dataset `{ds}`: {sp['train'].images} / {sp['val'].images} / {sp['test'].images} "
+            f"images (train / val / test), {len(man.classes)} classes, depth "
+            f"{man.depth.d_min_m:.3f}..{man.depth.d_max_m:.3f} m, "
+            f"{100 * man.stats.depth_valid_fraction:.1f} % of pixels with depth, "
+            f"capture `{man.capture}`"
         )
-        cal_report = Path(man["capture"]) / "calibration_report.json"
+        cal_report = Path(man.capture) / "calibration_report.json"
         if cal_report.exists():
             cr = read_json(cal_report)
             ext = cr.get("extrinsics", {})

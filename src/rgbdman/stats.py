@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.dataset import load_manifest
+from rgbdman.dataset import DatasetManifest
 from rgbdman.files import DataError, PathLike, atomic_write_json, read_json
 
 VARIANTS = ("rgb", "depth", "rgbd")
@@ -110,12 +110,12 @@ class MatchTable:
 
 
 def read_ground_truth(dataset_dir: PathLike, split: str = "test") -> GroundTruth:
-    """The split's COCO file (``DATASET/<manifest splits[split] annotations>``), crowd boxes dropped (as the loader)."""
+    """The split's COCO file (``DATASET/<manifest.splits[split].annotations>``), crowd boxes dropped (as the loader)."""
     root = Path(dataset_dir)
-    manifest = load_manifest(root)
-    if split not in manifest["splits"]:
-        raise ValueError(f"split must be one of {sorted(manifest['splits'])}, got {split!r}")
-    coco = read_json(root / manifest["splits"][split]["annotations"])
+    manifest = DatasetManifest.load(root)
+    if split not in manifest.splits:
+        raise ValueError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
+    coco = read_json(root / manifest.splits[split].annotations)
     return ground_truth_from_coco(coco)
 
 

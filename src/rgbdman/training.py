@@ -44,7 +44,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -60,7 +60,7 @@ from torchvision.models.detection import FasterRCNN
 from rgbdman import __version__
 from rgbdman.config import PRESETS as PRESETS  # re-exported: their home before rgbdman.config
 from rgbdman.config import TrainConfig, write_config_yaml
-from rgbdman.dataset import load_manifest, normalization
+from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
 from rgbdman.errors import ConfigError
 from rgbdman.evaluation import detection_metrics
 from rgbdman.files import DataError, PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
@@ -497,12 +497,12 @@ def _quiet_lightning() -> None:
         warnings.filterwarnings("ignore", message=pattern)
 
 
-def _check_dataset(dataset_dir: Path, modality: str) -> dict[str, Any]:
-    manifest = load_manifest(dataset_dir)
-    if list(manifest.get("channels", [])) != list(CHANNELS):
+def _check_dataset(dataset_dir: Path, modality: str) -> DatasetManifest:
+    manifest = DatasetManifest.load(dataset_dir)
+    if list(manifest.channels) != list(CHANNELS):
         raise DataError(
-            dataset_dir / "dataset.json",
-            f"channels {manifest.get('channels')} are not {list(CHANNELS)}; "
+            dataset_dir / MANIFEST_NAME,
+            f"channels {list(manifest.channels)} are not {list(CHANNELS)}; "
             "rebuild it with this version of `rgbdman build-dataset`",
         )
     check_modality(modality)
@@ -538,7 +538,7 @@ def load_checkpoint(path: PathLike) -> DetectorModule:
     return module
 
 
-def check_compatible(module: DetectorModule, manifest: dict[str, Any], source: PathLike) -> None:
+def check_compatible(module: DetectorModule, manifest: DatasetManifest | Mapping[str, Any], source: PathLike) -> None:
     """The checkpoint's classes must be the dataset's."""
     names = class_names(manifest)
     if module.classes != names:
@@ -608,13 +608,13 @@ def train(
     _quiet_lightning()
     ds_dir, run = Path(dataset_dir), Path(run_dir)
     manifest = _check_dataset(ds_dir, config.modality)
-    mean, std = normalization(manifest, config.modality)
+    mean, std = manifest.normalization(config.modality)
     names = class_names(manifest)
     cfg_path = run / "config.json"
     record = {
         "config": json.loads(json.dumps(dataclasses.asdict(config))),  # as read back (tuples -> lists)
         "dataset": str(ds_dir.resolve()),
-        "dataset_fingerprint": manifest.get("fingerprint"),
+        "dataset_fingerprint": manifest.fingerprint,
         "classes": names,
         "image_mean": mean,
         "image_std": std,
@@ -653,7 +653,7 @@ def _train(
     ds_dir: Path,
     run: Path,
     config: TrainConfig,
-    manifest: dict[str, Any],
+    manifest: DatasetManifest,
     record: dict[str, Any],
     resume: bool,
     progress: bool,
@@ -665,84 +665,21 @@ def _train(
     last = run / "last.ckpt"
     L.seed_everything(config.seed, workers=True, verbose=False)
     torch.set_flush_denormal(True)
-    camera = manifest.get("calibration", {}).get("camera", {})
-    module = DetectorModule(
-        dataclasses.asdict(config),
-        len(record["classes"]),
-        record["classes"],
-        record["image_mean"],
-        record["image_std"],
-        depth_range_m=[float(manifest["depth"]["d_min_m"]), float(manifest["depth"]["d_max_m"])],
-        image_size_px=[int(camera["width"]), int(camera["height"])] if "width" in camera else None,
-        depth_fill=manifest["depth"].get("fill"),
-        pretrained=config.pretrained,
-    )
-    module.hparams["pretrained"] = False  # the weights are in the checkpoint: rebuilding needs no wheel
+    module = _new_module(config, manifest, record)
     module.metrics_csv = run / "metrics.csv"
-    if config.init_weights:
-        sd = torch.load(config.init_weights, map_location="cpu", weights_only=True)
-        load_init_weights(module.model, sd, config.modality)
-    train_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True, seed=config.seed)
-    val_ds = FusedDetectionDataset(ds_dir, "val", config.modality)
-    loader_kw: dict[str, Any] = {
-        "collate_fn": collate,
-        "num_workers": config.num_workers,
-        "persistent_workers": config.num_workers > 0,
-    }
-    # (epoch, index) pairs carry the epoch into worker processes: the same seed gives every modality the
-    # same batches and augmentation (docs/experiments.md); the epoch is read when its iterator is made
-    sampler = EpochSampler(
-        len(train_ds),
-        seed=config.seed,
-        epoch_fn=lambda: trainer.fit_loop.epoch_progress.current.processed,  # type: ignore[attr-defined]
+    # the sampler reads the epoch from the trainer (made below) when the DataLoader starts an epoch
+    train_ds, train_dl, val_dl = _data_loaders(
+        ds_dir,
+        config,
+        lambda: trainer.fit_loop.epoch_progress.current.processed,  # type: ignore[attr-defined]
     )
-    train_dl = DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, drop_last=False, **loader_kw)
-    val_dl = DataLoader(val_ds, batch_size=config.batch_size, **loader_kw)
-    ckpt = ModelCheckpoint(
-        dirpath=run,
-        filename="best",
-        monitor="val_map_50",
-        mode="max",
-        save_top_k=1,
-        save_last=False,  # _LastCheckpoint writes last.ckpt, every epoch
-        enable_version_counter=False,
-    )
-    trainer = L.Trainer(
-        max_epochs=config.max_epochs,
-        accelerator=accelerator,
-        devices=devices,
-        callbacks=[
-            ckpt,
-            EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience),
-            stopper,
-            *callbacks,
-        ],
-        plugins=[AtomicCheckpointIO()],
-        logger=make_logger(config.logger, run),
-        enable_progress_bar=progress,
-        enable_model_summary=False,
-        log_every_n_steps=5,
-        num_sanity_val_steps=0,
-        deterministic=True,
-        limit_train_batches=config.limit_train_batches,
-    )
+    trainer = _new_trainer(config, run, accelerator, devices, [stopper, *callbacks], progress)
     steps = steps_per_epoch(len(train_ds), config, trainer.world_size)
     module.warmup_steps = effective_warmup_steps(config, steps)
     record = {**record, "steps_per_epoch": steps, "warmup_steps_effective": module.warmup_steps}
     atomic_write_json(run / "config.json", record)
     if config.warmup_steps and trainer.global_rank == 0:
-        capped = module.warmup_steps < config.warmup_steps
-        print(
-            f"lr warm-up: {module.warmup_steps} steps of {config.max_epochs * steps} "
-            f"({config.max_epochs} epochs x {steps} steps)"
-            + (
-                f"; --warmup-steps {config.warmup_steps} capped at 1/{round(1 / WARMUP_MAX_FRACTION)} of the run"
-                if capped
-                else ""
-            ),
-            file=sys.stderr,
-            flush=True,
-        )
+        _print_warmup(config, module.warmup_steps, steps)
     stopper.defer = True
     try:
         trainer.fit(
@@ -754,6 +691,102 @@ def _train(
     if trainer.global_rank != 0:
         return {}
     return evaluate_run(run, split="test", dataset_dir=ds_dir)
+
+
+def _new_module(config: TrainConfig, manifest: DatasetManifest, record: dict[str, Any]) -> DetectorModule:
+    """The untrained DetectorModule of a run: the config's model, the dataset's classes, normalisation and encoding.
+
+    ``record`` is the run's ``config.json`` record (classes, image mean and std); the
+    ``init_weights`` of the config are loaded when given.
+    """
+    module = DetectorModule(
+        dataclasses.asdict(config),
+        len(record["classes"]),
+        record["classes"],
+        record["image_mean"],
+        record["image_std"],
+        depth_range_m=[float(manifest.depth.d_min_m), float(manifest.depth.d_max_m)],
+        image_size_px=[int(manifest.image_size.width), int(manifest.image_size.height)],
+        depth_fill=manifest.depth.fill,
+        pretrained=config.pretrained,
+    )
+    module.hparams["pretrained"] = False  # the weights are in the checkpoint: rebuilding needs no wheel
+    if config.init_weights:
+        sd = torch.load(config.init_weights, map_location="cpu", weights_only=True)
+        load_init_weights(module.model, sd, config.modality)
+    return module
+
+
+def _data_loaders(
+    ds_dir: Path, config: TrainConfig, epoch_fn: Callable[[], int]
+) -> tuple[FusedDetectionDataset, DataLoader[Any], DataLoader[Any]]:
+    """The augmented train split (its dataset and loader) and the val split's loader.
+
+    ``(epoch, index)`` pairs carry the epoch (``epoch_fn()``, read when an epoch's iterator is
+    made) into worker processes: the same seed gives every modality the same batches and
+    augmentation (docs/experiments.md).
+    """
+    train_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True, seed=config.seed)
+    val_ds = FusedDetectionDataset(ds_dir, "val", config.modality)
+    loader_kw: dict[str, Any] = {
+        "collate_fn": collate,
+        "num_workers": config.num_workers,
+        "persistent_workers": config.num_workers > 0,
+    }
+    sampler = EpochSampler(len(train_ds), seed=config.seed, epoch_fn=epoch_fn)
+    train_dl = DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, drop_last=False, **loader_kw)
+    val_dl = DataLoader(val_ds, batch_size=config.batch_size, **loader_kw)
+    return train_ds, train_dl, val_dl
+
+
+def _new_trainer(
+    config: TrainConfig,
+    run: Path,
+    accelerator: str,
+    devices: int | str,
+    callbacks: Sequence[Callback],
+    progress: bool,
+) -> L.Trainer:
+    """The Lightning Trainer of a run: best checkpoint and early stopping on val mAP@0.5, then ``callbacks``."""
+    ckpt = ModelCheckpoint(
+        dirpath=run,
+        filename="best",
+        monitor="val_map_50",
+        mode="max",
+        save_top_k=1,
+        save_last=False,  # _LastCheckpoint writes last.ckpt, every epoch
+        enable_version_counter=False,
+    )
+    return L.Trainer(
+        max_epochs=config.max_epochs,
+        accelerator=accelerator,
+        devices=devices,
+        callbacks=[ckpt, EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience), *callbacks],
+        plugins=[AtomicCheckpointIO()],
+        logger=make_logger(config.logger, run),
+        enable_progress_bar=progress,
+        enable_model_summary=False,
+        log_every_n_steps=5,
+        num_sanity_val_steps=0,
+        deterministic=True,
+        limit_train_batches=config.limit_train_batches,
+    )
+
+
+def _print_warmup(config: TrainConfig, warmup_steps: int, steps: int) -> None:
+    """Say on stderr how long the lr warm-up is, and when it was capped."""
+    capped = warmup_steps < config.warmup_steps
+    print(
+        f"lr warm-up: {warmup_steps} steps of {config.max_epochs * steps} "
+        f"({config.max_epochs} epochs x {steps} steps)"
+        + (
+            f"; --warmup-steps {config.warmup_steps} capped at 1/{round(1 / WARMUP_MAX_FRACTION)} of the run"
+            if capped
+            else ""
+        ),
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 @torch.no_grad()
@@ -781,7 +814,9 @@ def xyxy_to_coco(box: Sequence[float]) -> list[float]:
     return [x1, y1, x2 - x1, y2 - y1]
 
 
-def coco_results(preds: Sequence[Any], targets: Sequence[Any], manifest: dict[str, Any]) -> list[dict[str, Any]]:
+def coco_results(
+    preds: Sequence[Any], targets: Sequence[Any], manifest: DatasetManifest | Mapping[str, Any]
+) -> list[dict[str, Any]]:
     """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
 
     ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
@@ -858,7 +893,7 @@ def evaluate_run(
     run = Path(run_dir)
     record = read_json(run / "config.json")
     ds_dir = Path(dataset_dir or record["dataset"])
-    manifest = load_manifest(ds_dir)
+    manifest = DatasetManifest.load(ds_dir)
     ckpt_path = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
     if not ckpt_path.is_file() and not ckpt_path.is_absolute() and (run / ckpt_path).is_file():
         raise DataError(
