@@ -38,6 +38,9 @@ from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
 from rgbdman.training import train
 
+#: the variant made by fusing the detections of the rgb and depth runs of a seed (rgbdman.fusion)
+LATE = "rgbd_late"
+
 
 def read_results(exp_dir: PathLike) -> list[dict[str, Any]]:
     """The records of ``EXP/results.jsonl`` (a damaged line is an error naming its number)."""
@@ -94,8 +97,10 @@ def run_experiment(
         DataError: ``exp_dir`` holds an experiment of other settings.
         ValueError: unknown modality or preset, or a bad override.
     """
+    modalities = _with_late_sources(modalities)
     for m in modalities:
-        check_modality(m)
+        if m != LATE:
+            check_modality(m)
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     overrides = dict(overrides or {})
@@ -117,12 +122,12 @@ def run_experiment(
         if not same:
             raise DataError(exp, "holds an experiment with another dataset, preset or overrides; use another --out")
         known: set[str] = set(old["modalities"]) | set(modalities)
-        spec["modalities"] = [m for m in MODALITY_CHANNELS if m in known]
+        spec["modalities"] = [m for m in (*MODALITY_CHANNELS, LATE) if m in known]
         spec["seeds"] = sorted(set(old["seeds"]) | set(seeds))
     exp.mkdir(parents=True, exist_ok=True)
     atomic_write_json(spec_path, spec)
     done = {(r["modality"], r["seed"]) for r in read_results(exp)}
-    todo = [(m, s) for s in seeds for m in modalities if (m, s) not in done]
+    todo = [(m, s) for s in seeds for m in modalities if (m, s) not in done and m != LATE]
     n_gpus = _gpu_count() if accelerator in ("auto", "gpu", "cuda") else 0
     if n_gpus > 1:
         _run_on_gpus(dataset_dir, exp, todo, preset, overrides, n_gpus)
@@ -131,7 +136,72 @@ def run_experiment(
             if progress:
                 print(f"[{i}/{len(todo)}] train {m} seed {s} -> {run_dir_of(exp, m, s)}", file=sys.stderr)
             _one_run(dataset_dir, exp, m, s, base.replace(modality=m, seed=s), progress, accelerator)
+    if LATE in modalities:
+        for s in seeds:
+            if (LATE, s) not in done:
+                if progress:
+                    print(f"late fusion seed {s} -> {run_dir_of(exp, LATE, s)}", file=sys.stderr)
+                _append_result(exp, late_fusion_run(dataset_dir, exp, s))
     return read_results(exp)
+
+
+def _with_late_sources(modalities: Sequence[str]) -> list[str]:
+    """``modalities`` with the rgb and depth runs that late fusion is made of added (in front of it)."""
+    out = list(modalities)
+    if LATE in out:
+        for m in ("rgb", "depth"):
+            if m not in out:
+                out.insert(out.index(LATE), m)
+    return out
+
+
+def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> dict[str, Any]:
+    """The ``rgbd_late`` run of ``seed``: the seed's rgb and depth detections fused (:mod:`rgbdman.fusion`).
+
+    The fusion's weights and IoU threshold are tuned on the validation split (the two runs'
+    ``val_predictions.json``, made with their ``best.ckpt`` when missing), then applied to their
+    ``test_predictions.json``. Writes ``EXP/runs/rgbd_late_s<seed>/`` (``late_fusion.json``, the
+    fused ``val_``/``test_predictions.json``, ``test_metrics.json``, ``config.json``); returns the
+    result record. Nothing is trained.
+    """
+    from rgbdman.fusion import fuse_coco_results, tune_late_fusion
+    from rgbdman.interchange import evaluate_predictions
+    from rgbdman.stats import read_ground_truth
+    from rgbdman.training import evaluate_run
+
+    exp = Path(exp_dir)
+    sources = {m: run_dir_of(exp, m, seed) for m in ("rgb", "depth")}
+    preds: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for m, run in sources.items():
+        if not (run / "test_predictions.json").is_file():
+            raise DataError(run, f"has no test_predictions.json: late fusion needs the finished {m} run of seed {seed}")
+        if not (run / "val_predictions.json").is_file():
+            evaluate_run(run, split="val")
+        preds[m] = {split: read_json(run / f"{split}_predictions.json") for split in ("val", "test")}
+    params, tried = tune_late_fusion(preds["rgb"]["val"], preds["depth"]["val"], read_ground_truth(dataset_dir, "val"))
+    run = run_dir_of(exp, LATE, seed)
+    run.mkdir(parents=True, exist_ok=True)
+    for split in ("val", "test"):
+        fused = fuse_coco_results(preds["rgb"][split], preds["depth"][split], params)
+        atomic_write_json(run / f"{split}_predictions.json", fused)
+    rgb_config = read_json(sources["rgb"] / "config.json")
+    threshold = float((rgb_config.get("config") or {}).get("score_threshold", 0.5))
+    metrics = evaluate_predictions(dataset_dir, run / "test_predictions.json", score_threshold=threshold)
+    atomic_write_json(run / "test_metrics.json", metrics)
+    atomic_write_json(
+        run / "late_fusion.json",
+        {
+            "sources": {m: str(r) for m, r in sources.items()},
+            "params": params.to_dict(),
+            "tuned_on": "val",
+            "grid": tried,
+        },
+    )
+    config = {k: rgb_config[k] for k in ("dataset", "dataset_fingerprint") if k in rgb_config}
+    atomic_write_json(
+        run / "config.json", {**config, "config": {"score_threshold": threshold}, "late_fusion": params.to_dict()}
+    )
+    return _record(LATE, seed, run, metrics)
 
 
 def _one_run(

@@ -41,7 +41,7 @@ import torch
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from rgbdman.dataset import load_manifest
+from rgbdman.dataset import DatasetManifest
 from rgbdman.errors import DataError
 from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json, read_png_unchanged, write_png
 from rgbdman.loader import class_names, coco_to_xyxy, label_map
@@ -85,13 +85,13 @@ def export_dataset(dataset_dir: PathLike, out_dir: PathLike, *, fmt: str, modali
     root, out = Path(dataset_dir), Path(out_dir)
     if out.exists():
         raise DataError(out, "exists; export-dataset writes a new folder (remove it or pick another OUT)")
-    manifest = load_manifest(root)
+    manifest = DatasetManifest.load(root)
     partial = out.with_name(out.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)  # a stopped export: start again
     labels = label_map(manifest)
     for split in SPLITS:
-        coco = read_json(root / manifest["splits"][split]["annotations"])
+        coco = read_json(root / manifest.splits[split].annotations)
         images = sorted(coco["images"], key=lambda im: int(im["id"]))
         by_image: dict[int, list[dict[str, Any]]] = {}
         for a in coco["annotations"]:
@@ -99,7 +99,7 @@ def export_dataset(dataset_dir: PathLike, out_dir: PathLike, *, fmt: str, modali
                 by_image.setdefault(int(a["image_id"]), []).append(a)
         exported = []
         for info in tqdm(images, desc=f"export {split}", unit="image", disable=not progress):
-            src = root / manifest["rgbd_dir"] / info["file_name"]
+            src = root / manifest.rgbd_dir / info["file_name"]
             rgbd = read_png_unchanged(src)
             if rgbd.ndim != 3 or rgbd.shape[2] != 4:
                 raise DataError(src, f"expected a 4-channel RGBA PNG, got shape {rgbd.shape}")
@@ -197,10 +197,10 @@ def evaluate_predictions(
     from the ground truth, as the loader drops them.
     """
     root = Path(dataset_dir)
-    manifest = load_manifest(root)
-    if split not in manifest["splits"]:
-        raise ValueError(f"split must be one of {sorted(manifest['splits'])}, got {split!r}")
-    coco = read_json(root / manifest["splits"][split]["annotations"])
+    manifest = DatasetManifest.load(root)
+    if split not in manifest.splits:
+        raise ValueError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
+    coco = read_json(root / manifest.splits[split].annotations)
     labels = label_map(manifest)
     ids = sorted(int(im["id"]) for im in coco["images"])
     dets = read_coco_results(predictions, image_ids=set(ids), category_ids=set(labels))

@@ -34,9 +34,9 @@ from rgbdman.experiments import read_results
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.stats import describe_variants, summarize_experiment
 
-ORDER = ("rgb", "depth", "rgbd")
-LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D"}
-COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c"}
+ORDER = ("rgb", "depth", "rgbd", "rgbd_late")
+LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D", "rgbd_late": "RGB-D late fusion"}
+COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c", "rgbd_late": "#9467bd"}
 PAPER = {"rgbd": (0.480, 0.474), "rgb": (0.425, 0.424), "depth": (0.269, 0.301)}
 
 
@@ -69,6 +69,8 @@ MEANING = {
     ("rgbd", "rgb"): ("depth helps", "adding depth hurts"),
     ("rgbd", "depth"): ("colour helps", "adding colour hurts"),
     ("depth", "rgb"): ("depth alone beats RGB alone", "RGB alone beats depth alone"),
+    ("rgbd_late", "rgb"): ("fusing the depth detector's boxes helps", "fusing the depth detector's boxes hurts"),
+    ("rgbd", "rgbd_late"): ("early fusion beats late fusion", "late fusion beats early fusion"),
 }
 
 
@@ -146,9 +148,10 @@ def results_chart(summary: dict[str, Any], path: Path) -> None:
         for b, v, sd in zip(bars, means, stds, strict=True):
             x = b.get_x() + b.get_width() / 2
             ax.text(x, v + sd + 0.015, f"{v:.3f}", ha="center", va="bottom", fontsize=10)
+        on_paper = [i for i, m in enumerate(mods) if m in PAPER]
         ax.scatter(
-            xs + 0.3 * width,
-            [PAPER[m][k] for m in mods],
+            xs[on_paper] + 0.3 * width,
+            [PAPER[mods[i]][k] for i in on_paper],
             marker="D",
             color="black",
             zorder=5,

@@ -1,0 +1,180 @@
+"""Late fusion: the detections of an RGB and a Depth detector merged per image (weighted boxes fusion).
+
+The paper fuses early (one 4-channel input). Late fusion trains nothing new: the rgb and the
+depth detector of one seed each detect, and their boxes are merged by **weighted boxes fusion**
+(WBF; Solovyev, Wang and Gabruseva 2021, "Weighted boxes fusion: Ensembling boxes from different
+object detection models", the ``avg`` mode of their ``ensemble-boxes`` package). Per image and
+class, the boxes of all models, each with score ``s * w_model``, are taken in decreasing score
+order; a box joins the first cluster whose fused box it overlaps with IoU > ``iou_threshold``
+(else it opens a cluster). A cluster's fused box is the score-weighted mean of its boxes'
+corners; its score is the mean of its scores times ``min(n_models, n_boxes) / sum(weights)``,
+so a box that only one of two equally weighted models found keeps half its score.
+
+It is written here (60 lines of numpy) rather than taken from ``ensemble-boxes``, whose numba
+and pandas dependencies would be the heaviest of the package for one function; the tests check
+it against results worked out by hand.
+
+The weights and the IoU threshold are tuned on the **validation** split only
+(:func:`tune_late_fusion`: a small grid, the best val mAP@0.5), then applied to the test split.
+Boxes are ``[x1, y1, x2, y2]`` pixels, as torchvision's detectors give them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
+WEIGHT_GRID = ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0), (3.0, 1.0), (1.0, 3.0))
+IOU_GRID = (0.4, 0.5, 0.55, 0.6, 0.7)
+
+
+@dataclass(frozen=True)
+class LateFusionParams:
+    """How two detectors' boxes are merged: model weights (rgb, depth), the IoU of a match, a score floor."""
+
+    weights: tuple[float, float] = (1.0, 1.0)
+    iou_threshold: float = 0.55
+    skip_score: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != 2 or min(self.weights) <= 0:
+            raise ValueError(f"weights must be two positive numbers, got {self.weights}")
+        if not 0.0 < self.iou_threshold < 1.0:
+            raise ValueError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "weights": list(self.weights)}
+
+
+def _iou(box: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """IoU of one xyxy box with ``boxes [N, 4]``."""
+    x1, y1 = np.maximum(box[0], boxes[:, 0]), np.maximum(box[1], boxes[:, 1])
+    x2, y2 = np.minimum(box[2], boxes[:, 2]), np.minimum(box[3], boxes[:, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    union = area + areas - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
+def weighted_boxes_fusion(
+    boxes: Sequence[NDArray[np.floating]],
+    scores: Sequence[NDArray[np.floating]],
+    labels: Sequence[NDArray[np.integer]],
+    params: LateFusionParams = LateFusionParams(),
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Fuse one image's detections of ``len(boxes)`` models (module docstring).
+
+    Args:
+        boxes: per model ``[N_m, 4]`` xyxy pixels; ``scores`` ``[N_m]``; ``labels`` ``[N_m]`` ints.
+        params: weights (one per model), the IoU threshold, boxes scoring below ``skip_score`` dropped.
+
+    Returns:
+        ``(boxes [K, 4], scores [K], labels [K])``, by decreasing score.
+
+    Example (two models, one box each, IoU 2/3: one fused box between them):
+        >>> b, s, l = weighted_boxes_fusion(
+        ...     [np.array([[0.0, 0, 10, 10]]), np.array([[2.0, 0, 12, 10]])],
+        ...     [np.array([0.9]), np.array([0.6])], [np.array([1]), np.array([1])])
+        >>> b.round(3).tolist(), s.round(3).tolist(), l.tolist()
+        ([[0.8, 0.0, 10.8, 10.0]], [0.75], [1])
+    """
+    w = np.asarray(params.weights, dtype=np.float64)
+    if not len(boxes) == len(scores) == len(labels) == len(w):
+        raise ValueError(
+            f"need boxes, scores and labels of {len(w)} models, got {len(boxes)}, {len(scores)}, {len(labels)}"
+        )
+    rows = []  # label, weighted score, x1, y1, x2, y2
+    for m, (b, s, lab) in enumerate(zip(boxes, scores, labels, strict=True)):
+        b, s, lab = np.asarray(b, np.float64).reshape(-1, 4), np.asarray(s, np.float64), np.asarray(lab)
+        keep = s >= params.skip_score
+        rows.append(np.column_stack([lab[keep], s[keep] * w[m], b[keep]]))
+    allrows = np.concatenate(rows) if rows else np.zeros((0, 6))
+    out_b, out_s, out_l = [], [], []
+    for label in np.unique(allrows[:, 0]):
+        r = allrows[allrows[:, 0] == label]
+        r = r[np.argsort(-r[:, 1], kind="stable")]
+        fused: list[NDArray[np.float64]] = []  # fused xyxy of each cluster
+        members: list[list[NDArray[np.float64]]] = []
+        for row in r:
+            j = -1
+            if fused:
+                ious = _iou(row[2:], np.stack(fused))
+                best = int(np.argmax(ious))
+                j = best if ious[best] > params.iou_threshold else -1
+            if j < 0:
+                fused.append(row[2:].copy())
+                members.append([row])
+                continue
+            members[j].append(row)
+            c = np.stack(members[j])
+            fused[j] = (c[:, 1:2] * c[:, 2:]).sum(0) / c[:, 1].sum()
+        for box, c in zip(fused, members, strict=True):
+            sc = np.array([x[1] for x in c])
+            out_b.append(box)
+            out_s.append(sc.mean() * min(len(w), len(c)) / w.sum())
+            out_l.append(int(label))
+    order = np.argsort(-np.asarray(out_s), kind="stable")
+    return (
+        np.asarray(out_b, np.float64).reshape(-1, 4)[order],
+        np.asarray(out_s, np.float64)[order],
+        np.asarray(out_l, np.int64)[order],
+    )
+
+
+def fuse_coco_results(
+    a: Sequence[dict[str, Any]], b: Sequence[dict[str, Any]], params: LateFusionParams
+) -> list[dict[str, Any]]:
+    """Fuse two COCO results lists (``bbox`` ``[x, y, w, h]``), image by image; a COCO results list back."""
+    by_image: dict[int, tuple[list[dict[str, Any]], list[dict[str, Any]]]] = {}
+    for k, dets in enumerate((a, b)):
+        for d in dets:
+            by_image.setdefault(int(d["image_id"]), ([], []))[k].append(d)
+    out: list[dict[str, Any]] = []
+    for image_id in sorted(by_image):
+        parts = by_image[image_id]
+        boxes = [
+            np.array([[x, y, x + w, y + h] for x, y, w, h in (d["bbox"] for d in p)]).reshape(-1, 4) for p in parts
+        ]
+        scores = [np.array([float(d["score"]) for d in p]) for p in parts]
+        labels = [np.array([int(d["category_id"]) for d in p], dtype=np.int64) for p in parts]
+        fb, fs, fl = weighted_boxes_fusion(boxes, scores, labels, params)
+        out += [
+            {"image_id": image_id, "category_id": int(c), "bbox": [x1, y1, x2 - x1, y2 - y1], "score": float(s)}
+            for (x1, y1, x2, y2), s, c in zip(fb.tolist(), fs.tolist(), fl.tolist(), strict=True)
+        ]
+    return out
+
+
+def tune_late_fusion(
+    val_a: Sequence[dict[str, Any]],
+    val_b: Sequence[dict[str, Any]],
+    val_truth: Any,
+    *,
+    weight_grid: Sequence[tuple[float, float]] = WEIGHT_GRID,
+    iou_grid: Sequence[float] = IOU_GRID,
+) -> tuple[LateFusionParams, list[dict[str, Any]]]:
+    """The grid point with the best validation mAP@0.5 (the first of equals); every point's score.
+
+    Args:
+        val_a, val_b: the two detectors' COCO results on the validation split.
+        val_truth: that split's :class:`rgbdman.stats.GroundTruth`.
+    """
+    from rgbdman.stats import map_50, match_run
+
+    tried = []
+    best: tuple[float, LateFusionParams] | None = None
+    for weights in weight_grid:
+        for iou in iou_grid:
+            params = LateFusionParams(weights=tuple(weights), iou_threshold=iou)  # type: ignore[arg-type]
+            m = map_50(match_run(val_truth, fuse_coco_results(val_a, val_b, params)))
+            tried.append({**params.to_dict(), "val_map_50": m})
+            if best is None or m > best[0]:
+                best = (m, params)
+    assert best is not None, "empty grid"
+    return best[1], tried

@@ -1,0 +1,114 @@
+"""Late fusion (weighted boxes fusion of the rgb and depth detectors), against answers worked out by hand."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from tiny_capture import write_tiny_capture
+
+from rgbdman.dataset import build_dataset
+from rgbdman.experiments import late_fusion_run, read_results, run_experiment
+from rgbdman.fusion import LateFusionParams, fuse_coco_results, tune_late_fusion, weighted_boxes_fusion
+from rgbdman.splits import SplitSpec
+from rgbdman.stats import read_ground_truth
+
+
+def test_two_identical_prediction_sets_come_back_unchanged() -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 500, (12, 2))
+    boxes = np.column_stack([xy, xy + rng.uniform(20, 60, (12, 2))])
+    boxes[6:, :2] += 1000  # two groups far apart: no box overlaps another of its label
+    boxes[6:, 2:] += 1000
+    scores = rng.uniform(0.1, 1.0, 12)
+    labels = rng.integers(1, 4, 12)
+    b, s, lab = weighted_boxes_fusion([boxes, boxes], [scores, scores], [labels, labels])
+    order = np.argsort(-scores, kind="stable")
+    assert len(b) == 12
+    np.testing.assert_allclose(b, boxes[order], atol=1e-4)
+    np.testing.assert_allclose(s, scores[order], atol=1e-6)
+    np.testing.assert_array_equal(lab, labels[order])
+
+
+def test_a_hand_built_pair_fuses_to_the_hand_computed_box() -> None:
+    """A [0,0,10,10] 0.9 (rgb) and B [2,0,12,10] 0.6 (depth): IoU 80/120 = 0.667 > 0.55, one cluster;
+    x1 = (0.9*0 + 0.6*2)/1.5 = 0.8, x2 = (0.9*10 + 0.6*12)/1.5 = 10.8, score (0.9+0.6)/2 * 2/2 = 0.75.
+    C, another class at the same place, stays apart and, found by one of two models, keeps half its score.
+    With weights (2, 1): scores 1.8 and 0.6, x1 = 1.2/2.4 = 0.5, x2 = (18 + 7.2)/2.4 = 10.5, score 1.2 * 2/3 = 0.8."""
+    a = (np.array([[0.0, 0, 10, 10]]), np.array([0.9]), np.array([1]))
+    b = (np.array([[2.0, 0, 12, 10], [0, 0, 10, 10]]), np.array([0.6, 0.5]), np.array([1, 2]))
+    boxes, scores, labels = weighted_boxes_fusion([a[0], b[0]], [a[1], b[1]], [a[2], b[2]])
+    np.testing.assert_allclose(boxes, [[0.8, 0, 10.8, 10], [0, 0, 10, 10]], atol=1e-9)
+    assert scores.tolist() == pytest.approx([0.75, 0.25]) and labels.tolist() == [1, 2]
+    boxes, scores, _ = weighted_boxes_fusion(
+        [a[0], b[0][:1]], [a[1], b[1][:1]], [a[2], b[2][:1]], LateFusionParams(weights=(2.0, 1.0))
+    )
+    np.testing.assert_allclose(boxes, [[0.5, 0, 10.5, 10]], atol=1e-9)
+    assert scores.tolist() == pytest.approx([0.8])
+    boxes, _, _ = weighted_boxes_fusion(
+        [a[0], b[0][:1]], [a[1], b[1][:1]], [a[2], b[2][:1]], LateFusionParams(iou_threshold=0.7)
+    )
+    assert len(boxes) == 2, "IoU 0.667 <= 0.7: no match"
+    with pytest.raises(ValueError, match="weights"):
+        LateFusionParams(weights=(1.0, 0.0))
+
+
+@pytest.fixture
+def late_experiment(tmp_path: Path) -> tuple[Path, Path]:
+    """A dataset (4 / 4 / 4 images, one box each) and an experiment folder with finished rgb and depth runs of
+    seed 0 (their detections only): rgb finds the even boxes of each split, depth the odd ones."""
+    ds = tmp_path / "dataset"
+    capture = write_tiny_capture(tmp_path / "capture", n_images=12)
+    build_dataset(capture, ds, split=SplitSpec(sizes=(4, 4, 4), counts=True), progress=False)
+    exp = tmp_path / "exp"
+    for k, m in enumerate(("rgb", "depth")):
+        run = exp / "runs" / f"{m}_s0"
+        run.mkdir(parents=True)
+        for split in ("val", "test"):
+            coco = json.loads((ds / "annotations" / f"{split}.json").read_text())
+            dets = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 0.8}
+                    for i, a in enumerate(coco["annotations"]) if i % 2 == k]  # fmt: skip
+            (run / f"{split}_predictions.json").write_text(json.dumps(dets))
+        (run / "config.json").write_text(json.dumps({"dataset": str(ds), "config": {"score_threshold": 0.3}}))
+    return ds, exp
+
+
+def test_late_fusion_run_tunes_on_val_and_scores_the_test_split(late_experiment: tuple[Path, Path]) -> None:
+    ds, exp = late_experiment
+    n_test = len(json.loads((ds / "annotations" / "test.json").read_text())["annotations"])
+    assert n_test >= 2, "the fixture needs boxes for both detectors"
+    record = late_fusion_run(ds, exp, 0)
+    run = exp / "runs" / "rgbd_late_s0"
+    assert record["modality"] == "rgbd_late" and record["run_dir"] == str(run)
+    fused = json.loads((run / "test_predictions.json").read_text())
+    assert len(fused) == n_test, "each box found by one detector: kept once"
+    assert all(d["score"] == pytest.approx(0.4) for d in fused), "one of two equal models: half the score"
+    assert record["map_50"] == pytest.approx(1.0) and record["mean_precision"] == pytest.approx(1.0)
+    info = json.loads((run / "late_fusion.json").read_text())
+    assert info["tuned_on"] == "val" and len(info["grid"]) == 25
+    assert info["params"]["iou_threshold"] in [g["iou_threshold"] for g in info["grid"]]
+    best = max(g["val_map_50"] for g in info["grid"])
+    params, _ = tune_late_fusion(
+        json.loads((exp / "runs" / "rgb_s0" / "val_predictions.json").read_text()),
+        json.loads((exp / "runs" / "depth_s0" / "val_predictions.json").read_text()),
+        read_ground_truth(ds, "val"),
+    )
+    assert params.to_dict() == info["params"] and next(
+        g["val_map_50"] for g in info["grid"] if g["weights"] == info["params"]["weights"]
+        and g["iou_threshold"] == info["params"]["iou_threshold"]
+    ) == best  # fmt: skip
+    assert fuse_coco_results([], [], params) == []
+
+
+def test_experiment_adds_the_late_variant_to_finished_runs(late_experiment: tuple[Path, Path], monkeypatch) -> None:
+    ds, exp = late_experiment
+    lines = [json.dumps({"modality": m, "seed": 0, "map_50": 0.5, "mean_precision": 0.5,
+                         "run_dir": str(exp / "runs" / f"{m}_s0")}) for m in ("rgb", "depth")]  # fmt: skip
+    (exp / "results.jsonl").write_text("\n".join(lines) + "\n")
+    monkeypatch.setattr("rgbdman.experiments.train", lambda *a, **k: pytest.fail("nothing is trained"))
+    records = run_experiment(ds, exp, modalities=["rgbd_late"], seeds=[0], preset="cpu", progress=False)
+    assert [r["modality"] for r in records] == ["rgb", "depth", "rgbd_late"]
+    assert json.loads((exp / "experiment.json").read_text())["modalities"] == ["rgb", "depth", "rgbd_late"]
+    assert read_results(exp)[-1]["map_50"] == pytest.approx(1.0)
