@@ -112,3 +112,65 @@ def test_experiment_adds_the_late_variant_to_finished_runs(late_experiment: tupl
     assert [r["modality"] for r in records] == ["rgb", "depth", "rgbd_late"]
     assert json.loads((exp / "experiment.json").read_text())["modalities"] == ["rgb", "depth", "rgbd_late"]
     assert read_results(exp)[-1]["map_50"] == pytest.approx(1.0)
+
+
+def _tiny_mid(mode: str, seed: int | None = 0):
+    from rgbdman.model import build_model
+
+    return build_model("rgbd", 3, backbone="resnet18", image_mean=[0.5] * 4, image_std=[0.25] * 4, fusion="mid",
+                       mid_fusion=mode, min_size=64, max_size=96, fpn_channels=16, box_head_size=32,
+                       anchor_sizes=(8, 16, 32, 64, 128), rpn_pre_nms_top_n_train=50, rpn_post_nms_top_n_train=20,
+                       box_batch_size_per_image=16, init_seed=seed)  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["concat", "sum", "max"])
+def test_mid_fusion_trains_forward_and_backward_with_an_image_without_boxes(mode: str) -> None:
+    import torch
+
+    model = _tiny_mid(mode)
+    model.train()
+    images = [torch.rand(4, 48, 80), torch.rand(4, 48, 80)]
+    targets = [
+        {"boxes": torch.tensor([[5.0, 5.0, 30.0, 25.0]]), "labels": torch.tensor([2])},
+        {"boxes": torch.zeros((0, 4)), "labels": torch.zeros((0,), dtype=torch.int64)},  # a negative image
+    ]
+    losses = model(images, targets)
+    total = sum(losses.values())
+    assert torch.isfinite(total)
+    total.backward()
+    bodies = model.backbone.body, model.backbone.depth_body
+    assert all(b.conv1.weight.grad is not None and b.conv1.weight.grad.abs().sum() > 0 for b in bodies)
+    assert (len(model.backbone.fuse) == 4) == (mode == "concat")
+    model.eval()
+    with torch.no_grad():
+        (out,) = model([torch.rand(4, 48, 80)])
+    assert out["boxes"].shape[1] == 4
+
+
+def test_mid_fusion_starts_from_the_rgb_and_depth_models_of_its_seed() -> None:
+    """The paired design: the RGB body is the rgb model's, the depth body the depth model's (same seed)."""
+    import torch
+
+    from rgbdman.model import build_model
+
+    kw = dict(backbone="resnet18", min_size=64, max_size=96, fpn_channels=16, box_head_size=32,
+              anchor_sizes=(8, 16, 32, 64, 128), init_seed=3)  # fmt: skip
+    mid = _tiny_mid("concat", seed=3)
+    rgb = build_model("rgb", 3, image_mean=[0.5] * 3, image_std=[0.25] * 3, **kw)
+    depth = build_model("depth", 3, image_mean=[0.5], image_std=[0.25], **kw)
+    for name, p in mid.backbone.body.named_parameters():
+        assert torch.equal(p, dict(rgb.backbone.body.named_parameters())[name]), name
+    for name, p in mid.backbone.depth_body.named_parameters():
+        assert torch.equal(p, dict(depth.backbone.body.named_parameters())[name]), name
+
+
+def test_mid_fusion_settings_are_checked() -> None:
+    from rgbdman.config import PRESETS
+    from rgbdman.errors import ConfigError
+    from rgbdman.experiments import run_config
+
+    assert run_config(PRESETS["cpu"], "rgbd_mid", 1).replace(mid_fusion="max").fusion == "mid"
+    with pytest.raises(ConfigError, match="fusion mid needs modality rgbd"):
+        PRESETS["cpu"].replace(modality="rgb", fusion="mid")
+    with pytest.raises(ConfigError, match="mid_fusion must be one of"):
+        PRESETS["cpu"].replace(mid_fusion="mean")

@@ -223,3 +223,81 @@ def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) ->
     assert read_meta == {**meta, "depth_fill": None}  # the optional keys are written, as None when not given
     boxes, labels, scores = backend(np.random.default_rng(1).random((c, 64, 96), dtype=np.float32))
     assert boxes.shape[1] == 4 and len(labels) == len(scores)
+
+
+def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
+    """PredictorMetadata -> dict -> JSON -> dict -> PredictorMetadata, and -> ONNX strings -> back, are identities."""
+    from rgbdman.predictor import (
+        PredictorMetadata,
+        checkpoint_metadata,
+        metadata_from_strings,
+        metadata_to_strings,
+    )
+    from rgbdman.training import load_checkpoint
+
+    fill = {"method": "ipbasic", "params": {"kernel": 5}}
+    m = PredictorMetadata("rgbd", ["a", "b"], depth_range_m=[0.5, 0.7], image_size_px=(96, 64), depth_fill=fill)
+    assert m.classes == ("a", "b") and m.depth_range_m == (0.5, 0.7) and m.image_size_px == (96, 64)
+    as_dict = m.to_dict()
+    assert as_dict == {"modality": "rgbd", "classes": ["a", "b"], "depth_range_m": [0.5, 0.7],
+                       "image_size_px": [96, 64], "depth_fill": fill}  # fmt: skip
+    assert PredictorMetadata.from_dict(json.loads(json.dumps(as_dict))) == m
+    assert PredictorMetadata.from_dict(metadata_from_strings(metadata_to_strings(m), source="m.onnx")) == m
+    with pytest.raises(AttributeError):
+        m.modality = "rgb"  # type: ignore[misc]  # frozen
+    # the optional keys may be absent; an rgb model needs no depth range
+    rgb = PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
+    assert rgb.depth_range_m is None and rgb.image_size_px is None and rgb.depth_fill is None
+    assert PredictorMetadata.from_dict(rgb.to_dict()) == rgb
+    # a real checkpoint: what the Predictor reads from it, and the dict form older callers use
+    module = load_checkpoint(twin_model.checkpoint)
+    meta = PredictorMetadata.from_checkpoint(module, source=twin_model.checkpoint)
+    assert meta.modality == "rgbd" and list(meta.classes) == module.classes
+    assert meta.depth_range_m == tuple(module.depth_range_m) and meta.image_size_px == (640, 400)
+    assert checkpoint_metadata(module, source=twin_model.checkpoint) == meta.to_dict()
+    assert PredictorMetadata.from_dict(meta.to_dict()) == meta
+    p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
+    assert (p.modality, p.classes, p.depth_range_m, p.depth_fill) == (
+        meta.modality, list(meta.classes), meta.depth_range_m, meta.depth_fill)  # fmt: skip
+
+
+def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> None:
+    """A checkpoint (or dict, or ONNX metadata) without what inference needs: a DataError naming it and the field."""
+    from types import SimpleNamespace
+
+    from rgbdman.predictor import PredictorMetadata, metadata_from_strings
+
+    ckpt = tmp_path / "old.ckpt"
+    old = SimpleNamespace(cfg=SimpleNamespace(modality="rgbd"), classes=["a"], depth_range_m=None)
+    with pytest.raises(DataError, match=r"old\.ckpt: holds no depth range .*depth_range_m=\(d_min_m, d_max_m\)"):
+        PredictorMetadata.from_checkpoint(old, source=ckpt)
+    # the range given by the caller fills the gap (checkpoints written before it was stored)
+    assert PredictorMetadata.from_checkpoint(old, source=ckpt, depth_range_m=(0.5, 0.7)).depth_range_m == (0.5, 0.7)
+    with pytest.raises(DataError, match=r"m\.json: the model's metadata lacks 'classes'"):
+        PredictorMetadata.from_dict({"modality": "rgbd", "depth_range_m": [0.5, 0.7]}, source=tmp_path / "m.json")
+    with pytest.raises(DataError, match=r"^model: the model's metadata lacks 'modality', 'classes'"):
+        Predictor.from_model(object(), {}, calibration=None)
+    with pytest.raises(DataError, match=r"m\.onnx: .*a depth model needs the dataset's depth range"):
+        PredictorMetadata.from_dict({"modality": "depth", "classes": ["a"]}, source="m.onnx")
+    bad_values = [
+        ({"modality": "rgbd", "classes": "ab", "depth_range_m": [0.5, 0.7]}, "classes must be a list"),
+        ({"modality": "rgb", "classes": ["a"], "depth_range_m": [0.5]}, "depth_range_m must be two numbers"),
+        ({"modality": "rgb", "classes": ["a"], "image_size_px": [64.5, 40]}, "image_size_px must be two finite whole"),
+        ({"modality": "rgb", "classes": ["a"], "depth_fill": "ipbasic"}, "depth_fill must be"),
+        ({"modality": "rgbdx", "classes": ["a"]}, "modality must be one of"),
+    ]
+    for meta, message in bad_values:
+        with pytest.raises(DataError, match=rf"^m\.onnx: the model's metadata is not usable: {message}"):
+            PredictorMetadata.from_dict(meta, source="m.onnx")
+    with pytest.raises(DataError, match=r"m\.onnx: its metadata rgbdman.classes is not JSON"):
+        metadata_from_strings({f"rgbdman.{k}": "null" for k in ("modality", "depth_range_m", "image_size_px")}
+                              | {"rgbdman.classes": "[oops"}, source="m.onnx")  # fmt: skip
+
+
+def test_positions_module_is_reexported_from_predictor() -> None:
+    """The geometry lives in rgbdman.positions; the old imports from rgbdman.predictor still work."""
+    import rgbdman.positions as positions
+    import rgbdman.predictor as predictor
+
+    for name in ("part_position", "near_group", "background_plane", "box_pixels"):
+        assert getattr(predictor, name) is getattr(positions, name)

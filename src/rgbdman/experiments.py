@@ -40,6 +40,21 @@ from rgbdman.training import train
 
 #: the variant made by fusing the detections of the rgb and depth runs of a seed (rgbdman.fusion)
 LATE = "rgbd_late"
+#: trained variants that are a modality plus settings: their name -> the TrainConfig changes
+VARIANT_SETTINGS: dict[str, dict[str, Any]] = {"rgbd_mid": {"modality": "rgbd", "fusion": "mid"}}
+#: every variant an experiment runs, in report order
+VARIANT_ORDER = (*MODALITY_CHANNELS, *VARIANT_SETTINGS, LATE)
+
+
+def run_config(base: TrainConfig, variant: str, seed: int) -> TrainConfig:
+    """The TrainConfig of one run: ``base`` with the variant's modality (and settings) and the seed.
+
+    Example:
+        >>> c = run_config(PRESETS["cpu"], "rgbd_mid", 3)
+        >>> c.modality, c.fusion, c.seed
+        ('rgbd', 'mid', 3)
+    """
+    return base.replace(**VARIANT_SETTINGS.get(variant, {"modality": variant}), seed=seed)
 
 
 def read_results(exp_dir: PathLike) -> list[dict[str, Any]]:
@@ -99,7 +114,7 @@ def run_experiment(
     """
     modalities = _with_late_sources(modalities)
     for m in modalities:
-        if m != LATE:
+        if m not in VARIANT_SETTINGS and m != LATE:
             check_modality(m)
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -122,7 +137,7 @@ def run_experiment(
         if not same:
             raise DataError(exp, "holds an experiment with another dataset, preset or overrides; use another --out")
         known: set[str] = set(old["modalities"]) | set(modalities)
-        spec["modalities"] = [m for m in (*MODALITY_CHANNELS, LATE) if m in known]
+        spec["modalities"] = [m for m in VARIANT_ORDER if m in known]
         spec["seeds"] = sorted(set(old["seeds"]) | set(seeds))
     exp.mkdir(parents=True, exist_ok=True)
     atomic_write_json(spec_path, spec)
@@ -135,7 +150,7 @@ def run_experiment(
         for i, (m, s) in enumerate(todo, 1):
             if progress:
                 print(f"[{i}/{len(todo)}] train {m} seed {s} -> {run_dir_of(exp, m, s)}", file=sys.stderr)
-            _one_run(dataset_dir, exp, m, s, base.replace(modality=m, seed=s), progress, accelerator)
+            _one_run(dataset_dir, exp, m, s, run_config(base, m, s), progress, accelerator)
     if LATE in modalities:
         for s in seeds:
             if (LATE, s) not in done:
@@ -253,7 +268,7 @@ def _run_on_gpus(
         try:
             run = run_dir_of(exp, m, s)
             config_file = exp / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
-            write_config_yaml(PRESETS[preset].replace(**overrides, modality=m, seed=s), config_file)
+            write_config_yaml(run_config(PRESETS[preset].replace(**overrides), m, s), config_file)
             cmd = [sys.executable, "-m", "rgbdman.cli", "train", str(dataset_dir), "--preset", preset]
             cmd += ["--config", str(config_file), "--out", str(run), "--quiet", "--devices", "1"]
             if (run / "last.ckpt").exists():

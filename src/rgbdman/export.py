@@ -9,8 +9,9 @@ The exported graph takes one image and returns its detections::
 
 The normalisation (the dataset's mean/std) and the resize are inside the graph,
 as they are inside the PyTorch model. The file's ``metadata_props`` carry what
-:class:`rgbdman.predictor.Predictor` needs besides (modality, classes, depth
-range, image size), so ``Predictor.from_onnx`` runs with onnxruntime alone.
+:class:`rgbdman.predictor.Predictor` needs besides (its
+:class:`~rgbdman.predictor.PredictorMetadata`: modality, classes, depth range,
+image size, depth fill), so ``Predictor.from_onnx`` runs with onnxruntime alone.
 
 The export uses PyTorch's TorchScript-based exporter (opset 17), the path
 torchvision tests its detection models with. Its resize is traced with the
@@ -52,7 +53,7 @@ import torch
 from numpy.typing import NDArray
 
 from rgbdman.files import DataError, PathLike
-from rgbdman.predictor import Backend, checkpoint_metadata, metadata_to_strings, onnx_backend
+from rgbdman.predictor import Backend, PredictorMetadata, as_metadata, metadata_to_strings, onnx_backend
 from rgbdman.training import load_checkpoint
 
 OPSET = 17
@@ -178,11 +179,11 @@ def export_onnx(
             (see the module docstring; the file is not kept).
     """
     module = load_checkpoint(checkpoint)
-    meta = checkpoint_metadata(module, source=checkpoint, depth_range_m=depth_range_m)
-    size = image_size_px or meta.get("image_size_px")
+    meta = PredictorMetadata.from_checkpoint(module, source=checkpoint, depth_range_m=depth_range_m)
+    size = image_size_px or meta.image_size_px
     if size is None:
         raise DataError(checkpoint, "records no image size: pass image_size_px=(width, height) (--size WxH)")
-    meta["image_size_px"] = [int(size[0]), int(size[1])]
+    meta = replace(meta, image_size_px=(int(size[0]), int(size[1])))
     source = "given"
     if samples is None:
         samples = dataset_samples(checkpoint, module.cfg.modality, dataset_dir=dataset_dir)
@@ -211,7 +212,7 @@ def dataset_samples(
 
 def export_model(
     model: torch.nn.Module,
-    meta: dict[str, Any],
+    meta: PredictorMetadata | dict[str, Any],
     out_path: PathLike,
     *,
     samples: Sequence[NDArray[np.float32]] | None = None,
@@ -219,85 +220,30 @@ def export_model(
 ) -> ParityReport:
     """:func:`export_onnx` for a torchvision Faster R-CNN in memory.
 
-    ``meta`` is :func:`rgbdman.predictor.checkpoint_metadata`'s dict with ``image_size_px`` set.
+    ``meta`` is a :class:`~rgbdman.predictor.PredictorMetadata` (or its dict, as
+    :func:`rgbdman.predictor.checkpoint_metadata` gives) with ``image_size_px`` set:
+    the graph's input size, and the file's ``metadata_props``.
     """
-    import onnx
-    import onnx.utils
-
+    metadata = as_metadata(meta, source="meta")
+    if metadata.image_size_px is None:
+        raise ValueError("meta has no image_size_px: the graph's (width, height) input size is needed")
     channels = len(model.transform.image_mean)  # type: ignore[union-attr, arg-type]
-    w, h = meta["image_size_px"]
-    source = "given"
-    if samples is None:
-        rng = np.random.default_rng(0)
-        samples = [rng.random((channels, h, w), dtype=np.float32) for _ in range(2)]
-        source = "random"
-    if not samples:
-        raise ValueError("samples is empty: give at least one (C, H, W) input")
-    for s in samples:
-        if s.shape != (channels, h, w):
-            raise ValueError(f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
-
+    samples, source = _samples_or_random(samples, channels, metadata.image_size_px)
     wrapper = WithInternals(model).eval()
-    reference, t_ref = [], []
-    with torch.inference_mode():
-        for image in samples:
-            t = time.perf_counter()
-            outs = wrapper(torch.from_numpy(image))
-            t_ref.append(time.perf_counter() - t)
-            reference.append([o.numpy() for o in outs])
+    reference, t_ref = _torch_outputs(wrapper, samples)
     levels = (len(reference[0]) - len(DETECTION_OUTPUTS) - 3) // 3
     names = parity_output_names(levels)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        with torch.no_grad(), fixed_resize(model, samples[0]), warnings.catch_warnings():
-            # the tracer's notes on torchvision's detection code (constants, advanced indexing):
-            # the parity check below is what tells whether the graph is right
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                wrapper,
-                (torch.from_numpy(samples[0]),),
-                str(tmp),
-                opset_version=OPSET,
-                input_names=["image"],
-                output_names=names,
-                dynamic_axes={n: {0: "n"} for n in DETECTION_OUTPUTS} | {n: {0: "proposals"} for n in PER_PROPOSAL},
-                dynamo=False,
-            )
-        graph = onnx.load(str(tmp))
-        parity = _session(graph.SerializeToString())
-        roi_inputs = [n for n in names if n.startswith(("features.", "proposals"))]
-        roi_outputs = [n for n in names if n.startswith("roi_")]
-        roi = _session(onnx.utils.Extractor(graph).extract_model(roi_inputs, roi_outputs).SerializeToString())
-        # the deployed file: the same nodes, only the detections as outputs
-        del graph.graph.output[len(DETECTION_OUTPUTS) :]
-        for k, v in metadata_to_strings(meta).items():
-            entry = graph.metadata_props.add()
-            entry.key, entry.value = k, v
-        onnx.save(graph, str(tmp))
+        graph = _trace(wrapper, model, samples[0], tmp, names)
+        parity = _ParityGraphs.of(graph, names)
+        _write_deployed(graph, metadata, tmp)
         deployed, _ = onnx_backend(tmp)
-
-        candidate, t_cand = [], []
-        for image, ref in zip(samples, reference, strict=True):
-            t = time.perf_counter()
-            dets = list(deployed(image))
-            t_cand.append(time.perf_counter() - t)
-            internals = parity.run(names[len(DETECTION_OUTPUTS) :], {"image": image})
-            feed = {n: ref[names.index(n)] for n in (i.name for i in roi.get_inputs())}
-            roi_out = roi.run(roi_outputs, feed) if len(feed[roi_inputs[-1]]) else [ref[-2], ref[-1]]
-            candidate.append(dets + internals[:-2] + roi_out)
-        report = compare_outputs(
-            reference,
-            candidate,
-            levels,
-            score_floor=score_floor,
-            score_thresh=float(getattr(model.roi_heads, "score_thresh", 0.0)),
-            max_detections=int(getattr(model.roi_heads, "detections_per_img", 0)) or None,
-            nms_iou=float(getattr(model.roi_heads, "nms_thresh", 0.5)),
-        )
+        candidate, t_cand = parity.outputs(deployed, samples, reference)
         report = replace(
-            report,
+            _compare_with_model(model, reference, candidate, levels, score_floor),
             torch_ms=1000 * float(np.median(t_ref)),
             onnx_ms=1000 * float(np.median(t_cand)),
             sample_source=source,
@@ -308,6 +254,143 @@ def export_model(
         return report
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _samples_or_random(
+    samples: Sequence[NDArray[np.float32]] | None, channels: int, size_px: tuple[int, int]
+) -> tuple[Sequence[NDArray[np.float32]], str]:
+    """The ``(C, H, W)`` samples checked against the graph's input (``size_px`` = width, height), and their source.
+
+    None gives two seeded random images ("random").
+    """
+    w, h = size_px
+    source = "given"
+    if samples is None:
+        rng = np.random.default_rng(0)
+        samples = [rng.random((channels, h, w), dtype=np.float32) for _ in range(2)]
+        source = "random"
+    if not samples:
+        raise ValueError("samples is empty: give at least one (C, H, W) input")
+    for s in samples:
+        if s.shape != (channels, h, w):
+            raise ValueError(f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
+    return samples, source
+
+
+def _torch_outputs(
+    wrapper: torch.nn.Module, samples: Sequence[NDArray[np.float32]]
+) -> tuple[list[list[NDArray[Any]]], list[float]]:
+    """PyTorch's :func:`parity_output_names` outputs of each sample, and the seconds each took."""
+    reference, seconds = [], []
+    with torch.inference_mode():
+        for image in samples:
+            t = time.perf_counter()
+            outs = wrapper(torch.from_numpy(image))
+            seconds.append(time.perf_counter() - t)
+            reference.append([o.numpy() for o in outs])
+    return reference, seconds
+
+
+def _trace(
+    wrapper: torch.nn.Module, model: torch.nn.Module, image: NDArray[np.float32], path: Path, names: list[str]
+) -> Any:
+    """Export the parity graph (detections + internals) traced on ``image`` to ``path``; the loaded ONNX model."""
+    import onnx
+
+    with torch.no_grad(), fixed_resize(model, image), warnings.catch_warnings():
+        # the tracer's notes on torchvision's detection code (constants, advanced indexing):
+        # the parity check is what tells whether the graph is right
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            wrapper,
+            (torch.from_numpy(image),),
+            str(path),
+            opset_version=OPSET,
+            input_names=["image"],
+            output_names=names,
+            dynamic_axes={n: {0: "n"} for n in DETECTION_OUTPUTS} | {n: {0: "proposals"} for n in PER_PROPOSAL},
+            dynamo=False,
+        )
+    return onnx.load(str(path))
+
+
+def _write_deployed(graph: Any, meta: PredictorMetadata, path: Path) -> None:
+    """Write the deployed file: the same nodes, only the detections as outputs, ``meta`` in its metadata_props.
+
+    ``graph`` (an ONNX ModelProto) is changed in place.
+    """
+    import onnx
+
+    del graph.graph.output[len(DETECTION_OUTPUTS) :]
+    for k, v in metadata_to_strings(meta).items():
+        entry = graph.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(graph, str(path))
+
+
+@dataclass(frozen=True)
+class _ParityGraphs:
+    """ONNX Runtime sessions on the parity graph and on its ROI-head sub-graph (fed PyTorch's proposals)."""
+
+    names: list[str]
+    parity: Any
+    roi: Any
+    roi_inputs: list[str]
+    roi_outputs: list[str]
+
+    @classmethod
+    def of(cls, graph: Any, names: list[str]) -> _ParityGraphs:
+        """Sessions on ``graph`` (the traced parity ModelProto, outputs ``names``) and its ROI sub-graph."""
+        import onnx.utils
+
+        parity = _session(graph.SerializeToString())
+        roi_inputs = [n for n in names if n.startswith(("features.", "proposals"))]
+        roi_outputs = [n for n in names if n.startswith("roi_")]
+        roi = _session(onnx.utils.Extractor(graph).extract_model(roi_inputs, roi_outputs).SerializeToString())
+        return cls(names, parity, roi, roi_inputs, roi_outputs)
+
+    def outputs(
+        self,
+        deployed: Backend,
+        samples: Sequence[NDArray[np.float32]],
+        reference: Sequence[Sequence[NDArray[Any]]],
+    ) -> tuple[list[list[NDArray[Any]]], list[float]]:
+        """ONNX Runtime's outputs of each sample in :func:`parity_output_names` order, and the deployed file's seconds.
+
+        The detections come from the deployed file, the internals from the parity graph, the ROI
+        head's outputs from the sub-graph on the reference's features and proposals.
+        """
+        names = self.names
+        candidate, seconds = [], []
+        for image, ref in zip(samples, reference, strict=True):
+            t = time.perf_counter()
+            dets = list(deployed(image))
+            seconds.append(time.perf_counter() - t)
+            internals = self.parity.run(names[len(DETECTION_OUTPUTS) :], {"image": image})
+            feed = {n: ref[names.index(n)] for n in (i.name for i in self.roi.get_inputs())}
+            roi_out = self.roi.run(self.roi_outputs, feed) if len(feed[self.roi_inputs[-1]]) else [ref[-2], ref[-1]]
+            candidate.append(dets + internals[:-2] + roi_out)
+        return candidate, seconds
+
+
+def _compare_with_model(
+    model: torch.nn.Module,
+    reference: Sequence[Sequence[NDArray[Any]]],
+    candidate: Sequence[Sequence[NDArray[Any]]],
+    levels: int,
+    score_floor: float,
+) -> ParityReport:
+    """:func:`compare_outputs` with the model's ROI-head settings (score threshold, detections, NMS IoU)."""
+    heads: Any = model.roi_heads
+    return compare_outputs(
+        reference,
+        candidate,
+        levels,
+        score_floor=score_floor,
+        score_thresh=float(getattr(heads, "score_thresh", 0.0)),
+        max_detections=int(getattr(heads, "detections_per_img", 0)) or None,
+        nms_iou=float(getattr(heads, "nms_thresh", 0.5)),
+    )
 
 
 def _session(model_bytes: bytes) -> Any:

@@ -41,6 +41,7 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from rgbdman.backbones import BN_EPS, EFFICIENTNET_LITE_NAMES, efficientnet_lite_fpn, pretrained_weights_path
 from rgbdman.errors import ConfigError
+from rgbdman.fusion import MidFusionBackbone
 from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
 BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
@@ -82,6 +83,8 @@ def build_model(
     activation_checkpointing: bool = False,
     init_seed: int | None = None,
     pretrained: bool = False,
+    fusion: str = "early",
+    mid_fusion: str = "concat",
 ) -> FasterRCNN:
     """Faster R-CNN for ``modality`` ("rgb", "depth" or "rgbd") and ``num_classes`` object classes.
 
@@ -114,12 +117,72 @@ def build_model(
             head are new (seeded by ``init_seed``; the body keeps its weights). Other backbones
             raise ``PretrainedWeightsUnavailableError`` (use ``--init-weights PATH``). A model
             rebuilt to load a trained checkpoint needs ``pretrained=False`` (and no wheel).
+        fusion: "early" (one body takes the 4-channel input: the paper's) or "mid" (rgbd with a
+            ResNet only: an RGB body and a depth body whose maps ``mid_fusion`` merges before the
+            FPN, :class:`rgbdman.fusion.MidFusionBackbone`). A seeded mid-fusion model's RGB body
+            starts as the rgb model's and its depth body as the depth model's.
+        mid_fusion: "concat" (+ a 1x1 conv), "sum" or "max".
 
     Example:
         >>> m = build_model("rgbd", 9, backbone="resnet18", image_mean=[0.5] * 4, image_std=[0.25] * 4)
         >>> first_conv(m).in_channels, len(m.transform.image_mean)
         (4, 4)
     """
+    channels = _check_channels_and_classes(modality, num_classes, image_mean, image_std)
+    norm_layer = _norm_layer(norm)
+    rng_state = torch.random.get_rng_state()  # construction draws from it; a seeded build gives it back
+    if fpn_channels < 1 or box_head_size < 1:
+        raise ConfigError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
+    sizes = tuple(int(a) for a in anchor_sizes)
+    if pretrained and backbone in BACKBONES and backbone not in EFFICIENTNET_LITE_NAMES:
+        pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
+    body: nn.Module
+    if fusion == "mid":
+        body, anchor_generator = _mid_fusion_backbone(
+            modality,
+            backbone,
+            norm_layer,
+            fpn_channels=fpn_channels,
+            sizes=sizes,
+            mode=mid_fusion,
+            pretrained=pretrained,
+        )
+        pretrained_body = None
+    elif fusion == "early":
+        body, anchor_generator, pretrained_body = _backbone_with_fpn(
+            backbone, norm, norm_layer, channels=channels, fpn_channels=fpn_channels, sizes=sizes, pretrained=pretrained
+        )
+        _set_in_channels(body, channels)
+    else:
+        raise ConfigError(f"fusion must be early or mid, got {fusion!r}")
+    if activation_checkpointing:
+        _checkpoint_stages(body, backbone)
+    model = FasterRCNN(
+        body,
+        box_head=TwoMLPHead(fpn_channels * 7 * 7, box_head_size),
+        box_predictor=FastRCNNPredictor(box_head_size, num_classes + 1),
+        min_size=min_size,
+        max_size=max_size,
+        image_mean=list(image_mean),
+        image_std=list(image_std),
+        rpn_anchor_generator=anchor_generator,
+        rpn_pre_nms_top_n_train=rpn_pre_nms_top_n_train,
+        rpn_post_nms_top_n_train=rpn_post_nms_top_n_train,
+        rpn_post_nms_top_n_test=rpn_post_nms_top_n_test,
+        box_batch_size_per_image=box_batch_size_per_image,
+        box_detections_per_img=box_detections_per_img,
+        box_score_thresh=box_score_thresh,
+    )
+    if init_seed is not None:
+        _seeded_init_keeping(model, init_seed, modality, pretrained_body)
+        torch.random.set_rng_state(rng_state)
+    return model
+
+
+def _check_channels_and_classes(
+    modality: str, num_classes: int, image_mean: Sequence[float], image_std: Sequence[float]
+) -> int:
+    """The number of input channels of ``modality``, after checking the mean/std have one value each."""
     check_modality(modality)
     channels = len(MODALITY_CHANNELS[modality])
     if len(image_mean) != channels or len(image_std) != channels:
@@ -129,13 +192,24 @@ def build_model(
         )
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
-    norm_layer = _norm_layer(norm)
-    rng_state = torch.random.get_rng_state()  # construction draws from it; a seeded build gives it back
-    if fpn_channels < 1 or box_head_size < 1:
-        raise ConfigError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
-    sizes = tuple(int(a) for a in anchor_sizes)
-    if pretrained and backbone in BACKBONES and backbone not in EFFICIENTNET_LITE_NAMES:
-        pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
+    return channels
+
+
+def _backbone_with_fpn(
+    backbone: str,
+    norm: str,
+    norm_layer: Callable[[int], nn.Module],
+    *,
+    channels: int,
+    fpn_channels: int,
+    sizes: tuple[int, ...],
+    pretrained: bool,
+) -> tuple[nn.Module, AnchorGenerator, nn.Module | None]:
+    """The backbone + FPN of ``backbone``, its anchor generator (``sizes``: one per map), and its pretrained body.
+
+    The pretrained body (the part whose ImageNet weights a seeded initialisation keeps) is None
+    unless ``pretrained`` with an EfficientNet-Lite.
+    """
     body: nn.Module
     pretrained_body: nn.Module | None = None
     if backbone in ("resnet50", "resnet18"):
@@ -178,35 +252,65 @@ def build_model(
         anchor_generator = AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 4)
     else:
         raise ConfigError(f"backbone must be one of {BACKBONES}, got {backbone!r}")
-    _set_in_channels(body, channels)
-    if activation_checkpointing:
-        if backbone not in ("resnet50", "resnet18"):
-            raise ConfigError("activation_checkpointing is implemented for the ResNet backbones")
-        for stage in ("layer1", "layer2", "layer3", "layer4"):
-            setattr(body.body, stage, _Checkpointed(getattr(body.body, stage)))
-    model = FasterRCNN(
-        body,
-        box_head=TwoMLPHead(fpn_channels * 7 * 7, box_head_size),
-        box_predictor=FastRCNNPredictor(box_head_size, num_classes + 1),
-        min_size=min_size,
-        max_size=max_size,
-        image_mean=list(image_mean),
-        image_std=list(image_std),
-        rpn_anchor_generator=anchor_generator,
-        rpn_pre_nms_top_n_train=rpn_pre_nms_top_n_train,
-        rpn_post_nms_top_n_train=rpn_post_nms_top_n_train,
-        rpn_post_nms_top_n_test=rpn_post_nms_top_n_test,
-        box_batch_size_per_image=box_batch_size_per_image,
-        box_detections_per_img=box_detections_per_img,
-        box_score_thresh=box_score_thresh,
+    return body, anchor_generator, pretrained_body
+
+
+def _mid_fusion_backbone(
+    modality: str,
+    backbone: str,
+    norm_layer: Callable[[int], nn.Module],
+    *,
+    fpn_channels: int,
+    sizes: tuple[int, ...],
+    mode: str,
+    pretrained: bool,
+) -> tuple[MidFusionBackbone, AnchorGenerator]:
+    """Two ResNet bodies (RGB 3 channels, depth 1) fused at the FPN's 4 inputs, and the anchors of its 5 maps."""
+    if modality != "rgbd" or backbone not in ("resnet50", "resnet18") or pretrained:
+        raise ConfigError(
+            f"mid fusion is built for rgbd on a ResNet from scratch, got {modality}, {backbone}, "
+            f"pretrained={pretrained}"
+        )
+    if len(sizes) != 5:
+        raise ConfigError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
+    rgb_net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
+    depth_net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
+    depth_net.conv1 = nn.Conv2d(1, 64, kernel_size=7, stride=2, padding=3, bias=False)
+    stage2 = rgb_net.inplanes // 8
+    body = MidFusionBackbone(
+        rgb_net,
+        depth_net,
+        {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"},
+        [stage2 * 2 ** (i - 1) for i in (1, 2, 3, 4)],
+        fpn_channels,
+        mode,
     )
-    if init_seed is not None:
-        kept = None if pretrained_body is None else {k: v.clone() for k, v in pretrained_body.state_dict().items()}
-        seeded_init(model, init_seed, modality)
-        if pretrained_body is not None and kept is not None:  # seeded FPN and heads, pretrained body
-            pretrained_body.load_state_dict(kept)
-        torch.random.set_rng_state(rng_state)
-    return model
+    return body, AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 5)
+
+
+def _checkpoint_stages(body: nn.Module, backbone: str) -> None:
+    """Wrap the ResNet stages of ``body`` (both bodies of mid fusion) in :class:`_Checkpointed`."""
+    if backbone not in ("resnet50", "resnet18"):
+        raise ConfigError("activation_checkpointing is implemented for the ResNet backbones")
+    for net in (body.body, getattr(body, "depth_body", None)):
+        for stage in ("layer1", "layer2", "layer3", "layer4") if net is not None else ():
+            setattr(net, stage, _Checkpointed(getattr(net, stage)))
+
+
+def _input_convs(model: nn.Module, modality: str) -> dict[nn.Module, list[str]]:
+    """The convolutions that see the input, each with the names of its input channels."""
+    backbone = getattr(model, "backbone", None)
+    if isinstance(backbone, MidFusionBackbone):
+        return {first_conv(backbone.body): ["R", "G", "B"], first_conv(backbone.depth_body): ["D"]}
+    return {first_conv(model): [CHANNELS[c] for c in MODALITY_CHANNELS[modality]]}
+
+
+def _seeded_init_keeping(model: FasterRCNN, seed: int, modality: str, pretrained_body: nn.Module | None) -> None:
+    """:func:`seeded_init` of ``model``, then ``pretrained_body`` (a part of it) given its weights back."""
+    kept = None if pretrained_body is None else {k: v.clone() for k, v in pretrained_body.state_dict().items()}
+    seeded_init(model, seed, modality)
+    if pretrained_body is not None and kept is not None:  # seeded FPN and heads, pretrained body
+        pretrained_body.load_state_dict(kept)
 
 
 def _generator(*key: int | str) -> torch.Generator:
@@ -224,18 +328,18 @@ def seeded_init(model: FasterRCNN, seed: int, modality: str) -> None:
     Raises:
         ValueError: a module with parameters that no rule covers (a new layer type).
     """
-    conv0 = first_conv(model)
-    channels = [CHANNELS[c] for c in MODALITY_CHANNELS[modality]]
+    input_convs = _input_convs(model, modality)
     for raw_name, m in model.named_modules():
         if not any(True for _ in m.parameters(recurse=False)):
             continue
-        name = raw_name.replace(".inner.", ".")
+        # mid fusion's depth body is drawn as the depth model's body (the paired design)
+        name = raw_name.replace(".inner.", ".").replace("backbone.depth_body.", "backbone.body.")
         g = _generator(seed, name)
         if isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
             m.reset_parameters()
         elif isinstance(m, nn.Conv2d) and name.startswith("backbone.body."):
-            if m is conv0:  # one kernel slice per input channel, by channel name
-                for k, ch in enumerate(channels):
+            if m in input_convs:  # one kernel slice per input channel, by channel name
+                for k, ch in enumerate(input_convs[m]):
                     w = torch.empty_like(m.weight[:, :1], memory_format=torch.contiguous_format)  # one draw order
                     nn.init.kaiming_normal_(
                         w, mode="fan_out", nonlinearity="relu", generator=_generator(seed, name, ch)
@@ -245,7 +349,7 @@ def seeded_init(model: FasterRCNN, seed: int, modality: str) -> None:
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu", generator=g)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.Conv2d) and name.startswith("backbone.fpn."):
+        elif isinstance(m, nn.Conv2d) and name.startswith(("backbone.fpn.", "backbone.fuse.")):
             nn.init.kaiming_uniform_(m.weight, a=1, generator=g)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)

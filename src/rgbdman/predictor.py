@@ -20,10 +20,16 @@ Data contract (numpy in, numpy/dataclasses out):
 3D position: the median, per axis, of the camera-frame points of the part's
 visible surface inside the box. The background inside the box (the table, the
 board, seen through holes or beside the part) is the plane fitted to the depth
-around the box; the part is what stands above it (see :func:`part_position`).
-Pixels without depth (holes, 0) are ignored. With fewer than ``min_depth_px``
-valid pixels the position is NaN and ``position_note`` says why.
-``T_robot_from_cam`` adds the same point in a robot frame.
+around the box; the part is what stands above it (see
+:func:`rgbdman.positions.part_position`; that module holds the geometry, and its
+names are importable from here too). Pixels without depth (holes, 0) are ignored.
+With fewer than ``min_depth_px`` valid pixels the position is NaN and
+``position_note`` says why. ``T_robot_from_cam`` adds the same point in a robot
+frame.
+
+What the model needs besides its weights and the calibration (modality, classes,
+depth range, image size, depth fill) is a :class:`PredictorMetadata`, read from
+the checkpoint or the ONNX file.
 
 The detector runs on PyTorch (:meth:`Predictor.from_checkpoint`) or on ONNX
 Runtime (:meth:`Predictor.from_onnx`, no torch needed; see ``rgbdman.export``).
@@ -31,10 +37,12 @@ Runtime (:meth:`Predictor.from_onnx`, no torch needed; see ``rgbdman.export``).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
+import numbers
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +56,10 @@ from rgbdman.depth_fill import fill_depth
 from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
+from rgbdman.positions import NAN3, Point3, part_position, to_robot_frame
+from rgbdman.positions import background_plane as background_plane
+from rgbdman.positions import box_pixels as box_pixels
+from rgbdman.positions import near_group as near_group
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 
 #: A detector backend: ``(C, H, W)`` float32 image in 0..1 -> boxes ``(N, 4)``, labels ``(N,)``, scores ``(N,)``.
@@ -57,6 +69,8 @@ Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np
 METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
 #: Keys older checkpoints and exports lack (read when present).
 OPTIONAL_METADATA_KEYS = ("depth_fill",)
+#: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
+REQUIRED_METADATA_KEYS = ("modality", "classes")
 
 
 @dataclass(frozen=True)
@@ -105,154 +119,159 @@ class Detection:
         }
 
 
-def box_pixels(box_px: Sequence[float], width_px: int, height_px: int) -> tuple[slice, slice]:
-    """Rows and columns whose pixel centres lie inside a pixel-edge box, clipped to the image.
+@dataclass(frozen=True)
+class PredictorMetadata:
+    """What inference needs from a trained model besides its weights and the calibration.
+
+    A checkpoint holds it (:meth:`from_checkpoint`); an ONNX export carries it as
+    ``metadata_props`` (:func:`metadata_to_strings`, :func:`metadata_from_strings`).
+    :meth:`to_dict` gives its JSON-ready dict (lists, not tuples), the dict
+    :meth:`from_dict` reads and :meth:`Predictor.from_model` and
+    :func:`rgbdman.export.export_model` also take. The values are checked when it is
+    made (``ValueError``; :meth:`from_dict` and :meth:`from_checkpoint` raise a
+    :class:`~rgbdman.errors.DataError` naming the source).
+
+    Attributes:
+        modality: "rgb", "depth" or "rgbd".
+        classes: class names in label order (label 1 = ``classes[0]``).
+        depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range, metres;
+            needed by the depth and rgbd models (None: unknown).
+        image_size_px: ``(width, height)`` of the training images, pixels (None: unknown).
+        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
+            :mod:`rgbdman.depth_fill`); None = none.
 
     Example:
-        >>> box_pixels((1.0, 0.0, 3.0, 2.0), 10, 10)
-        (slice(0, 2, None), slice(1, 3, None))
+        >>> m = PredictorMetadata("rgbd", ["hex_nut", "gear"], depth_range_m=[0.5, 0.7], image_size_px=[640, 400])
+        >>> m.classes, m.depth_range_m, m.image_size_px
+        (('hex_nut', 'gear'), (0.5, 0.7), (640, 400))
+        >>> m.to_dict()["depth_range_m"], PredictorMetadata.from_dict(m.to_dict()) == m
+        ([0.5, 0.7], True)
     """
-    x1, y1, x2, y2 = (float(v) for v in box_px)
-    c0, c1 = max(math.ceil(x1 - 0.5), 0), min(math.floor(x2 - 0.5) + 1, width_px)
-    r0, r1 = max(math.ceil(y1 - 0.5), 0), min(math.floor(y2 - 0.5) + 1, height_px)
-    return slice(r0, max(r1, r0)), slice(c0, max(c1, c0))
+
+    modality: str
+    classes: tuple[str, ...]
+    depth_range_m: tuple[float, float] | None = None
+    image_size_px: tuple[int, int] | None = None
+    depth_fill: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        check_modality(self.modality)
+        classes = () if isinstance(self.classes, str) else tuple(self.classes)
+        if isinstance(self.classes, str) or not all(isinstance(c, str) for c in classes):
+            raise ValueError(f"classes must be a list of class names, got {_short(self.classes)}")
+        object.__setattr__(self, "classes", classes)
+        if self.depth_range_m is None:
+            if self.modality != "rgb":
+                raise ValueError(f"a {self.modality} model needs the dataset's depth range (depth_range_m)")
+        else:
+            object.__setattr__(self, "depth_range_m", _pair(self.depth_range_m, float, "depth_range_m"))
+        if self.image_size_px is not None:
+            size = _pair(self.image_size_px, int, "image_size_px")
+            if min(size) < 1:
+                raise ValueError(f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
+            object.__setattr__(self, "image_size_px", size)
+        fill = self.depth_fill
+        if fill is not None and not (isinstance(fill, dict) and isinstance(fill.get("method"), str)):
+            raise ValueError(f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}')
+
+    @classmethod
+    def from_dict(cls, meta: Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
+        """Read :meth:`to_dict`'s dict; ``modality`` and ``classes`` are needed, the other keys may be absent.
+
+        Raises:
+            DataError: naming ``source``: a needed key is missing or a value is not usable.
+
+        Example:
+            >>> PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
+            PredictorMetadata(modality='rgb', classes=('a',), depth_range_m=None, image_size_px=None, depth_fill=None)
+            >>> PredictorMetadata.from_dict({"modality": "rgb"}, source="m.onnx")
+            Traceback (most recent call last):
+            ...
+            rgbdman.errors.DataError: m.onnx: the model's metadata lacks 'classes' (it needs 'modality' and 'classes')
+        """
+        if not isinstance(meta, Mapping):
+            raise DataError(source, f"the model's metadata must be a mapping, got {type(meta).__name__}")
+        missing = [k for k in REQUIRED_METADATA_KEYS if k not in meta]
+        if missing:
+            raise DataError(
+                source,
+                f"the model's metadata lacks {', '.join(map(repr, missing))} "
+                f"(it needs {' and '.join(map(repr, REQUIRED_METADATA_KEYS))})",
+            )
+        try:
+            return cls(
+                modality=meta["modality"],
+                classes=meta["classes"],
+                depth_range_m=meta.get("depth_range_m"),
+                image_size_px=meta.get("image_size_px"),
+                depth_fill=meta.get("depth_fill"),
+            )
+        except (ValueError, TypeError) as e:
+            raise DataError(source, f"the model's metadata is not usable: {e}") from None
+
+    @classmethod
+    def from_checkpoint(
+        cls, module: Any, *, source: PathLike, depth_range_m: tuple[float, float] | None = None
+    ) -> PredictorMetadata:
+        """The metadata of a trained module (``rgbdman.training.load_checkpoint``'s DetectorModule).
+
+        ``depth_range_m`` is used when the module holds none (checkpoints written before it was stored).
+
+        Raises:
+            DataError: naming ``source``: a depth or rgbd checkpoint without a depth range, or a
+                value that is not usable.
+        """
+        rng = getattr(module, "depth_range_m", None) or depth_range_m
+        if rng is None and module.cfg.modality != "rgb":
+            raise DataError(
+                source,
+                "holds no depth range (written by an older rgbdman): pass depth_range_m=(d_min_m, d_max_m) "
+                "from the dataset's dataset.json",
+            )
+        return cls.from_dict(
+            {
+                "modality": module.cfg.modality,
+                "classes": list(module.classes),
+                "depth_range_m": rng,
+                "image_size_px": getattr(module, "image_size_px", None),
+                "depth_fill": getattr(module, "depth_fill", None),
+            },
+            source=source,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready dict (every key, lists for the tuples, None for what is unknown)."""
+        rng, size = self.depth_range_m, self.image_size_px
+        return {
+            "modality": self.modality,
+            "classes": list(self.classes),
+            "depth_range_m": None if rng is None else [rng[0], rng[1]],
+            "image_size_px": None if size is None else [size[0], size[1]],
+            "depth_fill": copy.deepcopy(self.depth_fill),
+        }
 
 
-def near_group(z_m: NDArray[np.floating], *, min_separation_m: float = 0.008) -> NDArray[np.bool_]:
-    """Which depths belong to the nearer of two groups (Otsu's split of the sorted depths).
-
-    All are kept when the groups' means are less than ``min_separation_m`` apart
-    (one surface: no background in the box).
-
-    Example:
-        >>> near_group(np.array([0.50, 0.51, 0.50, 0.60, 0.61])).tolist()
-        [True, True, True, False, False]
-        >>> near_group(np.array([0.500, 0.503, 0.501])).tolist()
-        [True, True, True]
-    """
-    z = np.asarray(z_m, dtype=np.float64)
-    n = z.size
-    if n < 2:
-        return np.ones(n, dtype=bool)
-    s = np.sort(z)
-    csum = np.cumsum(s)
-    k = np.arange(1, n)  # the near group is s[:k]
-    mean_near = csum[:-1] / k
-    mean_far = (csum[-1] - csum[:-1]) / (n - k)
-    between = k * (n - k) * (mean_far - mean_near) ** 2
-    best = int(np.argmax(between))
-    if mean_far[best] - mean_near[best] < min_separation_m:
-        return np.ones(n, dtype=bool)
-    return z <= s[best]
+def as_metadata(meta: PredictorMetadata | Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
+    """``meta`` itself, or :meth:`PredictorMetadata.from_dict` of a dict (errors name ``source``)."""
+    return meta if isinstance(meta, PredictorMetadata) else PredictorMetadata.from_dict(meta, source=source)
 
 
-def background_plane(
-    points_m: NDArray[np.floating], *, inlier_m: float = 0.003, iterations: int = 64
-) -> tuple[NDArray[np.float64], float, float] | None:
-    """The dominant plane of some points (RANSAC, then a least-squares refit of its inliers).
-
-    Returns ``(normal, offset, inlier_fraction)`` with ``normal . p = offset`` on
-    the plane and the normal pointing towards the camera (the origin), or None
-    for fewer than 10 points. Seeded: the same points give the same plane.
-
-    Example:
-        >>> g = np.stack(np.meshgrid(np.linspace(-0.1, 0.1, 8), np.linspace(-0.1, 0.1, 8)), -1).reshape(-1, 2)
-        >>> n, d, f = background_plane(np.column_stack([g, np.full(len(g), 0.6)]))
-        >>> [round(float(v), 6) + 0.0 for v in n], round(d, 6), f
-        ([0.0, 0.0, -1.0], -0.6, 1.0)
-    """
-    p = np.asarray(points_m, dtype=np.float64)
-    if len(p) < 10:
-        return None
-    rng = np.random.default_rng(0)
-    best: NDArray[np.bool_] | None = None
-    for _ in range(iterations):
-        a, b, c = p[rng.choice(len(p), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        inliers = np.abs((p - a) @ n) < inlier_m
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    if best is None or best.sum() < 3:
-        return None
-    q = p[best]
-    centre = q.mean(axis=0)
-    normal = np.linalg.svd(q - centre, full_matrices=False)[2][-1]
-    if normal @ (-centre) < 0:  # towards the camera
-        normal = -normal
-    return normal, float(normal @ centre), float(best.mean())
+def _pair(value: Any, kind: type[float] | type[int], name: str) -> tuple[Any, Any]:
+    """Two finite numbers as a tuple of ``kind`` (float, or int for whole numbers); ValueError otherwise."""
+    try:
+        values = [] if isinstance(value, (str, bytes, Mapping)) else list(value)
+    except TypeError:
+        values = []
+    if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values):
+        raise ValueError(f"{name} must be two numbers, got {_short(value)}")
+    if not all(math.isfinite(v) for v in values) or (kind is int and any(v != int(v) for v in values)):
+        raise ValueError(f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}")
+    return kind(values[0]), kind(values[1])
 
 
-def part_position(
-    depth_m: NDArray[np.floating],
-    box_px: Sequence[float],
-    rays: NDArray[np.float32],
-    *,
-    min_depth_px: int = 5,
-    min_height_m: float = 0.004,
-    min_separation_m: float = 0.008,
-) -> tuple[tuple[float, float, float], int, str]:
-    """The 3D position of the part in a box (see the module's docstring).
-
-    The background is the dominant plane (:func:`background_plane`) of the depth
-    in a ring around the box (a fifth of the box's size wide): the part is what
-    stands more than ``min_height_m`` above it, towards the camera (a tilted
-    table or board is handled). Without such a plane (too few points around the
-    box, or nothing above it) the box's depths are split in two with
-    :func:`near_group` instead.
-
-    Args:
-        depth_m: ``(H, W)`` depth aligned to the camera, metres, 0 = no return.
-        box_px: ``(x1, y1, x2, y2)``, pixel-edge convention.
-        rays: :func:`rgbdman.projection.pixel_rays` of the camera, ``(H, W, 2)``.
-
-    Returns:
-        ``(x, y, z)`` in the camera frame (metres; NaNs when not measurable), the
-        number of depth pixels used, and an empty note or the reason for NaN.
-
-    Example:
-        >>> from rgbdman.projection import Camera
-        >>> cam = Camera("pinhole", 12, 12, np.array([[6.0, 0, 5.5], [0, 6.0, 5.5], [0, 0, 1]]))
-        >>> d = np.full((12, 12), 0.6, np.float32); d[4:8, 4:8] = 0.5  # a box on a table
-        >>> xyz, n, note = part_position(d, (3, 3, 9, 9), pixel_rays(cam))
-        >>> [round(v, 3) for v in xyz], n, note
-        ([0.0, 0.0, 0.5], 16, '')
-    """
-    h, w = depth_m.shape
-    rows, cols = box_pixels(box_px, w, h)
-    nan3 = (math.nan, math.nan, math.nan)
-    if rows.stop <= rows.start or cols.stop <= cols.start:
-        return nan3, 0, "the box is outside the image"
-    patch = depth_m[rows, cols]
-    valid = np.isfinite(patch) & (patch > 0)
-    n_valid = int(np.count_nonzero(valid))
-    if n_valid < min_depth_px:
-        return nan3, n_valid, f"{n_valid} depth pixel(s) in the box (fewer than {min_depth_px})"
-    z = patch[valid].astype(np.float64)
-    xy = rays[rows, cols][valid].astype(np.float64)
-    pts = np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1)
-    keep = None
-    pad = max(3, round(0.2 * max(rows.stop - rows.start, cols.stop - cols.start)))
-    r0, r1 = max(rows.start - pad, 0), min(rows.stop + pad, h)
-    c0, c1 = max(cols.start - pad, 0), min(cols.stop + pad, w)
-    ring = depth_m[r0:r1, c0:c1].copy()
-    ring[rows.start - r0 : rows.stop - r0, cols.start - c0 : cols.stop - c0] = 0
-    ring_valid = np.isfinite(ring) & (ring > 0)
-    if np.count_nonzero(ring_valid) >= 10:
-        zr = ring[ring_valid].astype(np.float64)
-        xyr = rays[r0:r1, c0:c1][ring_valid].astype(np.float64)
-        plane = background_plane(np.stack([xyr[:, 0] * zr, xyr[:, 1] * zr, zr], axis=1))
-        if plane is not None and plane[2] >= 0.5:
-            above = pts @ plane[0] - plane[1] > min_height_m
-            if np.count_nonzero(above) >= min_depth_px:
-                keep = above
-    if keep is None:
-        keep = near_group(z, min_separation_m=min_separation_m)
-    med = np.median(pts[keep], axis=0)
-    return (float(med[0]), float(med[1]), float(med[2])), int(np.count_nonzero(keep)), ""
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 @dataclass
@@ -316,7 +335,7 @@ class Predictor:
         from rgbdman.training import load_checkpoint
 
         module = load_checkpoint(path)
-        meta = checkpoint_metadata(module, source=path, depth_range_m=depth_range_m)
+        meta = PredictorMetadata.from_checkpoint(module, source=path, depth_range_m=depth_range_m)
         return cls.from_model(
             module.model, meta, calibration=calibration, score_threshold=score_threshold,
             T_robot_from_cam=T_robot_from_cam, device=device, source=path,
@@ -326,7 +345,7 @@ class Predictor:
     def from_model(
         cls,
         model: Any,
-        meta: dict[str, Any],
+        meta: PredictorMetadata | Mapping[str, Any],
         *,
         calibration: Calibration | PathLike | None,
         score_threshold: float = 0.5,
@@ -336,11 +355,14 @@ class Predictor:
     ) -> Predictor:
         """A Predictor on a torchvision detection model in memory.
 
-        ``meta`` is what :func:`checkpoint_metadata` gives: ``modality``, ``classes``,
-        ``depth_range_m`` and ``image_size_px`` (None when unknown).
+        ``meta`` is a :class:`PredictorMetadata` (:meth:`PredictorMetadata.from_checkpoint`)
+        or its dict (:meth:`PredictorMetadata.to_dict`, :func:`checkpoint_metadata`):
+        ``modality``, ``classes``, ``depth_range_m`` and ``image_size_px`` (None when
+        unknown), ``depth_fill`` optional. A bad ``meta`` is a DataError naming ``source``.
         """
         import torch
 
+        metadata = as_metadata(meta, source=source)
         model = model.to(device).eval()
 
         def backend(image: NDArray[np.float32]) -> Any:
@@ -348,7 +370,7 @@ class Predictor:
                 out = model([torch.from_numpy(image).to(device)])[0]
             return out["boxes"].cpu().numpy(), out["labels"].cpu().numpy(), out["scores"].cpu().numpy()
 
-        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=source)
+        return cls._make(backend, metadata, calibration, score_threshold, T_robot_from_cam, source=source)
 
     @classmethod
     def from_onnx(
@@ -361,14 +383,15 @@ class Predictor:
         providers: Sequence[str] = ("CPUExecutionProvider",),
     ) -> Predictor:
         """A Predictor on a model written by ``rgbdman export`` (ONNX Runtime; torch is not imported)."""
-        backend, meta = onnx_backend(path, providers=providers)
+        backend, props = onnx_backend(path, providers=providers)
+        meta = PredictorMetadata.from_dict(props, source=path)
         return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path)
 
     @classmethod
     def _make(
         cls,
         backend: Backend,
-        meta: dict[str, Any],
+        meta: PredictorMetadata,
         calibration: Calibration | PathLike | None,
         score_threshold: float,
         T_robot_from_cam: NDArray[np.floating] | None,
@@ -380,25 +403,24 @@ class Predictor:
             if calibration is None or isinstance(calibration, Calibration)
             else load_calibration(calibration)
         )
-        if cal is None and meta["modality"] != "rgb":
-            raise ValueError(f"a {meta['modality']} model needs a calibration (the cloud is projected through it)")
-        size = meta.get("image_size_px")
-        if cal is not None and size is not None and tuple(size) != cal.camera.size:
+        if cal is None and meta.modality != "rgb":
+            raise ValueError(f"a {meta.modality} model needs a calibration (the cloud is projected through it)")
+        size = meta.image_size_px
+        if cal is not None and size is not None and size != cal.camera.size:
             raise DataError(
                 source,
                 f"was trained on {size[0]}x{size[1]} images but the calibration's camera is "
                 f"{cal.camera.width_px}x{cal.camera.height_px}",
             )
-        rng = meta.get("depth_range_m")
         return cls(
             backend=backend,
-            modality=meta["modality"],
-            classes=list(meta["classes"]),
+            modality=meta.modality,
+            classes=list(meta.classes),
             calibration=cal,
-            depth_range_m=(float(rng[0]), float(rng[1])) if rng is not None else None,
+            depth_range_m=meta.depth_range_m,
             score_threshold=score_threshold,
             T_robot_from_cam=None if T_robot_from_cam is None else np.asarray(T_robot_from_cam, np.float64),
-            depth_fill=meta.get("depth_fill"),
+            depth_fill=meta.depth_fill,
         )
 
     # ---------------------------------------------------------------- inputs
@@ -497,10 +519,7 @@ class Predictor:
             box = tuple(float(v) for v in boxes[i])
             label = int(labels[i])
             pos, n, note = self._position(depth_m, box)
-            robot = None
-            if self.T_robot_from_cam is not None:
-                robot_v = self.T_robot_from_cam[:3, :3] @ np.asarray(pos) + self.T_robot_from_cam[:3, 3]
-                robot = (float(robot_v[0]), float(robot_v[1]), float(robot_v[2]))
+            robot = None if self.T_robot_from_cam is None else to_robot_frame(self.T_robot_from_cam, pos)
             out.append(
                 Detection(
                     class_id=label,
@@ -515,12 +534,9 @@ class Predictor:
             )
         return out
 
-    def _position(
-        self, depth_m: NDArray[np.float32] | None, box: Sequence[float]
-    ) -> tuple[tuple[float, float, float], int, str]:
-        nan3 = (math.nan, math.nan, math.nan)
+    def _position(self, depth_m: NDArray[np.float32] | None, box: Sequence[float]) -> tuple[Point3, int, str]:
         if depth_m is None:
-            return nan3, 0, "no cloud or depth was given"
+            return NAN3, 0, "no cloud or depth was given"
         assert self._rays is not None
         return part_position(depth_m, box, self._rays, min_depth_px=self.min_depth_px)
 
@@ -533,34 +549,35 @@ class Predictor:
 def checkpoint_metadata(
     module: Any, *, source: PathLike, depth_range_m: tuple[float, float] | None = None
 ) -> dict[str, Any]:
-    """What inference needs from a trained module: modality, classes, depth range, image size."""
-    rng = getattr(module, "depth_range_m", None) or depth_range_m
-    if rng is None and module.cfg.modality != "rgb":
-        raise DataError(
-            source,
-            "holds no depth range (written by an older rgbdman): pass depth_range_m=(d_min_m, d_max_m) "
-            "from the dataset's dataset.json",
-        )
-    return {
-        "modality": module.cfg.modality,
-        "classes": list(module.classes),
-        "depth_range_m": None if rng is None else [float(rng[0]), float(rng[1])],
-        "image_size_px": getattr(module, "image_size_px", None),
-        "depth_fill": getattr(module, "depth_fill", None),
-    }
+    """What inference needs from a trained module, as a dict (:meth:`PredictorMetadata.from_checkpoint`)."""
+    return PredictorMetadata.from_checkpoint(module, source=source, depth_range_m=depth_range_m).to_dict()
 
 
-def metadata_to_strings(meta: dict[str, Any]) -> dict[str, str]:
-    """ONNX metadata_props are strings: JSON-encode each value."""
-    return {f"rgbdman.{k}": json.dumps(meta.get(k)) for k in (*METADATA_KEYS, *OPTIONAL_METADATA_KEYS)}
+def metadata_to_strings(meta: PredictorMetadata | Mapping[str, Any]) -> dict[str, str]:
+    """ONNX metadata_props are strings: JSON-encode each value (keys ``rgbdman.<name>``; absent ones as null)."""
+    values = meta.to_dict() if isinstance(meta, PredictorMetadata) else meta
+    return {f"rgbdman.{k}": json.dumps(values.get(k)) for k in (*METADATA_KEYS, *OPTIONAL_METADATA_KEYS)}
 
 
-def metadata_from_strings(props: dict[str, str], *, source: PathLike) -> dict[str, Any]:
+def metadata_from_strings(props: Mapping[str, str], *, source: PathLike) -> dict[str, Any]:
+    """The metadata dict of an ONNX file's ``metadata_props`` (:func:`metadata_to_strings`'s inverse).
+
+    The optional keys are in it only when the file has them.
+
+    Raises:
+        DataError: naming ``source``: not an rgbdman export, or a value that is not JSON.
+    """
     missing = [k for k in METADATA_KEYS if f"rgbdman.{k}" not in props]
     if missing:
         raise DataError(source, f"is not an rgbdman export (metadata {missing} missing); use rgbdman export")
     keys = [*METADATA_KEYS, *(k for k in OPTIONAL_METADATA_KEYS if f"rgbdman.{k}" in props)]
-    return {k: json.loads(props[f"rgbdman.{k}"]) for k in keys}
+    out = {}
+    for k in keys:
+        try:
+            out[k] = json.loads(props[f"rgbdman.{k}"])
+        except ValueError:
+            raise DataError(source, f"its metadata rgbdman.{k} is not JSON; export the model again") from None
+    return out
 
 
 def onnx_backend(

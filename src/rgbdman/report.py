@@ -34,9 +34,9 @@ from rgbdman.experiments import read_results
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.stats import describe_variants, summarize_experiment
 
-ORDER = ("rgb", "depth", "rgbd", "rgbd_late")
-LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D", "rgbd_late": "RGB-D late fusion"}
-COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c", "rgbd_late": "#9467bd"}
+ORDER = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
+LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D", "rgbd_mid": "RGB-D mid", "rgbd_late": "RGB-D late"}
+COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c", "rgbd_mid": "#8c564b", "rgbd_late": "#9467bd"}
 PAPER = {"rgbd": (0.480, 0.474), "rgb": (0.425, 0.424), "depth": (0.269, 0.301)}
 
 
@@ -71,6 +71,8 @@ MEANING = {
     ("depth", "rgb"): ("depth alone beats RGB alone", "RGB alone beats depth alone"),
     ("rgbd_late", "rgb"): ("fusing the depth detector's boxes helps", "fusing the depth detector's boxes hurts"),
     ("rgbd", "rgbd_late"): ("early fusion beats late fusion", "late fusion beats early fusion"),
+    ("rgbd_mid", "rgb"): ("mid fusion of depth helps", "mid fusion of depth hurts"),
+    ("rgbd", "rgbd_mid"): ("early fusion beats mid fusion", "mid fusion beats early fusion"),
 }
 
 

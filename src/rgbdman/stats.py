@@ -59,10 +59,13 @@ from numpy.typing import NDArray
 from rgbdman.dataset import DatasetManifest
 from rgbdman.files import DataError, PathLike, atomic_write_json, read_json
 
-VARIANTS = ("rgb", "depth", "rgbd", "rgbd_late")
+VARIANTS = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
 METRICS = ("map_50", "mean_precision")
 #: (a, b) pairs compared, a - b: every variant against RGB, RGB-D against Depth, early against late fusion
-PAIRS = (("depth", "rgb"), ("rgbd", "rgb"), ("rgbd", "depth"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late"))
+PAIRS = (
+    ("depth", "rgb"), ("rgbd", "rgb"), ("rgbd", "depth"),
+    ("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late"),
+)  # fmt: skip
 MAX_DETECTIONS = 100  # per image and class, COCO's maxDets[-1]
 IOU_THRESHOLD = 0.5
 SUMMARY_FORMAT = "rgbdman.summary"

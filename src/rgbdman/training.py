@@ -91,6 +91,7 @@ def model_from_config(
         box_batch_size_per_image=c.box_batch_size_per_image, box_detections_per_img=c.box_detections_per_img,
         fpn_channels=c.fpn_channels, box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
         activation_checkpointing=c.activation_checkpointing, init_seed=c.seed, pretrained=pretrained,
+        fusion=c.fusion, mid_fusion=c.mid_fusion,
     )  # fmt: skip
 
 
