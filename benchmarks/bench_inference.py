@@ -31,9 +31,9 @@ import torch
 
 from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.dataset import MODALITY_CHANNELS
-from rgbdman.export import export_model
+from rgbdman.deploy.export import export_model
+from rgbdman.deploy.predictor import Predictor
 from rgbdman.files import read_rgb
-from rgbdman.predictor import Predictor
 from rgbdman.training import PRESETS, model_from_config
 from rgbdman.twin.synth import synthesize
 
@@ -71,7 +71,7 @@ def service_throughput(p: Predictor, capture: Path, stems: list[str], clients: i
     import httpx
     import uvicorn
 
-    from rgbdman.service import create_app
+    from rgbdman.deploy.service import create_app
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -141,7 +141,7 @@ def main() -> None:
                 "image_size_px": size}  # fmt: skip
         results: dict[str, Any] = {"frames": len(frames), "image_size_px": size}
         if args.checkpoint:
-            from rgbdman.predictor import checkpoint_metadata
+            from rgbdman.deploy.predictor import checkpoint_metadata
             from rgbdman.training import load_checkpoint
 
             module = load_checkpoint(args.checkpoint)
@@ -156,7 +156,7 @@ def main() -> None:
         results["paper_torch"] = time_frames(paper_p, frames[:2], 1)
         print("paper preset (random weights), PyTorch:", json.dumps(results["paper_torch"]))
 
-        # any valid model exports (rgbdman.export compares internals and confident detections)
+        # any valid model exports (rgbdman.deploy.export compares internals and confident detections)
         samples = [cpu_p.model_input(rgb, cpu_p.depth_map(cloud=c)) for rgb, c in frames[:2]]
         report = export_model(cpu_model, meta, tmp / "cpu.onnx", samples=samples)
         onnx_p = Predictor.from_onnx(tmp / "cpu.onnx", calibration=cal_path)

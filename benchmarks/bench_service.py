@@ -3,7 +3,7 @@
     python benchmarks/bench_service.py [CAPTURE] [--checkpoint CKPT_OR_ONNX] [--calibration calibration.json]
         [--clients 4] [--requests 25] [--frames 5] [--max-seconds 300] [--json OUT.json]
 
-Starts ``rgbdman.service`` under uvicorn in a subprocess on 127.0.0.1 (a free port), so
+Starts ``rgbdman.deploy.service`` under uvicorn in a subprocess on 127.0.0.1 (a free port), so
 the server's memory is its own: RSS from ``/proc/PID/status``. Then
 
 1. load: ``--clients`` concurrent clients, each sending ``--requests`` ``POST /detect``
@@ -55,17 +55,17 @@ def run_server(port: int, calibration: Path, checkpoint: Path | None, max_reques
     import uvicorn
 
     from rgbdman.capture import load_calibration
-    from rgbdman.service import create_app
+    from rgbdman.deploy.service import create_app
 
     if checkpoint is not None:
-        from rgbdman.detect import load_predictor
+        from rgbdman.deploy.detect import load_predictor
 
         predictor = load_predictor(checkpoint, calibration=calibration)
     else:
         import torch
 
         from rgbdman.dataset import MODALITY_CHANNELS
-        from rgbdman.predictor import Predictor
+        from rgbdman.deploy.predictor import Predictor
         from rgbdman.training import PRESETS, model_from_config
 
         torch.manual_seed(0)

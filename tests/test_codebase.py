@@ -53,17 +53,17 @@ CORE = ("capture", "projection", "dataset", "loader", "model", "training", "eval
 
 
 @pytest.mark.parametrize("module", CORE)
-def test_the_core_pipeline_does_not_import_the_twin(module: str) -> None:
+def test_the_core_pipeline_imports_neither_the_twin_nor_deploy(module: str) -> None:
     tree = ast.parse((PACKAGE / f"{module}.py").read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and n.level == 0} | {
         a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
     }
-    assert not {m for m in imported if m.startswith("rgbdman.twin")}, module
+    assert not {m for m in imported if m.startswith(("rgbdman.twin", "rgbdman.deploy"))}, module
 
 
 def test_moved_modules_are_the_same_objects_under_their_old_names() -> None:
     from rgbdman import MOVED_MODULES
 
-    assert "rgbdman.synth" in MOVED_MODULES
+    assert {"rgbdman.synth", "rgbdman.predictor", "rgbdman.service"} <= set(MOVED_MODULES)
     for old, new in MOVED_MODULES.items():
         assert importlib.import_module(old) is importlib.import_module(new), old

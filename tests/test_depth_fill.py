@@ -10,9 +10,9 @@ import pytest
 
 from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.dataset import build_dataset
+from rgbdman.deploy.predictor import Predictor
 from rgbdman.depth_fill import fill_depth, fill_params
 from rgbdman.files import read_png_unchanged, read_rgb
-from rgbdman.predictor import Predictor
 from rgbdman.projection import depth_map_from_points
 
 

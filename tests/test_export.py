@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from rgbdman.dataset import MODALITY_CHANNELS
-from rgbdman.export import compare_backends, export_model
+from rgbdman.deploy.export import compare_backends, export_model
+from rgbdman.deploy.predictor import onnx_backend
 from rgbdman.files import DataError
 from rgbdman.model import build_model
-from rgbdman.predictor import onnx_backend
 
 
 def tiny_model(modality: str, *, seed: int = 0, min_size: int = 100, **kw: Any) -> torch.nn.Module:

@@ -15,9 +15,9 @@ from twin_model import TwinModel, iou, object_centre_cam, surface_truth
 
 from rgbdman.capture import load_calibration
 from rgbdman.cli import main
-from rgbdman.detect import detections_schema
+from rgbdman.deploy.detect import detections_schema
+from rgbdman.deploy.predictor import Predictor, near_group, part_position
 from rgbdman.files import DataError, read_png_unchanged
-from rgbdman.predictor import Predictor, near_group, part_position
 from rgbdman.projection import depth_map_from_points, pixel_rays
 
 pytestmark = pytest.mark.slow
@@ -166,7 +166,7 @@ def test_detect_cli_writes_schema_valid_json(twin_model: TwinModel, tmp_path: Pa
 
 
 def test_onnx_export_matches_pytorch_and_runs_without_torch(twin_model: TwinModel, tmp_path: Path) -> None:
-    from rgbdman.export import export_onnx
+    from rgbdman.deploy.export import export_onnx
 
     torch_p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration, score_threshold=0.3)
     frames = [twin_model.frame(s) for s in twin_model.train_stems()[:2]]
@@ -187,8 +187,8 @@ def test_onnx_export_matches_pytorch_and_runs_without_torch(twin_model: TwinMode
     code = (
         "import sys; sys.modules['torch'] = None\n"
         "from pathlib import Path\n"
-        "from rgbdman.predictor import Predictor\n"
-        "from rgbdman.detect import detect_frame, FrameInput\n"
+        "from rgbdman.deploy.predictor import Predictor\n"
+        "from rgbdman.deploy.detect import detect_frame, FrameInput\n"
         f"p = Predictor.from_onnx({str(onnx_path)!r}, calibration={str(twin_model.calibration)!r},"
         " score_threshold=0.3)\n"
         f"frame = FrameInput(Path({str(cap / 'images' / stem)!r} + '.png'),"
@@ -208,9 +208,9 @@ def test_export_cli_reports_parity(twin_model: TwinModel, tmp_path: Path, capsys
 @pytest.mark.parametrize("modality", ["depth", "rgb"])
 def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) -> None:
     from rgbdman.dataset import MODALITY_CHANNELS
-    from rgbdman.export import export_model
+    from rgbdman.deploy.export import export_model
+    from rgbdman.deploy.predictor import onnx_backend
     from rgbdman.model import build_model
-    from rgbdman.predictor import onnx_backend
 
     c = len(MODALITY_CHANNELS[modality])
     model = build_model(modality, 2, backbone="resnet18", image_mean=[0.5] * c, image_std=[0.25] * c,
@@ -227,7 +227,7 @@ def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) ->
 
 def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
     """PredictorMetadata -> dict -> JSON -> dict -> PredictorMetadata, and -> ONNX strings -> back, are identities."""
-    from rgbdman.predictor import (
+    from rgbdman.deploy.predictor import (
         PredictorMetadata,
         checkpoint_metadata,
         metadata_from_strings,
@@ -265,7 +265,7 @@ def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> Non
     """A checkpoint (or dict, or ONNX metadata) without what inference needs: a DataError naming it and the field."""
     from types import SimpleNamespace
 
-    from rgbdman.predictor import PredictorMetadata, metadata_from_strings
+    from rgbdman.deploy.predictor import PredictorMetadata, metadata_from_strings
 
     ckpt = tmp_path / "old.ckpt"
     old = SimpleNamespace(cfg=SimpleNamespace(modality="rgbd"), classes=["a"], depth_range_m=None)
@@ -295,9 +295,9 @@ def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> Non
 
 
 def test_positions_module_is_reexported_from_predictor() -> None:
-    """The geometry lives in rgbdman.positions; the old imports from rgbdman.predictor still work."""
-    import rgbdman.positions as positions
-    import rgbdman.predictor as predictor
+    """The geometry lives in rgbdman.deploy.positions; the old imports from rgbdman.deploy.predictor still work."""
+    import rgbdman.deploy.positions as positions
+    import rgbdman.deploy.predictor as predictor
 
     for name in ("part_position", "near_group", "background_plane", "box_pixels"):
         assert getattr(predictor, name) is getattr(positions, name)

@@ -12,8 +12,8 @@ import pytest
 
 from rgbdman.capture import read_cloud
 from rgbdman.cli import main
+from rgbdman.deploy.sensors import capture_pairs, file_clouds, file_images, next_index
 from rgbdman.files import DataError, read_rgb
-from rgbdman.sensors import capture_pairs, file_clouds, file_images, next_index
 
 
 def test_file_sources_write_a_capture_and_continue_numbering(tiny_capture: Path, tmp_path: Path) -> None:
@@ -78,7 +78,7 @@ def test_realsense_recording(tmp_path: Path) -> None:
     bag = os.environ.get("RGBDMAN_REALSENSE_BAG")
     if not bag:
         pytest.skip("no RealSense recording to play (set RGBDMAN_REALSENSE_BAG=path/to/recording.bag)")
-    from rgbdman.sensors import RealSenseCloud
+    from rgbdman.deploy.sensors import RealSenseCloud
 
     src = RealSenseCloud(bag=bag)
     try:

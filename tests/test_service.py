@@ -22,10 +22,10 @@ import uvicorn
 from twin_model import TwinModel
 
 from rgbdman import cli
-from rgbdman.detect import detections_schema
+from rgbdman.deploy.detect import detections_schema
+from rgbdman.deploy.predictor import Predictor
+from rgbdman.deploy.service import MAX_DETAIL_CHARS, create_app, exposure_warning, load_token
 from rgbdman.files import DataError
-from rgbdman.predictor import Predictor
-from rgbdman.service import MAX_DETAIL_CHARS, create_app, exposure_warning, load_token
 
 pytestmark = pytest.mark.slow
 LIMIT = 4 * 1024 * 1024

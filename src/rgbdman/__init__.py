@@ -21,6 +21,7 @@ MOVED_MODULES = {
     f"rgbdman.{name}": f"rgbdman.{package}.{name}"
     for package, names in {
         "twin": ("synth", "render", "depth_sensor", "parts", "checkerboard"),
+        "deploy": ("predictor", "positions", "detect", "export", "service", "sensors"),
     }.items()
     for name in names
 }

@@ -283,7 +283,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _load_predictor(args: argparse.Namespace) -> Any:
-    from rgbdman.detect import load_predictor, read_transform
+    from rgbdman.deploy.detect import load_predictor, read_transform
 
     T = read_transform(args.robot_transform) if args.robot_transform else None
     return load_predictor(
@@ -292,7 +292,7 @@ def _load_predictor(args: argparse.Namespace) -> Any:
 
 
 def _detect(args: argparse.Namespace) -> int:
-    from rgbdman.detect import run_detect
+    from rgbdman.deploy.detect import run_detect
 
     predictor = _load_predictor(args)
     path = run_detect(
@@ -311,7 +311,7 @@ def _detect(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from rgbdman.export import export_onnx
+    from rgbdman.deploy.export import export_onnx
 
     report = export_onnx(args.checkpoint, args.out, image_size_px=args.size, dataset_dir=args.dataset)
     print(
@@ -326,7 +326,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from rgbdman.service import load_token, serve
+    from rgbdman.deploy.service import load_token, serve
 
     token = load_token(args.token_file)  # before the model loads: a bad token file stops at once
     predictor = _load_predictor(args)
@@ -342,7 +342,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _capture(args: argparse.Namespace) -> int:
-    from rgbdman.sensors import capture_pairs, enter_key, open_camera, open_depth
+    from rgbdman.deploy.sensors import capture_pairs, enter_key, open_camera, open_depth
 
     camera = None
     try:

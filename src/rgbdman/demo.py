@@ -47,7 +47,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     from rgbdman.files import read_json
     from rgbdman.report import write_report
     from rgbdman.splits import SplitSpec
-    from rgbdman.synth import synthesize
+    from rgbdman.twin.synth import synthesize
 
     out = Path(out_dir)
     t0 = time.perf_counter()

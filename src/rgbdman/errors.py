@@ -41,7 +41,7 @@ class DataError(RgbdmanError):
 
 
 class InputError(RgbdmanError):
-    """A frame :meth:`rgbdman.predictor.Predictor.predict` cannot use; ``argument`` names the input at fault.
+    """A frame :meth:`rgbdman.deploy.predictor.Predictor.predict` cannot use; ``argument`` names the input at fault.
 
     ``argument`` is ``"rgb"``, ``"cloud"``, ``"depth"`` or None (the combination, not one
     input). The HTTP service reports it as the multipart field.

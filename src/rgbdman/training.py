@@ -115,7 +115,7 @@ class DetectorModule(L.LightningModule):
         self.cfg = TrainConfig(**config)
         self.classes = classes
         #: the dataset's depth encoding range [d_min_m, d_max_m] and image size [width, height]:
-        #: what inference needs to prepare an input as build-dataset did (rgbdman.predictor)
+        #: what inference needs to prepare an input as build-dataset did (rgbdman.deploy.predictor)
         self.depth_range_m = depth_range_m
         self.image_size_px = image_size_px
         #: the dataset's hole fill of the depth channel ({"method", "params"}; None = none)

@@ -49,9 +49,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from rgbdman import __version__
 from rgbdman.capture import CLOUD_SUFFIXES, read_cloud
-from rgbdman.detect import FrameInput, document, image_record
+from rgbdman.deploy.detect import FrameInput, document, image_record
+from rgbdman.deploy.predictor import InputError, Predictor
 from rgbdman.files import MAX_IMAGE_PIXELS, DataError, decode_rgb, decode_unchanged, image_header
-from rgbdman.predictor import InputError, Predictor
 
 DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024
 #: the longest ``detail`` an error answer carries (characters); longer texts are cut with "..."

@@ -1,6 +1,6 @@
 """3D positions of detected parts: a box and the depth inside it -> a point in the camera / robot frame.
 
-The geometry :class:`rgbdman.predictor.Predictor` applies to each detection, as
+The geometry :class:`rgbdman.deploy.predictor.Predictor` applies to each detection, as
 plain functions on numpy arrays (no torch, no model):
 
 * depth maps are ``(H, W)`` float, aligned to the camera image, **metres** (z

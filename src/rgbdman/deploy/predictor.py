@@ -21,7 +21,7 @@ Data contract (numpy in, numpy/dataclasses out):
 visible surface inside the box. The background inside the box (the table, the
 board, seen through holes or beside the part) is the plane fitted to the depth
 around the box; the part is what stands above it (see
-:func:`rgbdman.positions.part_position`; that module holds the geometry, and its
+:func:`rgbdman.deploy.positions.part_position`; that module holds the geometry, and its
 names are importable from here too). Pixels without depth (holes, 0) are ignored.
 With fewer than ``min_depth_px`` valid pixels the position is NaN and
 ``position_note`` says why. ``T_robot_from_cam`` adds the same point in a robot
@@ -32,7 +32,7 @@ depth range, image size, depth fill) is a :class:`PredictorMetadata`, read from
 the checkpoint or the ONNX file.
 
 The detector runs on PyTorch (:meth:`Predictor.from_checkpoint`) or on ONNX
-Runtime (:meth:`Predictor.from_onnx`, no torch needed; see ``rgbdman.export``).
+Runtime (:meth:`Predictor.from_onnx`, no torch needed; see ``rgbdman.deploy.export``).
 """
 
 from __future__ import annotations
@@ -52,14 +52,14 @@ from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
 from rgbdman.dataset import encode_depth, metres_to_depth_mm
+from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
+from rgbdman.deploy.positions import background_plane as background_plane
+from rgbdman.deploy.positions import box_pixels as box_pixels
+from rgbdman.deploy.positions import near_group as near_group
 from rgbdman.depth_fill import fill_depth
 from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
-from rgbdman.positions import NAN3, Point3, part_position, to_robot_frame
-from rgbdman.positions import background_plane as background_plane
-from rgbdman.positions import box_pixels as box_pixels
-from rgbdman.positions import near_group as near_group
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 
 #: A detector backend: ``(C, H, W)`` float32 image in 0..1 -> boxes ``(N, 4)``, labels ``(N,)``, scores ``(N,)``.
@@ -127,7 +127,7 @@ class PredictorMetadata:
     ``metadata_props`` (:func:`metadata_to_strings`, :func:`metadata_from_strings`).
     :meth:`to_dict` gives its JSON-ready dict (lists, not tuples), the dict
     :meth:`from_dict` reads and :meth:`Predictor.from_model` and
-    :func:`rgbdman.export.export_model` also take. The values are checked when it is
+    :func:`rgbdman.deploy.export.export_model` also take. The values are checked when it is
     made (``ValueError``; :meth:`from_dict` and :meth:`from_checkpoint` raise a
     :class:`~rgbdman.errors.DataError` naming the source).
 

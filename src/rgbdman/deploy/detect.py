@@ -7,7 +7,7 @@ belongs to the image before it).
 
 Outputs in ``OUT/``::
 
-    detections.json           one record per image (schema: rgbdman/detections.schema.json)
+    detections.json           one record per image (schema: rgbdman/deploy/detections.schema.json)
     overlays/<stem>.png       the image with boxes, class, score and the 3D position (camera frame, m)
 """
 
@@ -27,8 +27,8 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
+from rgbdman.deploy.predictor import Detection, Predictor
 from rgbdman.files import DataError, PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
-from rgbdman.predictor import Detection, Predictor
 from rgbdman.projection import check_rigid
 
 SCHEMA_ID = "rgbdman.detections/1"
@@ -36,7 +36,7 @@ SCHEMA_ID = "rgbdman.detections/1"
 
 def detections_schema() -> dict[str, Any]:
     """The JSON Schema of ``detections.json`` (shipped with the package)."""
-    text = resources.files("rgbdman").joinpath("detections.schema.json").read_text(encoding="utf-8")
+    text = resources.files("rgbdman.deploy").joinpath("detections.schema.json").read_text(encoding="utf-8")
     schema: dict[str, Any] = json.loads(text)
     return schema
 

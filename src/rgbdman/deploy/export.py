@@ -9,8 +9,8 @@ The exported graph takes one image and returns its detections::
 
 The normalisation (the dataset's mean/std) and the resize are inside the graph,
 as they are inside the PyTorch model. The file's ``metadata_props`` carry what
-:class:`rgbdman.predictor.Predictor` needs besides (its
-:class:`~rgbdman.predictor.PredictorMetadata`: modality, classes, depth range,
+:class:`rgbdman.deploy.predictor.Predictor` needs besides (its
+:class:`~rgbdman.deploy.predictor.PredictorMetadata`: modality, classes, depth range,
 image size, depth fill), so ``Predictor.from_onnx`` runs with onnxruntime alone.
 
 The export uses PyTorch's TorchScript-based exporter (opset 17), the path
@@ -52,8 +52,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from rgbdman.deploy.predictor import Backend, PredictorMetadata, as_metadata, metadata_to_strings, onnx_backend
 from rgbdman.files import DataError, PathLike
-from rgbdman.predictor import Backend, PredictorMetadata, as_metadata, metadata_to_strings, onnx_backend
 from rgbdman.training import load_checkpoint
 
 OPSET = 17
@@ -220,8 +220,8 @@ def export_model(
 ) -> ParityReport:
     """:func:`export_onnx` for a torchvision Faster R-CNN in memory.
 
-    ``meta`` is a :class:`~rgbdman.predictor.PredictorMetadata` (or its dict, as
-    :func:`rgbdman.predictor.checkpoint_metadata` gives) with ``image_size_px`` set:
+    ``meta`` is a :class:`~rgbdman.deploy.predictor.PredictorMetadata` (or its dict, as
+    :func:`rgbdman.deploy.predictor.checkpoint_metadata` gives) with ``image_size_px`` set:
     the graph's input size, and the file's ``metadata_props``.
     """
     metadata = as_metadata(meta, source="meta")
