@@ -108,6 +108,12 @@ def test_train_writes_the_run_folder(tiny_dataset: Path, tmp_path: Path) -> None
     assert len(config["image_mean"]) == 4
     # a second identical command trains nothing; other settings into the same folder are refused
     assert train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False) == metrics
+    assert config["processes"] == 1 and config["strategy"] == "SingleDeviceStrategy"
+    older = {**config, "config": {k: v for k, v in config["config"].items() if k not in ("fusion", "mid_fusion")}}
+    (run / "config.json").write_text(json.dumps(older))  # a run made before those settings existed
+    assert train(tiny_dataset, run, TINY.replace(modality="rgbd"), progress=False) == metrics
+    with pytest.raises(DataError, match="other settings"):
+        train(tiny_dataset, run, TINY.replace(modality="rgbd", fusion="mid"), progress=False)
     with pytest.raises(DataError, match="other settings"):
         train(tiny_dataset, run, TINY.replace(modality="rgb"), progress=False)
     # evaluate again on val; a dataset with other classes is refused
@@ -267,3 +273,23 @@ def test_sigterm_stops_rgbdman_train_with_143_and_its_resume_command_finishes(
     assert [r["epoch"] for r in read_metrics_csv(run / "metrics.csv")] == ["0", "1", "2", "3"]
     assert (run / "test_metrics.json").is_file() and (run / "test_predictions.json").is_file()
     assert not list(run.rglob(".*.tmp"))
+
+
+def test_ddp_validation_is_scored_on_the_whole_split_once_per_image(monkeypatch) -> None:
+    """Two processes' shards (DistributedSampler pads them with a repeated image) gathered into the split."""
+    import torch.distributed as dist
+
+    from rgbdman.training import gather_validation
+
+    def pair(image_id: int) -> tuple[dict, dict]:
+        return {"scores": torch.tensor([0.5])}, {"image_id": image_id, "boxes": torch.zeros((0, 4))}
+
+    shards = [[pair(4), pair(0), pair(2)], [pair(1), pair(3), pair(4)]]  # image 4 on both ranks (padding)
+
+    def all_gather_object(out: list, obj: list) -> None:
+        out[:] = shards
+
+    monkeypatch.setattr(dist, "all_gather_object", all_gather_object)
+    merged = gather_validation(shards[0], world_size=2)
+    assert [t["image_id"] for _, t in merged] == [0, 1, 2, 3, 4]
+    assert [t["image_id"] for _, t in gather_validation(shards[1], world_size=1)] == [1, 3, 4]

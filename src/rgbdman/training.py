@@ -149,14 +149,14 @@ class DetectorModule(L.LightningModule):
     def validation_step(self, batch: Any, batch_idx: int) -> None:
         images, targets = batch
         for p, t in zip(self.model(images), targets, strict=True):
-            self._val.append(
-                ({k: v.cpu() for k, v in p.items()}, {"boxes": t["boxes"].cpu(), "labels": t["labels"].cpu()})
-            )
+            target = {"boxes": t["boxes"].cpu(), "labels": t["labels"].cpu(), "image_id": int(t["image_id"])}
+            self._val.append(({k: v.cpu() for k, v in p.items()}, target))
 
     def on_validation_epoch_end(self) -> None:
-        if not self._val:
+        pairs = gather_validation(self._val, self.trainer.world_size)
+        if not pairs:
             return
-        preds, targets = zip(*self._val, strict=True)
+        preds, targets = zip(*pairs, strict=True)
         m = detection_metrics(preds, targets, class_names=self.classes, score_threshold=self.cfg.score_threshold)
         self._val.clear()
         self.log("val_map_50", m["map_50"], prog_bar=True, sync_dist=True)
@@ -550,6 +550,28 @@ def check_compatible(module: DetectorModule, manifest: DatasetManifest | Mapping
 WARMUP_MAX_FRACTION = 0.25
 
 
+def gather_validation(pairs: Sequence[tuple[Any, Any]], world_size: int) -> list[tuple[Any, Any]]:
+    """Every process's ``(prediction, target)`` pairs of the validation split, once each, in image-id order.
+
+    With DDP each process scores its shard of the split (``DistributedSampler`` pads the shards
+    to equal length with repeated images); the metrics must be those of the whole split, not a
+    mean of per-shard metrics. So the pairs are gathered (``all_gather_object``), an image seen
+    twice is kept once (by the target's ``image_id``), and every process then computes the same
+    metrics. One process: ``pairs`` as they are, in image-id order.
+    """
+    gathered: list[Any] = [list(pairs)]
+    if world_size > 1:
+        import torch.distributed as dist
+
+        gathered = [None] * world_size
+        dist.all_gather_object(gathered, list(pairs))
+    by_id: dict[int, tuple[Any, Any]] = {}
+    for rank_pairs in gathered:
+        for p, t in rank_pairs:
+            by_id.setdefault(int(t["image_id"]), (p, t))
+    return [by_id[k] for k in sorted(by_id)]
+
+
 def steps_per_epoch(n_images: int, config: TrainConfig, world_size: int = 1) -> int:
     """Optimiser steps an epoch: batches of ``batch_size`` per device (the last one partial), then the limit."""
     batches = math.ceil(math.ceil(n_images / max(world_size, 1)) / config.batch_size)
@@ -625,7 +647,9 @@ def train(
     last = run / "last.ckpt"
     if cfg_path.exists():
         old = read_json(cfg_path)
-        if old.get("config") != record["config"] or old.get("dataset_fingerprint") != record["dataset_fingerprint"]:
+        # a setting added since the run was made reads as its default (what the run did without it)
+        old_config = {**json.loads(json.dumps(dataclasses.asdict(TrainConfig()))), **(old.get("config") or {})}
+        if old_config != record["config"] or old.get("dataset_fingerprint") != record["dataset_fingerprint"]:
             raise DataError(run, "holds a run with other settings or another dataset; use another --out")
         if not resume and (run / "test_metrics.json").exists():
             return dict(json.loads((run / "test_metrics.json").read_text()))
@@ -677,7 +701,13 @@ def _train(
     trainer = _new_trainer(config, run, accelerator, devices, [stopper, *callbacks], progress)
     steps = steps_per_epoch(len(train_ds), config, trainer.world_size)
     module.warmup_steps = effective_warmup_steps(config, steps)
-    record = {**record, "steps_per_epoch": steps, "warmup_steps_effective": module.warmup_steps}
+    record = {
+        **record,
+        "steps_per_epoch": steps,
+        "warmup_steps_effective": module.warmup_steps,
+        "processes": trainer.world_size,
+        "strategy": type(trainer.strategy).__name__,  # DDPStrategy with --devices N > 1
+    }
     atomic_write_json(run / "config.json", record)
     if config.warmup_steps and trainer.global_rank == 0:
         _print_warmup(config, module.warmup_steps, steps)
