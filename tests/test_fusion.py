@@ -174,3 +174,84 @@ def test_mid_fusion_settings_are_checked() -> None:
         PRESETS["cpu"].replace(modality="rgb", fusion="mid")
     with pytest.raises(ConfigError, match="mid_fusion must be one of"):
         PRESETS["cpu"].replace(mid_fusion="mean")
+
+
+@pytest.fixture(scope="module")
+def rgb_and_depth_runs(tmp_path_factory) -> tuple[Path, Path, Path, Path]:
+    """The tiny capture, and an rgb and a depth run of one short epoch on it (their checkpoints' weights)."""
+    from rgbdman.training import PRESETS, train
+
+    root = tmp_path_factory.mktemp("late")
+    capture = write_tiny_capture(root / "capture", n_images=10)
+    build_dataset(capture, root / "dataset", seed=0, progress=False)
+    tiny = PRESETS["cpu"].replace(min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=0,
+                                  max_epochs=1, limit_train_batches=2)  # fmt: skip
+    for m in ("rgb", "depth"):
+        train(root / "dataset", root / m, tiny.replace(modality=m), progress=False, accelerator="cpu")
+    return capture, root / "dataset", root / "rgb" / "best.ckpt", root / "depth" / "best.ckpt"
+
+
+def test_late_fusion_predictor_fuses_the_two_models_detections(rgb_and_depth_runs) -> None:
+    from rgbdman.capture import read_cloud
+    from rgbdman.deploy.predictor import Predictor
+    from rgbdman.files import read_rgb
+
+    capture, _, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
+    cal = capture / "calibration.json"
+    params = LateFusionParams(weights=(2.0, 1.0), iou_threshold=0.5)
+    late = Predictor.from_late_fusion(rgb_ckpt, depth_ckpt, calibration=cal, params=params, score_threshold=0.0)
+    assert late.modality == "rgbd"
+    a = Predictor.from_checkpoint(rgb_ckpt, calibration=cal, score_threshold=0.0)
+    d = Predictor.from_checkpoint(depth_ckpt, calibration=cal, score_threshold=0.0)
+    rgb, cloud = read_rgb(capture / "images" / "scene_003.png"), read_cloud(capture / "clouds" / "scene_003.npy")[0]
+    da, dd = a.predict(rgb, cloud=cloud), d.predict(rgb, cloud=cloud)
+    assert da or dd, "the short training gives some boxes above score 0.05"
+    boxes, scores, labels = weighted_boxes_fusion(
+        [np.array([x.box_px for x in det]).reshape(-1, 4) for det in (da, dd)],
+        [np.array([x.score for x in det]) for det in (da, dd)],
+        [np.array([x.class_id for x in det], dtype=np.int64) for det in (da, dd)],
+        params,
+    )
+    fused = late.predict(rgb, cloud=cloud)
+    assert len(fused) == len(boxes)
+    np.testing.assert_allclose([x.box_px for x in fused], boxes.reshape(-1, 4), atol=1e-3)
+    np.testing.assert_allclose([x.score for x in fused], scores, atol=1e-5)
+    assert [x.class_id for x in fused] == labels.tolist()
+
+
+def test_late_fusion_predictor_refuses_models_of_other_datasets(rgb_and_depth_runs, tmp_path: Path) -> None:
+    import shutil
+
+    from rgbdman.deploy.predictor import Predictor
+    from rgbdman.errors import DataError
+    from rgbdman.training import CHECKPOINT_RECORD, checkpoint_record, read_checkpoint
+
+    capture, _, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
+    cal = capture / "calibration.json"
+    with pytest.raises(DataError, match="is a depth model; late fusion takes an rgb and a depth model"):
+        Predictor.from_late_fusion(depth_ckpt, depth_ckpt, calibration=cal)
+    # a depth model whose classes differ (another dataset): rebuilt from the checkpoint's file, renamed
+    import torch
+
+    other = tmp_path / "other.ckpt"
+    shutil.copy(depth_ckpt, other)
+    ckpt = torch.load(other, map_location="cpu", weights_only=True)
+    assert read_checkpoint(depth_ckpt)  # readable before the edit
+    ckpt["hyper_parameters"]["classes"] = ["large_gear", *ckpt["hyper_parameters"]["classes"][1:]]
+    ckpt[CHECKPOINT_RECORD] = checkpoint_record(ckpt)  # a consistent file of another dataset
+    torch.save(ckpt, other)
+    with pytest.raises(DataError, match=r"other\.ckpt: was trained with classes"):
+        Predictor.from_late_fusion(rgb_ckpt, other, calibration=cal)
+
+
+def test_detect_runs_late_fusion_from_the_command_line(rgb_and_depth_runs, tmp_path: Path, capsys) -> None:
+    from rgbdman.cli import main
+
+    capture, _, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
+    out = tmp_path / "det"
+    argv = ["detect", "--late-fusion", str(rgb_ckpt), str(depth_ckpt), str(capture), "--out", str(out),
+            "--no-overlays", "--quiet", "--score-threshold", "0.0"]  # fmt: skip
+    assert main(argv) == 2 and "--late-fusion needs --calibration" in capsys.readouterr().err
+    assert main([*argv, "--calibration", str(capture / "calibration.json")]) == 0
+    doc = json.loads((out / "detections.json").read_text())
+    assert doc["model"].startswith("late fusion of ") and len(doc["images"]) == 10

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman import __version__
-from rgbdman.errors import DataError, RgbdmanError
+from rgbdman.errors import ConfigError, DataError, RgbdmanError
 from rgbdman.files import atomic_write_json, read_json
 
 Handler = Callable[[argparse.Namespace], int]
@@ -286,9 +286,26 @@ def _load_predictor(args: argparse.Namespace) -> Any:
     from rgbdman.deploy.detect import load_predictor, read_transform
 
     T = read_transform(args.robot_transform) if args.robot_transform else None
+    if args.late_fusion is not None:
+        from rgbdman.deploy.predictor import Predictor
+
+        if args.calibration is None:
+            raise ConfigError("--late-fusion needs --calibration (the depth model's cloud is projected through it)")
+        rgb_model, depth_model = args.late_fusion
+        return Predictor.from_late_fusion(
+            rgb_model, depth_model, calibration=args.calibration, params=args.fusion_params,
+            score_threshold=args.score_threshold, T_robot_from_cam=T,
+        )  # fmt: skip
     return load_predictor(
         args.checkpoint, calibration=args.calibration, score_threshold=args.score_threshold, T_robot_from_cam=T
     )
+
+
+def _model_name(args: argparse.Namespace, *, short: bool = False) -> str:
+    """The model as detections.json (path) and /health (``short``: file names) name it."""
+    paths = [args.checkpoint] if args.late_fusion is None else list(args.late_fusion)
+    names = [Path(p).name if short else str(p) for p in paths]
+    return names[0] if len(names) == 1 else f"late fusion of {names[0]} + {names[1]}"
 
 
 def _detect(args: argparse.Namespace) -> int:
@@ -299,7 +316,7 @@ def _detect(args: argparse.Namespace) -> int:
         predictor,
         args.inputs,
         args.out,
-        model=args.checkpoint,
+        model=_model_name(args),
         calibration=args.calibration,
         overlays=not args.no_overlays,
         progress=not args.quiet,
@@ -334,7 +351,7 @@ def _serve(args: argparse.Namespace) -> int:
         predictor,
         host=args.host,
         port=args.port,
-        model_name=Path(args.checkpoint).name,
+        model_name=_model_name(args, short=True),
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),
         token=token,
     )
@@ -378,7 +395,18 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _add_model_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", type=Path, required=True, help="best.ckpt of rgbdman train, or an exported .onnx")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", type=Path, help="best.ckpt of rgbdman train, or an exported .onnx")
+    which.add_argument(
+        "--late-fusion",
+        type=Path,
+        nargs=2,
+        metavar=("RGB_MODEL", "DEPTH_MODEL"),
+        help="late fusion: an rgb and a depth model (.ckpt or .onnx), their detections fused (rgbdman.fusion)",
+    )
+    p.add_argument(
+        "--fusion-params", type=Path, help="with --late-fusion: an experiment's late_fusion.json (tuned weights, IoU)"
+    )
     p.add_argument("--calibration", type=Path, help="calibration.json (needed for clouds and depth models)")
     p.add_argument("--score-threshold", type=float, default=0.5, help="drop detections below it (default 0.5)")
     p.add_argument(

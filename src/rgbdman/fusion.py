@@ -2,7 +2,7 @@
 
 The paper fuses early: RGB and depth stacked into one 4-channel input (``modality="rgbd"``).
 
-**Mid fusion** (:class:`MidFusionBackbone`, ``rgbdman train --modality rgbd --fusion mid``,
+**Mid fusion** (:class:`rgbdman.backbones.MidFusionBackbone`, ``rgbdman train --modality rgbd --fusion mid``,
 the experiment variant ``rgbd_mid``): two backbone bodies of the same family, one for RGB (3
 channels) and one for depth (1 channel); their feature maps are fused at every FPN input level
 by ``--mid-fusion concat`` (concatenation, then a 1x1 convolution back to the level's width),
@@ -25,24 +25,20 @@ it against results worked out by hand.
 
 The weights and the IoU threshold are tuned on the **validation** split only
 (:func:`tune_late_fusion`: a small grid, the best val mAP@0.5), then applied to the test split.
-Boxes are ``[x1, y1, x2, y2]`` pixels, as torchvision's detectors give them.
+Boxes are ``[x1, y1, x2, y2]`` pixels, as torchvision's detectors give them. This module is
+numpy only (no torch): the ONNX Runtime Predictor fuses with it.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
-from torch import nn
-from torchvision.models._utils import IntermediateLayerGetter
-from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
-from rgbdman.config import FUSIONS, MID_FUSION_MODES  # noqa: F401 (FUSIONS: re-exported)
+from rgbdman.config import FUSIONS, MID_FUSION_MODES  # noqa: F401 (re-exported)
 
 #: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
 WEIGHT_GRID = ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0), (3.0, 1.0), (1.0, 3.0))
@@ -194,65 +190,3 @@ def tune_late_fusion(
                 best = (m, params)
     assert best is not None, "empty grid"
     return best[1], tried
-
-
-class MidFusionBackbone(nn.Module):
-    """Two bodies, RGB (3 channels) and depth (1 channel), fused at every FPN input level; one FPN.
-
-    Like torchvision's ``BackboneWithFPN`` (``FasterRCNN`` reads ``out_channels``).
-
-    Args:
-        rgb_net, depth_net: two networks of one family (e.g. torchvision ResNets) whose first
-            convolutions take 3 and 1 channels.
-        return_layers: ``{module name: map name}`` of the maps fed to the FPN (as ``BackboneWithFPN``).
-        in_channels_list: channels of those maps, finest first.
-        fpn_channels: ``F``, the width of every output map.
-        mode: ``"concat"`` (concatenation + 1x1 conv ``2C -> C``), ``"sum"`` or ``"max"``.
-
-    Shapes: ``(N, 4, H, W)`` (R, G, B, D, normalised; channels 0-2 feed ``body``, channel 3
-    ``depth_body``) -> the FPN's maps ``{name: (N, F, h, w)}`` plus ``"pool"``.
-
-    Example:
-        >>> from torchvision.models import resnet18
-        >>> nets = resnet18(), resnet18()
-        >>> nets[1].conv1 = nn.Conv2d(1, 64, 7, 2, 3, bias=False)
-        >>> b = MidFusionBackbone(*nets, {"layer1": "0", "layer2": "1"}, [64, 128], 32, "concat")
-        >>> {k: tuple(v.shape) for k, v in b(torch.zeros(2, 4, 64, 96)).items()}
-        {'0': (2, 32, 16, 24), '1': (2, 32, 8, 12), 'pool': (2, 32, 4, 6)}
-    """
-
-    def __init__(
-        self,
-        rgb_net: nn.Module,
-        depth_net: nn.Module,
-        return_layers: dict[str, str],
-        in_channels_list: Sequence[int],
-        fpn_channels: int,
-        mode: str,
-    ) -> None:
-        super().__init__()
-        if mode not in MID_FUSION_MODES:
-            raise ValueError(f"mid fusion must be one of {list(MID_FUSION_MODES)}, got {mode!r}")
-        self.body = IntermediateLayerGetter(rgb_net, return_layers=dict(return_layers))
-        self.depth_body = IntermediateLayerGetter(depth_net, return_layers=dict(return_layers))
-        self.mode = mode
-        self.fuse = nn.ModuleList(
-            [nn.Conv2d(2 * c, c, kernel_size=1) for c in in_channels_list] if mode == "concat" else []
-        )
-        self.fpn = FeaturePyramidNetwork(list(in_channels_list), fpn_channels, extra_blocks=LastLevelMaxPool())
-        self.out_channels = fpn_channels
-
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        if x.shape[1] != 4:
-            raise ValueError(f"mid fusion takes (N, 4, H, W) RGB-D images, got {tuple(x.shape)}")
-        rgb, depth = self.body(x[:, :3]), self.depth_body(x[:, 3:4])
-        fused: OrderedDict[str, torch.Tensor] = OrderedDict()
-        for i, (name, a) in enumerate(rgb.items()):
-            b = depth[name]
-            if self.mode == "concat":
-                fused[name] = self.fuse[i](torch.cat([a, b], dim=1))
-            elif self.mode == "sum":
-                fused[name] = a + b
-            else:
-                fused[name] = torch.maximum(a, b)
-        return self.fpn(fused)

@@ -39,9 +39,14 @@ from torchvision.models.detection.backbone_utils import BackboneWithFPN, mobilen
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from rgbdman.backbones import BN_EPS, EFFICIENTNET_LITE_NAMES, efficientnet_lite_fpn, pretrained_weights_path
+from rgbdman.backbones import (
+    BN_EPS,
+    EFFICIENTNET_LITE_NAMES,
+    MidFusionBackbone,
+    efficientnet_lite_fpn,
+    pretrained_weights_path,
+)
 from rgbdman.errors import ConfigError
-from rgbdman.fusion import MidFusionBackbone
 from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
 BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
@@ -119,7 +124,7 @@ def build_model(
             rebuilt to load a trained checkpoint needs ``pretrained=False`` (and no wheel).
         fusion: "early" (one body takes the 4-channel input: the paper's) or "mid" (rgbd with a
             ResNet only: an RGB body and a depth body whose maps ``mid_fusion`` merges before the
-            FPN, :class:`rgbdman.fusion.MidFusionBackbone`). A seeded mid-fusion model's RGB body
+            FPN, :class:`rgbdman.backbones.MidFusionBackbone`). A seeded mid-fusion model's RGB body
             starts as the rgb model's and its depth body as the depth model's.
         mid_fusion: "concat" (+ a 1x1 conv), "sum" or "max".
 

@@ -360,16 +360,8 @@ class Predictor:
         ``modality``, ``classes``, ``depth_range_m`` and ``image_size_px`` (None when
         unknown), ``depth_fill`` optional. A bad ``meta`` is a DataError naming ``source``.
         """
-        import torch
-
         metadata = as_metadata(meta, source=source)
-        model = model.to(device).eval()
-
-        def backend(image: NDArray[np.float32]) -> Any:
-            with torch.inference_mode():
-                out = model([torch.from_numpy(image).to(device)])[0]
-            return out["boxes"].cpu().numpy(), out["labels"].cpu().numpy(), out["scores"].cpu().numpy()
-
+        backend = torch_backend(model, device=device)
         return cls._make(backend, metadata, calibration, score_threshold, T_robot_from_cam, source=source)
 
     @classmethod
@@ -386,6 +378,56 @@ class Predictor:
         backend, props = onnx_backend(path, providers=providers)
         meta = PredictorMetadata.from_dict(props, source=path)
         return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path)
+
+    @classmethod
+    def from_late_fusion(
+        cls,
+        rgb_model: PathLike,
+        depth_model: PathLike,
+        *,
+        calibration: Calibration | PathLike,
+        params: Any = None,
+        score_threshold: float = 0.5,
+        T_robot_from_cam: NDArray[np.floating] | None = None,
+        device: str = "cpu",
+    ) -> Predictor:
+        """Late fusion (``rgbd_late``): an rgb and a depth model, their detections fused per frame.
+
+        Each path is a ``.ckpt`` (PyTorch) or an ``.onnx`` of ``rgbdman export``. The fusion is
+        :func:`rgbdman.fusion.weighted_boxes_fusion` with ``params`` (a
+        :class:`~rgbdman.fusion.LateFusionParams`, or an experiment's ``late_fusion.json`` path;
+        default: equal weights, IoU 0.55). The Predictor then takes RGB and a cloud or depth, as
+        an rgbd model does.
+
+        Raises:
+            DataError: naming the file: not an rgb (resp. depth) model, or the two were trained on
+                other classes, image sizes or depth encodings (different datasets or calibrations).
+        """
+        from rgbdman.fusion import LateFusionParams, weighted_boxes_fusion
+
+        fusion = _late_fusion_params(params) if not isinstance(params, LateFusionParams) else params
+        (rgb_backend, rgb_meta), (depth_backend, depth_meta) = (
+            _backend_of(p, device=device) for p in (rgb_model, depth_model)
+        )
+        for path, meta, want in ((rgb_model, rgb_meta, "rgb"), (depth_model, depth_meta, "depth")):
+            if meta.modality != want:
+                raise DataError(path, f"is a {meta.modality} model; late fusion takes an rgb and a depth model")
+        for what in ("classes", "image_size_px", "depth_range_m", "depth_fill"):
+            a, b = getattr(rgb_meta, what), getattr(depth_meta, what)
+            if a is not None and b is not None and a != b:
+                raise DataError(depth_model, f"was trained with {what} {b}, the rgb model with {a}: not one dataset")
+
+        def backend(image: NDArray[np.float32]) -> Any:
+            ab, al, ascore = rgb_backend(np.ascontiguousarray(image[:3]))
+            db, dl, dscore = depth_backend(np.ascontiguousarray(image[3:]))
+            boxes, scores, labels = weighted_boxes_fusion([ab, db], [ascore, dscore], [al, dl], fusion)
+            return boxes.astype(np.float32), labels, scores.astype(np.float32)
+
+        meta = PredictorMetadata(
+            "rgbd", rgb_meta.classes, depth_range_m=depth_meta.depth_range_m,
+            image_size_px=rgb_meta.image_size_px or depth_meta.image_size_px, depth_fill=depth_meta.depth_fill,
+        )  # fmt: skip
+        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=depth_model)
 
     @classmethod
     def _make(
@@ -544,6 +586,46 @@ class Predictor:
         if self.calibration is None:
             raise InputError(None, "this Predictor has no calibration: a cloud or depth cannot be used")
         return self.calibration
+
+
+def _backend_of(path: PathLike, *, device: str) -> tuple[Backend, PredictorMetadata]:
+    """The backend and metadata of a ``.ckpt`` (PyTorch on ``device``) or ``.onnx`` (ONNX Runtime) model."""
+    if Path(path).suffix == ".onnx":
+        backend, props = onnx_backend(path)
+        return backend, PredictorMetadata.from_dict(props, source=path)
+    from rgbdman.training import load_checkpoint
+
+    module = load_checkpoint(path)
+    return torch_backend(module.model, device=device), PredictorMetadata.from_checkpoint(module, source=path)
+
+
+def torch_backend(model: Any, *, device: str = "cpu") -> Backend:
+    """A torchvision detection model on ``device`` as a Backend: ``(C, H, W)`` float32 0..1 -> boxes, labels, scores."""
+    import torch
+
+    model = model.to(device).eval()
+
+    def backend(image: NDArray[np.float32]) -> Any:
+        with torch.inference_mode():
+            out = model([torch.from_numpy(image).to(device)])[0]
+        return out["boxes"].cpu().numpy(), out["labels"].cpu().numpy(), out["scores"].cpu().numpy()
+
+    return backend
+
+
+def _late_fusion_params(params: Any) -> Any:
+    """:class:`~rgbdman.fusion.LateFusionParams` of None (the defaults) or an experiment's ``late_fusion.json``."""
+    from rgbdman.files import read_json
+    from rgbdman.fusion import LateFusionParams
+
+    if params is None:
+        return LateFusionParams()
+    data = read_json(params)
+    try:
+        p = data["params"]
+        return LateFusionParams(weights=tuple(p["weights"]), iou_threshold=float(p["iou_threshold"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(params, f"is not a late_fusion.json ({e})") from None
 
 
 def checkpoint_metadata(
