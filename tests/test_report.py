@@ -226,3 +226,27 @@ def test_compare_pairs_two_experiments_on_the_same_test_images(tmp_path: Path, c
     assert main(["compare", f"{tmp_path / 'exp_raw'}:rgbd"]) == 2, "an unpaired variant"
     assert main(["compare", f"{tmp_path / 'exp_raw'}:rgbx", f"{tmp_path / 'exp_raw'}:rgbd"]) == 2
     assert "MODALITY" in capsys.readouterr().err
+
+
+def test_report_lists_the_fusion_variants(tmp_path: Path) -> None:
+    """Mid and late fusion runs (late ones have no metrics.csv: nothing was trained) are tabled, charted and
+    compared; they have no paper values."""
+    exp = tmp_path / "exp"
+    _write_results(exp)
+    lines = [(exp / "results.jsonl").read_text()]
+    for m, base in (("rgbd_mid", 0.46), ("rgbd_late", 0.44)):
+        for seed in (0, 1, 2):
+            run = exp / "runs" / f"{m}_s{seed}"
+            run.mkdir(parents=True)
+            if m == "rgbd_mid":
+                (run / "metrics.csv").write_text("epoch,train_loss,val_map_50,val_mean_precision,lr,seconds\n"
+                                                 "0,2.0,0.2,0.2,0.001,10\n")  # fmt: skip
+            lines.append(json.dumps({"modality": m, "seed": seed, "map_50": base + seed / 100,
+                                     "mean_precision": base, "run_dir": str(run)}) + "\n")  # fmt: skip
+    (exp / "results.jsonl").write_text("".join(lines))
+    text = write_report(exp, bootstrap_samples=100).read_text()
+    assert "| RGB-D mid | 3 | 0.470 ± 0.010 |" in text and "| RGB-D late | 3 | 0.450 ± 0.010 |" in text
+    assert text.count("(not in the paper)") == 2
+    pairs = {(c["a"], c["b"]) for c in read_summary(exp)["comparisons"]}
+    assert {("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late")} <= pairs
+    assert "early fusion beats" in text or "cannot tell them apart" in text

@@ -330,7 +330,7 @@ def write_report(
             lines.append(
                 f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
                 f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
-                f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |"
+                + (f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |" if m in PAPER else "(not in the paper) |")
             )
     lines.append("")
     paper_pct = {"rgbd_vs_rgb": "+12.9 % / +11.8 %", "rgbd_vs_depth": "+78.4 % / +57.5 %"}
