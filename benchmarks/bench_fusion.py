@@ -84,9 +84,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-paper", action="store_true", help="skip the paper preset (ResNet-50 at 1280x800)")
+    ap.add_argument("--only-paper", action="store_true", help="only the paper preset")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    for preset in ("cpu",) if args.no_paper else ("cpu", "paper"):
+    presets = ("cpu",) if args.no_paper else ("paper",) if args.only_paper else ("cpu", "paper")
+    for preset in presets:
         r = bench(preset, args.repeats)
         w, h = SIZES[preset]
         print(
