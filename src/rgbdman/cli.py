@@ -181,15 +181,20 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_split_metrics(split: str, m: dict[str, Any]) -> None:
+    """The one-line summary of a split's metrics (``*_metrics.json``) that evaluate and evaluate-predictions print."""
+    print(
+        f"{split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
+        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
+    )
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from rgbdman.training import evaluate_run, evaluation_outputs
 
     where = {"split": args.split, "dataset_dir": args.dataset, "checkpoint": args.checkpoint, "out": args.out}
     m = evaluate_run(args.run, **where)
-    print(
-        f"{args.split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
-        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
-    )
+    _print_split_metrics(args.split, m)
     for name, ap in m["ap_50_per_class"].items():
         print(f"  {name:<22} AP@0.5 {ap:.3f}   precision {m['precision_per_class'].get(name, 0.0):.3f}")
     metrics_path, predictions_path = evaluation_outputs(args.run, **where)
@@ -265,10 +270,7 @@ def _evaluate_predictions(args: argparse.Namespace) -> int:
     from rgbdman.interchange import evaluate_predictions
 
     m = evaluate_predictions(args.dataset, args.predictions, split=args.split, score_threshold=args.score_threshold)
-    print(
-        f"{args.split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
-        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
-    )
+    _print_split_metrics(args.split, m)
     out = args.out or args.predictions.with_name(f"{args.predictions.stem}_metrics.json")
     atomic_write_json(out, m)
     print(f"metrics: {out}")
