@@ -71,6 +71,23 @@ def test_random_weights_export_when_the_graph_resizes(tmp_path: Path) -> None:
     assert again.ok and again.detections == 100 and again.max_box_diff_px < 0.01
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["concat", "max"])
+def test_mid_fusion_exports_as_one_onnx_model(tmp_path: Path, mode: str) -> None:
+    """The two-body model (rgbd_mid) is one graph: one 4-channel input, the same detections as PyTorch."""
+    model = tiny_model("rgbd", seed=2, fusion="mid", mid_fusion=mode)
+    report = export_model(model, meta("rgbd", 200, 125), tmp_path / "mid.onnx")
+    assert report.ok and report.detections > 0 and report.unmatched == 0
+    assert report.max_box_diff_px < 0.01 and report.max_score_diff < 1e-4
+    backend, _ = onnx_backend(tmp_path / "mid.onnx")
+    image = np.random.default_rng(3).random((4, 125, 200), dtype=np.float32)
+    boxes, _, scores = backend(image)
+    with torch.inference_mode():
+        want = model([torch.from_numpy(image)])[0]
+    assert len(boxes) == len(want["boxes"]) > 0
+    np.testing.assert_allclose(np.sort(scores), np.sort(want["scores"].numpy()), atol=1e-4)
+
+
 def _perturbed_export(pick: Callable[[Any], str], factor: float) -> Callable[..., Any]:
     """torch.onnx.export, then the initializer ``pick(model)`` names multiplied by ``factor``: a broken graph."""
     import onnx

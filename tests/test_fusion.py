@@ -255,3 +255,37 @@ def test_detect_runs_late_fusion_from_the_command_line(rgb_and_depth_runs, tmp_p
     assert main([*argv, "--calibration", str(capture / "calibration.json")]) == 0
     doc = json.loads((out / "detections.json").read_text())
     assert doc["model"].startswith("late fusion of ") and len(doc["images"]) == 10
+
+
+def test_serve_late_fusion_answers_as_the_late_fusion_predictor(rgb_and_depth_runs, tmp_path: Path) -> None:
+    """``rgbdman serve --late-fusion RGB DEPTH``: the service's predictor and name come from the two checkpoints."""
+    from fastapi.testclient import TestClient
+
+    from rgbdman.capture import read_cloud
+    from rgbdman.cli import _load_predictor, _model_name, _parser
+    from rgbdman.deploy.predictor import Predictor
+    from rgbdman.deploy.service import create_app
+    from rgbdman.files import read_rgb
+
+    capture, _, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
+    cal = capture / "calibration.json"
+    params = tmp_path / "late_fusion.json"
+    params.write_text(json.dumps({"params": {"weights": [2.0, 1.0], "iou_threshold": 0.5, "skip_score": 0.0}}))
+    parser, _ = _parser()
+    args = parser.parse_args(["serve", "--late-fusion", str(rgb_ckpt), str(depth_ckpt), "--calibration", str(cal),
+                              "--fusion-params", str(params), "--score-threshold", "0.0"])  # fmt: skip
+    app = create_app(_load_predictor(args), model_name=_model_name(args, short=True))
+    client = TestClient(app)
+    health = client.get("/health").json()
+    assert health["model"] == "late fusion of best.ckpt + best.ckpt" and health["modality"] == "rgbd"
+    stem = "scene_003"
+    files = {
+        "image": (f"{stem}.png", (capture / "images" / f"{stem}.png").read_bytes(), "image/png"),
+        "cloud": (f"{stem}.npy", (capture / "clouds" / f"{stem}.npy").read_bytes(), "application/octet-stream"),
+    }
+    r = client.post("/detect", files=files)
+    assert r.status_code == 200, r.text
+    late = Predictor.from_late_fusion(rgb_ckpt, depth_ckpt, calibration=cal, params=params, score_threshold=0.0)
+    rgb, cloud = read_rgb(capture / "images" / f"{stem}.png"), read_cloud(capture / "clouds" / f"{stem}.npy")[0]
+    want = [d.to_json() for d in late.predict(rgb, cloud=cloud)]
+    assert r.json()["images"][0]["detections"] == want

@@ -229,7 +229,7 @@ def _experiment(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from rgbdman.report import write_report
 
-    print(f"report: {write_report(args.exp)}")
+    print(f"report: {write_report(args.exp, latency_images=args.latency_images)}")
     return 0
 
 
@@ -591,6 +591,13 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
 
     p = sub.add_parser("report", help="write EXP/report.md and its figures from EXP/results.jsonl")
     p.add_argument("exp", type=Path)
+    p.add_argument(
+        "--latency-images",
+        type=int,
+        default=3,
+        metavar="N",
+        help="test images the cost table times each variant on (default 3; 0: no timing)",
+    )
     handlers["report"] = _report
 
     p = sub.add_parser(

@@ -62,6 +62,20 @@ class LateFusionParams:
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "weights": list(self.weights)}
 
+    @classmethod
+    def from_dict(cls, data: Any) -> LateFusionParams:
+        """The inverse of :meth:`to_dict` (``late_fusion.json``'s ``params``); KeyError, TypeError or ValueError
+        when ``data`` is not one.
+
+        >>> LateFusionParams.from_dict(LateFusionParams(weights=(2.0, 1.0)).to_dict()).weights
+        (2.0, 1.0)
+        """
+        return cls(
+            weights=tuple(float(w) for w in data["weights"]),  # type: ignore[arg-type]
+            iou_threshold=float(data["iou_threshold"]),
+            skip_score=float(data.get("skip_score", 0.0)),
+        )
+
 
 def _iou(box: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
     """IoU of one xyxy box with ``boxes [N, 4]``."""

@@ -5,10 +5,12 @@ Reads only result files (``results.jsonl``, each run's ``metrics.csv``,
 ``dataset.json`` and test annotations, and the capture's
 ``calibration_report.json``), so it can be rebuilt at any time. Writes::
 
-    EXP/summary.json          machine-readable: per variant its runs, mean and std; the paired comparisons
+    EXP/summary.json          machine-readable: per variant its runs, mean and std; the paired comparisons;
+                              ``costs``: parameters, ms / image, training s / epoch per variant (rgbdman.costs)
     EXP/report.md
     EXP/results_chart.png     mAP@0.5 and Mean Precision per modality, mean with std error bars
     EXP/training_curves.png   validation mAP@0.5 per epoch, one line per run
+    EXP/cost_scatter.png      test mAP@0.5 against inference ms / image, one point per variant
     EXP/qualitative.png       the same test scenes: ground truth, RGB, RGB-D, Depth detections
 
 Statistics: mean and sample standard deviation (n - 1) over seeds; the relative
@@ -30,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from rgbdman.costs import VariantCost, experiment_costs
 from rgbdman.experiments import read_results
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.stats import describe_variants, summarize_experiment
@@ -299,12 +302,18 @@ def _fmt(v: float | None, spec: str = ".3f") -> str:
 
 
 def write_report(
-    exp_dir: PathLike, *, qualitative_scenes: int = 3, bootstrap_samples: int = 1000, bootstrap_seed: int = 0
+    exp_dir: PathLike,
+    *,
+    qualitative_scenes: int = 3,
+    bootstrap_samples: int = 1000,
+    bootstrap_seed: int = 0,
+    latency_images: int = 3,
 ) -> Path:
     """Write ``summary.json``, ``report.md`` and the figures of an experiment; return the report's path.
 
     ``bootstrap_samples`` replicates of the paired bootstrap, drawn from ``bootstrap_seed``
-    (the same files give the same report).
+    (the same files give the same report). The cost table times each variant on
+    ``latency_images`` test images (0: no timing; :mod:`rgbdman.costs`).
     """
     exp = Path(exp_dir)
     records = read_results(exp)
@@ -313,26 +322,14 @@ def write_report(
     s = summarize(records)
     per = s["per_modality"]
     summary = summarize_experiment(records, samples=bootstrap_samples, rng_seed=bootstrap_seed)
+    costs = experiment_costs(records, latency_images=latency_images)
+    summary["costs"] = {v: c.to_dict() for v, c in costs.items()}
     atomic_write_json(exp / "summary.json", summary)
     results_chart(s, exp / "results_chart.png")
     training_curves(records, exp / "training_curves.png")
+    has_scatter = cost_scatter(s, costs, exp / "cost_scatter.png")
     has_qual = qualitative(records, exp / "qualitative.png", scenes=qualitative_scenes)
-    lines = ["# RGBD-Man experiment report", ""]
-    lines += [
-        "## Results (test split)",
-        "",
-        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |",
-        "| --- | --- | --- | --- | --- |",
-    ]
-    for m in ORDER:
-        if m in per:
-            p = per[m]
-            lines.append(
-                f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
-                f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
-                + (f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |" if m in PAPER else "(not in the paper) |")
-            )
-    lines.append("")
+    lines = ["# RGBD-Man experiment report", "", *_results_lines(per)]
     paper_pct = {"rgbd_vs_rgb": "+12.9 % / +11.8 %", "rgbd_vs_depth": "+78.4 % / +57.5 %"}
     for key, (a, b) in (("rgbd_vs_rgb", ("RGB-D", "RGB")), ("rgbd_vs_depth", ("RGB-D", "Depth"))):
         imp = s["improvement_pct"].get(key)
@@ -343,6 +340,7 @@ def write_report(
             )
     lines += _comparison_lines(summary)
     lines += ["", "![results](results_chart.png)", ""]
+    lines += _cost_lines(costs, per, summary["comparisons"], has_scatter)
     table = per_class_ap(records)
     if table:
         mods = [m for m in ORDER if m in per]
@@ -379,6 +377,103 @@ def write_report(
     path = exp / "report.md"
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return path
+
+
+def _results_lines(per: dict[str, Any]) -> list[str]:
+    """The results table: mean and std over seeds per variant, beside the paper's figures."""
+    lines = [
+        "## Results (test split)",
+        "",
+        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for m in ORDER:
+        if m in per:
+            p = per[m]
+            lines.append(
+                f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
+                f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
+                + (f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |" if m in PAPER else "(not in the paper) |")
+            )
+    return [*lines, ""]
+
+
+def _vs_rgb(comparisons: Sequence[dict[str, Any]], variant: str, metric: str) -> str:
+    """``+0.023 [-0.001, +0.049]``: the paired difference to rgb and its 95 % CI, or "-"."""
+    for c in comparisons:
+        if c["a"] == variant and c["b"] == "rgb" and c["metric"] == metric:
+            ci = c["ci95"]
+            return f"{c['diff']:+.3f}" + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
+    return "-"
+
+
+def _cost_lines(
+    costs: dict[str, VariantCost], per: dict[str, Any], comparisons: Sequence[dict[str, Any]], scatter: bool
+) -> list[str]:
+    """The cost table (rgbdman.costs) with each variant's accuracy and its paired difference to rgb."""
+    if not costs:
+        return []
+    threads = _torch_threads()
+    lines = [
+        "## Cost and accuracy",
+        "",
+        "| variant | parameters (M) | ms / image | vs RGB | training s / epoch | mAP@0.5 | Mean Precision "
+        "| mAP@0.5 - RGB [95 % CI] | MP - RGB [95 % CI] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for m in ORDER:
+        if m in costs and m in per:
+            c = costs[m]
+            lines.append(
+                f"| {LABEL[m]} | {_fmt(None if c.parameters is None else c.parameters / 1e6, '.1f')} | "
+                f"{_fmt(c.ms_per_image, '.0f')} | {_fmt(c.ms_vs_rgb, '.2f')}{'x' if c.ms_vs_rgb else ''} | "
+                f"{_fmt(c.train_s_per_epoch, '.0f')} | {per[m]['map_50']['mean']:.3f} | "
+                f"{per[m]['mean_precision']['mean']:.3f} | {_vs_rgb(comparisons, m, 'map_50')} | "
+                f"{_vs_rgb(comparisons, m, 'mean_precision')} |"
+            )
+    lines += [
+        "",
+        "Parameters and ms / image from each variant's lowest seed's best.ckpt: the median of interleaved "
+        f"forward passes on the first test images at the run's input size, this machine's CPU, {threads} torch "
+        "threads (late fusion: both detectors plus the box fusion). Training s / epoch: the median epoch "
+        "(training and validation) over the seeds' metrics.csv, as measured while the runs trained; late "
+        "fusion shows rgb's plus depth's. The ratios carry over to other machines better than the ms do.",
+        "",
+    ]
+    return [*lines, "![cost and accuracy](cost_scatter.png)", ""] if scatter else lines
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def cost_scatter(summary: dict[str, Any], costs: dict[str, VariantCost], path: Path) -> bool:
+    """mAP@0.5 (mean, std bars) against ms / image, one point per variant; False (nothing drawn) without timings."""
+    per = summary["per_modality"]
+    mods = [m for m in ORDER if m in per and m in costs and costs[m].ms_per_image is not None]
+    if not mods:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.8), dpi=100)
+    for m in mods:
+        x, y, sd = costs[m].ms_per_image or 0.0, per[m]["map_50"]["mean"], per[m]["map_50"]["std"]
+        ax.errorbar([x], [y], yerr=[sd], fmt="o", ms=9, capsize=6, color=COLOUR[m], label=LABEL[m], alpha=0.85)
+    ax.set_xlabel("inference ms / image (this machine, median)", fontsize=11)
+    ax.set_ylabel("test mAP@0.5 (mean ± std over seeds)", fontsize=11)
+    ax.set_xlim(0, 1.2 * max(costs[m].ms_per_image or 0.0 for m in mods))
+    ax.set_ylim(0, 1.0)
+    ax.set_title("Accuracy against latency per fusion design", fontsize=12)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    return True
 
 
 def _comparison_lines(summary: dict[str, Any]) -> list[str]:

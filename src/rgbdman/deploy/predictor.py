@@ -622,9 +622,8 @@ def _late_fusion_params(params: Any) -> Any:
         return LateFusionParams()
     data = read_json(params)
     try:
-        p = data["params"]
-        return LateFusionParams(weights=tuple(p["weights"]), iou_threshold=float(p["iou_threshold"]))
-    except (KeyError, TypeError, ValueError) as e:
+        return LateFusionParams.from_dict(data["params"])
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise DataError(params, f"is not a late_fusion.json ({e})") from None
 
 
