@@ -92,6 +92,22 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert not (exp / "qualitative.png").exists()  # no checkpoints in a hand-written experiment
 
 
+def test_report_shows_the_pick_success_of_the_runs_that_have_one(tmp_path: Path) -> None:
+    exp = tmp_path / "exp"
+    _write_results(exp)
+    assert "pick success" not in write_report(exp, latency_images=0).read_text()  # none yet: no column
+    for run, rate in (("rgbd_s0", 0.80), ("rgbd_s2", 0.90), ("rgb_s1", 0.50)):
+        pick = exp / "runs" / run / "pick"
+        pick.mkdir()
+        (pick / "pick_results.json").write_text(json.dumps({"format": "rgbdman.pick_results", "success_rate": rate}))
+    text = write_report(exp, latency_images=0).read_text()
+    assert "| paper mAP@0.5 / MP | pick success (twin, runs) |" in text
+    assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 | 0.480 / 0.474 | 85.0 % (2) |" in text
+    assert "| RGB | 3 | 0.420 ± 0.020 | 0.420 ± 0.020 | 0.425 / 0.424 | 50.0 % (1) |" in text
+    assert "| Depth | 3 | 0.270 ± 0.020 | 0.300 ± 0.020 | 0.269 / 0.301 | - |" in text
+    assert read_summary(exp)["pick_success"]["rgbd"] == {"mean": pytest.approx(0.85), "runs": 2}
+
+
 def test_bad_results(tmp_path: Path) -> None:
     exp = tmp_path / "e"
     exp.mkdir()

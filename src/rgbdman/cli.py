@@ -203,6 +203,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _experiment(args: argparse.Namespace) -> int:
+    from rgbdman.cluster import RunsFailedError
     from rgbdman.config import PRESETS, config_from_args
     from rgbdman.experiments import run_experiment
     from rgbdman.report import write_report
@@ -211,16 +212,22 @@ def _experiment(args: argparse.Namespace) -> int:
     wanted = config_from_args(args, base=base, exclude=("modality", "seed")).to_dict()
     overrides = {k: v for k, v in wanted.items() if v != base.to_dict()[k] and k not in ("modality", "seed")}
     seeds = list(range(args.seeds)) if args.seed_list is None else [int(s) for s in args.seed_list.split(",")]
-    records = run_experiment(
-        args.dataset,
-        args.out,
-        modalities=args.modalities.split(","),
-        seeds=seeds,
-        preset=args.preset,
-        overrides=overrides,
-        progress=not args.quiet,
-        accelerator=args.accelerator,
-    )
+    try:
+        records = run_experiment(
+            args.dataset,
+            args.out,
+            modalities=args.modalities.split(","),
+            seeds=seeds,
+            preset=args.preset,
+            overrides=overrides,
+            progress=not args.quiet,
+            accelerator=args.accelerator,
+            ray=args.ray,
+            retries=args.retries,
+        )
+    except RunsFailedError as e:  # the other runs are recorded: a re-run tries only these again
+        print(f"rgbdman experiment: {e}; re-run the same command to try them again", file=sys.stderr)
+        return 1
     print(f"results: {Path(args.out) / 'results.jsonl'} ({len(records)} runs)")
     print(f"report: {write_report(args.out)}")
     return 0
@@ -532,7 +539,7 @@ def _add_calibrate_command(sub: Any, handlers: dict[str, Handler]) -> None:
 
 
 def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
-    """The commands train, evaluate, experiment, report, compare and demo."""
+    """The commands train, evaluate and experiment."""
     p = sub.add_parser(
         "train",
         help="train Faster R-CNN on RGB, Depth or RGB-D with the paper's protocol",
@@ -586,9 +593,22 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--out", type=Path, required=True, help="experiment folder (re-running continues it)")
     _add_training_flags(p)
     p.add_argument("--accelerator", default="auto")
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS|local",
+        help="each run a Ray task (pip install 'rgbdman[cluster]'; docs/cluster.md): alone or 'local' starts Ray "
+        "here, HOST:6379 or auto joins a cluster",
+    )
+    p.add_argument("--retries", type=int, default=0, metavar="N", help="with --ray: attempts after a failed run")
     p.add_argument("--quiet", action="store_true")
     handlers["experiment"] = _experiment
 
+
+def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The commands report, compare and demo."""
     p = sub.add_parser("report", help="write EXP/report.md and its figures from EXP/results.jsonl")
     p.add_argument("exp", type=Path)
     p.add_argument(
@@ -705,8 +725,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
 
     _add_data_commands(sub, handlers)
     _add_training_commands(sub, handlers)
+    _add_report_commands(sub, handlers)
     _add_interchange_commands(sub, handlers)
     _add_deploy_commands(sub, handlers)
+    from rgbdman.picking import add_pick_eval_command
+
+    add_pick_eval_command(sub, handlers)
     return parser, handlers
 
 

@@ -92,10 +92,14 @@ def detection_metrics(
 
     p = [{k: v.detach().cpu() for k, v in d.items() if k in ("boxes", "scores", "labels")} for d in preds]
     t = [{k: v.detach().cpu() for k, v in d.items() if k in ("boxes", "labels")} for d in targets]
-    at50 = MeanAveragePrecision(iou_thresholds=[0.5], class_metrics=True, backend="faster_coco_eval")
+    # sync_on_compute=False: the caller gathers what it scores (training.gather_validation under DDP);
+    # after fit only rank 0 scores the test split, and a sync would wait for ranks that have exited
+    at50 = MeanAveragePrecision(
+        iou_thresholds=[0.5], class_metrics=True, backend="faster_coco_eval", sync_on_compute=False
+    )
     at50.update(p, t)
     r50 = at50.compute()
-    coco = MeanAveragePrecision(backend="faster_coco_eval")
+    coco = MeanAveragePrecision(backend="faster_coco_eval", sync_on_compute=False)
     coco.update(p, t)
     rcoco = coco.compute()
     mp, per_class_p = mean_precision(p, t, score_threshold=score_threshold)

@@ -105,8 +105,14 @@ def run_experiment(
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
     accelerator: str = "auto",
+    ray: str | None = None,
+    retries: int = 0,
 ) -> list[dict[str, Any]]:
     """Train and test every modality x seed; return all records of ``results.jsonl``.
+
+    ``ray``: each training run is a Ray task (:func:`rgbdman.cluster.run_on_ray`, docs/cluster.md):
+    ``"local"`` starts Ray on this machine, ``HOST:PORT`` or ``auto`` joins a cluster; ``retries``:
+    attempts after a failed one (with ``ray``; each resumes from the run's ``last.ckpt``).
 
     Raises:
         DataError: ``exp_dir`` holds an experiment of other settings.
@@ -143,8 +149,15 @@ def run_experiment(
     atomic_write_json(spec_path, spec)
     done = {(r["modality"], r["seed"]) for r in read_results(exp)}
     todo = [(m, s) for s in seeds for m in modalities if (m, s) not in done and m != LATE]
-    n_gpus = _gpu_count() if accelerator in ("auto", "gpu", "cuda") else 0
-    if n_gpus > 1:
+    n_gpus = _gpu_count() if ray is None and accelerator in ("auto", "gpu", "cuda") else 0
+    if ray is not None:
+        from rgbdman.cluster import run_on_ray
+
+        run_on_ray(
+            dataset_dir, exp, todo, preset=preset, overrides=overrides, address=ray, retries=retries,
+            progress=progress, accelerator=accelerator,
+        )  # fmt: skip
+    elif n_gpus > 1:
         _run_on_gpus(dataset_dir, exp, todo, preset, overrides, n_gpus)
     else:
         for i, (m, s) in enumerate(todo, 1):

@@ -324,12 +324,15 @@ def write_report(
     summary = summarize_experiment(records, samples=bootstrap_samples, rng_seed=bootstrap_seed)
     costs = experiment_costs(records, latency_images=latency_images)
     summary["costs"] = {v: c.to_dict() for v, c in costs.items()}
+    picks = pick_success(records)
+    if picks:
+        summary["pick_success"] = picks
     atomic_write_json(exp / "summary.json", summary)
     results_chart(s, exp / "results_chart.png")
     training_curves(records, exp / "training_curves.png")
     has_scatter = cost_scatter(s, costs, exp / "cost_scatter.png")
     has_qual = qualitative(records, exp / "qualitative.png", scenes=qualitative_scenes)
-    lines = ["# RGBD-Man experiment report", "", *_results_lines(per)]
+    lines = ["# RGBD-Man experiment report", "", *_results_lines(per, picks)]
     paper_pct = {"rgbd_vs_rgb": "+12.9 % / +11.8 %", "rgbd_vs_depth": "+78.4 % / +57.5 %"}
     for key, (a, b) in (("rgbd_vs_rgb", ("RGB-D", "RGB")), ("rgbd_vs_depth", ("RGB-D", "Depth"))):
         imp = s["improvement_pct"].get(key)
@@ -379,22 +382,53 @@ def write_report(
     return path
 
 
-def _results_lines(per: dict[str, Any]) -> list[str]:
-    """The results table: mean and std over seeds per variant, beside the paper's figures."""
+#: where ``rgbdman pick-eval --checkpoint RUN/best.ckpt --out RUN/pick`` puts a run's picking results
+PICK_DIR = "pick"
+
+
+def pick_success(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per variant, the simulated pick success of its runs that have ``RUN/pick/pick_results.json``.
+
+    Returns ``{variant: {"mean": rate, "runs": n}}`` (rates 0..1, the mean over the runs that
+    have one); variants without any are left out.
+    """
+    from rgbdman.picking import pick_success_rate
+
+    rates: dict[str, list[float]] = {}
+    for r in records:
+        rate = pick_success_rate(Path(r["run_dir"]) / PICK_DIR)
+        if rate is not None:
+            rates.setdefault(r["modality"], []).append(rate)
+    return {m: {"mean": float(np.mean(v)), "runs": len(v)} for m, v in rates.items()}
+
+
+def _results_lines(per: dict[str, Any], picks: dict[str, dict[str, Any]] | None = None) -> list[str]:
+    """The results table: mean and std over seeds per variant, beside the paper's figures (and pick success)."""
+    picks = picks or {}
+    pick_head = (" pick success (twin, runs) |", " --- |") if picks else ("", "")
     lines = [
         "## Results (test split)",
         "",
-        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |",
-        "| --- | --- | --- | --- | --- |",
+        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |" + pick_head[0],
+        "| --- | --- | --- | --- | --- |" + pick_head[1],
     ]
     for m in ORDER:
         if m in per:
             p = per[m]
+            pick = picks.get(m)
             lines.append(
                 f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
                 f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
                 + (f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |" if m in PAPER else "(not in the paper) |")
+                + ((f" {100 * pick['mean']:.1f} % ({pick['runs']}) |" if pick else " - |") if picks else "")
             )
+    if picks:
+        lines += [
+            "",
+            "Pick success: the share of parts a simulated Franka Panda picked top-down from the run's "
+            "detections (`rgbdman pick-eval CAPTURE --checkpoint RUN/best.ckpt --out RUN/pick`, docs/picking.md), "
+            "mean over the runs that have it.",
+        ]
     return [*lines, ""]
 
 

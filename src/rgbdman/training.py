@@ -708,7 +708,8 @@ def _train(
         "processes": trainer.world_size,
         "strategy": type(trainer.strategy).__name__,  # DDPStrategy with --devices N > 1
     }
-    atomic_write_json(run / "config.json", record)
+    if trainer.global_rank == 0:  # one writer under DDP
+        atomic_write_json(run / "config.json", record)
     if config.warmup_steps and trainer.global_rank == 0:
         _print_warmup(config, module.warmup_steps, steps)
     stopper.defer = True

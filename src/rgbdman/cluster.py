@@ -1,0 +1,299 @@
+"""Experiments on a Ray cluster: one Ray task per (variant, seed) run (``rgbdman experiment ... --ray``).
+
+Each task runs the same ``rgbdman train DATASET --preset P --config EXP/configs/<run>.yaml --out
+EXP/runs/<run> [--resume]`` process as the multi-GPU fan-out of :mod:`rgbdman.experiments`, on
+whichever node Ray gives it: one GPU (``num_gpus=1``, Ray sets ``CUDA_VISIBLE_DEVICES``) when
+the cluster has GPUs, else ``cpus_per_run`` CPUs (Ray sets ``OMP_NUM_THREADS``). Only the
+driver (the machine that ran ``rgbdman experiment``) writes ``EXP/results.jsonl``: one record
+as each task finishes, so a killed driver loses no finished run. The runs' own folders are
+written by their ``rgbdman train``.
+
+Every node must see ``DATASET`` and ``EXP`` at the same paths (a shared file system) and have
+rgbdman installed (``pip install 'rgbdman[cluster]'``). See docs/cluster.md.
+
+``EXP/logs/<run>.log`` holds each attempt's ``rgbdman train`` output. A failed attempt (the
+process exits non-zero or its node dies) is retried up to ``retries`` times; a retry resumes
+from the run's ``last.ckpt``. Runs that fail every attempt are reported together
+(:class:`RunsFailedError`) after the others have finished and been recorded. Ctrl-C in the
+driver cancels the tasks: each ``rgbdman train`` gets SIGTERM and writes its ``last.ckpt``
+after the step in progress. Re-running the experiment resumes every unfinished run.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from rgbdman.config import PRESETS, write_config_yaml
+from rgbdman.errors import ConfigError
+from rgbdman.files import PathLike, read_json
+
+#: what ``--ray`` needs installed
+INSTALL_HINT = "pip install 'rgbdman[cluster]'"
+
+
+class RunsFailedError(RuntimeError):
+    """Runs that failed on every attempt; ``failures`` maps each run's folder name to the last reason."""
+
+    def __init__(self, failures: Mapping[str, str], attempts: int) -> None:
+        self.failures = dict(failures)
+        said = "; ".join(f"{name}: {why}" for name, why in self.failures.items())
+        super().__init__(f"{len(self.failures)} run(s) failed after {attempts} attempt(s) each: {said}")
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or a :class:`~rgbdman.errors.ConfigError` saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(f"--ray needs Ray, which is not installed: {INSTALL_HINT}") from None
+    return ray
+
+
+def train_command(
+    dataset_dir: PathLike, run_dir: PathLike, config_file: PathLike, preset: str, *, accelerator: str = "auto",
+    resume: bool = False,
+) -> list[str]:  # fmt: skip
+    """The ``rgbdman train`` process of one run of an experiment (one device; settings from ``config_file``).
+
+    Example:
+        >>> cmd = train_command("ds", "exp/runs/rgb_s0", "exp/configs/rgb_s0.yaml", "cpu", resume=True)
+        >>> cmd[1:6], cmd[-4:]
+        (['-m', 'rgbdman.cli', 'train', 'ds', '--preset'], ['--quiet', '--devices', '1', '--resume'])
+    """
+    cmd = [sys.executable, "-m", "rgbdman.cli", "train", str(dataset_dir), "--preset", preset]
+    cmd += ["--config", str(config_file), "--out", str(run_dir), "--quiet", "--devices", "1"]
+    if accelerator != "auto":
+        cmd.append(f"--accelerator={accelerator}")
+    return cmd + ["--resume"] * resume
+
+
+def run_on_ray(
+    dataset_dir: PathLike,
+    exp: PathLike,
+    todo: Sequence[tuple[str, int]],
+    *,
+    preset: str,
+    overrides: Mapping[str, Any],
+    address: str | None = None,
+    retries: int = 0,
+    progress: bool = True,
+    cpus_per_run: int | None = None,
+    accelerator: str = "auto",
+) -> None:
+    """Train and test each ``(variant, seed)`` of ``todo`` as a Ray task; record each in ``EXP/results.jsonl``.
+
+    Args:
+        dataset_dir, exp: the dataset and experiment folders, at the same paths on every node.
+        todo: the runs to make (trained variants only: late fusion is not a training run).
+        preset, overrides: the experiment's settings (``EXP/experiment.json``).
+        address: ``"local"`` starts a Ray instance on this machine; a cluster's address
+            (``HOST:6379``, ``auto``, ``ray://HOST:10001``) joins it; None: Ray's default (``RAY_ADDRESS``,
+            else a cluster started here with ``ray start``, else a new local one). Ignored when Ray
+            is already initialised in this process.
+        retries: attempts after the first of a failed run (each resumes from its ``last.ckpt``).
+        cpus_per_run: CPUs a run asks for (its training threads on a CPU node); default: the
+            config's data-loader workers + 1.
+        accelerator: ``auto`` asks for one GPU a run where the cluster has GPUs, ``gpu`` always,
+            ``cpu`` never.
+
+    Raises:
+        ConfigError: Ray is not installed.
+        RunsFailedError: some runs failed on every attempt (the others are recorded).
+    """
+    from rgbdman import experiments
+
+    ray = import_ray()
+    if not todo:
+        return
+    where = Path(exp).resolve()  # the tasks' working folder is not this one
+    dataset = Path(dataset_dir).resolve()
+    base = PRESETS[preset].replace(**overrides)
+    args = []
+    for m, s in todo:
+        config = experiments.run_config(base, m, s)
+        config_file = where / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
+        write_config_yaml(config, config_file)
+        run = experiments.run_dir_of(where, m, s)
+        args.append(
+            (str(dataset), str(run), str(config_file), preset, accelerator, str(where / "logs" / f"{run.name}.log"))
+        )
+    started = _connect(ray, address)
+    try:
+        options = _task_resources(ray, accelerator, cpus_per_run or base.num_workers + 1)
+        task = ray.remote(_train_task).options(**options, max_retries=retries, retry_exceptions=True)
+        pending = {task.remote(*a): pair for pair, a in zip(todo, args, strict=True)}
+        failures = _gather(ray, pending, Path(exp), progress)  # records name the runs as the other paths do
+    finally:
+        if started:
+            ray.shutdown()
+    if failures:
+        raise RunsFailedError(failures, retries + 1)
+
+
+def _connect(ray: Any, address: str | None) -> bool:
+    """Initialise Ray unless it already is; True when this call did (and so shuts it down)."""
+    if ray.is_initialized():
+        return False
+    if address == "local":
+        ray.init(address="local", include_dashboard=False)  # the dashboard needs ray[default]
+    else:
+        ray.init(address=address)
+    return True
+
+
+def _task_resources(ray: Any, accelerator: str, cpus: int) -> dict[str, Any]:
+    """``num_cpus`` and ``num_gpus`` of a run's task; a warning when no node has that many yet."""
+    have = ray.cluster_resources()
+    gpus = 1 if accelerator in ("gpu", "cuda") or (accelerator == "auto" and have.get("GPU", 0) >= 1) else 0
+    largest = max((n.get("Resources", {}).get("CPU", 0) for n in ray.nodes() if n.get("Alive")), default=0)
+    if cpus > largest or gpus > have.get("GPU", 0):
+        print(
+            f"rgbdman experiment: each run asks for {cpus} CPUs and {gpus} GPU, but no node has them now "
+            f"(largest node: {largest:g} CPUs; cluster: {have.get('GPU', 0):g} GPUs); the runs wait until one joins",
+            file=sys.stderr,
+        )
+    return {"num_cpus": cpus, "num_gpus": gpus}
+
+
+def _gather(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, progress: bool) -> dict[str, str]:
+    """Wait for the tasks; record each finished run at once; return the failed runs' reasons."""
+    from tqdm import tqdm
+
+    failures: dict[str, str] = {}
+    with tqdm(total=len(pending), desc="runs", unit="run", disable=not progress, file=sys.stderr) as bar:
+        try:
+            _record_as_they_finish(ray, pending, exp, bar, failures)
+        except KeyboardInterrupt:
+            _stop_tasks(ray, pending, exp)
+            raise
+    return failures
+
+
+def _record_as_they_finish(
+    ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, bar: Any, failures: dict[str, str]
+) -> None:
+    """Take each task out of ``pending`` as it ends: its record into ``results.jsonl``, or its failure."""
+    from rgbdman import experiments
+
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            m, s = pending.pop(ref)
+            run = experiments.run_dir_of(exp, m, s)
+            try:
+                metrics = ray.get(ref)
+            except ray.exceptions.RayError as e:
+                failures[run.name] = _reason(e)
+                bar.write(f"failed: {run.name}: {failures[run.name]}", file=sys.stderr)
+            else:
+                experiments._append_result(exp, experiments._record(m, s, run, metrics))
+                bar.set_postfix_str(f"{run.name} mAP@0.5 {metrics['map_50']:.3f}")
+            bar.update(1)
+
+
+def _stop_tasks(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, grace_s: float = 120.0) -> None:
+    """Ctrl-C in the driver: cancel the tasks; their ``rgbdman train`` get SIGTERM and write their ``last.ckpt``.
+
+    Waits (at most ``grace_s``) until each started run's log says its process ended: once this
+    driver is gone, Ray kills what its tasks left running.
+    """
+    from rgbdman import experiments
+
+    for ref in pending:
+        ray.cancel(ref)
+    logs = [exp / "logs" / f"{experiments.run_dir_of(exp, m, s).name}.log" for m, s in pending.values()]
+    print(f"rgbdman experiment: stopping {len(logs)} run(s) after their step in progress", file=sys.stderr)
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline and not all(_ended(log) for log in logs):
+        time.sleep(0.5)
+
+
+def _ended(log_file: Path) -> bool:
+    """No attempt of the run is running: its log is absent or ends with an exit line."""
+    if not log_file.exists():
+        return True
+    last = log_file.read_bytes()[-200:].decode(errors="replace").rstrip("\n").rsplit("\n", 1)[-1]
+    return last.startswith(_EXITED)
+
+
+def _reason(error: BaseException) -> str:
+    cause = getattr(error, "cause", None)  # RayTaskError: the task's own exception
+    return " ".join(str(cause if cause is not None else error).split())[:500]
+
+
+def _train_task(
+    dataset_dir: str, run_dir: str, config_file: str, preset: str, accelerator: str, log_file: str
+) -> dict[str, Any]:
+    """One attempt at one run (a Ray task): its ``rgbdman train`` process; returns its ``test_metrics.json``.
+
+    A run whose ``test_metrics.json`` exists is finished (the driver died before recording it):
+    nothing is trained again. Otherwise a ``last.ckpt`` is resumed.
+    """
+    run = Path(run_dir)
+    if (run / "test_metrics.json").is_file():
+        return dict(read_json(run / "test_metrics.json"))
+    cmd = train_command(
+        dataset_dir, run, config_file, preset, accelerator=accelerator, resume=(run / "last.ckpt").exists()
+    )
+    code = _run_logged(cmd, Path(log_file))
+    if code != 0:
+        raise RuntimeError(
+            f"rgbdman train exited {code} on {socket.gethostname()}: {_tail(Path(log_file))} (log: {log_file})"
+        )
+    return dict(read_json(run / "test_metrics.json"))
+
+
+#: the lines that begin and end an attempt's output in its log (the driver waits for the end after Ctrl-C)
+_STARTED, _EXITED = "=== start", "=== exit"
+
+
+def _run_logged(cmd: list[str], log_file: Path) -> int:
+    """Run ``cmd`` with its output appended to ``log_file``; its exit status.
+
+    When the task is cancelled (an exception here), the process gets SIGTERM (it writes its
+    ``last.ckpt`` after the step in progress), then SIGKILL after a minute. When the worker
+    itself dies or exits (its node lost, the driver gone), Ray kills the worker's child
+    processes: the run then loses at most the epoch in progress, as after a ``kill -9``.
+    """
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_file, "ab") as log:
+        log.write(
+            f"\n{_STARTED} {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}: {' '.join(cmd)}\n".encode()
+        )
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            code = _wait(proc)
+        except BaseException:
+            proc.terminate()
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            raise
+        finally:
+            log.write(f"{_EXITED} {proc.returncode}\n".encode())
+    return code
+
+
+def _wait(proc: subprocess.Popen[bytes]) -> int:
+    """``proc.wait()``, in short waits: a task's cancellation (an exception Ray raises in it) gets in between."""
+    while True:
+        try:
+            return proc.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def _tail(log_file: Path, lines: int = 5) -> str:
+    """The last lines of the log's last attempt, on one line."""
+    text = log_file.read_text(errors="replace").rsplit(f"\n{_STARTED} ", 1)[-1]
+    said = [ln.strip() for ln in text.splitlines()[1:] if ln.strip() and not ln.startswith(_EXITED)]
+    return " | ".join(said[-lines:]) or "(no output)"
