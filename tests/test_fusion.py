@@ -289,3 +289,31 @@ def test_serve_late_fusion_answers_as_the_late_fusion_predictor(rgb_and_depth_ru
     rgb, cloud = read_rgb(capture / "images" / f"{stem}.png"), read_cloud(capture / "clouds" / f"{stem}.npy")[0]
     want = [d.to_json() for d in late.predict(rgb, cloud=cloud)]
     assert r.json()["images"][0]["detections"] == want
+
+
+@pytest.mark.slow
+def test_late_fusion_runs_on_two_onnx_models_as_on_their_checkpoints(rgb_and_depth_runs, tmp_path: Path) -> None:
+    """Deployment of late fusion: the two detectors exported to ONNX, the fusion in Python; the same detections."""
+    from rgbdman.capture import read_cloud
+    from rgbdman.deploy.export import export_onnx
+    from rgbdman.deploy.predictor import Predictor
+    from rgbdman.files import read_rgb
+
+    capture, dataset, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
+    cal = capture / "calibration.json"
+    onnx = {}
+    for name, ckpt in (("rgb", rgb_ckpt), ("depth", depth_ckpt)):
+        onnx[name] = tmp_path / f"{name}.onnx"
+        assert export_onnx(ckpt, onnx[name], dataset_dir=dataset).ok
+    params = LateFusionParams(weights=(2.0, 1.0), iou_threshold=0.5)
+    by_torch = Predictor.from_late_fusion(rgb_ckpt, depth_ckpt, calibration=cal, params=params, score_threshold=0.0)
+    by_onnx = Predictor.from_late_fusion(onnx["rgb"], onnx["depth"], calibration=cal, params=params,
+                                         score_threshold=0.0)  # fmt: skip
+    rgb, cloud = read_rgb(capture / "images" / "scene_003.png"), read_cloud(capture / "clouds" / "scene_003.npy")[0]
+    a, b = by_torch.predict(rgb, cloud=cloud), by_onnx.predict(rgb, cloud=cloud)
+    confident = [d for d in a if d.score >= 0.1]
+    assert confident, "the short training gives some boxes above score 0.1"
+    for d in confident:  # each confident fused box has its twin from the ONNX models
+        twin = min(b, key=lambda e: float(np.abs(np.subtract(e.box_px, d.box_px)).max()))
+        assert twin.class_id == d.class_id and abs(twin.score - d.score) < 1e-3
+        np.testing.assert_allclose(twin.box_px, d.box_px, atol=0.05)
