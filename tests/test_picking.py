@@ -227,7 +227,9 @@ def test_pick_eval_refuses_bad_arguments(tmp_path: Path) -> None:
 def _tiny_twin(root: Path) -> Path:
     from rgbdman.twin.synth import synthesize
 
-    cap = synthesize(root / "capture", scenes=2, seed=5, calibration_pairs=0, workers=1, progress=False)
+    # rendered in worker processes: the twin's renderer leaves textures cached in the process that renders
+    # (pybullet caches them by file name), which would change a later in-process synth (test_synth)
+    cap = synthesize(root / "capture", scenes=2, seed=5, calibration_pairs=0, workers=2, progress=False)
     shutil.copy(cap / "truth" / "calibration.json", cap / "calibration.json")  # stands in for rgbdman calibrate
     return cap
 

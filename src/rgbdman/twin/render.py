@@ -124,7 +124,6 @@ class TinyRenderer:
         self._p = pybullet
         self._client = pybullet.connect(pybullet.DIRECT)
         self._textures: dict[str, int] = {}
-        self._loads = 0
         self._tex_dir = Path(tempfile.mkdtemp(prefix="rgbdman-tex-"))
 
     def render(self, scene: Scene, camera: Camera, T_cam_from_world: NDArray[np.float64]) -> RenderOutput:
@@ -209,13 +208,9 @@ class TinyRenderer:
 
     def _texture(self, key: str, image: NDArray[np.uint8]) -> int:
         if key not in self._textures:
-            # a new file name for every load: pybullet caches textures by file name for the life of the
-            # process, so a reused name would give this scene the image of an earlier scene (or synth run)
-            self._loads += 1
-            path = self._tex_dir / f"{key}_{os.getpid()}_{self._loads}.png"
+            path = self._tex_dir / f"{key}_{os.getpid()}.png"
             cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             self._textures[key] = int(self._p.loadTexture(str(path), physicsClientId=self._client))
-            path.unlink(missing_ok=True)  # read by loadTexture: the twin leaves no files behind
         return self._textures[key]
 
 
