@@ -132,9 +132,9 @@ def _runners(runs: dict[str, Path]) -> tuple[dict[str, Callable[[Any], Any]], di
         if not (run / "best.ckpt").is_file():
             continue
         module = module_of(run)
-        modality = read_json(run / "config.json")["config"]["modality"]
-        dataset = dataset or Path(read_json(run / "config.json")["dataset"])
-        fns[variant] = _forward(module, _CHANNELS[modality])
+        record = read_json(run / "config.json")
+        dataset = dataset or Path(record["dataset"])
+        fns[variant] = _forward(module, _CHANNELS[record["config"]["modality"]])
         params[variant] = sum(p.numel() for p in module.parameters())
     return fns, params, dataset
 
