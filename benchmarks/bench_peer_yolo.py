@@ -55,9 +55,16 @@ long side they train and infer at), rounded up to a multiple of 32; ``plots=Fals
 font check disabled (it would try to download Arial.ttf); its settings file goes to
 ``OUT/ultralytics_config`` (``YOLO_CONFIG_DIR``), not the home directory.
 
-Output: a Markdown table (printed) and ``OUT/peer_yolo.json`` (rows, per-run details, settings):
-model | modality | runs | training budget s (actual) | epochs | test mAP@0.5 | Mean Precision | ms / image.
+Output: Markdown tables (printed) and ``OUT/peer_yolo.json`` (rows, differences, per-run details, settings):
+model | modality | runs | training budget s (actual) | epochs | test mAP@0.5 | Mean Precision | ms / image,
+then rgbdman - YOLO26n per modality and metric, paired by seed, with the 95 % CI and p of the paired
+bootstrap over seeds and test images (``rgbdman.stats.paired_bootstrap``, as ``rgbdman report``).
 Finished YOLO runs (``OUT/yolo_<m>_s<seed>.json``) are reused when the script runs again.
+
+Two runs at once (one per core, ``--threads 1``, e.g. rgb and rgbd side by side): give
+``--latency-images 0`` (their timings would wait on each other), then run the script once more
+on the idle machine with both modalities and ``--latency-images N``: it reuses the trained runs
+and times the ones without a latency (``_yolo-latency``) and ours.
 Timings (budget use and latency) need an otherwise idle machine: next to a busy process, threads
 wait on each other and the same step or image takes several times as long.
 """
@@ -166,6 +173,8 @@ def yolo_worker(argv: list[str]) -> int:
         "optimizer": str(trainer.args.optimizer),
         "lr0": float(trainer.args.lr0),
         "best_pt": str(trainer.best),
+        "test_dir": str(test_dir),
+        "channels": int(trainer.data.get("channels", 3)),
         "detections": detections,
         "latency_ms": round(1000 * statistics.median(samples), 2) if samples else None,
         "latency_images": len(samples),
@@ -181,14 +190,22 @@ def yolo_worker(argv: list[str]) -> int:
 
 def _yolo_test(model: Any, test_dir: Path, channels: int, a: argparse.Namespace) -> tuple[list[Any], list[float]]:
     """``model``'s detections on the test images (file stem, xyxy px, class, score) and its predict() seconds."""
-    from ultralytics.utils.patches import imread
-
     kw = {"conf": 0.001, "max_det": 100, "imgsz": a.imgsz, "device": "cpu", "verbose": False}
     detections = []
     for r in model.predict(source=str(test_dir), stream=True, batch=1, **kw):
         b = r.boxes
         for xyxy, c, s in zip(b.xyxy.tolist(), b.cls.tolist(), b.conf.tolist(), strict=True):
             detections.append({"stem": Path(r.path).stem, "xyxy": xyxy, "cls": int(c), "score": float(s)})
+    return detections, _yolo_latency(model, test_dir, channels, a)
+
+
+def _yolo_latency(model: Any, test_dir: Path, channels: int, a: argparse.Namespace) -> list[float]:
+    """Seconds of ``model.predict(image)`` per decoded test image, after ``a.warmup_images`` untimed ones."""
+    from ultralytics.utils.patches import imread
+
+    if a.latency_images <= 0:
+        return []
+    kw = {"conf": 0.001, "max_det": 100, "imgsz": a.imgsz, "device": "cpu", "verbose": False}
     files = sorted(p for p in test_dir.iterdir() if p.suffix.lower() in {".png", ".tif", ".tiff"})
     flag = {1: 0, 3: 1}.get(channels, -1)  # cv2.IMREAD_GRAYSCALE, IMREAD_COLOR, IMREAD_UNCHANGED (as its loader)
     images = [imread(str(p), flag) for p in files[: a.warmup_images + a.latency_images]]
@@ -198,7 +215,33 @@ def _yolo_test(model: Any, test_dir: Path, channels: int, a: argparse.Namespace)
         model.predict(im, **kw)
         if i >= a.warmup_images:
             samples.append(time.perf_counter() - t)
-    return detections, samples
+    return samples
+
+
+def yolo_latency_worker(argv: list[str]) -> int:
+    """Time a finished run's best.pt (``--weights``) on its test images; print the median ms. Peer venv only.
+
+    For runs trained with ``--latency-images 0`` (e.g. two at once, whose timings would wait on each other):
+    the script calls this when it runs again on an idle machine.
+    """
+    p = argparse.ArgumentParser(prog="bench_peer_yolo.py _yolo-latency")
+    for name in ("--weights", "--test-dir"):
+        p.add_argument(name, type=Path, required=True)
+    for name in ("--channels", "--threads", "--imgsz", "--latency-images", "--warmup-images"):
+        p.add_argument(name, type=int, required=True)
+    a = p.parse_args(argv)
+    os.environ["OMP_NUM_THREADS"] = str(a.threads)
+    os.environ["YOLO_OFFLINE"] = "1"
+    import torch
+    from ultralytics import YOLO
+    from ultralytics.utils import torch_utils
+
+    torch_utils.NUM_THREADS = a.threads
+    torch.set_num_threads(a.threads)
+    samples = _yolo_latency(YOLO(str(a.weights)), a.test_dir, a.channels, a)
+    print(json.dumps({"latency_ms": round(1000 * statistics.median(samples), 2), "latency_images": len(samples),
+                      "latency_threads": torch.get_num_threads()}))  # fmt: skip
+    return 0
 
 
 # --------------------------------------------------------------------------- our side (rgbdman venv)
@@ -217,7 +260,13 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--imgsz", type=int, default=None, help="YOLO imgsz (default: our runs' max_size, /32)")
     p.add_argument("--batch", type=int, default=8, help="YOLO batch (default 8; Ultralytics' is 16)")
     p.add_argument("--nbs", type=int, default=8, help="YOLO nominal batch (default 8; Ultralytics' is 64)")
-    p.add_argument("--latency-images", type=int, default=20, help="timed test images per model (after warm-up)")
+    p.add_argument(
+        "--latency-images",
+        type=int,
+        default=20,
+        help="timed test images per model after warm-up (default 20; 0: no timing, for runs trained side "
+        "by side; running again with N > 0 times the finished runs)",
+    )
     p.add_argument("--warmup-images", type=int, default=3)
     p.add_argument("--json", type=Path, default=None, help="default: WORK/peer_yolo.json")
     return p.parse_args(argv)
@@ -255,6 +304,7 @@ def our_runs(exps: list[Path], dataset: Path, modalities: list[str]) -> list[dic
                     "map_50": float(r["map_50"]),
                     "mean_precision": float(r["mean_precision"]),
                     "map_50_95": float(r["map_50_95"]),
+                    "budget_s": cfg["config"].get("max_time_s"),  # --max-time-s, or None: by epochs
                     "max_size": int(cfg["config"]["max_size"]),
                     "score_threshold": float(cfg["config"]["score_threshold"]),
                     "run_dir": str(run_dir),
@@ -317,8 +367,7 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
     result = a.work / f"yolo_{tag}.json"
     if not result.is_file():
         shutil.rmtree(a.work / "yolo_runs" / tag, ignore_errors=True)  # a stopped run: its results.csv would grow
-        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-        env.update(OMP_NUM_THREADS=str(a.threads), YOLO_OFFLINE="1", YOLO_CONFIG_DIR=str(a.work / "ultralytics_config"))
+        env = _peer_env(a)
         cmd = [a.peer_python, str(HERE), "_yolo-worker", "--data", str(export / "data.yaml")]
         cmd += ["--project", str(a.work / "yolo_runs"), "--name", tag, "--budget-s", str(budget_s)]
         cmd += ["--seed", str(seed), "--threads", str(a.threads), "--imgsz", str(imgsz), "--batch", str(a.batch)]
@@ -331,6 +380,11 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         if rc != 0:
             raise SystemExit(f"the YOLO worker failed (exit {rc}); see {log}")
     w = json.loads(result.read_text())
+    if w.get("latency_ms") is None and a.latency_images > 0:
+        w.update(_yolo_latency_now(a, w, imgsz))
+        tmp = result.with_suffix(".tmp")
+        tmp.write_text(json.dumps(w))
+        os.replace(tmp, result)
     preds = a.work / f"yolo_{tag}_test_predictions.json"
     preds.write_text(json.dumps(to_coco_results(w.pop("detections"), a.dataset)))
     metrics = a.work / f"yolo_{tag}_test_metrics.json"
@@ -355,7 +409,23 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         "mean_precision": m["mean_precision"],
         "map_50_95": m["map_50_95"],
         "metrics": str(metrics),
+        "predictions": str(preds),
     }
+
+
+def _peer_env(a: argparse.Namespace) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(OMP_NUM_THREADS=str(a.threads), YOLO_OFFLINE="1", YOLO_CONFIG_DIR=str(a.work / "ultralytics_config"))
+    return env
+
+
+def _yolo_latency_now(a: argparse.Namespace, w: dict[str, Any], imgsz: int) -> dict[str, Any]:
+    """Latency of a finished YOLO run trained without timing (``--latency-images 0``), measured now."""
+    cmd = [a.peer_python, str(HERE), "_yolo-latency", "--weights", w["best_pt"], "--test-dir", w["test_dir"]]
+    cmd += ["--channels", str(w["channels"]), "--threads", str(a.threads), "--imgsz", str(imgsz)]
+    cmd += ["--latency-images", str(a.latency_images), "--warmup-images", str(a.warmup_images)]
+    out = subprocess.run(cmd, env=_peer_env(a), check=True, capture_output=True, text=True).stdout
+    return dict(json.loads(out.strip().splitlines()[-1]))
 
 
 def _mean_sd(values: list[float], digits: int = 3) -> str:
@@ -370,12 +440,13 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for key in dict.fromkeys((r["model"], r["modality"]) for r in runs):
         rs = [r for r in runs if (r["model"], r["modality"]) == key]
         lat = [r["latency_ms"] for r in rs if r.get("latency_ms") is not None]
+        budgets = [r.get("budget_s") for r in rs]
         rows.append(
             {
                 "model": key[0],
                 "modality": key[1],
                 "seeds": [r["seed"] for r in rs],
-                "budget_s": statistics.mean(r["budget_s"] for r in rs) if "budget_s" in rs[0] else None,
+                "budget_s": None if None in budgets else statistics.mean(budgets),
                 "train_s": statistics.mean(r["train_s"] for r in rs),
                 "epochs": [r["epochs"] for r in rs],
                 "map_50": [r["map_50"] for r in rs],
@@ -384,6 +455,49 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def paired_differences(
+    runs: list[dict[str, Any]], dataset: Path, score_threshold: float, samples: int = 1000
+) -> list[dict[str, Any]]:
+    """rgbdman minus YOLO26n per modality, paired by seed, with the paired bootstrap's 95 % CI (rgbdman.stats).
+
+    The runs of a seed both models have are paired (same test images); the bootstrap draws the seeds
+    and, once per replicate, the test images. Ours are read from RUN/test_predictions.json, YOLO's
+    from the COCO results file the script wrote.
+    """
+    from rgbdman.files import read_json
+    from rgbdman.stats import match_run, paired_bootstrap, read_ground_truth
+
+    gt = read_ground_truth(dataset, "test")
+    out = []
+    for m in dict.fromkeys(r["modality"] for r in runs):
+        ours = {r["seed"]: r for r in runs if r["modality"] == m and "run_dir" in r}
+        yolo = {r["seed"]: r for r in runs if r["modality"] == m and "predictions" in r}
+        seeds = sorted(set(ours) & set(yolo))
+        if not seeds:
+            continue
+        files = {
+            "ours": [Path(ours[s]["run_dir"]) / "test_predictions.json" for s in seeds],
+            "yolo": [Path(yolo[s]["predictions"]) for s in seeds],
+        }
+        thr = score_threshold
+        tables = {k: [match_run(gt, read_json(f), score_threshold=thr) for f in v] for k, v in files.items()}
+        for metric in ("map_50", "mean_precision"):
+            diff, ci, p, _ = paired_bootstrap(tables["ours"], tables["yolo"], metric=metric, samples=samples)
+            out.append({"modality": m, "metric": metric, "seeds": seeds, "diff": diff, "ci95": ci, "p": p})
+    return out
+
+
+def markdown_differences(diffs: list[dict[str, Any]]) -> str:
+    lines = ["| rgbdman - YOLO26n | metric | difference | 95 % CI | p | paired seeds |", "|---|---|---|---|---|---|"]
+    for d in diffs:
+        lo, hi = d["ci95"]
+        lines.append(
+            f"| {d['modality']} | {d['metric']} | {d['diff']:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {d['p']:.3f} | "
+            f"{','.join(str(s) for s in d['seeds'])} |"
+        )
+    return "\n".join(lines)
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
@@ -406,6 +520,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["_yolo-worker"]:
         return yolo_worker(argv[1:])
+    if argv[:1] == ["_yolo-latency"]:
+        return yolo_latency_worker(argv[1:])
     a = _args(argv)
     import torch
 
@@ -427,13 +543,14 @@ def main(argv: list[str] | None = None) -> int:
         budget = a.budget_s if a.budget_s is not None else round(statistics.mean(mine), 1)
         yolo += [run_yolo(a, m, s, budget, imgsz) for s in seeds]
         for r in ours:  # timed right after YOLO's, so that both see the machine in about the same state
-            if r["modality"] == m:
+            if r["modality"] == m and a.latency_images > 0:
                 r["latency_ms"] = our_latency_ms(
                     Path(r["run_dir"]), a.dataset, m, a.threads, a.latency_images, a.warmup_images
                 )
     runs = ours + yolo
     rows = summarise(runs)
-    table = markdown(rows)
+    diffs = paired_differences(runs, a.dataset, a.score_threshold)
+    table = markdown(rows) + "\n\n" + markdown_differences(diffs)
     print(table)
     for r in yolo:
         print(f"YOLO26n {r['modality']} s{r['seed']}: epochs of {', '.join(f'{s:.1f}' for s in r['epoch_s'])} s")
@@ -451,7 +568,8 @@ def main(argv: list[str] | None = None) -> int:
         "loadavg_end": os.getloadavg(),
     }
     out = a.json or a.work / "peer_yolo.json"
-    out.write_text(json.dumps({"settings": settings, "rows": rows, "runs": runs, "table": table}, indent=2))
+    record = {"settings": settings, "rows": rows, "differences": diffs, "runs": runs, "table": table}
+    out.write_text(json.dumps(record, indent=2))
     print(f"written: {out}")
     return 0
 

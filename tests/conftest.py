@@ -23,6 +23,17 @@ def tiny_capture(tmp_path: Path) -> Path:
     return write_tiny_capture(tmp_path / "capture")
 
 
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """A fused dataset of 10 tiny analytic images (``build_dataset``, seed 0), made once per test module."""
+    from rgbdman.dataset import build_dataset
+
+    root = tmp_path_factory.mktemp("tinyds")
+    cap = write_tiny_capture(root / "capture", n_images=10)
+    build_dataset(cap, root / "dataset", seed=0, progress=False)
+    return root / "dataset"
+
+
 @pytest.fixture(scope="session")
 def twin_model(tmp_path_factory):
     """Six twin scenes (true calibration) and an rgbd detector over-fitted on them (~1-2 minutes on 2 cores)."""

@@ -13,10 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from tiny_capture import write_tiny_capture
 
 from rgbdman.cluster import RunsFailedError, run_on_ray, train_command
-from rgbdman.dataset import build_dataset
 from rgbdman.errors import ConfigError
 from rgbdman.experiments import read_results
 from rgbdman.training import read_metrics_csv
@@ -48,14 +46,6 @@ if argv[1:4] == ["-m", "rgbdman.cli", "train"]:
 
         threading.Thread(target=crash_after_the_first_epoch, daemon=True).start()
 '''
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("tinyray")
-    cap = write_tiny_capture(root / "capture", n_images=10)
-    build_dataset(cap, root / "dataset", seed=0, progress=False)
-    return root / "dataset"
 
 
 def test_without_ray_installed_the_error_says_what_to_install(tmp_path: Path, monkeypatch) -> None:

@@ -34,7 +34,7 @@ def test_flags_parse_to_the_fields_values() -> None:
     add_config_flags(p)
     args = p.parse_args(
         ["--workers", "3", "--lr", "0.02", "--anchor-sizes", "8,16,32,64,128", "--no-nesterov", "--pretrained",
-         "--limit-train-batches", "5", "--backbone", "efficientnet_lite0"]
+         "--limit-train-batches", "5", "--backbone", "efficientnet_lite0", "--max-time-s", "600"]
     )  # fmt: skip
     c = config_from_args(args, base=PRESETS["cpu"])
     assert (c.num_workers, c.lr, c.anchor_sizes, c.nesterov, c.pretrained) == (
@@ -46,6 +46,7 @@ def test_flags_parse_to_the_fields_values() -> None:
     )
     assert c.limit_train_batches == 5 and isinstance(c.limit_train_batches, int)
     assert c.backbone == "efficientnet_lite0" and c.max_size == PRESETS["cpu"].max_size  # untouched: the preset's
+    assert c.max_time_s == 600.0 and PRESETS["cpu"].max_time_s is None
 
 
 def test_config_yaml_round_trip_and_precedence(tmp_path: Path) -> None:
@@ -67,6 +68,7 @@ def test_config_yaml_round_trip_and_precedence(tmp_path: Path) -> None:
         ("max_epochs: many\n", "max_epochs must be an integer"),
         ("nesterov: 1\n", "nesterov must be true or false"),
         ("anchor_sizes: [16, true]\n", "anchor_sizes must be"),
+        ("max_time_s: soon\n", "max_time_s must be"),
         ("- lr\n", "must hold a mapping"),
         ("lr: [\n", "not valid YAML"),
     ],
@@ -118,6 +120,7 @@ def test_loggers(tmp_path: Path) -> None:
         ({"batch_size": 0}, "batch_size must be >= 1"),
         ({"num_workers": -1}, "num_workers must be >= 0"),
         ({"lr": 0.0}, "lr must be > 0"),
+        ({"max_time_s": 0}, "max_time_s must be > 0"),
     ],
 )
 def test_values_a_run_cannot_use_are_refused_up_front(change: dict, message: str, tmp_path: Path) -> None:

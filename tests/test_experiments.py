@@ -5,23 +5,13 @@ from pathlib import Path
 
 import lightning as L  # noqa: N812
 import pytest
-from tiny_capture import write_tiny_capture
 
 import rgbdman.experiments as experiments_module
-from rgbdman.dataset import build_dataset
 from rgbdman.experiments import read_results, run_experiment
 from rgbdman.files import DataError
 from rgbdman.report import write_report
 
 FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("tinyexp")
-    cap = write_tiny_capture(root / "capture", n_images=10)
-    build_dataset(cap, root / "dataset", seed=0, progress=False)
-    return root / "dataset"
 
 
 @pytest.mark.slow

@@ -6,21 +6,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny_capture import write_tiny_capture
 from torch.utils.data import DataLoader
 
-from rgbdman.dataset import build_dataset
 from rgbdman.loader import AugmentDraw, EpochSampler, FusedDetectionDataset, augment_sample, collate
 
 TINY_BOX = [20.0, 10.0, 40.0, 30.0]  # the tiny capture's part, on every image (its depth encodes to D8 = 0)
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("loader")
-    cap = write_tiny_capture(root / "capture", n_images=10)
-    build_dataset(cap, root / "dataset", seed=0, progress=False)
-    return root / "dataset"
 
 
 def test_every_modality_is_augmented(tiny_dataset: Path) -> None:

@@ -162,6 +162,17 @@ def test_resume_after_a_kill_gives_the_same_epochs(tiny_dataset: Path, tmp_path:
     assert (tmp_path / "killed" / "test_metrics.json").is_file()
 
 
+def test_a_time_budget_stops_at_the_epoch_end_nearest_it(tiny_dataset: Path, tmp_path: Path) -> None:
+    cfg = TINY.replace(modality="depth", max_epochs=3, patience=10, max_time_s=1e-3)  # nearest: after one epoch
+    metrics = train(tiny_dataset, tmp_path / "run", cfg, progress=False)
+    assert [r["epoch"] for r in read_metrics_csv(tmp_path / "run" / "metrics.csv")] == ["0"]
+    assert metrics["map_50"] >= 0 and (tmp_path / "run" / "best.ckpt").is_file()  # scored on test as any run
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["max_time_s"] == 1e-3
+    roomy = TINY.replace(modality="depth", max_epochs=2, patience=10, max_time_s=1e6)  # max_epochs comes first
+    train(tiny_dataset, tmp_path / "roomy", roomy, progress=False)
+    assert len(read_metrics_csv(tmp_path / "roomy" / "metrics.csv")) == 2
+
+
 def test_bad_datasets_and_checkpoints(tiny_dataset: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -69,6 +69,11 @@ class TrainConfig:
     warmup_steps: int = _f(0, "linear lr warm-up steps (capped at a quarter of the run's steps)")
     max_epochs: int = _f(100, "most epochs")
     patience: int = _f(10, "epochs without val mAP@0.5 improvement before stopping")
+    max_time_s: float | None = _f(
+        None,
+        "wall-clock training budget in seconds (training + validation of every epoch, as metrics.csv counts "
+        "them): the run stops at the epoch end nearest it, or at max_epochs or patience if sooner",
+    )
     min_size: int = _f(800, "shorter image side the model resizes to (pixels)")
     max_size: int = _f(1333, "longest image side after the resize (pixels)")
     rpn_pre_nms_top_n_train: int = _f(2000, "RPN proposals before NMS, training")
@@ -122,6 +127,8 @@ class TrainConfig:
             raise ConfigError(
                 f"fusion mid needs modality rgbd and a ResNet backbone, got {self.modality} and {self.backbone}"
             )
+        if self.max_time_s is not None and not self.max_time_s > 0:
+            raise ConfigError(f"max_time_s must be > 0 (or unset), got {self.max_time_s}")
         if not self.lr > 0 or not 0 <= self.score_threshold <= 1 or not self.anchor_sizes:
             raise ConfigError(
                 f"lr must be > 0, score_threshold within 0..1 and anchor_sizes not empty; got {self.lr}, "
@@ -227,6 +234,10 @@ def _coerce(value: Any, hint: Any, *, name: str, source: PathLike) -> Any:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise bad()
         return value
+    if hint == float | None:
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise bad()
+        return None if value is None else float(value)
     if hint == tuple[int, ...]:
         if not isinstance(value, list | tuple) or not all(_is_int(v) for v in value):
             raise bad()
@@ -310,8 +321,8 @@ def add_config_flags(parser: argparse.ArgumentParser, *, exclude: Sequence[str] 
             kw["type"] = _int_list
         elif hint == float | int:
             kw["type"] = _number
-        elif hint in (int, float):
-            kw["type"] = hint
+        elif hint in (int, float, float | None):
+            kw["type"] = float if hint == float | None else hint
         if f.metadata.get("choices"):
             kw["choices"] = list(f.metadata["choices"])
         parser.add_argument(*flags, **kw)

@@ -428,6 +428,46 @@ class _LastCheckpoint(Checkpoint):
             self.stop_if_asked()
 
 
+def budget_reached(epoch_seconds: Sequence[float], budget_s: float) -> bool:
+    """Whether a run that took ``epoch_seconds`` (s, one per finished epoch) should stop for ``budget_s``.
+
+    It stops at the epoch end nearest the budget: when one more epoch of the mean
+    length would end further past it than the run is now short of it. A tie stops.
+
+        >>> budget_reached([100.0, 100.0], 260.0), budget_reached([100.0, 100.0], 240.0)
+        (False, True)
+        >>> budget_reached([], 10.0)
+        False
+    """
+    if not epoch_seconds:
+        return False
+    elapsed = float(sum(epoch_seconds))
+    return elapsed + elapsed / len(epoch_seconds) / 2 >= budget_s
+
+
+class _TimeBudget(Callback):
+    """Stops a run at the epoch end nearest ``config.max_time_s``, counted from ``metrics.csv``'s ``seconds``.
+
+    ``metrics.csv`` holds every finished epoch (those before a resume too), so a
+    resumed run spends what is left of the budget. Rank 0 decides; under DDP the
+    decision is broadcast, so every process stops at the same epoch.
+    """
+
+    def __init__(self, budget_s: float, metrics_csv: Path) -> None:
+        self.budget_s = budget_s
+        self.metrics_csv = metrics_csv
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        stop = False
+        if trainer.global_rank == 0:
+            seconds = [float(r["seconds"]) for r in read_metrics_csv(self.metrics_csv)]
+            stop = budget_reached(seconds, self.budget_s)
+        if trainer.strategy.broadcast(stop, src=0):
+            trainer.should_stop = True
+
+
 def append_metrics_row(path: Path, row: dict[str, Any]) -> None:
     """Add (or replace) the row of ``row["epoch"]`` in ``metrics.csv``, rewriting it atomically."""
     rows = [r for r in read_metrics_csv(path) if int(r["epoch"]) != row["epoch"]] + [row]
@@ -779,7 +819,8 @@ def _new_trainer(
     callbacks: Sequence[Callback],
     progress: bool,
 ) -> L.Trainer:
-    """The Lightning Trainer of a run: best checkpoint and early stopping on val mAP@0.5, then ``callbacks``."""
+    """The Lightning Trainer of a run: best checkpoint and early stopping on val mAP@0.5, the time budget if
+    any, then ``callbacks``."""
     ckpt = ModelCheckpoint(
         dirpath=run,
         filename="best",
@@ -789,11 +830,17 @@ def _new_trainer(
         save_last=False,  # _LastCheckpoint writes last.ckpt, every epoch
         enable_version_counter=False,
     )
+    budget = [] if config.max_time_s is None else [_TimeBudget(config.max_time_s, run / "metrics.csv")]
     return L.Trainer(
         max_epochs=config.max_epochs,
         accelerator=accelerator,
         devices=devices,
-        callbacks=[ckpt, EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience), *callbacks],
+        callbacks=[
+            ckpt,
+            EarlyStopping(monitor="val_map_50", mode="max", patience=config.patience),
+            *budget,
+            *callbacks,
+        ],
         plugins=[AtomicCheckpointIO()],
         logger=make_logger(config.logger, run),
         enable_progress_bar=progress,
