@@ -26,12 +26,12 @@ import json
 import statistics
 import sys
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
+from bench_peer_yolo import timed_s  # the same timer as the peer benchmark (a sibling script, stdlib only)
 
 from rgbdman.dataset import DatasetManifest
 from rgbdman.deploy.export import export_model
@@ -55,30 +55,42 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def torch_ms(model: torch.nn.Module, images: list[torch.Tensor], warmup: int) -> float:
-    """Median ms of ``model([x])`` over ``images[warmup:]``."""
-    samples = []
+    """Median ms of ``model([x])`` over ``images[warmup:]`` (bench_peer_yolo's timer)."""
     with torch.no_grad():
-        for i, x in enumerate(images):
-            t = time.perf_counter()
-            model([x])
-            if i >= warmup:
-                samples.append(time.perf_counter() - t)
-    return 1000 * statistics.median(samples)
+        return 1000 * statistics.median(timed_s(lambda x: model([x]), images, warmup))
 
 
-def measure(ckpt: Path, dataset: Path, proposals: int, a: argparse.Namespace) -> dict[str, Any]:
-    """One row: the checkpoint with ``proposals`` RPN proposals at inference, accuracy and latency."""
+def measure_checkpoint(ckpt: Path, dataset: Path, proposals: list[int], a: argparse.Namespace) -> list[dict[str, Any]]:
+    """The rows of one checkpoint, one per count of ``proposals``: loaded, decoded and exported-for once each."""
     module = load_checkpoint(ckpt).eval()
-    module.model.rpn._post_nms_top_n["testing"] = proposals  # torchvision's RegionProposalNetwork
-    cfg = module.cfg
-    ds = FusedDetectionDataset(dataset, "test", cfg.modality)
-    preds, targets = predict(module, ds)
+    ds = FusedDetectionDataset(dataset, "test", module.cfg.modality)
     names = class_names(DatasetManifest.load(dataset))
-    m = detection_metrics(preds, targets, class_names=names, score_threshold=cfg.score_threshold)
     images = [ds[i][0] for i in range(min(len(ds), a.warmup + a.images))]
-    pt_ms = torch_ms(module.model, images, a.warmup)
     meta = PredictorMetadata.from_checkpoint(module, source=ckpt)
     meta = replace(meta, image_size_px=(int(images[0].shape[2]), int(images[0].shape[1])))
+    rows = []
+    for n in proposals:
+        module.model.rpn._post_nms_top_n["testing"] = n  # torchvision's RegionProposalNetwork
+        rows.append(measure(module, ckpt, ds, names, images, meta, n, a))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def measure(
+    module: Any,
+    ckpt: Path,
+    ds: FusedDetectionDataset,
+    names: list[str],
+    images: list[torch.Tensor],
+    meta: PredictorMetadata,
+    proposals: int,
+    a: argparse.Namespace,
+) -> dict[str, Any]:
+    """One row: ``module`` as it is set now (``proposals`` RPN proposals at inference), accuracy and latency."""
+    cfg = module.cfg
+    preds, targets = predict(module, ds)
+    m = detection_metrics(preds, targets, class_names=names, score_threshold=cfg.score_threshold)
+    pt_ms = torch_ms(module.model, images, a.warmup)
     onnx: dict[str, Any] = {"onnx_ms": None, "export_torch_ms": None, "onnx_error": None}
     with tempfile.TemporaryDirectory() as tmp:
         samples = [x.numpy() for x in images[a.warmup :]]
@@ -123,11 +135,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     a = _args(argv)
     torch.set_num_threads(a.threads)
-    rows = []
-    for ckpt in a.checkpoint:
-        for n in (int(v) for v in a.proposals.split(",") if v.strip()):
-            rows.append(measure(ckpt, a.dataset, n, a))
-            print(json.dumps(rows[-1]), flush=True)
+    proposals = [int(v) for v in a.proposals.split(",") if v.strip()]
+    rows = [row for ckpt in a.checkpoint for row in measure_checkpoint(ckpt, a.dataset, proposals, a)]
     print(markdown(rows))
     if a.out is not None:
         atomic_write_json(a.out, {"rows": rows, "threads": a.threads, "images": a.images, "warmup": a.warmup})

@@ -81,6 +81,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +108,37 @@ def _worker_args(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def timed_s(fn: Any, inputs: Sequence[Any], warmup: int) -> list[float]:
+    """Seconds of ``fn(x)`` for each of ``inputs[warmup:]`` (the first ``warmup`` calls run untimed).
+
+    The one timer of both models here (and of ``bench_fast_rgbd.py``): stdlib only, so the peer venv has it too.
+    """
+    samples = []
+    for i, x in enumerate(inputs):
+        t = time.perf_counter()
+        fn(x)
+        if i >= warmup:
+            samples.append(time.perf_counter() - t)
+    return samples
+
+
+def _predict_kw(imgsz: int) -> dict[str, Any]:
+    """YOLO predict() settings of every test-split call: all detections our evaluator scores, on the CPU."""
+    return {"conf": 0.001, "max_det": 100, "imgsz": imgsz, "device": "cpu", "verbose": False}
+
+
+def _peer_threads(threads: int) -> Any:
+    """Pin the peer process to ``threads`` torch threads (against ultralytics' own choices); the torch module."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # ultralytics sets 1 when unset
+    os.environ["YOLO_OFFLINE"] = "1"
+    import torch
+    from ultralytics.utils import torch_utils
+
+    torch_utils.NUM_THREADS = threads  # select_device() calls torch.set_num_threads(NUM_THREADS = cpu_count - 1)
+    torch.set_num_threads(threads)
+    return torch
+
+
 def _read_results_csv(path: Path) -> list[dict[str, float]]:
     """Ultralytics' results.csv: one row per epoch (``epoch``, ``time`` = s since training start, metrics)."""
     with open(path, newline="") as f:
@@ -116,17 +148,12 @@ def _read_results_csv(path: Path) -> list[dict[str, float]]:
 def yolo_worker(argv: list[str]) -> int:
     """Train YOLO26n for the budget, predict the test split, time it; write ``--out`` JSON. Peer venv only."""
     a = _worker_args(argv)
-    os.environ["OMP_NUM_THREADS"] = str(a.threads)  # ultralytics sets 1 when unset
-    os.environ["YOLO_OFFLINE"] = "1"
-    import torch
+    torch = _peer_threads(a.threads)
     import ultralytics
     import ultralytics.data.utils as yolo_data_utils
     from ultralytics import YOLO
-    from ultralytics.utils import torch_utils
 
-    torch_utils.NUM_THREADS = a.threads  # select_device() calls torch.set_num_threads(NUM_THREADS = cpu_count - 1)
     yolo_data_utils.check_font = lambda *args, **kwargs: None  # offline: no Arial.ttf download (plots=False)
-    torch.set_num_threads(a.threads)
 
     model = YOLO("yolo26n.yaml")  # the architecture from its yaml, random weights
     t0 = time.perf_counter()
@@ -190,9 +217,8 @@ def yolo_worker(argv: list[str]) -> int:
 
 def _yolo_test(model: Any, test_dir: Path, channels: int, a: argparse.Namespace) -> tuple[list[Any], list[float]]:
     """``model``'s detections on the test images (file stem, xyxy px, class, score) and its predict() seconds."""
-    kw = {"conf": 0.001, "max_det": 100, "imgsz": a.imgsz, "device": "cpu", "verbose": False}
     detections = []
-    for r in model.predict(source=str(test_dir), stream=True, batch=1, **kw):
+    for r in model.predict(source=str(test_dir), stream=True, batch=1, **_predict_kw(a.imgsz)):
         b = r.boxes
         for xyxy, c, s in zip(b.xyxy.tolist(), b.cls.tolist(), b.conf.tolist(), strict=True):
             detections.append({"stem": Path(r.path).stem, "xyxy": xyxy, "cls": int(c), "score": float(s)})
@@ -205,17 +231,11 @@ def _yolo_latency(model: Any, test_dir: Path, channels: int, a: argparse.Namespa
 
     if a.latency_images <= 0:
         return []
-    kw = {"conf": 0.001, "max_det": 100, "imgsz": a.imgsz, "device": "cpu", "verbose": False}
+    kw = _predict_kw(a.imgsz)
     files = sorted(p for p in test_dir.iterdir() if p.suffix.lower() in {".png", ".tif", ".tiff"})
     flag = {1: 0, 3: 1}.get(channels, -1)  # cv2.IMREAD_GRAYSCALE, IMREAD_COLOR, IMREAD_UNCHANGED (as its loader)
     images = [imread(str(p), flag) for p in files[: a.warmup_images + a.latency_images]]
-    samples = []
-    for i, im in enumerate(images):
-        t = time.perf_counter()
-        model.predict(im, **kw)
-        if i >= a.warmup_images:
-            samples.append(time.perf_counter() - t)
-    return samples
+    return timed_s(lambda im: model.predict(im, **kw), images, a.warmup_images)
 
 
 def yolo_latency_worker(argv: list[str]) -> int:
@@ -230,14 +250,9 @@ def yolo_latency_worker(argv: list[str]) -> int:
     for name in ("--channels", "--threads", "--imgsz", "--latency-images", "--warmup-images"):
         p.add_argument(name, type=int, required=True)
     a = p.parse_args(argv)
-    os.environ["OMP_NUM_THREADS"] = str(a.threads)
-    os.environ["YOLO_OFFLINE"] = "1"
-    import torch
+    torch = _peer_threads(a.threads)
     from ultralytics import YOLO
-    from ultralytics.utils import torch_utils
 
-    torch_utils.NUM_THREADS = a.threads
-    torch.set_num_threads(a.threads)
     samples = _yolo_latency(YOLO(str(a.weights)), a.test_dir, a.channels, a)
     print(json.dumps({"latency_ms": round(1000 * statistics.median(samples), 2), "latency_images": len(samples),
                       "latency_threads": torch.get_num_threads()}))  # fmt: skip
@@ -324,13 +339,8 @@ def our_latency_ms(run_dir: Path, dataset: Path, modality: str, threads: int, n:
     module = load_checkpoint(run_dir / "best.ckpt").eval()
     ds = FusedDetectionDataset(dataset, "test", modality)
     images = [ds[i][0] for i in range(min(len(ds), warmup + n))]
-    samples = []
     with torch.no_grad():
-        for i, x in enumerate(images):
-            t = time.perf_counter()
-            module.model([x])
-            if i >= warmup:
-                samples.append(time.perf_counter() - t)
+        samples = timed_s(lambda x: module.model([x]), images, warmup)
     return round(1000 * statistics.median(samples), 2)
 
 
@@ -360,6 +370,8 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
 
 def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, imgsz: int) -> dict[str, Any]:
     """Export (once), train + predict + time in the peer venv (or reuse its JSON), score with our evaluator."""
+    from rgbdman.files import atomic_write_json
+
     export = a.work / f"yolo_{modality}"
     if not (export / "data.yaml").is_file():
         _cli("export-dataset", str(a.dataset), str(export), "--format", "yolo", "--modality", modality, "--quiet")
@@ -382,9 +394,7 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
     w = json.loads(result.read_text())
     if w.get("latency_ms") is None and a.latency_images > 0:
         w.update(_yolo_latency_now(a, w, imgsz))
-        tmp = result.with_suffix(".tmp")
-        tmp.write_text(json.dumps(w))
-        os.replace(tmp, result)
+        atomic_write_json(result, w)
     preds = a.work / f"yolo_{tag}_test_predictions.json"
     preds.write_text(json.dumps(to_coco_results(w.pop("detections"), a.dataset)))
     metrics = a.work / f"yolo_{tag}_test_metrics.json"

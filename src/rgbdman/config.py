@@ -321,8 +321,10 @@ def add_config_flags(parser: argparse.ArgumentParser, *, exclude: Sequence[str] 
             kw["type"] = _int_list
         elif hint == float | int:
             kw["type"] = _number
-        elif hint in (int, float, float | None):
-            kw["type"] = float if hint == float | None else hint
+        elif hint == float | None:
+            kw["type"] = float
+        elif hint in (int, float):
+            kw["type"] = hint
         if f.metadata.get("choices"):
             kw["choices"] = list(f.metadata["choices"])
         parser.add_argument(*flags, **kw)
