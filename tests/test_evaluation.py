@@ -58,12 +58,27 @@ def test_duplicate() -> None:
     assert m["mean_precision"] == pytest.approx(0.5)
 
 
-def test_mean_over_classes_and_missed_class_counts_zero() -> None:
-    # nut found, pin missed entirely: mAP = (1 + 0) / 2; Mean Precision = (1 + 0) / 2
+def test_a_class_without_detections_has_no_precision_and_is_left_out() -> None:
+    # nut found, pin missed entirely: mAP = (1 + 0) / 2; the pin's precision is 0 / 0, left out of the
+    # mean (as COCO leaves out -1): Mean Precision is the nut's 1; its recall of 0 is mAP's business
     m = detection_metrics([det([A], [0.9], [1])], [gt([A, B], [1, 2])], class_names=NAMES)
     assert m["map_50"] == pytest.approx(0.5, abs=1e-3)
+    assert m["mean_precision"] == pytest.approx(1.0)
+    assert m["precision_per_class"] == {"nut": 1.0}
+    # a wrong pin box above the threshold defines the pin's precision: 0
+    m = detection_metrics([det([A, FAR], [0.9, 0.8], [1, 2])], [gt([A, B], [1, 2])], class_names=NAMES)
     assert m["mean_precision"] == pytest.approx(0.5)
     assert m["precision_per_class"] == {"nut": 1.0, "pin": 0.0}
+    # nothing above the threshold at all: no class has a precision, the mean is 0
+    assert mean_precision([det([A], [0.2], [1])], [gt([A], [1])]) == (0.0, {})
+
+
+def test_matching_is_cocos_between_equally_overlapping_boxes() -> None:
+    # two ground-truth boxes overlap the first detection equally (IoU 2/3 each): COCO gives it the
+    # later box, so the second detection (IoU 0.82 with that box, 0.33 with the other) is a false positive
+    g = [[0.0, 0, 10, 10], [4.0, 0, 14, 10]]
+    d = det([[2.0, 0, 12, 10], [5.0, 0, 15, 10]], [0.9, 0.8], [1, 1])
+    assert mean_precision([d], [gt(g, [1, 1])]) == (0.5, {1: 0.5})
 
 
 def test_iou_just_under_half_is_a_miss() -> None:

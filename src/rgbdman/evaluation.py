@@ -8,10 +8,11 @@
 * **Mean Precision** (the paper's second number): for each class, the
   precision ``TP / (TP + FP)`` of the detections with score >= ``score_threshold``
   (0.5 by default), a detection being a true positive when it matches a
-  not-yet-matched ground-truth box of its class with IoU >= 0.5 (greedy, highest
-  score first); averaged over the classes that have ground truth or
-  detections. A class with ground truth but no detection above the threshold
-  counts as precision 0.
+  not-yet-matched ground-truth box of its class with IoU >= 0.5 (COCO's greedy
+  matching, highest score first, :mod:`rgbdman.matching`); averaged over the
+  classes that have at least one such detection. A class without one has no
+  precision (0 / 0): it is left out of the mean, as COCO leaves out its -1, and
+  the bootstrap of ``rgbdman.stats`` does the same in every resample.
 
 Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
 "scores": [N], "labels": [N]}`` and targets ``{"boxes": [M, 4], "labels": [M]}``.
@@ -22,8 +23,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
-from torchvision.ops import box_iou
+
+from rgbdman.matching import greedy_match, iou_xyxy
 
 Detections = dict[str, torch.Tensor]
 
@@ -37,7 +40,12 @@ def mean_precision(
 ) -> tuple[float, dict[int, float]]:
     """Mean over classes of precision at ``iou_threshold`` for detections scoring >= ``score_threshold``.
 
-    Returns the mean and the per-class precision (label -> value).
+    Matching is COCO's (:func:`rgbdman.matching.greedy_match`): per image and class, detections
+    in descending score order (stable), each taking the unmatched ground-truth box of highest IoU
+    (the later one on a tie). A class without any detection >= the threshold has no precision and
+    is left out of the mean (as COCO leaves out its -1); with no such class at all the mean is 0.
+
+    Returns the mean and the per-class precision (label -> value) of the classes that have one.
 
     Example:
         >>> gt = [{"boxes": torch.tensor([[0.0, 0, 10, 10]]), "labels": torch.tensor([1])}]
@@ -47,31 +55,22 @@ def mean_precision(
         (0.5, {1: 0.5})
     """
     tp: dict[int, int] = {}
-    fp: dict[int, int] = {}
-    has_gt: set[int] = set()
+    n: dict[int, int] = {}
     for p, t in zip(preds, targets, strict=True):
-        keep = p["scores"] >= score_threshold
-        boxes, scores, labels = p["boxes"][keep], p["scores"][keep], p["labels"][keep]
-        has_gt.update(int(v) for v in t["labels"])
-        for c in set(int(v) for v in labels) | set(int(v) for v in t["labels"]):
-            d = boxes[labels == c][torch.argsort(scores[labels == c], descending=True)]
-            g = t["boxes"][t["labels"] == c]
-            matched = torch.zeros(len(g), dtype=torch.bool)
-            ious = box_iou(d, g) if len(d) and len(g) else torch.zeros((len(d), len(g)))
-            for i in range(len(d)):
-                cand = ious[i].clone()
-                cand[matched] = -1.0
-                j = int(torch.argmax(cand)) if len(g) else -1
-                if j >= 0 and cand[j] >= iou_threshold:
-                    matched[j] = True
-                    tp[c] = tp.get(c, 0) + 1
-                else:
-                    fp[c] = fp.get(c, 0) + 1
-    classes = sorted(has_gt | set(tp) | set(fp))
-    per_class = {}
-    for c in classes:
-        n = tp.get(c, 0) + fp.get(c, 0)
-        per_class[c] = tp.get(c, 0) / n if n else 0.0
+        scores = p["scores"].detach().cpu().numpy().astype(np.float64)
+        keep = scores >= score_threshold
+        boxes = p["boxes"].detach().cpu().numpy().astype(np.float64)[keep]
+        labels = p["labels"].detach().cpu().numpy()[keep]
+        scores = scores[keep]
+        gt_boxes = t["boxes"].detach().cpu().numpy().astype(np.float64).reshape(-1, 4)
+        gt_labels = t["labels"].detach().cpu().numpy()
+        for c in sorted({int(v) for v in labels}):
+            sel = labels == c
+            order = np.argsort(-scores[sel], kind="mergesort")
+            hits = greedy_match(iou_xyxy(boxes[sel][order], gt_boxes[gt_labels == c]), iou_threshold=iou_threshold)
+            tp[c] = tp.get(c, 0) + int(hits.sum())
+            n[c] = n.get(c, 0) + len(hits)
+    per_class = {c: tp[c] / n[c] for c in sorted(n)}
     return (sum(per_class.values()) / len(per_class) if per_class else 0.0), per_class
 
 
@@ -86,7 +85,8 @@ def detection_metrics(
 
     Keys: ``map_50``, ``map_50_95``, ``mean_precision``, ``ap_50_per_class`` and
     ``precision_per_class`` (by class name; classes without ground truth are absent
-    from the AP table), ``score_threshold``, ``images``.
+    from the AP table, classes without a detection >= the threshold from the precision
+    table), ``score_threshold``, ``images``.
     """
     from torchmetrics.detection import MeanAveragePrecision
 

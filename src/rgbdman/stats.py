@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 
 from rgbdman.dataset import DatasetManifest
 from rgbdman.files import DataError, PathLike, atomic_write_json, read_json
+from rgbdman.matching import greedy_match, iou_xywh
 
 VARIANTS = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
 METRICS = ("map_50", "mean_precision")
@@ -67,7 +68,6 @@ PAIRS = (
     ("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late"),
 )  # fmt: skip
 MAX_DETECTIONS = 100  # per image and class, COCO's maxDets[-1]
-IOU_THRESHOLD = 0.5
 SUMMARY_FORMAT = "rgbdman.summary"
 
 FloatArray = NDArray[np.float64]
@@ -141,35 +141,6 @@ def ground_truth_from_coco(coco: dict[str, Any]) -> GroundTruth:
     return GroundTruth(ids, boxes)
 
 
-def _iou_xywh(d: FloatArray, g: FloatArray) -> FloatArray:
-    """IoU ``[len(d), len(g)]`` of ``[x, y, w, h]`` boxes, as COCO computes it (pixel edges, no +1)."""
-    d_lo, d_hi = d[:, None, :2], d[:, None, :2] + d[:, None, 2:]  # [len(d), 1, 2] corners
-    g_lo, g_hi = g[None, :, :2], g[None, :, :2] + g[None, :, 2:]
-    iw, ih = np.moveaxis(np.minimum(d_hi, g_hi) - np.maximum(d_lo, g_lo), -1, 0)
-    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
-    union = (d[:, 2] * d[:, 3])[:, None] + (g[:, 2] * g[:, 3])[None, :] - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-
-
-def _greedy_tp(d: FloatArray, g: FloatArray) -> NDArray[np.bool_]:
-    """COCO's matching of detections ``d`` (sorted by score, descending) to ground truth ``g`` of one image and class.
-
-    Each detection takes the unmatched ground-truth box of highest IoU >= 0.5 (ties: the later box).
-    """
-    tp = np.zeros(len(d), dtype=bool)
-    if not len(d) or not len(g):
-        return tp
-    ious = _iou_xywh(d, g)
-    free = np.ones(len(g), dtype=bool)
-    for k in range(len(d)):
-        cand = np.where(free, ious[k], -1.0)
-        j = len(g) - 1 - int(np.argmax(cand[::-1]))
-        if cand[j] >= IOU_THRESHOLD:
-            free[j] = False
-            tp[k] = True
-    return tp
-
-
 def match_run(gt: GroundTruth, predictions: Sequence[dict[str, Any]], *, score_threshold: float = 0.5) -> MatchTable:
     """Match a run's detections (COCO results: image_id, category_id, bbox xywh, score) to ``gt`` once.
 
@@ -200,7 +171,7 @@ def match_run(gt: GroundTruth, predictions: Sequence[dict[str, Any]], *, score_t
         scores = np.array([s for s, _ in items])
         order = np.argsort(-scores, kind="mergesort")
         det_boxes = np.array([items[k][1] for k in order], dtype=np.float64).reshape(-1, 4)
-        tp = _greedy_tp(det_boxes, np.array(gts.get((i, c), []), dtype=np.float64).reshape(-1, 4))
+        tp = greedy_match(iou_xywh(det_boxes, np.array(gts.get((i, c), []), dtype=np.float64).reshape(-1, 4)))
         rows += [(col[c], i, r, float(scores[k]), bool(tp[r])) for r, k in enumerate(order)]
     from scipy import sparse
 
@@ -346,8 +317,8 @@ def mean_precision_rows(table: MatchTable, weights: FloatArray | None = None) ->
     """Mean Precision ``[rows]`` for each row of image weights (see :func:`mean_precision`)."""
     w = _weights(table, weights)
     n, tp = w @ table.mp_n, w @ table.mp_tp
-    present = ((w @ table.n_gt) > 0) | (n > 0)
-    prec = np.divide(tp, n, out=np.zeros_like(n), where=n > 0)
+    present = n > 0  # a class without a detection >= the threshold has no precision: left out, as in evaluation
+    prec = np.divide(tp, n, out=np.zeros_like(n), where=present)
     count = present.sum(axis=1)
     return np.divide(np.where(present, prec, 0.0).sum(axis=1), count, out=np.zeros(len(w)), where=count > 0)
 

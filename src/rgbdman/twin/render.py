@@ -19,6 +19,7 @@ sensor noise model (:mod:`rgbdman.twin.depth_sensor`) is renderer-independent.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from collections.abc import Callable
@@ -208,10 +209,28 @@ class TinyRenderer:
 
     def _texture(self, key: str, image: NDArray[np.uint8]) -> int:
         if key not in self._textures:
-            path = self._tex_dir / f"{key}_{os.getpid()}.png"
+            # pybullet caches textures by file name for the life of the process: a name that says the
+            # content (not the key) gives every scene its own texture, whichever scenes came before
+            path = self._tex_dir / texture_file_name(key, image)
             cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             self._textures[key] = int(self._p.loadTexture(str(path), physicsClientId=self._client))
+            path.unlink(missing_ok=True)  # read by loadTexture: the twin leaves no files behind
         return self._textures[key]
+
+
+def texture_file_name(key: str, image: NDArray[np.uint8]) -> str:
+    """A texture's file name for a renderer's cache: its key and a digest of its pixels.
+
+    Renderers cache textures by file name, so the name must change whenever the pixels do.
+
+    Example:
+        >>> a, b = np.zeros((2, 2, 3), np.uint8), np.ones((2, 2, 3), np.uint8)
+        >>> name = texture_file_name("table", a)
+        >>> name == texture_file_name("table", a.copy()), name == texture_file_name("table", b)
+        (True, False)
+    """
+    digest = hashlib.sha256(f"{image.shape}{image.dtype}".encode() + np.ascontiguousarray(image).tobytes())
+    return f"{key}_{digest.hexdigest()[:20]}.png"
 
 
 def _apply_distortion(
@@ -387,7 +406,7 @@ class MitsubaRenderer:
             if obj.texture_key is not None and obj.box_half_extents_m is not None:
                 hx, hy, hz = obj.box_half_extents_m  # the printed top face: a textured rectangle
                 top = T @ np.array([[hx, 0, 0, 0], [0, hy, 0, 0], [0, 0, 1, hz + 2e-5], [0, 0, 0, 1]])
-                tex = self._dir / f"{obj.texture_key}.png"
+                tex = self._dir / texture_file_name(obj.texture_key, scene.textures[obj.texture_key])
                 if not tex.exists():
                     cv2.imwrite(str(tex), cv2.cvtColor(scene.textures[obj.texture_key], cv2.COLOR_RGB2BGR))
                 desc[name + "_top"] = {

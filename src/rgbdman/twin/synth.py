@@ -22,6 +22,7 @@ made in parallel, and a stopped run continues where it stopped.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -93,6 +94,16 @@ def _texture(kind: str, rng: np.random.Generator, base: Material) -> NDArray[np.
     return rgb.astype(np.uint8)
 
 
+def texture_digest(image: NDArray[np.uint8]) -> str:
+    """A short digest of a texture's pixels (truth/scenes/<stem>.json ``textures``).
+
+    Example:
+        >>> texture_digest(np.zeros((2, 2, 3), np.uint8))
+        '15ec7bf0b50732b4'
+    """
+    return hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest()[:16]
+
+
 _REST_POSES: dict[str, list[tuple[float, float, float]]] = {
     "large_gear": [(0, 0, 0)],
     "small_gear": [(0, 0, 0)],
@@ -122,7 +133,12 @@ def sample_scene(index: int, seed: int, classes: Sequence[str]) -> tuple[Scene, 
             SceneObject(part_mesh(part.spec.name), part.T_world_from_obj, part.spec.material, part.instance_id)
         )
     light = _sample_light(rng)
-    meta = {"board_pose": T_world_from_board.tolist(), "light": light.__dict__}
+    meta = {
+        "board_pose": T_world_from_board.tolist(),
+        "light": light.__dict__,
+        # which background this scene drew (synth_report counts the distinct ones)
+        "textures": {key: texture_digest(image) for key, image in textures.items()},
+    }
     return Scene(tuple(objects), light, textures), placed, meta
 
 
@@ -480,6 +496,9 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
       sensor's own image that have a return in the cloud;
     * ``box_px``: mean box width, height and ``sqrt(w * h)`` in camera pixels.
 
+    ``distinct_backgrounds``: how many different (table, board) texture pairs the scenes drew
+    (``textures`` of ``truth/scenes/<stem>.json``; every scene draws its own).
+
     And ``depth_rms_board_m``: RMS of cloud z minus the true z on the board's top
     face (away from its edges and the parts), with the board's mean distance and
     the model's expected sigma there.
@@ -495,10 +514,13 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
     acc: dict[str, dict[str, list[float]]] = {n: {"contrast": [], "ret": [], "w": [], "h": []} for n in PART_NAMES}
     board_err: list[NDArray[np.float32]] = []
     board_z: list[float] = []
+    backgrounds: set[tuple[str, ...]] = set()
     T_depth_from_world = np.linalg.inv(rig.T_world_from_depth)
     kernel = np.ones((13, 13), np.uint8)
     for stem in tqdm(stems, desc="report", unit="scene", disable=not progress):
         truth = read_json(out / "truth" / "scenes" / f"{stem}.json")
+        textures = truth.get("textures") or {}
+        backgrounds.add(tuple(str(textures.get(k)) for k in ("table", "board")))
         rgb = read_rgb(out / "images" / f"{stem}.png").astype(np.float64)
         mask = read_png_unchanged(out / "truth" / "masks" / f"{stem}.png")
         dmask = read_png_unchanged(out / "truth" / "depth_masks" / f"{stem}.png")
@@ -550,6 +572,7 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
     report = {
         "scenes": len(stems),
         "settings": settings,
+        "distinct_backgrounds": len(backgrounds),
         "per_class": per_class,
         "depth_rms_board_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
         "depth_bias_board_m": float(np.mean(err)) if err.size else None,
@@ -566,7 +589,8 @@ def format_report(report: dict[str, Any]) -> str:
     sigma_mm = 1000 * report["model_sigma_at_board_m"]
     lines = [
         f"{report['scenes']} scenes; board depth RMS {rms_mm:.2f} mm at {report['board_distance_m']:.3f} m "
-        f"(model sigma {sigma_mm:.2f} mm)",
+        f"(model sigma {sigma_mm:.2f} mm); {report.get('distinct_backgrounds', '?')} distinct backgrounds "
+        "(table and board textures)",
         "",
         "| class | instances | RGB contrast | depth returns | box w x h (px) |",
         "| --- | --- | --- | --- | --- |",
