@@ -57,8 +57,8 @@ font check disabled (it would try to download Arial.ttf); its settings file goes
 
 Output: Markdown tables (printed) and ``OUT/peer_yolo.json`` (rows, differences, per-run details, settings):
 model | modality | runs | training budget s (actual) | epochs | test mAP@0.5 | Mean Precision | ms / image,
-then rgbdman - YOLO26n per modality and metric, paired by seed, with the 95 % CI and p of the paired
-bootstrap over seeds and test images (``rgbdman.stats.paired_bootstrap``, as ``rgbdman report``).
+then rgbdman - YOLO26n per modality and metric, paired by seed, with the 95 % CI and p over seeds and
+test images (``rgbdman.stats.paired_interval``, as ``rgbdman report``).
 Finished YOLO runs (``OUT/yolo_<m>_s<seed>.json``) are reused when the script runs again.
 
 Two runs at once (one per core, ``--threads 1``, e.g. rgb and rgbd side by side): give
@@ -468,16 +468,16 @@ def summarise(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def paired_differences(
-    runs: list[dict[str, Any]], dataset: Path, score_threshold: float, samples: int = 1000
+    runs: list[dict[str, Any]], dataset: Path, score_threshold: float, samples: int = 10_000
 ) -> list[dict[str, Any]]:
-    """rgbdman minus YOLO26n per modality, paired by seed, with the paired bootstrap's 95 % CI (rgbdman.stats).
+    """rgbdman minus YOLO26n per modality, paired by seed, with the 95 % CI of ``rgbdman.stats.paired_interval``.
 
-    The runs of a seed both models have are paired (same test images); the bootstrap draws the seeds
-    and, once per replicate, the test images. Ours are read from RUN/test_predictions.json, YOLO's
-    from the COCO results file the script wrote.
+    The runs of a seed both models have are paired (same test images); the interval counts the
+    seeds' spread and the test images' (with one seed: the test images only). Ours are read from
+    RUN/test_predictions.json, YOLO's from the COCO results file the script wrote.
     """
     from rgbdman.files import read_json
-    from rgbdman.stats import match_run, paired_bootstrap, read_ground_truth
+    from rgbdman.stats import match_run, paired_interval, read_ground_truth
 
     gt = read_ground_truth(dataset, "test")
     out = []
@@ -494,8 +494,9 @@ def paired_differences(
         thr = score_threshold
         tables = {k: [match_run(gt, read_json(f), score_threshold=thr) for f in v] for k, v in files.items()}
         for metric in ("map_50", "mean_precision"):
-            diff, ci, p, _ = paired_bootstrap(tables["ours"], tables["yolo"], metric=metric, samples=samples)
-            out.append({"modality": m, "metric": metric, "seeds": seeds, "diff": diff, "ci95": ci, "p": p})
+            iv, _ = paired_interval(tables["ours"], tables["yolo"], metric=metric, samples=samples)
+            out.append({"modality": m, "metric": metric, "seeds": seeds, "diff": iv.diff, "ci95": iv.ci95, "p": iv.p,
+                        "covers": iv.covers})  # fmt: skip
     return out
 
 

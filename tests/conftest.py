@@ -36,7 +36,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def twin_model(tmp_path_factory):
-    """Six twin scenes (true calibration) and an rgbd detector over-fitted on them (~1-2 minutes on 2 cores)."""
+    """Six twin scenes (true calibration) and an rgbd detector over-fitted on them (~2.5 minutes on 2 cores)."""
     from twin_model import make_twin_model
 
     return make_twin_model(tmp_path_factory.mktemp("twin_model"))

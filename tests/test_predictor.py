@@ -100,7 +100,8 @@ def test_predictor_positions_of_detected_parts(twin_model: TwinModel) -> None:
             truth, _ = surface_truth(twin_model, stem, best["instance_id"])
             matched += 1
             assert np.linalg.norm(np.asarray(d.position_cam_m) - truth) < 0.01, (stem, d)
-    assert matched >= 3, "the over-fitted model should find some parts of its training scenes"
+    # the fixture's model finds 12 right boxes here (tests/twin_model.py): asking for 4 leaves a margin
+    assert matched >= 4, "the over-fitted model should find some parts of its training scenes"
 
 
 def test_predictor_depth_input_equals_cloud_input(twin_model: TwinModel) -> None:

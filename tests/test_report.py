@@ -10,7 +10,7 @@ from PIL import Image
 from rgbdman.dataset import BuildStats, DatasetManifest, DepthInfo, ImageSize, SplitInfo
 from rgbdman.files import DataError
 from rgbdman.report import comparison_sentence, summarize, write_report
-from rgbdman.stats import read_summary
+from rgbdman.stats import holm, read_summary
 
 # three seeds of each modality, written by hand
 RESULTS = {
@@ -80,9 +80,10 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert len(summary["comparisons"]) == 6 and summary["variants"]["rgb"]["runs"][1] == {
         "seed": 1, "map_50": 0.44, "mean_precision": 0.40}  # fmt: skip
     assert "| RGB-D - RGB | mAP@0.5 | +0.060 | [+0.035, +0.085] | 0.00913 |" in text
+    holm_p = next(x["p_holm"] for x in summary["comparisons"] if x is c or x == c)
     assert (
         "- Over 3 seeds (seed level only: the runs have no test_predictions.json), RGB-D scores 0.060 higher "
-        "mAP@0.5 than RGB (95 % CI +0.035 to +0.085): depth helps." in text
+        f"mAP@0.5 than RGB (95 % CI +0.035 to +0.085, Holm p {holm_p:.2g}): depth helps." in text
     )
     assert "Welch" not in text
     with Image.open(exp / "results_chart.png") as im:
@@ -151,16 +152,27 @@ def _dataset(root: Path, n_images: int) -> tuple[Path, dict]:
 
 
 def test_report_compares_runs_image_by_image_from_their_predictions(tmp_path: Path) -> None:
-    """RGB-D finds every box; RGB and Depth the same half of them (the others shifted off): the bootstrap puts
-    RGB-D - RGB and RGB-D - Depth above 0, Depth - RGB at exactly 0; the report says what each means."""
-    ds, coco = _dataset(tmp_path / "dataset", 20)
-    perfect = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"], "score": 0.9}
-               for a in coco["annotations"]]  # fmt: skip
-    half = [{**p, "bbox": [p["bbox"][0] + 200, *p["bbox"][1:]]} if k % 2 else p for k, p in enumerate(perfect)]
+    """RGB-D finds every box; RGB and Depth the same half of them (the others shifted off; which half depends on
+    the seed): the interval puts RGB-D - RGB and RGB-D - Depth above 0, Depth - RGB at exactly 0; the report says
+    what each means, from the Holm-corrected p values."""
+    ds, coco = _dataset(tmp_path / "dataset", 60)
+    rng = np.random.default_rng(0)
+    perfect = [{"image_id": a["image_id"], "category_id": a["category_id"], "bbox": a["bbox"],
+                "score": float(rng.uniform(0.5, 1.0))} for a in coco["annotations"]]  # fmt: skip
+
+    shifted = rng.random(len(perfect)) < 0.5
+
+    def half(seed: int) -> list[dict]:  # each seed misses about half, 10 % of them others than the other seeds
+        off = shifted ^ (np.random.default_rng(seed).random(len(perfect)) < 0.1)
+        return [
+            {**p, "bbox": [p["bbox"][0] + 200, *p["bbox"][1:]]} if o else p for o, p in zip(off, perfect, strict=True)
+        ]
+
     exp = tmp_path / "exp"
     lines = []
-    for m, preds in (("rgb", half), ("depth", half), ("rgbd", perfect)):
+    for m in ("rgb", "depth", "rgbd"):
         for seed in (0, 1, 2):
+            preds = perfect if m == "rgbd" else half(seed)
             run = exp / "runs" / f"{m}_s{seed}"
             run.mkdir(parents=True)
             (run / "test_predictions.json").write_text(json.dumps(preds))
@@ -174,24 +186,35 @@ def test_report_compares_runs_image_by_image_from_their_predictions(tmp_path: Pa
     summary = read_summary(exp)
     by = {(c["a"], c["b"], c["metric"]): c for c in summary["comparisons"]}
     c = by[("rgbd", "rgb", "map_50")]
-    assert c["n_images"] == 20 and c["n_seeds"] == 3 and "bootstrap" in c["method"]
-    assert c["diff"] == pytest.approx(0.5, abs=0.03) and 0 < c["ci95"][0] <= c["diff"] <= c["ci95"][1]
-    assert c["p"] == pytest.approx(2 / 201) and c["t_test"]["t"] is None, "no seed variance: no t statistic"
+    assert c["n_images"] == 60 and c["n_seeds"] == 3 and "bootstrap" in c["method"]
+    assert c["covers"] == "seeds and test images"
+    assert 0.3 < c["diff"] < 0.9 and 0 < c["ci95"][0] < c["diff"] < c["ci95"][1]
+    assert c["p"] < 0.01 and c["p_holm"] < 0.05
+    for comparison in summary["comparisons"]:  # every interval holds its estimate
+        assert comparison["ci95"][0] <= comparison["diff"] <= comparison["ci95"][1]
     same = by[("depth", "rgb", "mean_precision")]
     assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and same["p"] == 1.0 and same["p_holm"] == 1.0
-    # Holm over the 6 comparisons: 4 with p = 2 / 201, 2 with p = 1; the smallest p times 6, the next ones 5, 4, 3
-    # times it, and the running maximum keeps all 4 at 6 * 2 / 201
-    assert [c["p_holm"] for c in summary["comparisons"]] == pytest.approx([1.0, 1.0] + [6 * 2 / 201] * 4)
-    assert "- On these 20 test images and 3 seeds, RGB-D scores " in text and "than RGB (95 % CI +0." in text
-    assert "): depth helps." in text and "): colour helps." in text
-    assert "Depth scores the same Mean Precision as RGB (95 % CI +0.000 to +0.000): the CI includes 0" in text
+    assert [x["p_holm"] for x in summary["comparisons"]] == pytest.approx(
+        holm([x["p"] for x in summary["comparisons"]])
+    )
+    assert "- On these 60 test images and 3 seeds, RGB-D scores " in text and "than RGB (95 % CI +0." in text
+    assert "): depth helps. With 3 seeds the spread between training runs is known only roughly" in text
+    assert "): colour helps." in text
+    assert "Depth scores the same Mean Precision as RGB (95 % CI +0.000 to +0.000, Holm p 1): cannot tell" in text
     assert summary == json.loads((exp / "summary.json").read_text())
     again = write_report(exp, bootstrap_samples=200)
     assert again.read_text() == text, "a fixed rng seed: the same report"
-    sentence = comparison_sentence({**c, "diff": -0.02, "ci95": [-0.05, -0.01]})
-    assert sentence.endswith(
-        "RGB-D scores 0.020 lower mAP@0.5 than RGB (95 % CI -0.050 to -0.010): adding depth hurts."
+    sentence = comparison_sentence({**c, "diff": -0.02, "ci95": [-0.05, -0.01], "p_holm": 0.01})
+    assert "RGB-D scores 0.020 lower mAP@0.5 than RGB (95 % CI -0.050 to -0.010, Holm p 0.01): adding depth hurts." in (
+        sentence
     )
+    # an interval above 0 whose Holm-corrected p is not below 0.05 decides nothing
+    sentence = comparison_sentence({**c, "diff": 0.055, "ci95": [0.002, 0.118], "p": 0.044, "p_holm": 0.31})
+    assert "cannot tell (Holm p 0.31" in sentence and "helps" not in sentence
+    # 10 seeds: no caveat about few seeds; 1 seed: no verdict at all
+    assert "known only roughly" not in comparison_sentence({**c, "n_seeds": 10})
+    one = comparison_sentence({**c, "n_seeds": 1, "covers": "test images only"})
+    assert "test images only" in one and "no verdict" in one and "helps" not in one
 
 
 def _experiment(exp: Path, ds: Path, modality: str, preds_by_seed: dict[int, list[dict]]) -> None:
@@ -265,4 +288,4 @@ def test_report_lists_the_fusion_variants(tmp_path: Path) -> None:
     assert text.count("(not in the paper)") == 2
     pairs = {(c["a"], c["b"]) for c in read_summary(exp)["comparisons"]}
     assert {("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late")} <= pairs
-    assert "early fusion beats" in text or "cannot tell them apart" in text
+    assert "early fusion beats" in text or "cannot tell (Holm p" in text

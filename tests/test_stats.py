@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -13,13 +12,15 @@ from rgbdman.evaluation import detection_metrics
 from rgbdman.stats import (
     GroundTruth,
     compare,
+    draw_image_weights,
     ground_truth_from_coco,
     holm,
     map_50,
     match_run,
     mean_precision,
-    paired_bootstrap,
+    paired_interval,
     paired_t,
+    replicate_values,
 )
 
 W, H = 200, 150
@@ -131,8 +132,8 @@ def test_identical_prediction_sets_give_zero_with_a_zero_width_interval() -> Non
     coco, preds = _random_split(3)
     gt = ground_truth_from_coco(coco)
     a = [match_run(gt, preds) for _ in range(3)]
-    diff, (lo, hi), p, reps = paired_bootstrap(a, list(a), samples=200, rng_seed=1)
-    assert diff == 0.0 and lo == hi == 0.0 and p == 1.0 and (reps == 0).all()
+    iv, reps = paired_interval(a, list(a), samples=200, rng_seed=1)
+    assert iv.diff == 0.0 and iv.ci95 == (0.0, 0.0) and iv.p == 1.0 and (reps == 0).all()
 
 
 def test_a_known_advantage_gives_an_interval_that_excludes_zero() -> None:
@@ -141,14 +142,16 @@ def test_a_known_advantage_gives_an_interval_that_excludes_zero() -> None:
     good, bad = match_run(gt, truth), match_run(gt, shifted)
     assert map_50(good) == 1.0 and map_50(bad) < 0.7
     for metric in ("map_50", "mean_precision"):
-        diff, (lo, hi), p, _ = paired_bootstrap([good] * 3, [bad] * 3, metric=metric, samples=300, rng_seed=0)
-        assert 0 < lo <= diff <= hi and p == pytest.approx(2 / 301)
-        diff, (lo, hi), _, _ = paired_bootstrap([bad] * 3, [good] * 3, metric=metric, samples=300, rng_seed=0)
-        assert lo <= diff <= hi < 0
-    # reproducible: the rng seed fixes the replicates; another seed gives other ones
-    r1 = paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=4)[3]
-    assert np.array_equal(r1, paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=4)[3])
-    assert not np.array_equal(r1, paired_bootstrap([good, bad], [bad, bad], samples=50, rng_seed=5)[3])
+        iv, _ = paired_interval([good] * 3, [bad] * 3, metric=metric, samples=300, rng_seed=0)
+        lo, hi = iv.ci95
+        assert 0 < lo <= iv.diff <= hi and iv.p < 1e-4, "far below the old bootstrap's floor of 2 / 301"
+        assert iv.seed_var == 0 and iv.image_var > 0  # the seeds agree exactly: only the images vary
+        iv, _ = paired_interval([bad] * 3, [good] * 3, metric=metric, samples=300, rng_seed=0)
+        assert iv.ci95[0] <= iv.diff <= iv.ci95[1] < 0
+    # reproducible: the rng seed fixes the resamples; another seed gives other ones
+    r1 = paired_interval([good, bad], [bad, bad], samples=50, rng_seed=4)[1]
+    assert np.array_equal(r1, paired_interval([good, bad], [bad, bad], samples=50, rng_seed=4)[1])
+    assert not np.array_equal(r1, paired_interval([good, bad], [bad, bad], samples=50, rng_seed=5)[1])
 
 
 def test_seed_noise_widens_the_interval() -> None:
@@ -156,8 +159,55 @@ def test_seed_noise_widens_the_interval() -> None:
     coco, truth, shifted = _perfect_and_half_shifted()
     gt = ground_truth_from_coco(coco)
     good, bad = match_run(gt, truth), match_run(gt, shifted)
-    diff, (lo, hi), p, _ = paired_bootstrap([good, bad], [bad, good], samples=300, rng_seed=0)
-    assert diff == 0.0 and lo < 0 < hi and p > 0.2
+    iv, _ = paired_interval([good, bad], [bad, good], samples=300, rng_seed=0)
+    assert iv.diff == 0.0 and iv.ci95[0] < 0 < iv.ci95[1] and iv.p > 0.2
+    # two seeds that agree give a narrower interval than two that disagree by as much as the gap
+    agree, _ = paired_interval([good, good], [bad, bad], samples=300, rng_seed=0)
+    mixed, _ = paired_interval([good, good], [bad, good], samples=300, rng_seed=0)
+    assert agree.half_width < mixed.half_width
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_interval_contains_its_estimate_for_both_metrics(seed: int) -> None:
+    coco, preds = _random_split(seed, n_images=30)
+    gt = ground_truth_from_coco(coco)
+    rng = np.random.default_rng(seed)
+    # runs of very different quality: scores shuffled, boxes dropped, so classes lose all detections >= 0.5
+    runs = []
+    for k in range(6):
+        keep = [p for p in preds if rng.random() > 0.15 * k]
+        runs.append(match_run(gt, [{**p, "score": float(rng.uniform(0, 1 - 0.12 * k))} for p in keep]))
+    for metric in ("map_50", "mean_precision"):
+        for n_seeds in (1, 2, 3):
+            iv, _ = paired_interval(runs[:n_seeds], runs[3 : 3 + n_seeds], metric=metric, samples=200, rng_seed=seed)
+            assert iv.ci95[0] <= iv.diff <= iv.ci95[1], (metric, n_seeds, iv)
+
+
+def test_mean_precision_leaves_undefined_classes_out_in_every_resample() -> None:
+    # class 1 has one right detection >= 0.5, in image 0 only; class 2 has a right one in every image.
+    # Every defined precision is 1, so Mean Precision is 1 in every resample, also in those without image 0
+    # (counting class 1 as 0 there gave 0.5 in about a third of them: an interval below its own estimate).
+    images = [{"id": i} for i in range(20)]
+    anns = [{"image_id": i, "category_id": 2, "bbox": [0, 0, 10, 10]} for i in range(20)]
+    anns += [{"image_id": i, "category_id": 1, "bbox": [50, 50, 10, 10]} for i in range(20)]
+    preds = [{"image_id": i, "category_id": 2, "bbox": [0, 0, 10, 10], "score": 0.9} for i in range(20)]
+    preds += [{"image_id": 0, "category_id": 1, "bbox": [50, 50, 10, 10], "score": 0.9}]
+    preds += [{"image_id": i, "category_id": 1, "bbox": [50, 50, 10, 10], "score": 0.2} for i in range(1, 20)]
+    table = match_run(ground_truth_from_coco({"images": images, "annotations": anns}), preds)
+    assert mean_precision(table) == 1.0
+    values = replicate_values(table, draw_image_weights(20, 500, 0), "mean_precision")
+    assert (values == 1.0).all()
+
+
+def test_matching_is_cocos_between_equally_overlapping_boxes() -> None:
+    # the hand case of rgbdman.matching: the same answer (0.5) as rgbdman.evaluation gives
+    coco = {"images": [{"id": 1}], "annotations": [
+        {"image_id": 1, "category_id": 1, "bbox": [0, 0, 10, 10]},
+        {"image_id": 1, "category_id": 1, "bbox": [4, 0, 10, 10]}]}  # fmt: skip
+    preds = [{"image_id": 1, "category_id": 1, "bbox": [2, 0, 10, 10], "score": 0.9},
+             {"image_id": 1, "category_id": 1, "bbox": [5, 0, 10, 10], "score": 0.8}]  # fmt: skip
+    table = match_run(ground_truth_from_coco(coco), preds)
+    assert mean_precision(table) == 0.5
 
 
 def test_holm_on_hand_worked_p_values() -> None:
@@ -204,16 +254,3 @@ def test_runs_without_predictions_fall_back_to_seeds_and_say_so(tmp_path) -> Non
     t = paired_t([0.47, 0.49, 0.48], [0.40, 0.44, 0.42])
     assert c.p == pytest.approx(t["p"]) and c.ci95 == pytest.approx((t["ci95_low"], t["ci95_high"]))
     assert [x.p_holm for x in cs] == pytest.approx(holm([x.p for x in cs]))
-
-
-def test_bootstrap_speed_1000_resamples() -> None:
-    """1000 replicates x 200 images x 5 paired seeds of one comparison in a few seconds (printed with -s)."""
-    coco, preds = _random_split(7, n_images=200)
-    gt = ground_truth_from_coco(coco)
-    rng = np.random.default_rng(0)
-    runs = [match_run(gt, [{**p, "score": float(rng.uniform())} for p in preds]) for _ in range(10)]
-    t0 = time.perf_counter()
-    paired_bootstrap(runs[:5], runs[5:], samples=1000, rng_seed=0)
-    seconds = time.perf_counter() - t0
-    print(f"bootstrap: 1000 resamples x 200 images x 5 seeds x 2 variants in {seconds:.2f} s")
-    assert seconds < 60

@@ -17,10 +17,16 @@ from rgbdman.projection import pixel_rays
 from rgbdman.training import PRESETS, train
 from rgbdman.twin.synth import synthesize
 
-#: a tiny over-fit: a few twin scenes, a small input, many epochs (~90 s on 2 cores; 12 right boxes in 4 scenes)
+#: a tiny over-fit: a few twin scenes, a small input, a pretrained backbone, many epochs. On the 2-core CI
+#: machine (2 torch threads): ~150 s, 57 detections >= 0.5 in the 4 training scenes, 12 of them right boxes
+#: (IoU >= 0.7, right class) of the 32 labelled parts; the tests ask for at least 4 (the twin's bytes and the
+#: training are deterministic; the margin is for other CPUs' floating-point kernels)
 TINY_TWIN = PRESETS["cpu"].replace(
-    min_size=200, max_size=320, batch_size=1, num_workers=0, warmup_steps=10, max_epochs=50, patience=100, lr=0.01
-)
+    backbone="efficientnet_lite0", pretrained=True, anchor_sizes=(16, 32, 64, 128), min_size=200, max_size=320,
+    batch_size=2, num_workers=0, warmup_steps=20, max_epochs=100, patience=1000, lr=0.01,
+)  # fmt: skip
+#: torch threads while the fixture trains: a fixed count, so that one machine always builds the same model
+TRAIN_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,14 @@ def make_twin_model(root: Path, *, scenes: int = 6, train_model: bool = True) ->
     build_dataset(cap, root / "dataset", seed=0, progress=False)
     run = root / "run"
     if train_model:
-        train(root / "dataset", run, TINY_TWIN.replace(modality="rgbd"), progress=False, accelerator="cpu")
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(TRAIN_THREADS)
+        try:
+            train(root / "dataset", run, TINY_TWIN.replace(modality="rgbd"), progress=False, accelerator="cpu")
+        finally:
+            torch.set_num_threads(threads)
     return TwinModel(cap, root / "dataset", run)
 
 

@@ -257,8 +257,7 @@ def _compare(args: argparse.Namespace) -> int:
         m = v["map_50"]
         print(f"{label}: {v['n']} runs (seeds {v['seeds']}), mAP@0.5 {m['mean']:.3f} +- {m['std']:.3f}")
     for c in result["comparisons"]:
-        print(f"- {comparison_sentence(c)} (p = {c['p']:.3g}, Holm {c['p_holm']:.3g})" if c["p"] is not None
-              else f"- {comparison_sentence(c)}")  # fmt: skip
+        print(f"- {comparison_sentence(c)}" + (f" (p = {c['p']:.3g})" if c["p"] is not None else ""))
     if args.out is not None:
         atomic_write_json(args.out, result)
         print(f"comparison: {args.out}")
@@ -628,7 +627,7 @@ def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     )
     p.add_argument("variants", nargs="+", metavar="VARIANT", help="A B [A B ...], e.g. pretrained=exp_pre:rgbd")
     p.add_argument("--split", default="test", choices=["val", "test"])
-    p.add_argument("--samples", type=int, default=1000, help="bootstrap resamples (default 1000)")
+    p.add_argument("--samples", type=int, default=10_000, help="image resamples of the interval (default 10000)")
     p.add_argument("--out", type=Path, default=None, help="JSON file for the comparisons")
     handlers["compare"] = _compare
 

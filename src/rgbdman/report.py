@@ -16,9 +16,10 @@ Reads only result files (``results.jsonl``, each run's ``metrics.csv``,
 Statistics: mean and sample standard deviation (n - 1) over seeds; the relative
 improvements as the paper states them, ``100 * (a - b) / b``; and, what the paper
 did not have, every variant against RGB (and RGB-D against Depth) paired by seed,
-with a 95 % confidence interval and p value from a two-level bootstrap over seeds
-and test images (``rgbdman.stats``), Holm-corrected over the report's comparisons,
-a paired t-test over seeds beside it, and one plain sentence each. Runs without
+with a 95 % confidence interval and p value over seeds and test images (the seeds'
+t-interval and an image bootstrap in quadrature, ``rgbdman.stats``), Holm-corrected
+over the report's comparisons, a paired t-test over seeds beside it, and one plain
+sentence each, whose verdict is the Holm-corrected one. Runs without
 ``test_predictions.json`` get the seed-level paired t-test only, and the report
 says so. (Welch's unpaired t-test of earlier reports is gone: the runs of one
 seed are paired, and it ignored that.)
@@ -35,7 +36,7 @@ import numpy as np
 from rgbdman.costs import VariantCost, experiment_costs
 from rgbdman.experiments import read_results
 from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
-from rgbdman.stats import describe_variants, summarize_experiment
+from rgbdman.stats import DEFAULT_SAMPLES, describe_variants, summarize_experiment
 
 ORDER = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
 LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D", "rgbd_mid": "RGB-D mid", "rgbd_late": "RGB-D late"}
@@ -79,22 +80,34 @@ MEANING = {
 }
 
 
+#: below this many seeds the report says that training randomness is known only roughly
+FEW_SEEDS = 5
+
+
 def comparison_sentence(c: dict[str, Any]) -> str:
     """One plain sentence saying what a comparison of ``summary.json`` means.
 
+    The verdict comes from the Holm-adjusted p value of the report's family of comparisons
+    ("cannot tell" whenever it is >= 0.05), never from one interval alone; one seed gives no
+    verdict (its interval covers the test images only); fewer than ``FEW_SEEDS`` seeds are said
+    to know the training randomness only roughly.
+
     Example:
         >>> c = {"a": "rgbd", "b": "rgb", "metric": "map_50", "diff": 0.031, "ci95": [0.012, 0.05],
-        ...      "n_seeds": 10, "n_images": 30}
+        ...      "p": 0.002, "p_holm": 0.004, "n_seeds": 10, "n_images": 200}
         >>> for part in comparison_sentence(c).split(" (95 % CI "):
         ...     print(part)
-        On these 30 test images and 10 seeds, RGB-D scores 0.031 higher mAP@0.5 than RGB
-        +0.012 to +0.050): depth helps.
-        >>> print(comparison_sentence({**c, "diff": 0.014, "ci95": [-0.06, 0.09]}).split(": ")[-1])
-        the CI includes 0, this experiment cannot tell them apart.
+        On these 200 test images and 10 seeds, RGB-D scores 0.031 higher mAP@0.5 than RGB
+        +0.012 to +0.050, Holm p 0.004): depth helps.
+        >>> print(comparison_sentence({**c, "p": 0.03, "p_holm": 0.2}).split(": ")[-1])
+        cannot tell (Holm p 0.2 over the report's comparisons).
+        >>> print(comparison_sentence({**c, "n_seeds": 1, "covers": "test images only"}).split(": ")[-1])
+        one seed says nothing about training randomness, so no verdict on RGB-D against RGB.
     """
     a, b = LABEL.get(c["a"], c["a"]), LABEL.get(c["b"], c["b"])
     metric, diff = METRIC_NAME[c["metric"]], float(c["diff"])
-    seeds = f"{c['n_seeds']} seed{'s' if c['n_seeds'] != 1 else ''}"
+    n_seeds = int(c["n_seeds"])
+    seeds = f"{n_seeds} seed{'s' if n_seeds != 1 else ''}"
     if c.get("n_images") is not None:
         where = f"On these {c['n_images']} test images and {seeds}"
     else:
@@ -105,12 +118,28 @@ def comparison_sentence(c: dict[str, Any]) -> str:
     how = "the same" if diff == 0 else f"{abs(diff):.3f} {'higher' if diff > 0 else 'lower'}"
     what = f"{where}, {a} scores {how} {metric} {'as' if diff == 0 else 'than'} {b}"
     ci = c.get("ci95")
+    if n_seeds < 2 or c.get("covers") == "test images only":
+        interval = f" (95 % CI {float(ci[0]):+.3f} to {float(ci[1]):+.3f}, test images only)" if ci else ""
+        return f"{what}{interval}: one seed says nothing about training randomness, so no verdict on {a} against {b}."
     if ci is None:
-        return f"{what}; with so few seeds there is no confidence interval: this experiment cannot tell them apart."
+        return (
+            f"{what}; the {seeds} differ by exactly the same amount, so there is no spread to build an interval "
+            "from: cannot tell."
+        )
+    p_holm = c.get("p_holm", c.get("p"))
     helps, hurts = MEANING.get((c["a"], c["b"]), (f"{a} is better", f"{b} is better"))
     lo, hi = float(ci[0]), float(ci[1])
-    verdict = helps if lo > 0 else hurts if hi < 0 else "the CI includes 0, this experiment cannot tell them apart"
-    return f"{what} (95 % CI {lo:+.3f} to {hi:+.3f}): {verdict}."
+    if p_holm is not None and p_holm < 0.05:
+        verdict = helps if diff > 0 else hurts
+    else:
+        verdict = f"cannot tell (Holm p {_fmt(p_holm, '.2g')} over the report's comparisons)"
+    text = f"{what} (95 % CI {lo:+.3f} to {hi:+.3f}, Holm p {_fmt(p_holm, '.2g')}): {verdict}."
+    if n_seeds < FEW_SEEDS:
+        text += (
+            f" With {seeds} the spread between training runs is known only roughly, so the interval is wide; "
+            "more seeds narrow it."
+        )
+    return text
 
 
 def per_class_ap(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -305,13 +334,13 @@ def write_report(
     exp_dir: PathLike,
     *,
     qualitative_scenes: int = 3,
-    bootstrap_samples: int = 1000,
+    bootstrap_samples: int = DEFAULT_SAMPLES,
     bootstrap_seed: int = 0,
     latency_images: int = 3,
 ) -> Path:
     """Write ``summary.json``, ``report.md`` and the figures of an experiment; return the report's path.
 
-    ``bootstrap_samples`` replicates of the paired bootstrap, drawn from ``bootstrap_seed``
+    ``bootstrap_samples`` image resamples of the paired interval, drawn from ``bootstrap_seed``
     (the same files give the same report). The cost table times each variant on
     ``latency_images`` test images (0: no timing; :mod:`rgbdman.costs`).
     """
@@ -530,18 +559,26 @@ def _comparison_lines(summary: dict[str, Any]) -> list[str]:
             f"| {LABEL[c['a']]} - {LABEL[c['b']]} | {METRIC_NAME[c['metric']]} | {c['diff']:+.3f} | "
             + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "-")
             + f" | {_fmt(c['p'], '.3g')} | {_fmt(c['p_holm'], '.3g')} | {_fmt(t.get('p'), '.3g')} | {c['n_seeds']} | "
-            f"{c['n_images'] if boot else '-'} | {'bootstrap' if boot else 'seed-level t'} |"
+            f"{c['n_images'] if boot else '-'} | {_method_label(c)} |"
         )
     lines.append("")
     lines += [f"- {comparison_sentence(c)}" for c in cs]
     methods = sorted({c["method"] for c in cs})
     lines += [
         "",
-        "Method: " + "; ".join(methods) + ". The CI is the 2.5-97.5 percentile interval; p is two-sided; Holm p "
-        f"corrects for the {len(cs)} comparisons of this report; the paired t-test over seeds (>= 3 seeds) is "
+        "Method: " + "; ".join(methods) + ". The 95 % CI adds the seeds' spread (t quantile, seeds - 1 degrees "
+        "of freedom) and the test images' (bootstrap, normal quantile) in quadrature; it covers both, or the "
+        "test images only with one seed. p is two-sided and agrees with the CI; the verdicts use Holm p, "
+        f"corrected for the {len(cs)} comparisons of this report; the paired t-test over seeds (>= 3 seeds) is "
         "shown beside it. Details in `summary.json` and docs/experiments.md.",
     ]
     return lines
+
+
+def _method_label(c: dict[str, Any]) -> str:
+    if c["n_images"] is None:
+        return "seed-level t"
+    return "test images only" if c.get("covers") == "test images only" else "seeds + images"
 
 
 def _provenance(records: Sequence[dict[str, Any]]) -> list[str]:

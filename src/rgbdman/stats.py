@@ -3,20 +3,30 @@
 The question the paper left open: is RGB-D really better than RGB, given that
 both the seeds (training noise) and the few test images (test-set noise) vary?
 
-Method: a **paired two-level bootstrap**. Every run of a variant is paired with
-the run of the same seed of the other variant (the paired design of
-``rgbdman.loader`` / ``rgbdman.model``: same images, augmentation draws and
-initial weights). One bootstrap replicate draws the seeds with replacement and,
-once, the test images with replacement; every drawn seed's runs of both
-variants are scored on that same multiset of images, and the replicate is the
-mean over the drawn seeds of ``metric(a) - metric(b)``. The image draw is shared
-by the seeds because every seed is tested on the same images (seeds and images
-are crossed, not nested): an independent image draw per seed would average the
-test-set noise away over the seeds and give too narrow an interval.
+Method: the **seeds' t-interval and the image bootstrap, in quadrature**. Every run of a
+variant is paired with the run of the same seed of the other variant (the paired design of
+``rgbdman.loader`` / ``rgbdman.model``: same images, augmentation draws and initial
+weights). Two things make the difference noisy, and both are counted
+(:func:`seed_image_interval`):
+
+* training randomness: the per-seed differences ``d_k = metric(a_k) - metric(b_k)`` vary; their
+  sample variance over ``S`` seeds, divided by ``S``, is the seed part, scaled by the t quantile
+  with ``S - 1`` degrees of freedom (resampling 2 or 3 seeds, as a bootstrap would, held the
+  truth in 57-90 % of simulated experiments instead of 95 %);
+* the test images: every seed is tested on the same images, so the noise of having drawn these
+  images is shared by the seeds and does not average away over them. A bootstrap of the images
+  (``B`` resamples, the same for every run) gives the variance of the seeds' mean difference,
+  scaled by the normal quantile.
+
+The half-width is ``sqrt(t^2 seed_var + z^2 image_var)``; ``p`` is the level at which the
+interval's edge reaches 0 (no floor of ``1 / B``, so Holm's thresholds can be reached). With
+one seed the interval covers the test images only (``covers``), and the report gives no verdict
+on the variants from it. The tests check by simulation that the interval holds its 95 % at 2,
+3, 5 and 10 seeds (>= 0.93, several mixes of seed and image noise).
 
 * ``diff``: the mean over the paired seeds of ``metric(a) - metric(b)`` on all test images;
-* ``ci95``: the 2.5 / 97.5 percentiles of the replicates;
-* ``p``: two-sided bootstrap p, ``min(1, 2 min((1 + #{d* <= 0}), (1 + #{d* >= 0})) / (B + 1))``;
+* ``ci95``: ``diff +- half-width`` (symmetric: it always contains ``diff``);
+* ``p``: two-sided, consistent with the interval (``p < 0.05`` exactly when it excludes 0);
 * ``p_holm``: Holm's step-down correction over all comparisons of one summary;
 * ``t_test``: beside it, the paired t-test over seeds (``scipy.stats.ttest_rel``) with >= 3 seeds.
 
@@ -24,7 +34,7 @@ Runs without ``test_predictions.json`` (experiments older than it) can only be
 compared at the seed level: the paired t-test over seeds gives ``diff``, its
 t-interval and ``p`` (``method`` says so; ``n_images`` is None).
 
-Speed: the metrics are recomputed for every replicate, so they are computed
+Speed: the metrics are recomputed for every image resample, so they are computed
 here in numpy, not with torchmetrics. Matching is per image, so it is done once
 (:func:`match_run`): for every detection, its score and whether it is a true
 positive at IoU 0.5 under COCO's greedy matching within its image. A replicate
@@ -348,6 +358,8 @@ class Comparison:
     seeds: list[int]
     t_test: dict[str, float | None] | None
     p_holm: float | None = None
+    #: what the interval covers: "seeds and test images", "test images only" (one seed), "seeds only"
+    covers: str = "seeds and test images"
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -363,28 +375,34 @@ class Comparison:
             "n_images": self.n_images,
             "seeds": self.seeds,
             "t_test": self.t_test,
+            "covers": self.covers,
         }
 
 
-def draw_replicates(n_seeds: int, n_images: int, samples: int, rng_seed: int) -> tuple[IntArray, FloatArray]:
-    """The bootstrap draws: ``seed_counts [samples, n_seeds]`` and ``image_weights [samples, n_images]``.
+#: image resamples of the bootstrap (the p value is the t distribution's, so no floor of 1 / samples)
+DEFAULT_SAMPLES = 10_000
 
-    Each replicate draws ``n_seeds`` seeds and ``n_images`` images with replacement; a count is how
-    often each was drawn. The same arguments give the same draws.
+
+def draw_image_weights(n_images: int, samples: int, rng_seed: int) -> FloatArray:
+    """The bootstrap's image draws ``[samples, n_images]``: how often each test image is in each resample.
+
+    Each resample draws ``n_images`` images with replacement; every run of a comparison is scored on
+    the same resamples (the seeds are tested on the same images). The same arguments give the same draws.
 
     Example:
-        >>> c, w = draw_replicates(3, 5, 2, 0)
-        >>> c.sum(axis=1).tolist(), w.sum(axis=1).tolist()
-        ([3, 3], [5.0, 5.0])
+        >>> w = draw_image_weights(5, 2, 0)
+        >>> w.shape, w.sum(axis=1).tolist()
+        ((2, 5), [5.0, 5.0])
     """
-    if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
+    if samples < 2:
+        raise ValueError(f"samples must be >= 2, got {samples}")
+    if n_images < 1:
+        raise ValueError(f"need at least one test image, got {n_images}")
     rng = np.random.default_rng(rng_seed)
-    seeds = rng.integers(0, n_seeds, (samples, n_seeds))
-    images = rng.integers(0, n_images, (samples, n_images))
-    counts = np.stack([np.bincount(r, minlength=n_seeds) for r in seeds]).astype(np.int64)
-    weights = np.stack([np.bincount(r, minlength=n_images) for r in images]).astype(np.float64)
-    return counts, weights
+    draws = rng.integers(0, n_images, (samples, n_images))
+    offsets = (np.arange(samples) * n_images)[:, None]
+    counts = np.bincount((draws + offsets).ravel(), minlength=samples * n_images)
+    return counts.reshape(samples, n_images).astype(np.float64)
 
 
 def replicate_values(table: MatchTable, image_weights: FloatArray, metric: str, *, chunk: int = 250) -> FloatArray:
@@ -393,60 +411,153 @@ def replicate_values(table: MatchTable, image_weights: FloatArray, metric: str, 
     return np.concatenate([fn(table, image_weights[i : i + chunk]) for i in range(0, len(image_weights), chunk)])
 
 
-def paired_bootstrap(
+@dataclass(frozen=True)
+class Interval:
+    """A paired difference ``a - b`` with its 95 % interval (:func:`seed_image_interval`).
+
+    ``seed_var`` and ``image_var``: the two parts of the estimate's variance; ``covers``:
+    ``"seeds and test images"`` or, with one seed, ``"test images only"`` (another training run could
+    land elsewhere).
+    """
+
+    diff: float
+    ci95: tuple[float, float]
+    p: float
+    seed_var: float
+    image_var: float
+    n_seeds: int
+    covers: str
+
+    @property
+    def half_width(self) -> float:
+        return (self.ci95[1] - self.ci95[0]) / 2
+
+
+def _half_width(p: float, seed_var: float, image_var: float, n_seeds: int) -> float:
+    """The half-width of the ``1 - p`` interval: ``sqrt(t^2 seed_var + z^2 image_var)``, quantiles at ``1 - p / 2``."""
+    from scipy import stats
+
+    tail = p / 2
+    z = float(stats.norm.isf(tail))
+    t = float(stats.t.isf(tail, n_seeds - 1)) if n_seeds > 1 else z
+    return math.sqrt(t * t * seed_var + z * z * image_var)
+
+
+def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> Interval:
+    """The 95 % interval of a paired difference over seeds and test images.
+
+    Args:
+        diffs: ``[S]`` per paired seed, ``metric(a) - metric(b)`` on all test images.
+        replicate_diffs: ``[B, S]`` the same differences on ``B`` image resamples shared by the seeds.
+
+    The estimate is the mean of ``diffs``. Its uncertainty has two parts:
+
+    * ``seed_var = var(diffs) / S`` (sample variance, ``S - 1``): training randomness, as the paired
+      t-test over seeds sees it, known only to ``S - 1`` degrees of freedom;
+    * ``image_var``: the variance over the image resamples of the seeds' mean difference: the noise of
+      having tested on these images and not others, which every seed shares (the seeds are crossed
+      with the images, so this part does not shrink with more seeds); known from many resamples.
+
+    Each part is scaled by its own quantile and the two added in quadrature: the half-width is
+    ``sqrt(t(0.975, S - 1)^2 seed_var + z(0.975)^2 image_var)``. Where one part dominates this is the
+    paired t-interval or the image bootstrap's normal interval; the seed-by-image interaction is in
+    both parts, so in between it errs on the wide side. (A Welch-Satterthwaite t quantile, tried
+    first, held only 87 % at 2 seeds when the seeds dominate: its degrees of freedom grow exactly
+    when the seed variance is underestimated.) ``p`` is the level at which the interval's edge
+    reaches 0, so ``p < 0.05`` exactly when the 95 % interval excludes 0. With one seed there is no
+    seed part: the interval covers the test images only. The interval is symmetric: it always
+    contains its estimate. Its coverage at 2 to 10 seeds is checked by simulation in the tests.
+
+    Example (one seed: the test images alone; three seeds that agree; three that do not):
+        >>> reps = np.array([[0.01], [0.03], [0.05], [0.03]])
+        >>> r = seed_image_interval([0.03], reps)
+        >>> r.covers, round(r.ci95[0], 3), round(r.ci95[1], 3), round(r.p, 3)
+        ('test images only', -0.002, 0.062, 0.066)
+        >>> r = seed_image_interval([0.03, 0.031, 0.029], np.repeat(reps, 3, axis=1))
+        >>> r.covers, round(r.ci95[0], 3), round(r.ci95[1], 3)
+        ('seeds and test images', -0.002, 0.062)
+        >>> r = seed_image_interval([0.03, 0.06, 0.0], np.repeat(reps, 3, axis=1))
+        >>> round(r.ci95[0], 3), round(r.ci95[1], 3), round(r.p, 2)
+        (-0.051, 0.111, 0.29)
+    """
+    from scipy import optimize, stats
+
+    d = np.asarray(diffs, dtype=np.float64)
+    reps = np.asarray(replicate_diffs, dtype=np.float64)
+    n_seeds = len(d)
+    if n_seeds < 1 or reps.ndim != 2 or reps.shape[1] != n_seeds or reps.shape[0] < 2:
+        raise ValueError(f"need diffs [S >= 1] and replicate_diffs [B >= 2, S], got {d.shape} and {reps.shape}")
+    if not (np.isfinite(d).all() and np.isfinite(reps).all()):
+        raise ValueError("the differences must be finite")
+    diff = float(d.mean())
+    tiny = (1e-12 * max(1.0, abs(diff))) ** 2  # rounding, not noise
+    image_var = float(reps.mean(axis=1).var(ddof=1))
+    seed_var = float(d.var(ddof=1)) / n_seeds if n_seeds > 1 else 0.0
+    image_var, seed_var = (0.0 if v <= tiny else v for v in (image_var, seed_var))
+    covers = "test images only" if n_seeds == 1 else "seeds and test images"
+    if seed_var == image_var == 0.0:
+        return Interval(diff, (diff, diff), 1.0 if diff == 0 else 0.0, 0.0, 0.0, n_seeds, covers)
+    h = _half_width(0.05, seed_var, image_var, n_seeds)
+
+    def edge(log10_p: float) -> float:  # > 0 while the (1 - p) interval still holds 0
+        return _half_width(10.0**log10_p, seed_var, image_var, n_seeds) - abs(diff)
+
+    # the p value lies between the normal's and the t's of the whole standard error (each quantile
+    # on both parts): a narrow bracket for the root
+    se = math.sqrt(seed_var + image_var)
+    p_normal = float(2 * stats.norm.sf(abs(diff) / se))
+    p_t = float(2 * stats.t.sf(abs(diff) / se, n_seeds - 1)) if n_seeds > 1 else p_normal
+    lo_log, hi_log = (math.log10(max(v, 1e-300)) for v in (p_normal, p_t))
+    if diff == 0:
+        p = 1.0
+    elif hi_log - lo_log < 1e-9 or edge(lo_log) <= 0:
+        p = p_normal if edge(lo_log) <= 0 else p_t
+    else:
+        p = float(10.0 ** optimize.brentq(edge, lo_log, hi_log, xtol=1e-6))
+    return Interval(diff, (diff - h, diff + h), p, seed_var, image_var, n_seeds, covers)
+
+
+def paired_interval(
     a: Sequence[MatchTable],
     b: Sequence[MatchTable],
     *,
     metric: str = "map_50",
-    samples: int = 1000,
+    samples: int = DEFAULT_SAMPLES,
     rng_seed: int = 0,
     cache: dict[tuple[Any, ...], FloatArray] | None = None,
-) -> tuple[float, tuple[float, float], float, FloatArray]:
-    """The paired two-level bootstrap of ``metric(a) - metric(b)`` (module docstring).
+) -> tuple[Interval, FloatArray]:
+    """:func:`seed_image_interval` of ``metric(a) - metric(b)`` from the runs' match tables.
 
     Args:
         a, b: the runs of the paired seeds, ``a[k]`` and ``b[k]`` of the same seed, all on the same images.
         metric: "map_50" or "mean_precision".
-        samples: bootstrap replicates; ``rng_seed`` fixes them (a report is reproducible).
+        samples: image resamples; ``rng_seed`` fixes them (a report is reproducible).
         cache: reuse a run's replicate values between comparisons of the same draws (keyed by the run's id).
 
     Returns:
-        ``(diff, (ci_low, ci_high), p, replicates)``; replicate ``r`` is
-        ``sum_k count[r, k] (metric(a[k], w_r) - metric(b[k], w_r)) / n_seeds``.
+        the interval and the replicates ``[samples, S]``, ``metric(a[k], w_r) - metric(b[k], w_r)``.
     """
     if len(a) != len(b) or not a:
         raise ValueError(f"need the same number (>= 1) of runs of a and b, got {len(a)} and {len(b)}")
     if any(t.image_ids != a[0].image_ids for t in (*a, *b)):
         raise ValueError("the runs were tested on different images")
     fn = METRIC_FUNCTIONS[metric]
-    s, n = len(a), a[0].n_images
-    diff = float(np.mean([fn(x) - fn(y) for x, y in zip(a, b, strict=True)]))
-    counts, weights = draw_replicates(s, n, samples, rng_seed)
+    n = a[0].n_images
+    diffs = [fn(x) - fn(y) for x, y in zip(a, b, strict=True)]
     cache = {} if cache is None else cache
+    weights_key = ("weights", n, samples, rng_seed)
+    if weights_key not in cache:
+        cache[weights_key] = draw_image_weights(n, samples, rng_seed)
+    weights = cache[weights_key]
 
     def values(t: MatchTable) -> FloatArray:
-        key = (id(t), metric, s, n, samples, rng_seed)
+        key = (id(t), metric, n, samples, rng_seed)
         if key not in cache:
             cache[key] = replicate_values(t, weights, metric)
         return cache[key]
 
-    va = np.stack([values(t) for t in a], axis=1)  # [samples, seeds]
-    vb = np.stack([values(t) for t in b], axis=1)
-    reps = (counts * (va - vb)).sum(axis=1) / s
-    lo, hi = np.percentile(reps, [2.5, 97.5])
-    return diff, (float(lo), float(hi)), bootstrap_p(reps), reps
-
-
-def bootstrap_p(replicates: FloatArray) -> float:
-    """Two-sided bootstrap p of "the difference is 0": ``min(1, 2 min(1 + #{d* <= 0}, 1 + #{d* >= 0}) / (B + 1))``.
-
-    Example:
-        >>> bootstrap_p(np.array([0.1, 0.2, 0.3])), bootstrap_p(np.zeros(3))
-        (0.5, 1.0)
-    """
-    b = len(replicates)
-    low, high = int((replicates <= 0).sum()), int((replicates >= 0).sum())
-    return float(min(1.0, 2 * (1 + min(low, high)) / (b + 1)))
+    reps = np.stack([values(x) - values(y) for x, y in zip(a, b, strict=True)], axis=1)  # [samples, seeds]
+    return seed_image_interval(diffs, reps), reps
 
 
 def paired_t(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
@@ -568,7 +679,7 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
 def compare(
     records: Sequence[dict[str, Any]],
     *,
-    samples: int = 1000,
+    samples: int = DEFAULT_SAMPLES,
     rng_seed: int = 0,
     split: str = "test",
     pairs: Sequence[tuple[str, str]] = PAIRS,
@@ -576,8 +687,8 @@ def compare(
 ) -> list[Comparison]:
     """Every ``a - b`` of ``pairs`` present in ``records`` and each metric, Holm-corrected together.
 
-    Paired by seed (the seeds both variants ran). Bootstrap when every paired run has its
-    ``<split>_predictions.json``, else the seed-level paired t-test (``method`` says which and why).
+    Paired by seed (the seeds both variants ran). :func:`paired_interval` when every paired run has
+    its ``<split>_predictions.json``, else the seed-level paired t-test (``method`` says which and why).
     """
     tables, missing = _tables(records, split)
     cache: dict[tuple[Any, ...], FloatArray] = {}
@@ -596,14 +707,18 @@ def compare(
                 ta, tb = [tables[(a, s)] for s in seeds], [tables[(b, s)] for s in seeds]
                 fa = [METRIC_FUNCTIONS[metric](t) for t in ta]
                 fb = [METRIC_FUNCTIONS[metric](t) for t in tb]
-                diff, ci, p, _ = paired_bootstrap(
-                    ta, tb, metric=metric, samples=samples, rng_seed=rng_seed, cache=cache
-                )
+                iv, _ = paired_interval(ta, tb, metric=metric, samples=samples, rng_seed=rng_seed, cache=cache)
                 t = paired_t(fa, fb) if len(seeds) >= 3 else None
                 method = (
-                    f"paired two-level bootstrap over seeds and test images ({samples} resamples, rng seed {rng_seed})"
+                    f"seeds' t-interval and image bootstrap in quadrature ({samples} image resamples, "
+                    f"rng seed {rng_seed})"
+                    if len(seeds) > 1
+                    else f"image bootstrap of one seed ({samples} resamples, rng seed {rng_seed})"
                 )
-                out.append(Comparison(a, b, metric, diff, ci, p, method, len(seeds), ta[0].n_images, seeds, t))
+                out.append(
+                    Comparison(a, b, metric, iv.diff, iv.ci95, iv.p, method, len(seeds), ta[0].n_images, seeds, t,
+                               covers=iv.covers)
+                )  # fmt: skip
             else:
                 why = sorted({missing[k] for k in (f"{m}_s{s}" for m in (a, b) for s in seeds) if k in missing})
                 t = paired_t(va, vb)
@@ -612,13 +727,16 @@ def compare(
                 method = f"seed-level paired t-test (no image-level bootstrap: {'; '.join(why)})"
                 ci = (lo, hi) if lo is not None and hi is not None else None
                 diff = float(np.mean(va) - np.mean(vb))
-                out.append(Comparison(a, b, metric, diff, ci, t["p"], method, len(seeds), None, seeds, t3))
+                out.append(
+                    Comparison(a, b, metric, diff, ci, t["p"], method, len(seeds), None, seeds, t3,
+                               covers="seeds only")
+                )  # fmt: skip
     adjusted = holm([c.p for c in out])
     return [dataclasses.replace(c, p_holm=ph) for c, ph in zip(out, adjusted, strict=True)]
 
 
 def summarize_experiment(
-    records: Sequence[dict[str, Any]], *, samples: int = 1000, rng_seed: int = 0, split: str = "test"
+    records: Sequence[dict[str, Any]], *, samples: int = DEFAULT_SAMPLES, rng_seed: int = 0, split: str = "test"
 ) -> dict[str, Any]:
     """What ``EXP/summary.json`` holds: per variant its runs and their mean / std; the paired comparisons."""
     variants = describe_variants(records)
@@ -642,7 +760,7 @@ def summarize_experiment(
     }
 
 
-def write_summary(exp_dir: PathLike, *, samples: int = 1000, rng_seed: int = 0) -> dict[str, Any]:
+def write_summary(exp_dir: PathLike, *, samples: int = DEFAULT_SAMPLES, rng_seed: int = 0) -> dict[str, Any]:
     """Compute and write ``EXP/summary.json`` from ``EXP/results.jsonl`` and the runs' files; return it."""
     from rgbdman.experiments import read_results
 
@@ -697,7 +815,7 @@ class VariantSpec:
 def compare_experiments(
     pairs: Sequence[tuple[VariantSpec, VariantSpec]],
     *,
-    samples: int = 1000,
+    samples: int = DEFAULT_SAMPLES,
     rng_seed: int = 0,
     split: str = "test",
 ) -> dict[str, Any]:
