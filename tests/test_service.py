@@ -189,10 +189,10 @@ def _corrupt_png(rgb: np.ndarray) -> bytes:
         ("image_jpeg_bomb_65000", 422, "image: JPEG header declares 65000x65000 pixels, over the limit"),
         ("image_missing", 422, "image: missing (send it as a multipart file field)"),
         ("image_as_text_field", 422, "image: must be a file"),
-        ("field_unknown", 422, "imag: unknown field; the fields are image, cloud, depth"),
+        ("field_unknown", 422, "request: a field other than image, cloud, depth; only these are taken"),
         ("field_repeated", 422, "cloud: given 2 times"),
         ("cloud_wrong_type", 415, "cloud: unsupported file type '.txt'"),
-        ("cloud_unparseable", 422, "cloud: PCD header has no DATA line"),  # the reader checks the header first
+        ("cloud_unparseable", 422, "cloud: cannot parse PCD: the header has no DATA line"),  # the header first
         ("cloud_missing", 422, "cloud: a rgbd model needs a cloud"),
         ("depth_8_bit", 422, "depth: a depth PNG must be single-channel uint16, got 1-channel 8-bit"),
         ("depth_wrong_size", 422, "depth: depth is 64x48 but the camera is 640x400"),

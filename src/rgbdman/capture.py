@@ -26,12 +26,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.files import DataError, PathLike, atomic_write_json, image_header, read_json
+from rgbdman.cloud_formats import READERS
+from rgbdman.files import DataError, PathLike, atomic_write_json, check_regular_file, image_header, read_json
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
-CLOUD_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
-#: The most points a cloud file may declare (a VLP-128 sweep is ~0.25 M, a 1920x1200 depth camera 2.3 M).
-MAX_CLOUD_POINTS = 20_000_000
+CLOUD_SUFFIXES = tuple(READERS)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -158,28 +157,28 @@ def load_kitti_calibration(path: PathLike, *, width_px: int, height_px: int) -> 
 def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
     """Read a point cloud as ``(N, 3)`` float32 metres in the sensor's frame.
 
-    Formats: PCD (ascii, binary, binary_compressed; via pypcd4), PLY (ascii
-    and binary; via plyfile), KITTI ``.bin`` (float32 x y z reflectance) and
-    ``.npy`` (``(N, 3+)``, first three columns x y z). Extra fields are ignored.
+    Formats (:mod:`rgbdman.cloud_formats`, every size a header declares bounded before the body
+    is parsed): PCD (ascii, binary, binary_compressed), PLY (ascii and binary; the vertex element),
+    KITTI ``.bin`` (float32 x y z reflectance) and ``.npy`` (``(N, 3+)``, first three columns
+    x y z). Extra fields are ignored. A FIFO, device or other special file is refused unopened.
 
     Returns:
         The finite points and the number of non-finite (NaN/inf) points dropped.
 
     Raises:
-        DataError: unreadable, unsupported, malformed, or no finite point.
+        DataError: unreadable, unsupported, malformed, over the limits, or no finite point.
     """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in CLOUD_SUFFIXES:
         raise DataError(path, f"unsupported point-cloud format {suffix!r}; use one of {CLOUD_SUFFIXES}")
-    if not path.is_file():
-        raise DataError(path, "file not found")
+    check_regular_file(path)
     try:
-        xyz = _READERS[suffix](path)
+        xyz = READERS[suffix](path)
     except DataError:
         raise
-    except Exception as e:  # a third-party parser's error: name the file, keep the reason
-        raise DataError(path, f"cannot parse {suffix[1:].upper()} point cloud ({type(e).__name__}: {e})") from None
+    except (OSError, ValueError, EOFError, MemoryError) as e:  # a file that changed under us, a short read
+        raise DataError(path, f"cannot read {suffix[1:].upper()} point cloud ({type(e).__name__}: {str(e)[:120]})") from None
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     finite = np.isfinite(xyz).all(axis=1)
     n_bad = int(xyz.shape[0] - np.count_nonzero(finite))
@@ -189,126 +188,6 @@ def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
         what = "has no points" if n_bad == 0 else f"has no finite points ({n_bad} NaN/inf)"
         raise DataError(path, what)
     return np.ascontiguousarray(xyz), n_bad
-
-
-def _read_pcd(path: Path) -> NDArray[np.floating]:
-    from pypcd4 import PointCloud
-
-    _check_pcd_header(path)
-    pc = PointCloud.from_path(path)
-    missing = [f for f in ("x", "y", "z") if f not in pc.fields]
-    if missing:
-        raise DataError(path, f"PCD has no field(s) {missing} (fields: {list(pc.fields)})")
-    return pc.numpy(("x", "y", "z"))
-
-
-def _check_pcd_header(path: Path) -> None:
-    """Refuse a PCD whose header declares more points than the limit, or than its body holds."""
-    with open(path, "rb") as f:
-        head = f.read(4096)
-    fields: dict[str, list[str]] = {}
-    offset = 0
-    for raw in head.split(b"\n"):
-        offset += len(raw) + 1
-        line = raw.decode("ascii", "replace").strip()
-        if not line or line.startswith("#"):
-            continue
-        key, *values = line.split()
-        fields[key.upper()] = values
-        if key.upper() == "DATA":
-            break
-    else:
-        raise DataError(path, "PCD header has no DATA line in its first 4096 bytes")
-    try:
-        n = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
-        sizes = [int(v) for v in fields.get("SIZE", [])]
-        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
-    except (KeyError, IndexError, ValueError):
-        raise DataError(path, "PCD header lacks valid POINTS (or WIDTH/HEIGHT), SIZE and COUNT lines") from None
-    if n < 0 or n > MAX_CLOUD_POINTS:
-        raise DataError(path, f"PCD header declares {n} points; the limit is {MAX_CLOUD_POINTS}")
-    if len(counts) != len(sizes) or any(v <= 0 for v in sizes + counts):
-        raise DataError(path, f"PCD header has SIZE {sizes} and COUNT {counts}; they must be positive and match")
-    row = sum(a * b for a, b in zip(sizes, counts, strict=True))
-    body = path.stat().st_size - offset
-    kind = fields["DATA"][0].lower() if fields["DATA"] else ""
-    if kind == "binary" and body < n * row:
-        raise DataError(path, f"PCD declares {n} points of {row} bytes but holds only {body} bytes of data")
-    if kind == "binary_compressed" and n * row > 64 * body + 1024:  # LZF expands at most ~100x; data is ~2-5x
-        raise DataError(path, f"PCD declares {n} points ({n * row} bytes) from {body} compressed bytes")
-
-
-def _read_ply(path: Path) -> NDArray[np.floating]:
-    from plyfile import PlyData
-
-    ply = PlyData.read(str(path))
-    _check_ply_length(path, ply)
-    if "vertex" not in ply:
-        raise DataError(path, "PLY has no 'vertex' element")
-    v = ply["vertex"]
-    names = v.data.dtype.names or ()
-    missing = [f for f in ("x", "y", "z") if f not in names]
-    if missing:
-        raise DataError(path, f"PLY vertices have no propert(ies) {missing} (have: {list(names)})")
-    return np.stack([v["x"], v["y"], v["z"]], axis=1)
-
-
-def _check_ply_length(path: Path, ply: Any) -> None:
-    """The body must hold exactly the rows the header declares (plyfile ignores what follows)."""
-    from plyfile import PlyListProperty
-
-    total = sum(int(e.count) for e in ply.elements)
-    if total > MAX_CLOUD_POINTS:
-        raise DataError(path, f"PLY header declares {total} rows; the limit is {MAX_CLOUD_POINTS}")
-    data = path.read_bytes()
-    end = data.find(b"end_header")
-    body = data[data.index(b"\n", end) + 1 :] if end >= 0 and b"\n" in data[end:] else b""
-    counts = ", ".join(f"{e.count} {e.name}" for e in ply.elements)
-    if ply.text:
-        rows = len([ln for ln in body.splitlines() if ln.strip() and not ln.lstrip().startswith(b"comment")])
-        if rows != total:
-            raise DataError(path, f"PLY header declares {counts} but the ASCII body has {rows} rows")
-    elif not any(isinstance(p, PlyListProperty) for e in ply.elements for p in e.properties):
-        expected = sum(int(e.count) * np.dtype(e.dtype(ply.byte_order)).itemsize for e in ply.elements)
-        if len(body) != expected:
-            raise DataError(path, f"PLY header declares {counts} ({expected} bytes) but the body has {len(body)} bytes")
-
-
-def _read_kitti_bin(path: Path) -> NDArray[np.floating]:
-    if path.stat().st_size > MAX_CLOUD_POINTS * 16:
-        raise DataError(
-            path, f"KITTI .bin of {path.stat().st_size} bytes is over the limit of {MAX_CLOUD_POINTS} points"
-        )
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise DataError(
-            path,
-            f"KITTI .bin must hold float32 (x, y, z, reflectance) records; "
-            f"size {raw.size * 4} bytes is not a multiple of 16",
-        )
-    return raw.reshape(-1, 4)[:, :3]
-
-
-def _read_npy(path: Path) -> NDArray[np.floating]:
-    with open(path, "rb") as f:  # the header first: shape and dtype, checked against the file's size
-        version = np.lib.format.read_magic(f)
-        if version not in ((1, 0), (2, 0)):
-            raise DataError(path, f".npy format version {version} is not supported (1.0 or 2.0)")
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read_header(f)
-        body = path.stat().st_size - f.tell()
-    real = np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating)
-    if len(shape) != 2 or shape[1] < 3 or not real or dtype == np.bool_:
-        raise DataError(path, f".npy cloud must be a real-valued (N, 3+) array, got {dtype} {shape}")
-    if shape[0] > MAX_CLOUD_POINTS:
-        raise DataError(path, f".npy cloud declares {shape[0]} points; the limit is {MAX_CLOUD_POINTS}")
-    if body < shape[0] * shape[1] * dtype.itemsize:
-        raise DataError(path, f".npy header declares {dtype} {shape} but the file holds only {body} bytes of data")
-    arr = np.load(path, allow_pickle=False)
-    return arr[:, :3]
-
-
-_READERS = {".pcd": _read_pcd, ".ply": _read_ply, ".bin": _read_kitti_bin, ".npy": _read_npy}
 
 
 @dataclass(frozen=True)
@@ -476,11 +355,17 @@ def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
     if "licenses" in coco and not isinstance(coco["licenses"], list):
         raise DataError(path, "COCO 'licenses' must be a list")
     cat_ids: set[int] = set()
+    cat_names: dict[str, int] = {}
     for c in coco["categories"]:
         if not isinstance(c, dict) or not _is_int(c.get("id")) or not isinstance(c.get("name"), str):
             raise DataError(path, f"category {_short(c)} needs an integer 'id' and a string 'name'")
+        if not isinstance(c.get("supercategory", ""), str | None):
+            raise DataError(path, f"category {c['id']} has a supercategory that is not a string")
         if c["id"] in cat_ids:
             raise DataError(path, f"category id {c['id']} appears twice")
+        if c["name"] in cat_names:
+            raise DataError(path, f"categories {cat_names[c['name']]} and {c['id']} have the same name {_short(c['name'])}")
+        cat_names[c["name"]] = c["id"]
         cat_ids.add(c["id"])
     image_ids: set[int] = set()
     for img in coco["images"]:
@@ -521,8 +406,10 @@ def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
                 f"annotation {a['id']} has bbox {_short(box)}; expected [x, y, width, height] in pixels "
                 "with width and height >= 0",
             )
-        if not isinstance(a.get("iscrowd", 0), int | bool):
+        if a.get("iscrowd", 0) not in (0, 1) or not isinstance(a.get("iscrowd", 0), int):
             raise DataError(path, f"annotation {a['id']} has iscrowd {_short(a.get('iscrowd'))}; expected 0 or 1")
+        if "area" in a and (isinstance(a["area"], bool) or not isinstance(a["area"], int | float)):
+            raise DataError(path, f"annotation {a['id']} has an area that is not a number")
     return coco
 
 

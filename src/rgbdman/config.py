@@ -24,15 +24,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import difflib
-import json
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rgbdman.errors import ConfigError
-from rgbdman.files import PathLike, atomic_write_bytes
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import PathLike, atomic_write_bytes, read_json, read_regular_bytes
 
 #: Backbones of ``rgbdman.model.build_model`` (spelled out here so that the CLI does not import torch).
 BACKBONES = (
@@ -186,10 +185,15 @@ _SYNONYMS = {
 
 def _check_names(changes: Mapping[str, Any], *, source: PathLike | None) -> None:
     names = [f.name for f in dataclasses.fields(TrainConfig)]
+    not_str = [k for k in changes if not isinstance(k, str)]
+    if not_str:
+        text = f"setting names must be strings, got {_short(not_str[0], 30)} ({type(not_str[0]).__name__})"
+        raise ConfigError(f"{source}: {text}" if source is not None else text)
     unknown = [k for k in changes if k not in names]
     if unknown:
         hints = {u: [_SYNONYMS[u]] if u in _SYNONYMS else difflib.get_close_matches(u, names, n=1) for u in unknown}
-        text = "unknown setting(s): " + ", ".join(f"{u} (did you mean {h[0]}?)" if h else u for u, h in hints.items())
+        shown = [(_short(u, 40), h) for u, h in list(hints.items())[:10]]
+        text = "unknown setting(s): " + ", ".join(f"{u} (did you mean {h[0]}?)" if h else u for u, h in shown)
         raise ConfigError(f"{source}: {text}" if source is not None else text)
 
 
@@ -208,7 +212,7 @@ def config_from_mapping(values: Mapping[str, Any], *, base: TrainConfig, source:
 
 def _coerce(value: Any, hint: Any, *, name: str, source: PathLike) -> Any:
     def bad() -> ConfigError:
-        return ConfigError(f"{source}: {name} must be {_type_name(hint)}, got {value!r}")
+        return ConfigError(f"{source}: {name} must be {_type_name(hint)}, got {_short(value)}")
 
     if hint is bool:
         if not isinstance(value, bool):
@@ -253,23 +257,86 @@ def _type_name(hint: Any) -> str:
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
 
 
-def read_config_file(path: PathLike, *, base: TrainConfig) -> TrainConfig:
-    """``base`` updated by a YAML (``.yaml``/``.yml``) or JSON file of settings, e.g. a run's ``config.yaml``."""
+#: the largest settings or parts file read (bytes)
+MAX_YAML_BYTES = 1_000_000
+#: the deepest nesting of lists and mappings a YAML file may have
+MAX_YAML_DEPTH = 20
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """A short ``repr`` of ``value`` for an error message (never the whole of a hostile input)."""
+    if isinstance(value, dict | list | tuple):
+        return f"a {type(value).__name__} of {len(value)} item(s)"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def load_yaml(path: PathLike, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
+    """A YAML (or JSON) file's content, read safely: size bounded, no aliases, no tags, shallow.
+
+    ``yaml.safe_load`` with three limits: the file is at most ``max_bytes``; anchors and aliases
+    (``&a`` / ``*a``) are refused, so a kilobyte cannot expand into gigabytes (the "billion laughs");
+    lists and mappings nest at most :data:`MAX_YAML_DEPTH` deep. Python tags are refused by the
+    safe loader itself.
+
+    Raises:
+        ConfigError: naming the file: missing, unreadable, too large, or not such YAML.
+    """
     import yaml
 
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: config file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: cannot read ({e})") from None
-    if len(text) > 1_000_000:
-        raise ConfigError(f"{p}: a config file of {len(text)} characters is too large")
+        raw = read_regular_bytes(p, max_bytes=max_bytes)
+    except DataError as e:
+        raise ConfigError(str(e)) from None
     try:
-        values = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
-        raise ConfigError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({e})") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not UTF-8 text") from None
+
+    class Loader(yaml.SafeLoader):
+        depth = 0
+
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            if self.check_event(yaml.AliasEvent):
+                mark = self.peek_event().start_mark
+                raise ConfigError(f"{p}: YAML aliases are not allowed (line {mark.line + 1}); write the value out")
+            event = self.peek_event()
+            if getattr(event, "anchor", None) is not None:
+                raise ConfigError(f"{p}: YAML anchors are not allowed (line {event.start_mark.line + 1})")
+            opens = self.check_event(yaml.SequenceStartEvent, yaml.MappingStartEvent)
+            if opens:
+                self.depth += 1
+                if self.depth > MAX_YAML_DEPTH:
+                    raise ConfigError(f"{p}: nested over {MAX_YAML_DEPTH} levels deep (line {event.start_mark.line + 1})")
+            try:
+                return super().compose_node(parent, index)
+            finally:
+                if opens:
+                    self.depth -= 1
+
+    try:
+        return yaml.load(text, Loader=Loader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as e:
+        where = getattr(e, "problem_mark", None)
+        line = f" (line {where.line + 1})" if where is not None else ""
+        raise ConfigError(f"{p}: not valid YAML{line}: {str(getattr(e, 'problem', '') or 'syntax error')[:80]}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: nested too deeply") from None
+
+
+def read_config_file(path: PathLike, *, base: TrainConfig) -> TrainConfig:
+    """``base`` updated by a YAML (``.yaml``/``.yml``) or JSON file of settings, e.g. a run's ``config.yaml``."""
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{p}: config file not found")
+    if p.suffix.lower() == ".json":
+        try:
+            values = read_json(p, max_bytes=MAX_YAML_BYTES)
+        except DataError as e:
+            raise ConfigError(str(e)) from None
+    else:
+        values = load_yaml(p)
     return config_from_mapping(values or {}, base=base, source=p)
 
 

@@ -9,10 +9,11 @@ and out of this module are RGB(A) order, never OpenCV's BGR(A).
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import stat
 import tempfile
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -38,6 +39,8 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
     """Open a temporary sibling of ``path`` for writing; rename it onto ``path`` on success.
 
     On an exception the temporary file is removed and ``path`` is untouched.
+    An operating-system error without a file name (a write on a full disk) is raised again with
+    ``path`` as its ``filename``, so the message can say which output failed.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -48,6 +51,12 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "wb") -> Iterator[IO[A
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        with suppress(OSError):
+            os.unlink(tmp)
+        if e.filename is None and e.errno is not None:
+            raise OSError(e.errno, e.strerror, str(path)) from e
+        raise
     except BaseException:
         with suppress(OSError):
             os.unlink(tmp)
@@ -65,18 +74,75 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, ensure_ascii=False) + "\n").encode())
 
 
-def read_json(path: str | os.PathLike[str]) -> Any:
-    """Parse a JSON file; a missing or malformed file raises :class:`DataError` naming it."""
+#: The largest JSON file read (a COCO file of 100 000 images is ~100 MB).
+MAX_JSON_BYTES = 1 << 30
+
+
+def read_json(path: str | os.PathLike[str], *, max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """Parse a JSON file; a missing, special, oversized, malformed or too deeply nested file raises :class:`DataError`."""
     path = Path(path)
+    text = read_regular_bytes(path, max_bytes=max_bytes)
     try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
+        return json.loads(text.decode("utf-8"))
+    except RecursionError:
+        raise DataError(path, "not usable JSON (nested too deeply)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(path, f"not valid JSON ({e})") from None
+        raise DataError(path, f"not valid JSON ({str(e)[:120]})") from None
+
+
+def check_regular_file(path: str | os.PathLike[str]) -> int:
+    """The size of ``path`` in bytes, after checking that it is a regular file (a link is followed).
+
+    A FIFO, a character or block device (``/dev/zero``), a socket or a folder is refused without
+    being read: opening one for reading could block forever or never end. The check opens the file
+    non-blocking and asks the open descriptor, so a FIFO cannot hang it.
+
+    Raises:
+        DataError: missing, unreadable or not a regular file.
+    """
+    fd = _open_regular(Path(path))
+    try:
+        return os.fstat(fd).st_size
+    finally:
+        os.close(fd)
+
+
+def read_regular_bytes(path: str | os.PathLike[str], *, max_bytes: int | None = None) -> bytes:
+    """The bytes of a regular file (see :func:`check_regular_file`), refused when over ``max_bytes``."""
+    path = Path(path)
+    fd = _open_regular(path)
+    try:
+        size = os.fstat(fd).st_size
+        if max_bytes is not None and size > max_bytes:
+            raise DataError(path, f"is {size} bytes, over the limit of {max_bytes}")
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(size + 1)
     except OSError as e:
         raise DataError(path, f"cannot read ({e.strerror})") from None
+    finally:
+        os.close(fd)
+    if max_bytes is not None and len(data) > max_bytes:  # it grew while read
+        raise DataError(path, f"is over the limit of {max_bytes} bytes")
+    return data
+
+
+def _open_regular(path: Path) -> int:
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except OSError as e:
+        raise DataError(path, f"cannot open ({e.strerror})") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = (
+            "a FIFO" if stat.S_ISFIFO(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+            else "a folder" if stat.S_ISDIR(mode) else "a socket" if stat.S_ISSOCK(mode) else "a special file"
+        )  # fmt: skip
+        raise DataError(path, f"is {kind}, not a regular file")
+    return fd
 
 
 def read_rgb(path: str | os.PathLike[str], *, expected_size: tuple[int, int] | None = None) -> NDArray[np.uint8]:
@@ -112,8 +178,7 @@ def decode_rgb(
         raise DataError(
             source, f"is a {'grey' if channels == 1 else 'grey+alpha'} {fmt}; a camera image must be colour"
         )
-    img = _decode(data, cv2.IMREAD_COLOR, source)
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+    return np.ascontiguousarray(_decode(data, source, colour=True), dtype=np.uint8)
 
 
 def image_header(
@@ -204,13 +269,10 @@ def decode_unchanged(
     Raises:
         DataError: naming ``source``: see :func:`image_header`, or undecodable data.
     """
-    image_header(data, source=source, expected_size=expected_size)
-    img = _decode(data, cv2.IMREAD_UNCHANGED, source)
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-    elif img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return img
+    fmt, _, _, channels, bit_depth = image_header(data, source=source, expected_size=expected_size)
+    if bit_depth > 8 and channels > 1:
+        raise DataError(source, f"is a {bit_depth}-bit colour {fmt}; only 8-bit images and 16-bit grey depth are read")
+    return _decode(data, source, colour=False)
 
 
 def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
@@ -251,40 +313,55 @@ def remove_stale_temporaries(folder: str | os.PathLike[str]) -> int:
 
 
 def _read_bytes(path: str | os.PathLike[str]) -> bytes:
-    path = Path(path)
+    return read_regular_bytes(path, max_bytes=MAX_IMAGE_FILE_BYTES)
+
+
+#: The largest image file read (a 50-megapixel PNG of noise is ~150 MB).
+MAX_IMAGE_FILE_BYTES = 512 << 20
+#: The most scans a JPEG may have (a camera writes 1; a progressive file about 10).
+MAX_JPEG_SCANS = 64
+
+
+def jpeg_scans(data: bytes) -> int:
+    """The number of scans (SOS markers) of JPEG bytes.
+
+    Inside entropy-coded data a 0xFF byte is always followed by 0x00 or a restart marker, so every
+    ``FF DA`` pair is a real start-of-scan marker.
+
+    Example:
+        >>> jpeg_scans(b"\\xff\\xd8" + b"\\xff\\xda\\x00\\x02" * 3)
+        3
+    """
+    return data.count(b"\xff\xda")
+
+
+def _decode(data: bytes, source: str | os.PathLike[str], *, colour: bool) -> NDArray[Any]:
+    """Decode PNG or JPEG bytes with Pillow, as stored: RGB(A) order; EXIF orientation is not applied.
+
+    Pillow raises on corrupt data instead of printing (libpng / libjpeg through OpenCV wrote their
+    complaints to stderr, which needed a process-wide lock to silence), so decodes run in parallel.
+    ``colour``: ``(H, W, 3)`` uint8 RGB; else the stored channels (grey ``(H, W)`` uint8 or uint16,
+    RGB, RGBA; palette images expanded to RGB or RGBA).
+    """
+    from PIL import Image
+
+    if data.startswith(b"\xff\xd8") and jpeg_scans(data) > MAX_JPEG_SCANS:
+        raise DataError(source, f"JPEG has {jpeg_scans(data)} scans, over the limit of {MAX_JPEG_SCANS}")
     try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except OSError as e:
-        raise DataError(path, f"cannot read ({e.strerror})") from None
-
-
-def _decode(data: bytes, flags: int, source: str | os.PathLike[str]) -> NDArray[Any]:
-    """cv2.imdecode with libpng/libjpeg's own complaints kept off stderr (our one line says it)."""
-    with _quiet_stderr():
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
-    if img is None:
-        raise DataError(source, "not a readable image (corrupt or unsupported format)")
-    return img
-
-
-_STDERR_LOCK = threading.Lock()
-
-
-@contextmanager
-def _quiet_stderr() -> Iterator[None]:
-    """Silence file descriptor 2 for the duration (libpng writes its errors there directly)."""
-    with _STDERR_LOCK:
-        try:
-            saved = os.dup(2)
-        except OSError:
-            yield
-            return
-        try:
-            with open(os.devnull, "wb") as null:
-                os.dup2(null.fileno(), 2)
-            yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
+        with Image.open(io.BytesIO(data), formats=("PNG", "JPEG")) as im:
+            im.load()
+            mode = im.mode
+            if mode == "CMYK":
+                raise DataError(source, "is a CMYK JPEG; a camera image must be RGB")
+            if colour and mode != "RGB":
+                im = im.convert("RGB")
+            elif mode == "P":
+                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+            elif mode == "1":
+                im = im.convert("L")
+            arr = np.array(im)
+    except DataError:
+        raise
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError, EOFError):
+        raise DataError(source, "not a readable image (corrupt or unsupported format)") from None
+    return arr

@@ -44,6 +44,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import FrameType
@@ -162,11 +163,13 @@ class DetectorModule(L.LightningModule):
         self.log("val_map_50", m["map_50"], prog_bar=True, sync_dist=True)
         self.log("val_mean_precision", m["mean_precision"], sync_dist=True)
         if self.metrics_csv is not None and not self.trainer.sanity_checking and self.trainer.global_rank == 0:
+            train_loss = self._loss_sum / max(self._loss_n, 1)
+            self.log("train_loss_epoch", train_loss, rank_zero_only=True)  # metrics.csv's, for TensorBoard and MLflow
             append_metrics_row(
                 self.metrics_csv,
                 {
                     "epoch": self.current_epoch,
-                    "train_loss": self._loss_sum / max(self._loss_n, 1),
+                    "train_loss": train_loss,
                     "val_map_50": m["map_50"],
                     "val_mean_precision": m["mean_precision"],
                     "lr": self.trainer.optimizers[0].param_groups[0]["lr"],
@@ -240,8 +243,10 @@ def read_checkpoint(path: PathLike) -> dict[str, Any]:
 
     ``torch.load(weights_only=True)``: tensors and plain data only, so a crafted
     file cannot run code; then the SHA-256 of the weights (and of the settings)
-    recorded when the file was written is checked. Checkpoints of rgbdman
-    versions that recorded no digest load unverified.
+    recorded when the file was written is checked. A checkpoint without the record
+    (an rgbdman version before it, or a removed one) loads unverified, with a warning.
+    The digest catches damage (a truncated copy, a flipped byte), not a forger: anyone
+    who can write the file can write a matching record.
 
     Raises:
         DataError: naming the file: missing, unreadable, holding other objects, or damaged.
@@ -267,7 +272,12 @@ def read_checkpoint(path: PathLike) -> dict[str, Any]:
         raise DataError(p, f"not a readable rgbdman checkpoint ({type(e).__name__}: {_one_line(str(e))})") from None
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
         raise DataError(p, "not an rgbdman checkpoint (no state_dict)")
-    verify_checkpoint(ckpt, p)
+    if not verify_checkpoint(ckpt, p):
+        warnings.warn(
+            f"{p}: has no {CHECKPOINT_RECORD!r} digest record (written before rgbdman recorded one, or the record "
+            "was removed): loaded unverified",
+            stacklevel=2,
+        )
     return ckpt
 
 
@@ -506,6 +516,7 @@ def make_logger(kind: str, run: Path) -> Any:
     if kind == "mlflow":
         from lightning.pytorch.loggers import MLFlowLogger
 
+        os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")  # MLflow 3 refuses its folder store without it
         try:
             return MLFlowLogger(experiment_name="rgbdman", run_name=run.name, tracking_uri=f"file:{run / 'mlruns'}")
         except ModuleNotFoundError:

@@ -51,9 +51,12 @@ from rgbdman import __version__
 from rgbdman.capture import CLOUD_SUFFIXES, read_cloud
 from rgbdman.deploy.detect import FrameInput, document, image_record
 from rgbdman.deploy.predictor import InputError, Predictor
+from rgbdman.deploy.server import ServerLimits, run_server
+from rgbdman.errors import RgbdmanError
 from rgbdman.files import MAX_IMAGE_PIXELS, DataError, decode_rgb, decode_unchanged, image_header
 
 DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024
+DEFAULT_DECODE_BUDGET_S = 10.0
 #: the longest ``detail`` an error answer carries (characters); longer texts are cut with "..."
 MAX_DETAIL_CHARS = 300
 #: the multipart fields ``POST /detect`` takes; any other is refused (a misspelt field is not silently ignored)
@@ -92,6 +95,7 @@ def create_app(
     model_name: str = "model",
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
     token: str | None = None,
+    decode_budget_s: float = DEFAULT_DECODE_BUDGET_S,
 ) -> FastAPI:
     """The FastAPI app serving ``predictor`` (see the module's docstring for the API).
 
@@ -102,6 +106,8 @@ def create_app(
         token: when given, every path but ``/health`` (``/docs`` and ``/openapi.json`` included)
             needs ``Authorization: Bearer <token>``; at least :data:`MIN_TOKEN_CHARS` printable
             ASCII characters without spaces.
+        decode_budget_s: the most seconds a request may spend decoding its files and projecting
+            its cloud; over it, 503 (every stage is bounded by the size limits, so this is a backstop).
 
     Raises:
         DataError: a token that is too short or not printable ASCII.
@@ -143,21 +149,25 @@ def create_app(
     ) -> dict[str, Any]:
         t = time.perf_counter()
         rgb = _read_image(_read_limited(image, "image", max_request_bytes), camera_size)
+        _within_budget(t, decode_budget_s, "image")
         if cloud is not None and depth is not None:
             raise HTTPException(422, "depth: give cloud or depth, not both")
         try:
             if cloud is not None:
                 points = _read_cloud_upload(cloud, _read_limited(cloud, "cloud", max_request_bytes))
-                dets = predictor.predict(rgb, cloud=points)
+                _within_budget(t, decode_budget_s, "cloud")
+                depth_m = predictor.depth_map(cloud=points)
             elif depth is not None:
                 dmap = _read_depth(depth, _read_limited(depth, "depth", max_request_bytes), camera_size)
-                dets = predictor.predict(rgb, depth=dmap)
+                depth_m = predictor.depth_map(depth=dmap)
             else:
-                dets = predictor.predict(rgb)
+                depth_m = None
+            _within_budget(t, decode_budget_s, "cloud" if cloud is not None else "depth")
+            dets = predictor.detect(rgb, depth_m)
         except InputError as e:
             field = {"rgb": "image"}.get(e.argument or "", e.argument)  # the multipart field of each argument
             raise HTTPException(422, f"{field}: {e}" if field else f"request: {e}") from None
-        except ValueError as e:  # DataError included: a bad input, never a crash
+        except RgbdmanError as e:  # a bad input, never a crash
             raise HTTPException(422, f"request: {e}") from None
         frame = FrameInput(Path(image.filename or "image"), cloud=_name(cloud), depth=_name(depth))
         record = image_record(frame, rgb.shape[1], rgb.shape[0], dets, time.perf_counter() - t)
@@ -167,7 +177,19 @@ def create_app(
     app.add_middleware(RequestSizeLimit, max_bytes=max_request_bytes)
     if token is not None:
         app.add_middleware(BearerToken, token=token)
+    app.add_middleware(FramingCheck)
     return app
+
+
+def _within_budget(t0: float, budget_s: float, field: str) -> None:
+    """503 once decoding and projection have taken over ``budget_s`` since ``t0`` (the worker is freed)."""
+    spent = time.perf_counter() - t0
+    if spent > budget_s:
+        raise HTTPException(
+            503,
+            f"{field}: decoding and projection took {spent:.1f} s, over this service's budget of {budget_s:g} s",
+            {"Connection": "close"},
+        )
 
 
 # ---------------------------------------------------------------- middleware (pure ASGI)
@@ -225,6 +247,26 @@ class RequestSizeLimit:
             if started:
                 raise
             await _error_response(413, str(e.detail), e.headers)(scope, receive, send)
+
+
+class FramingCheck:
+    """Refuse a request that sends both ``Content-Length`` and ``Transfer-Encoding`` (400, ``Connection: close``).
+
+    The two disagree on where the body ends: a proxy in front may read one and this server the
+    other (request smuggling), so neither is trusted and nothing of the body is read.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and _header(scope, b"content-length") is not None and (
+            _header(scope, b"transfer-encoding") is not None
+        ):
+            detail = "request: Content-Length and Transfer-Encoding together; send one of them"
+            await _error_response(400, detail, {"Connection": "close"})(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
 
 
 class BearerToken:
@@ -330,8 +372,7 @@ async def _check_fields(request: Request) -> None:
     names = list(form.keys())
     for name in names:
         if name not in FIELDS:
-            shown = name if name.isidentifier() and len(name) <= 40 else repr(_cap(name, 40))
-            raise HTTPException(422, f"{shown}: unknown field; the fields are {', '.join(FIELDS)}")
+            raise HTTPException(422, f"request: a field other than {', '.join(FIELDS)}; only these are taken")
     for name in FIELDS:
         if len(form.getlist(name)) > 1:
             raise HTTPException(422, f"{name}: given {len(form.getlist(name))} times; give it once")
@@ -412,7 +453,7 @@ def _read_depth(upload: UploadFile, data: bytes, camera_size: tuple[int, int] | 
         try:
             arr = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception as e:  # numpy raises several kinds on bad data
-            raise HTTPException(422, f"depth: cannot parse .npy ({type(e).__name__}: {_cap(str(e), 100)})") from None
+            raise HTTPException(422, f"depth: cannot parse .npy ({type(e).__name__})") from None
         return np.asarray(arr)
     raise HTTPException(415, "depth: not a PNG or .npy file")
 
@@ -425,9 +466,9 @@ def _npy_header(data: bytes) -> tuple[tuple[int, ...], np.dtype[Any]]:
         if version not in ((1, 0), (2, 0)):
             raise ValueError(f"format version {version} is not supported (1.0 or 2.0)")
         read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read(f)
-    except Exception as e:  # numpy raises ValueError and others on a damaged header
-        raise HTTPException(422, f"depth: cannot parse .npy ({type(e).__name__}: {_cap(str(e), 100)})") from None
+        shape, _, dtype = read(f, max_header_size=10_000)
+    except Exception as e:  # numpy raises ValueError and others on a damaged header (their text quotes it)
+        raise HTTPException(422, f"depth: cannot parse .npy ({type(e).__name__})") from None
     return tuple(int(v) for v in shape), np.dtype(dtype)
 
 
@@ -505,16 +546,19 @@ def serve(
     model_name: str = "model",
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
     token: str | None = None,
+    limits: ServerLimits = ServerLimits(),
+    decode_budget_s: float = DEFAULT_DECODE_BUDGET_S,
 ) -> None:
-    """Run the service with uvicorn until interrupted (Ctrl-C).
+    """Run the service until interrupted (Ctrl-C), with the connection ``limits`` of :mod:`rgbdman.deploy.server`.
 
     Listening on an address other than loopback without a ``token`` prints
     :func:`exposure_warning`'s line to stderr first.
     """
-    import uvicorn
-
-    app = create_app(predictor, model_name=model_name, max_request_bytes=max_request_bytes, token=token)
+    app = create_app(
+        predictor, model_name=model_name, max_request_bytes=max_request_bytes, token=token,
+        decode_budget_s=decode_budget_s,
+    )  # fmt: skip
     warning = exposure_warning(host, port, token)
     if warning is not None:
         print(warning, file=sys.stderr)
-    uvicorn.run(app, host=host, port=port, log_level="info")
+    run_server(app, host=host, port=port, limits=limits)
