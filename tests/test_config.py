@@ -57,7 +57,7 @@ def test_config_yaml_round_trip_and_precedence(tmp_path: Path) -> None:
     p = argparse.ArgumentParser()
     add_config_flags(p)
     args = p.parse_args(["--config", str(tmp_path / "part.json"), "--max-epochs", "9"])
-    c = config_from_args(args, base=PRESETS["cpu"])
+    c = config_from_args(args, base=PRESETS["cpu_scratch"])
     assert (c.lr, c.max_epochs, c.backbone) == (0.5, 9, "resnet18"), "preset < file < flags"
 
 
@@ -138,8 +138,26 @@ def test_model_settings_errors_are_config_errors() -> None:
 
     lite = PRESETS["paper"].replace(backbone="efficientnet_lite0")
     with pytest.raises(ConfigError, match="give 4 anchor sizes"):
-        model_from_config(lite, 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)
+        model_from_config(
+            lite.replace(anchor_sizes=(16, 32, 64, 128, 256)), 3, image_mean=[0.5] * 4, image_std=[0.25] * 4
+        )
     with pytest.raises(ConfigError, match="activation_checkpointing is implemented for the ResNet"):
-        model_from_config(lite.replace(anchor_sizes=(16, 32, 64, 128)), 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)
+        model_from_config(lite, 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)  # its own anchors: no anchor error
     with pytest.raises(ConfigError, match="--init-weights"):
-        model_from_config(PRESETS["cpu"], 3, image_mean=[0.5] * 4, image_std=[0.25] * 4, pretrained=True)
+        model_from_config(PRESETS["cpu_scratch"], 3, image_mean=[0.5] * 4, image_std=[0.25] * 4, pretrained=True)
+
+
+def test_the_cpu_preset_trains_the_fast_pretrained_recipe_and_a_backbone_brings_its_anchors() -> None:
+    """`train --preset cpu --backbone efficientnet_lite0 --pretrained` once stopped on ResNet anchors (issue 28)."""
+    from rgbdman.training import model_from_config
+
+    c = PRESETS["cpu"]
+    assert (c.backbone, c.pretrained, c.min_size, c.max_size, c.rpn_post_nms_top_n_test) == (
+        "efficientnet_lite0", True, 200, 320, 100)  # fmt: skip
+    assert c.anchor_sizes is None and PRESETS["cpu_scratch"].backbone == "resnet18"
+    m = model_from_config(c.replace(modality="rgbd"), 9, image_mean=[0.5] * 4, image_std=[0.25] * 4)
+    assert [len(s) for s in m.rpn.anchor_generator.sizes] == [1, 1, 1, 1]
+    m = model_from_config(
+        c.replace(backbone="resnet18", pretrained=False), 9, image_mean=[0.5] * 4, image_std=[0.25] * 4
+    )
+    assert m.rpn.anchor_generator.sizes == ((16,), (32,), (64,), (128,), (256,))

@@ -91,12 +91,16 @@ HOSTILE_CLOUDS = {
     "faces_2e9_ascii.ply": (_ply_with_faces("ascii", 2_000_000_000), "DataError PLY header declares"),
     "faces_2e9_binary.ply": (_ply_with_faces("binary_little_endian", 2_000_000_000), "DataError PLY header declares"),
     "faces_2e8_binary.ply": (_ply_with_faces("binary_little_endian", 200_000_000), "DataError PLY header declares"),
-    "vertex_2e9.ply": ((PLY_HEAD.replace("vertex 3", "vertex 2000000000").format(fmt="ascii") + "end_header\n").encode(),
-                       "DataError PLY header declares 2000000000 vertices"),  # fmt: skip
+    "vertex_2e9.ply": (
+        (PLY_HEAD.replace("vertex 3", "vertex 2000000000").format(fmt="ascii") + "end_header\n").encode(),
+        "DataError PLY header declares 2000000000 vertices",
+    ),
     # a real 5 MB binary PLY: 3 vertices, then 5 M faces that are never read
     "faces_5e6_binary.ply": (_ply_with_faces("binary_little_endian", 5_000_000, 5_000_000), "OK 3"),
-    "lzf_2e30.pcd": (_pcd("binary_compressed", points=10, body=struct.pack("<II", 64, 1 << 30) + b"\0" * 64),
-                     "DataError PCD declares 10 points of 12 bytes"),  # fmt: skip
+    "lzf_2e30.pcd": (
+        _pcd("binary_compressed", points=10, body=struct.pack("<II", 64, 1 << 30) + b"\0" * 64),
+        "DataError PCD declares 10 points of 12 bytes",
+    ),
     "count_1e6_ascii.pcd": (_pcd("ascii", points=1, count="1000000 1 1", body=b"1 2 3\n"), "DataError PCD COUNT"),
     "points_2e7_ascii.pcd": (_pcd("ascii", points=20_000_000, body=b"1 2 3\n"), "DataError PCD declares 20000000"),
     "points_2e12_binary.pcd": (_pcd("binary", points=2_000_000_000_000, body=b"\0" * 36), "DataError PCD WIDTH must"),
@@ -477,3 +481,24 @@ def test_health_and_detect_answer_in_time_while_hostile_requests_are_refused(att
     # within 2x their idle time (and a few milliseconds of scheduling on a 2-core machine)
     for name, i, u in (("health", idle[0], under[0]), ("detect", idle[1], under[1])):
         assert u <= 2 * i + 0.02, f"{name}: {1000 * u:.1f} ms under attack, {1000 * i:.1f} ms idle"
+
+
+def test_running_out_of_file_descriptors_is_one_log_line_not_a_traceback_per_socket(caplog) -> None:
+    import asyncio
+
+    from rgbdman.deploy.server import AcceptErrorHandler, ServerLimits, raise_open_file_limit
+
+    soft, hard = raise_open_file_limit()
+    assert soft == hard or hard < 0 or soft >= 65536
+    handler = AcceptErrorHandler(ServerLimits(max_connections=8), every_s=60)
+    loop = asyncio.new_event_loop()
+    try:
+        context = {"message": "socket.accept() out of system resource", "exception": OSError(24, "Too many open files")}
+        with caplog.at_level("ERROR", logger="rgbdman.serve"):
+            for _ in range(500):
+                handler(loop, context)
+    finally:
+        loop.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == "rgbdman.serve"]
+    assert len(lines) == 1 and "Too many open files" in lines[0] and "--max-connections (now 8)" in lines[0]
+    assert all(r.exc_info is None for r in caplog.records)

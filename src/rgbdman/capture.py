@@ -178,7 +178,9 @@ def read_cloud(path: PathLike) -> tuple[NDArray[np.float32], int]:
     except DataError:
         raise
     except (OSError, ValueError, EOFError, MemoryError) as e:  # a file that changed under us, a short read
-        raise DataError(path, f"cannot read {suffix[1:].upper()} point cloud ({type(e).__name__}: {str(e)[:120]})") from None
+        raise DataError(
+            path, f"cannot read {suffix[1:].upper()} point cloud ({type(e).__name__}: {str(e)[:120]})"
+        ) from None
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     finite = np.isfinite(xyz).all(axis=1)
     n_bad = int(xyz.shape[0] - np.count_nonzero(finite))
@@ -364,7 +366,9 @@ def _check_coco(coco: Any, path: Path) -> dict[str, Any]:
         if c["id"] in cat_ids:
             raise DataError(path, f"category id {c['id']} appears twice")
         if c["name"] in cat_names:
-            raise DataError(path, f"categories {cat_names[c['name']]} and {c['id']} have the same name {_short(c['name'])}")
+            raise DataError(
+                path, f"categories {cat_names[c['name']]} and {c['id']} have the same name {_short(c['name'])}"
+            )
         cat_names[c["name"]] = c["id"]
         cat_ids.add(c["id"])
     image_ids: set[int] = set()

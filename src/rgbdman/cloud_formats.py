@@ -65,7 +65,8 @@ def read_header_lines(f: BinaryIO, path: Path, last: bytes, what: str) -> tuple[
         end = head.find(b"\n", offset)
         if end < 0:
             raise DataError(
-                path, f"cannot parse {what}: the header has no {last.decode()} line in its first {MAX_HEADER_BYTES} bytes"
+                path,
+                f"cannot parse {what}: the header has no {last.decode()} line in its first {MAX_HEADER_BYTES} bytes",
             )
         raw = head[offset:end].rstrip(b"\r")
         offset = end + 1
@@ -135,7 +136,9 @@ def _parse_ascii_block(lines: list[bytes], columns: int, path: Path, what: str, 
         values = np.loadtxt(io.BytesIO(b"\n".join(lines)), dtype=np.float64, ndmin=2, comments=None)
     except ValueError as e:
         detail = str(e).split(";")[0][:120]
-        raise DataError(path, f"{what} ASCII body near row {first_row} is not {columns} numbers a row ({detail})") from None
+        raise DataError(
+            path, f"{what} ASCII body near row {first_row} is not {columns} numbers a row ({detail})"
+        ) from None
     if values.shape != (len(lines), columns):
         raise DataError(
             path, f"{what} ASCII rows near row {first_row} have {values.shape[1]} values; the header declares {columns}"
@@ -184,7 +187,9 @@ def parse_ply_header(lines: list[str], path: Path) -> tuple[str, list[PlyElement
         if words[0] == "format" and len(words) == 3 and words[1] in _PLY_FORMATS and fmt is None:
             fmt = words[1]
         elif words[0] == "element" and len(words) == 3:
-            elements.append(PlyElement(words[1][:64], _int(words[2], path, f"PLY element {words[1][:64]!r} count"), [], []))
+            elements.append(
+                PlyElement(words[1][:64], _int(words[2], path, f"PLY element {words[1][:64]!r} count"), [], [])
+            )
         elif words[0] == "property" and elements and len(words) == 3 and words[1] in _PLY_TYPES:
             elements[-1].scalars.append((words[2][:64], _PLY_TYPES[words[1]]))
         elif (
@@ -233,7 +238,9 @@ def read_ply_xyz(path: Path) -> FloatArray:
         rest = elements[k + 1 :]
         least = end + sum(e.count * e.min_row_bytes() for e in rest)
         if least > body or (not any(e.lists for e in rest) and least != body):
-            raise DataError(path, f"PLY header declares {counts} ({least} bytes at least) but the body has {body} bytes")
+            raise DataError(
+                path, f"PLY header declares {counts} ({least} bytes at least) but the body has {body} bytes"
+            )
         f.seek(body_start + start)
         data = f.read(end - start)
         dtype = np.dtype([(f"p{i}", order + t) for i, (_, t) in enumerate(vertex.scalars)])
@@ -373,7 +380,9 @@ def _pcd_compressed(f: BinaryIO, path: Path, h: PcdHeader, body: int) -> FloatAr
     except Exception as e:  # the LZF codec raises its own error types
         raise DataError(path, f"PCD LZF block does not decompress ({type(e).__name__})") from None
     if raw is None or len(raw) != uncompressed:
-        raise DataError(path, f"PCD LZF block decompresses to {0 if raw is None else len(raw)} bytes, not {uncompressed}")
+        raise DataError(
+            path, f"PCD LZF block decompresses to {0 if raw is None else len(raw)} bytes, not {uncompressed}"
+        )
     out = []
     offsets = np.cumsum([0, *(n * np.dtype(t).itemsize * c for t, c in zip(h.types, h.counts, strict=True))])
     for c in "xyz":
@@ -392,7 +401,8 @@ def read_kitti_bin_xyz(path: Path) -> FloatArray:
         raise DataError(path, f"KITTI .bin of {size} bytes is over the limit of {MAX_CLOUD_POINTS} points")
     if size % 16:
         raise DataError(
-            path, f"KITTI .bin must hold float32 (x, y, z, reflectance) records; size {size} bytes is not a multiple of 16"
+            path,
+            f"KITTI .bin must hold float32 (x, y, z, reflectance) records; size {size} bytes is not a multiple of 16",
         )
     return np.fromfile(path, dtype="<f4").reshape(-1, 4)[:, :3]
 
@@ -405,7 +415,7 @@ def read_npy_xyz(path: Path) -> FloatArray:
             if version not in ((1, 0), (2, 0)):
                 raise DataError(path, f".npy format version {version} is not supported (1.0 or 2.0)")
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            shape, fortran, dtype = read(f, max_header_size=10_000)
+            shape, _, dtype = read(f, max_header_size=10_000)
         except DataError:
             raise
         except Exception as e:  # numpy parses the header with ast.literal_eval: SyntaxError, TokenError, ...
@@ -415,7 +425,9 @@ def read_npy_xyz(path: Path) -> FloatArray:
     if len(shape) != 2 or shape[1] < 3 or not real:
         raise DataError(path, f".npy cloud must be a real-valued (N, 3+) array, got {dtype.str} {shape}")
     if shape[0] > MAX_CLOUD_POINTS or shape[1] > MAX_VALUES_PER_POINT:
-        raise DataError(path, f".npy cloud declares {shape}; the limits are {MAX_CLOUD_POINTS} x {MAX_VALUES_PER_POINT}")
+        raise DataError(
+            path, f".npy cloud declares {shape}; the limits are {MAX_CLOUD_POINTS} x {MAX_VALUES_PER_POINT}"
+        )
     if body < shape[0] * shape[1] * dtype.itemsize:
         raise DataError(path, f".npy header declares {dtype.str} {shape} but the file holds only {body} bytes of data")
     arr = np.load(path, allow_pickle=False)

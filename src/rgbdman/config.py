@@ -10,7 +10,7 @@ closest valid name. Every run saves its settings as ``RUN/config.yaml``, which `
 takes back. Pure Python: importing it does not import torch.
 
 Example:
-    >>> c = PRESETS["cpu"].replace(modality="depth", lr=0.01)
+    >>> c = PRESETS["cpu_scratch"].replace(modality="depth", lr=0.01)
     >>> c.backbone, c.lr, config_from_mapping({"lr": 0.02, "max_epochs": 3}, base=c, source="x.yaml").lr
     ('resnet18', 0.01, 0.02)
     >>> config_from_mapping({"learning_rate": 0.1}, base=c, source="x.yaml")
@@ -82,14 +82,22 @@ class TrainConfig:
     box_detections_per_img: int = _f(100, "most detections per image")
     fpn_channels: int = _f(256, "width of the FPN, RPN head and ROI features (torchvision: 256)")
     box_head_size: int = _f(1024, "width of the box head's two FC layers (torchvision: 1024)")
-    anchor_sizes: tuple[int, ...] = _f(
-        (32, 64, 128, 256, 512), "anchor side per FPN level, finest first, e.g. 16,32,64,128,256"
+    anchor_sizes: tuple[int, ...] | None = _f(
+        None,
+        "anchor side per FPN level, finest first, e.g. 16,32,64,128,256 (default: the backbone's own, "
+        "from its number of maps and the image size: rgbdman.model.default_anchor_sizes)",
     )
     activation_checkpointing: bool = _f(False, "recompute backbone activations in backward (less memory)")
     score_threshold: float = _f(0.5, "score threshold of Mean Precision")
     num_workers: int = _f(1, "data-loader worker processes", alias="--workers")
     seed: int = _f(0, "seeds the initial weights, the batch order and the augmentation")
     init_weights: str | None = _f(None, "a torchvision state dict on disk to start from (nothing is downloaded)")
+    init_from: str | None = _f(
+        None,
+        "an rgbdman checkpoint to start from (e.g. TWIN_RUN/best.ckpt, then fine-tune on real images): every "
+        "tensor whose name and shape match is copied, classes are matched by name (a new box predictor when "
+        "the class lists differ)",
+    )
     pretrained: bool = _f(
         False,
         "start the backbone from ImageNet weights shipped in a wheel, nothing downloaded "
@@ -111,7 +119,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         # JSON and YAML give lists back: keep the field hashable and comparable
-        object.__setattr__(self, "anchor_sizes", tuple(int(a) for a in self.anchor_sizes))
+        if self.anchor_sizes is not None:
+            object.__setattr__(self, "anchor_sizes", tuple(int(a) for a in self.anchor_sizes))
         for f in dataclasses.fields(self):
             choices = f.metadata.get("choices")
             if choices and getattr(self, f.name) not in choices:
@@ -128,10 +137,10 @@ class TrainConfig:
             )
         if self.max_time_s is not None and not self.max_time_s > 0:
             raise ConfigError(f"max_time_s must be > 0 (or unset), got {self.max_time_s}")
-        if not self.lr > 0 or not 0 <= self.score_threshold <= 1 or not self.anchor_sizes:
+        if not self.lr > 0 or not 0 <= self.score_threshold <= 1 or self.anchor_sizes == ():
             raise ConfigError(
                 f"lr must be > 0, score_threshold within 0..1 and anchor_sizes not empty; got {self.lr}, "
-                f"{self.score_threshold}, {list(self.anchor_sizes)}"
+                f"{self.score_threshold}, {self.anchor_sizes}"
             )
 
     def replace(self, **changes: Any) -> TrainConfig:
@@ -149,10 +158,30 @@ _AT_LEAST_ONE = (
     "rpn_post_nms_top_n_test", "box_batch_size_per_image", "box_detections_per_img", "fpn_channels", "box_head_size",
 )  # fmt: skip
 
-#: The paper's protocol, and one that trains in minutes on a 2-core CPU (a small backbone, small images).
+#: The paper's protocol (ResNet-50 from scratch, for a GPU); ``cpu``, the recipe a user trains on a CPU: a
+#: pretrained EfficientNet-Lite0 at 320x200 with slim heads and 100 proposals (faster and more accurate
+#: than the from-scratch ResNet-18 here: docs/results.md, docs/benchmarks.md); ``cpu_scratch``, the
+#: ResNet-18-FPN from scratch at 384x240 that was ``cpu`` until 0.1 (and the twin experiments' scratch recipe).
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(activation_checkpointing=True),
     "cpu": TrainConfig(
+        backbone="efficientnet_lite0",
+        pretrained=True,
+        lr=0.005,
+        warmup_steps=100,
+        max_epochs=6,
+        patience=3,
+        min_size=200,
+        max_size=320,
+        rpn_pre_nms_top_n_train=1000,
+        rpn_post_nms_top_n_train=500,
+        rpn_post_nms_top_n_test=100,
+        box_batch_size_per_image=64,
+        box_detections_per_img=50,
+        fpn_channels=128,
+        box_head_size=512,
+    ),
+    "cpu_scratch": TrainConfig(
         backbone="resnet18",
         lr=0.005,
         warmup_steps=100,
@@ -192,7 +221,7 @@ def _check_names(changes: Mapping[str, Any], *, source: PathLike | None) -> None
     unknown = [k for k in changes if k not in names]
     if unknown:
         hints = {u: [_SYNONYMS[u]] if u in _SYNONYMS else difflib.get_close_matches(u, names, n=1) for u in unknown}
-        shown = [(_short(u, 40), h) for u, h in list(hints.items())[:10]]
+        shown = [(u if len(u) <= 40 and u.isprintable() else _short(u, 40), h) for u, h in list(hints.items())[:10]]
         text = "unknown setting(s): " + ", ".join(f"{u} (did you mean {h[0]}?)" if h else u for u, h in shown)
         raise ConfigError(f"{source}: {text}" if source is not None else text)
 
@@ -242,7 +271,9 @@ def _coerce(value: Any, hint: Any, *, name: str, source: PathLike) -> Any:
         if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
             raise bad()
         return None if value is None else float(value)
-    if hint == tuple[int, ...]:
+    if hint in (tuple[int, ...], tuple[int, ...] | None):
+        if value is None and hint != tuple[int, ...]:
+            return None
         if not isinstance(value, list | tuple) or not all(_is_int(v) for v in value):
             raise bad()
         return tuple(value)
@@ -308,7 +339,9 @@ def load_yaml(path: PathLike, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
             if opens:
                 self.depth += 1
                 if self.depth > MAX_YAML_DEPTH:
-                    raise ConfigError(f"{p}: nested over {MAX_YAML_DEPTH} levels deep (line {event.start_mark.line + 1})")
+                    raise ConfigError(
+                        f"{p}: nested over {MAX_YAML_DEPTH} levels deep (line {event.start_mark.line + 1})"
+                    )
             try:
                 return super().compose_node(parent, index)
             finally:
@@ -316,11 +349,13 @@ def load_yaml(path: PathLike, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
                     self.depth -= 1
 
     try:
-        return yaml.load(text, Loader=Loader)  # noqa: S506 - a SafeLoader subclass
+        return yaml.load(text, Loader=Loader)  # a SafeLoader subclass
     except yaml.YAMLError as e:
         where = getattr(e, "problem_mark", None)
         line = f" (line {where.line + 1})" if where is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{line}: {str(getattr(e, 'problem', '') or 'syntax error')[:80]}") from None
+        raise ConfigError(
+            f"{p}: not valid YAML{line}: {str(getattr(e, 'problem', '') or 'syntax error')[:80]}"
+        ) from None
     except RecursionError:
         raise ConfigError(f"{p}: nested too deeply") from None
 
@@ -384,7 +419,7 @@ def add_config_flags(parser: argparse.ArgumentParser, *, exclude: Sequence[str] 
         kw: dict[str, Any] = {"dest": f.name, "default": None, "help": f.metadata.get("help")}
         if hint is bool:
             kw["action"] = argparse.BooleanOptionalAction
-        elif hint == tuple[int, ...]:
+        elif hint in (tuple[int, ...], tuple[int, ...] | None):
             kw["type"] = _int_list
         elif hint == float | int:
             kw["type"] = _number

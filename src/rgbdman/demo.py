@@ -85,7 +85,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
         exp,
         modalities=("rgb", "depth", "rgbd"),
         seeds=tuple(range(config.seeds)),
-        preset="cpu",
+        preset="cpu_scratch",
         overrides=overrides,
         accelerator="cpu",
     )

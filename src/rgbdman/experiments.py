@@ -50,7 +50,7 @@ def run_config(base: TrainConfig, variant: str, seed: int) -> TrainConfig:
     """The TrainConfig of one run: ``base`` with the variant's modality (and settings) and the seed.
 
     Example:
-        >>> c = run_config(PRESETS["cpu"], "rgbd_mid", 3)
+        >>> c = run_config(PRESETS["cpu_scratch"], "rgbd_mid", 3)
         >>> c.modality, c.fusion, c.seed
         ('rgbd', 'mid', 3)
     """

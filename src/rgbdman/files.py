@@ -79,7 +79,7 @@ MAX_JSON_BYTES = 1 << 30
 
 
 def read_json(path: str | os.PathLike[str], *, max_bytes: int = MAX_JSON_BYTES) -> Any:
-    """Parse a JSON file; a missing, special, oversized, malformed or too deeply nested file raises :class:`DataError`."""
+    """Parse a JSON file; a missing, special, oversized, malformed or too deep file raises :class:`DataError`."""
     path = Path(path)
     text = read_regular_bytes(path, max_bytes=max_bytes)
     try:
@@ -348,17 +348,18 @@ def _decode(data: bytes, source: str | os.PathLike[str], *, colour: bool) -> NDA
     if data.startswith(b"\xff\xd8") and jpeg_scans(data) > MAX_JPEG_SCANS:
         raise DataError(source, f"JPEG has {jpeg_scans(data)} scans, over the limit of {MAX_JPEG_SCANS}")
     try:
-        with Image.open(io.BytesIO(data), formats=("PNG", "JPEG")) as im:
-            im.load()
-            mode = im.mode
+        with Image.open(io.BytesIO(data), formats=("PNG", "JPEG")) as opened:
+            opened.load()
+            mode = opened.mode
             if mode == "CMYK":
                 raise DataError(source, "is a CMYK JPEG; a camera image must be RGB")
+            im: Image.Image = opened
             if colour and mode != "RGB":
-                im = im.convert("RGB")
+                im = opened.convert("RGB")
             elif mode == "P":
-                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+                im = opened.convert("RGBA" if "transparency" in opened.info else "RGB")
             elif mode == "1":
-                im = im.convert("L")
+                im = opened.convert("L")
             arr = np.array(im)
     except DataError:
         raise

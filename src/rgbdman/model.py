@@ -84,7 +84,7 @@ def build_model(
     box_score_thresh: float = 0.05,
     fpn_channels: int = 256,
     box_head_size: int = 1024,
-    anchor_sizes: Sequence[int] = (32, 64, 128, 256, 512),
+    anchor_sizes: Sequence[int] | None = None,
     activation_checkpointing: bool = False,
     init_seed: int | None = None,
     pretrained: bool = False,
@@ -107,7 +107,8 @@ def build_model(
             On a CPU at small image sizes the FPN's stride-4 level and the box head dominate a
             step: 128 / 512 make a ResNet-18 step about twice as fast (docs/benchmarks.md).
         anchor_sizes: the anchor side (pixels, after the resize) of each feature map, finest
-            first, one per map (torchvision: 32..512). Small images need smaller anchors.
+            first, one per map (torchvision: 32..512). Small images need smaller anchors. None:
+            the backbone's own (:func:`default_anchor_sizes`).
         activation_checkpointing: recompute the ResNet stages' activations in the backward pass
             instead of keeping them (``torch.utils.checkpoint``): a paper-preset step on a CPU
             peaks at 5.5 GiB instead of 9.8 GiB. BatchNorm's running statistics are then
@@ -138,7 +139,7 @@ def build_model(
     rng_state = torch.random.get_rng_state()  # construction draws from it; a seeded build gives it back
     if fpn_channels < 1 or box_head_size < 1:
         raise ConfigError(f"fpn_channels and box_head_size must be >= 1, got {fpn_channels}, {box_head_size}")
-    sizes = tuple(int(a) for a in anchor_sizes)
+    sizes = default_anchor_sizes(backbone, min_size) if anchor_sizes is None else tuple(int(a) for a in anchor_sizes)
     if pretrained and backbone in BACKBONES and backbone not in EFFICIENTNET_LITE_NAMES:
         pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
     body: nn.Module
@@ -198,6 +199,28 @@ def _check_channels_and_classes(
     if num_classes < 1:
         raise ValueError(f"num_classes must be >= 1, got {num_classes}")
     return channels
+
+
+#: feature maps of each backbone's FPN (MobileNet's 3 maps each take every size)
+ANCHOR_MAPS = {"resnet50": 5, "resnet18": 5, "mobilenet_v3_large": 5, **{n: 4 for n in EFFICIENTNET_LITE_NAMES}}
+
+
+def default_anchor_sizes(backbone: str, min_size: int) -> tuple[int, ...]:
+    """The anchor sizes a backbone brings (pixels, after the resize): one per map, doubling from the finest.
+
+    torchvision's 32 px at the finest map suits its 800-pixel images; below 600 pixels the finest
+    anchor is 16 px (the twin's parts are 20-70 px at 640x400).
+
+    Example:
+        >>> default_anchor_sizes("resnet50", 800), default_anchor_sizes("efficientnet_lite0", 200)
+        ((32, 64, 128, 256, 512), (16, 32, 64, 128))
+        >>> default_anchor_sizes("resnet18", 240)
+        (16, 32, 64, 128, 256)
+    """
+    if backbone not in ANCHOR_MAPS:
+        raise ConfigError(f"backbone must be one of {sorted(ANCHOR_MAPS)}, got {backbone!r}")
+    finest = 32 if min_size >= 600 else 16
+    return tuple(finest << k for k in range(ANCHOR_MAPS[backbone]))
 
 
 def _backbone_with_fpn(

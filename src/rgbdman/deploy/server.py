@@ -59,7 +59,7 @@ def guarded_protocol(limits: ServerLimits) -> type[Any]:
     import h11
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
-    class GuardedH11Protocol(H11Protocol):  # type: ignore[misc]
+    class GuardedH11Protocol(H11Protocol):
         _head_timer: asyncio.TimerHandle | None = None
         _head_cycle: Any = None
 
@@ -149,10 +149,11 @@ class AcceptErrorHandler:
         self.last, self.suppressed = now, 0
 
 
-def run_server(app: Any, *, host: str, port: int, limits: ServerLimits = ServerLimits()) -> None:
-    """Serve ``app`` with uvicorn under ``limits`` until interrupted."""
+def run_server(app: Any, *, host: str, port: int, limits: ServerLimits | None = None) -> None:
+    """Serve ``app`` with uvicorn under ``limits`` (default: :class:`ServerLimits`' defaults) until interrupted."""
     import uvicorn
 
+    limits = limits or ServerLimits()
     raise_open_file_limit()
     config = uvicorn.Config(
         app,

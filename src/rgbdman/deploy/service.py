@@ -260,8 +260,10 @@ class FramingCheck:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and _header(scope, b"content-length") is not None and (
-            _header(scope, b"transfer-encoding") is not None
+        if (
+            scope["type"] == "http"
+            and _header(scope, b"content-length") is not None
+            and (_header(scope, b"transfer-encoding") is not None)
         ):
             detail = "request: Content-Length and Transfer-Encoding together; send one of them"
             await _error_response(400, detail, {"Connection": "close"})(scope, receive, send)
@@ -546,7 +548,7 @@ def serve(
     model_name: str = "model",
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
     token: str | None = None,
-    limits: ServerLimits = ServerLimits(),
+    limits: ServerLimits | None = None,
     decode_budget_s: float = DEFAULT_DECODE_BUDGET_S,
 ) -> None:
     """Run the service until interrupted (Ctrl-C), with the connection ``limits`` of :mod:`rgbdman.deploy.server`.
