@@ -18,7 +18,7 @@ from rgbdman.files import DataError
 from rgbdman.loader import FusedDetectionDataset, coco_to_xyxy, label_map
 from rgbdman.training import PRESETS, evaluate_run, load_checkpoint, predict, train
 
-CFG = PRESETS["cpu"].replace(
+CFG = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, lr=0.01
 )
 #: the tiny capture's category ids 1, 2 become these: COCO ids that are not the model's labels 1, 2

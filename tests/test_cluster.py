@@ -51,7 +51,7 @@ if argv[1:4] == ["-m", "rgbdman.cli", "train"]:
 def test_without_ray_installed_the_error_says_what_to_install(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(ConfigError, match=r"--ray needs Ray.*pip install 'rgbdman\[cluster\]'"):
-        run_on_ray(tmp_path / "ds", tmp_path / "exp", [("rgb", 0)], preset="cpu", overrides={})
+        run_on_ray(tmp_path / "ds", tmp_path / "exp", [("rgb", 0)], preset="cpu_scratch", overrides={})
     assert not (tmp_path / "exp").exists()
 
 
@@ -126,7 +126,7 @@ def test_rgbdman_experiment_with_ray_records_each_run_once_and_a_rerun_trains_no
     from rgbdman.cli import main
 
     exp = tmp_path / "exp"
-    cmd = ["experiment", str(tiny_dataset), "--modalities", "rgb,depth", "--seeds", "1", "--preset", "cpu"]
+    cmd = ["experiment", str(tiny_dataset), "--modalities", "rgb,depth", "--seeds", "1", "--preset", "cpu_scratch"]
     cmd += ["--min-size", "48", "--max-size", "64", "--batch-size", "2", "--workers", "0", "--warmup-steps", "2"]
     cmd += ["--max-epochs", "1", "--out", str(exp), "--quiet", "--ray", "--retries", "1"]  # --ray alone: local
     assert main(cmd) == 0

@@ -16,7 +16,7 @@ from rgbdman.report import write_report
 from rgbdman.splits import SplitSpec
 from rgbdman.training import PRESETS, DetectorModule
 
-TINY = PRESETS["cpu"].replace(min_size=48, max_size=64, fpn_channels=16, box_head_size=32)
+TINY = PRESETS["cpu_scratch"].replace(min_size=48, max_size=64, fpn_channels=16, box_head_size=32)
 
 
 def _run(exp: Path, ds: Path, variant: str, seed: int, epoch_s: tuple[float, ...], **changes: str) -> dict:

@@ -34,7 +34,7 @@ pytestmark = pytest.mark.slow
 EPOCHS = 3
 #: train 6 (3 a rank: 2 steps of batch 2), val 3 (odd: DistributedSampler pads one rank's shard), test 2
 SPLIT = "6,3,2"
-TINY = PRESETS["cpu"].replace(
+TINY = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2,
     max_epochs=EPOCHS, patience=10, lr=0.01,
 )  # fmt: skip
@@ -146,7 +146,7 @@ def ddp_run(tmp_path_factory) -> DDPRun:
     (root / "harness.py").write_text(HARNESS)
     events, run = root / "events", root / "run"
     events.mkdir()
-    cmd = ["train", str(dataset), "--preset", "cpu", "--config", str(root / "tiny.yaml"), "--out", str(run)]
+    cmd = ["train", str(dataset), "--preset", "cpu_scratch", "--config", str(root / "tiny.yaml"), "--out", str(run)]
     cmd += ["--devices", "2", "--accelerator", "cpu", "--quiet"]
     proc = _start(root / "harness.py", cmd, events, attempt=1)
     try:

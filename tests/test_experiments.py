@@ -87,6 +87,6 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
         args = parser.parse_args(cmd[cmd.index("train") :])
         config = config_from_args(args, base=PRESETS[args.preset], exclude=("modality", "seed"))
         seen.add((config.modality, config.seed))
-        assert config == PRESETS["cpu"].replace(**overrides, modality=config.modality, seed=config.seed)
+        assert config == PRESETS["cpu_scratch"].replace(**overrides, modality=config.modality, seed=config.seed)
     assert seen == {("rgb", 0), ("rgbd", 1)}
     assert len(read_results(exp)) == 2

@@ -108,7 +108,7 @@ def test_experiment_adds_the_late_variant_to_finished_runs(late_experiment: tupl
                          "run_dir": str(exp / "runs" / f"{m}_s0")}) for m in ("rgb", "depth")]  # fmt: skip
     (exp / "results.jsonl").write_text("\n".join(lines) + "\n")
     monkeypatch.setattr("rgbdman.experiments.train", lambda *a, **k: pytest.fail("nothing is trained"))
-    records = run_experiment(ds, exp, modalities=["rgbd_late"], seeds=[0], preset="cpu", progress=False)
+    records = run_experiment(ds, exp, modalities=["rgbd_late"], seeds=[0], preset="cpu_scratch", progress=False)
     assert [r["modality"] for r in records] == ["rgb", "depth", "rgbd_late"]
     assert json.loads((exp / "experiment.json").read_text())["modalities"] == ["rgb", "depth", "rgbd_late"]
     assert read_results(exp)[-1]["map_50"] == pytest.approx(1.0)
@@ -169,11 +169,11 @@ def test_mid_fusion_settings_are_checked() -> None:
     from rgbdman.errors import ConfigError
     from rgbdman.experiments import run_config
 
-    assert run_config(PRESETS["cpu"], "rgbd_mid", 1).replace(mid_fusion="max").fusion == "mid"
+    assert run_config(PRESETS["cpu_scratch"], "rgbd_mid", 1).replace(mid_fusion="max").fusion == "mid"
     with pytest.raises(ConfigError, match="fusion mid needs modality rgbd"):
-        PRESETS["cpu"].replace(modality="rgb", fusion="mid")
+        PRESETS["cpu_scratch"].replace(modality="rgb", fusion="mid")
     with pytest.raises(ConfigError, match="mid_fusion must be one of"):
-        PRESETS["cpu"].replace(mid_fusion="mean")
+        PRESETS["cpu_scratch"].replace(mid_fusion="mean")
 
 
 @pytest.fixture(scope="module")
@@ -184,7 +184,7 @@ def rgb_and_depth_runs(tmp_path_factory) -> tuple[Path, Path, Path, Path]:
     root = tmp_path_factory.mktemp("late")
     capture = write_tiny_capture(root / "capture", n_images=10)
     build_dataset(capture, root / "dataset", seed=0, progress=False)
-    tiny = PRESETS["cpu"].replace(min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=0,
+    tiny = PRESETS["cpu_scratch"].replace(min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=0,
                                   max_epochs=1, limit_train_batches=2)  # fmt: skip
     for m in ("rgb", "depth"):
         train(root / "dataset", root / m, tiny.replace(modality=m), progress=False, accelerator="cpu")

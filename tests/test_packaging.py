@@ -64,7 +64,7 @@ def test_core_modules_import_no_optional_dependency_at_module_level() -> None:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     core = {_normalise(re.split(r"[<>=!~;\[ ]", r, maxsplit=1)[0]) for r in project["dependencies"]}
     dists = packages_distributions()
-    optional_modules = {"service.py"}  # the serve extra's own module
+    optional_modules = {"service.py", "recorder.py"}  # the serve and view extras' own modules
     offenders = []
     for path in sorted(PACKAGE.rglob("*.py")):
         if path.name in optional_modules:

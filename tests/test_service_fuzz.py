@@ -44,7 +44,7 @@ FUZZ = settings(
 
 def tiny_predictor(capture: Path) -> Predictor:
     torch.manual_seed(0)
-    config = PRESETS["cpu"].replace(modality="rgbd", min_size=TINY_H, max_size=TINY_W)
+    config = PRESETS["cpu_scratch"].replace(modality="rgbd", min_size=TINY_H, max_size=TINY_W)
     model = model_from_config(config, 3, image_mean=[0.5] * 4, image_std=[0.25] * 4)
     meta = {"modality": "rgbd", "classes": ["hex_nut", "small_gear"], "depth_range_m": [0.5, 1.5],
             "image_size_px": [TINY_W, TINY_H]}  # fmt: skip

@@ -30,7 +30,7 @@ from rgbdman.training import (
     train,
 )
 
-TINY = PRESETS["cpu"].replace(
+TINY = PRESETS["cpu_scratch"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
 )
 
@@ -250,7 +250,7 @@ def test_sigterm_stops_rgbdman_train_with_143_and_its_resume_command_finishes(
 ) -> None:
     run = tmp_path / "run"
     rgbdman = [sys.executable, "-m", "rgbdman.cli"]
-    cmd = ["train", str(tiny_dataset), "--modality", "rgb", "--preset", "cpu", "--out", str(run), "--quiet"]
+    cmd = ["train", str(tiny_dataset), "--modality", "rgb", "--preset", "cpu_scratch", "--out", str(run), "--quiet"]
     cmd += ["--min-size", "48", "--max-size", "64", "--batch-size", "2", "--workers", "0", "--max-epochs", "4"]
     proc = subprocess.Popen([*rgbdman, *cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -21,7 +21,7 @@ from rgbdman.twin.synth import synthesize
 #: machine (2 torch threads): ~150 s, 57 detections >= 0.5 in the 4 training scenes, 12 of them right boxes
 #: (IoU >= 0.7, right class) of the 32 labelled parts; the tests ask for at least 4 (the twin's bytes and the
 #: training are deterministic; the margin is for other CPUs' floating-point kernels)
-TINY_TWIN = PRESETS["cpu"].replace(
+TINY_TWIN = PRESETS["cpu_scratch"].replace(
     backbone="efficientnet_lite0", pretrained=True, anchor_sizes=(16, 32, 64, 128), min_size=200, max_size=320,
     batch_size=2, num_workers=0, warmup_steps=20, max_epochs=100, patience=1000, lr=0.01,
 )  # fmt: skip

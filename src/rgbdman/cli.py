@@ -85,6 +85,7 @@ def _synth(args: argparse.Namespace) -> int:
             calibration_pairs=args.calibration_pairs,
             workers=args.workers,
             progress=not args.quiet,
+            **_synth_cell_options(args),
         )
     except ValueError as e:
         if isinstance(e, RgbdmanError):
@@ -92,8 +93,121 @@ def _synth(args: argparse.Namespace) -> int:
         print(f"rgbdman synth: error: {e}", file=sys.stderr)
         return 2
     print(f"capture: {out} ({args.scenes} scenes; checkerboard pairs in {out / 'calibration'})")
+    if args.rig is not None:
+        print(
+            f"  calibration: {out / 'calibration.json'} (your rig's, as given: the capture is ready for build-dataset)"
+        )
     print(f"  ground truth (never read by the pipeline): {out / 'truth'}")
     return 0
+
+
+def _synth_cell_options(args: argparse.Namespace) -> dict[str, Any]:
+    """``synthesize``'s keyword arguments of a user's cell: parts, rig, depth sensor, scene, randomisation."""
+    return {
+        "parts": args.parts,
+        "rig": args.rig,
+        "depth_sensor": args.depth_sensor,
+        "depth_size_px": args.depth_size,
+        "depth_hfov_deg": args.depth_hfov_deg,
+        "working_distance_m": args.working_distance_m,
+        "view_angle_deg": args.view_angle_deg,
+        "scene": args.scene,
+        "textures": args.textures,
+        "randomize": args.randomize,
+        "distractors": args.distractors,
+    }
+
+
+def _range(text: str) -> tuple[float, float]:
+    """``MIN,MAX`` (or one number) as a pair of floats."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (numbers), got {text!r}") from None
+    if len(values) not in (1, 2) or values[0] > values[-1]:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX with MIN <= MAX, got {text!r}")
+    return values[0], values[-1]
+
+
+def _size_px(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` in pixels."""
+    w, sep, h = text.lower().partition("x")
+    if not sep or not w.isdigit() or not h.isdigit():
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels, e.g. 640x480, got {text!r}")
+    return int(w), int(h)
+
+
+def _add_synth_cell_flags(p: argparse.ArgumentParser) -> None:
+    """synth's flags for a user's own cell (docs/twin.md): parts from meshes, the rig, the scene, randomisation."""
+    p.add_argument(
+        "--parts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="parts file (YAML): meshes, units, materials, counts, rest poses (default: the paper's nine)",
+    )
+    p.add_argument(
+        "--rig",
+        type=Path,
+        default=None,
+        metavar="CALIBRATION",
+        help="a calibration.json (rgbdman calibrate's): its camera and T_cam_from_depth; "
+        "written as OUT/calibration.json and truth/calibration.json",
+    )
+    p.add_argument(
+        "--depth-sensor",
+        default="d435",
+        choices=["d435", "structured_light", "tof", "aligned"],
+        help="depth sensor preset: d435 (stereo, default), structured_light, tof, or aligned "
+        "(depth in the camera's frame: depth/<stem>.png)",
+    )
+    p.add_argument(
+        "--depth-size",
+        type=_size_px,
+        default=None,
+        metavar="WxH",
+        help="depth image size in pixels (the preset's field of view kept)",
+    )
+    p.add_argument("--depth-hfov-deg", type=float, default=None, help="depth sensor's horizontal field of view")
+    p.add_argument(
+        "--working-distance-m",
+        type=_range,
+        default=None,
+        metavar="MIN,MAX",
+        help="camera distance to the workspace centre, drawn per scene (default: the twin's 0.62 m)",
+    )
+    p.add_argument(
+        "--view-angle-deg",
+        type=_range,
+        default=None,
+        metavar="MIN,MAX",
+        help="camera angle from straight down, drawn per scene (default: the twin's 15.8)",
+    )
+    p.add_argument(
+        "--scene",
+        default="board",
+        choices=["board", "table", "bin"],
+        help="the task board with holes (default), a bare table, or a bin the parts are dropped into",
+    )
+    p.add_argument(
+        "--textures",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a folder of PNG/JPEG images drawn as table and board backgrounds besides the procedural ones",
+    )
+    p.add_argument(
+        "--randomize",
+        action="store_true",
+        help="domain randomisation: textures, light, colours, camera pose, exposure, blur, distractors",
+    )
+    p.add_argument(
+        "--distractors",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N unlabelled primitive distractors a scene (default 4 with --randomize, else 0)",
+    )
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -148,6 +262,8 @@ def _train(args: argparse.Namespace) -> int:
     config = config.replace(**{k: getattr(args, k) for k in ("modality", "seed") if getattr(args, k) is not None})
     if config.init_weights:
         config = config.replace(init_weights=str(Path(config.init_weights).resolve()))
+    if config.init_from:
+        config = config.replace(init_from=str(Path(config.init_from).resolve()))
     try:
         metrics = train(
             args.dataset,
@@ -318,20 +434,51 @@ def _model_name(args: argparse.Namespace, *, short: bool = False) -> str:
 
 def _detect(args: argparse.Namespace) -> int:
     from rgbdman.deploy.detect import run_detect
+    from rgbdman.view import recording
 
-    predictor = _load_predictor(args)
-    path = run_detect(
-        predictor,
-        args.inputs,
-        args.out,
-        model=_model_name(args),
-        calibration=args.calibration,
-        overlays=not args.no_overlays,
-        progress=not args.quiet,
-    )
+    with recording(args.rerun, what="--rerun") as recorder:  # before the model: rerun is checked
+        predictor = _load_predictor(args)
+        path = run_detect(
+            predictor,
+            args.inputs,
+            args.out,
+            model=_model_name(args),
+            calibration=args.calibration,
+            overlays=not args.no_overlays,
+            progress=not args.quiet,
+            recorder=recorder,
+        )
     doc = read_json(path)
     n = sum(len(r["detections"]) for r in doc["images"])
     print(f"{n} detections in {len(doc['images'])} images: {path} (overlays in {Path(args.out) / 'overlays'})")
+    if args.rerun is not None:
+        print(f"recording: {args.rerun} (open it with: rerun {args.rerun})")
+    return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from rgbdman.view import recording
+
+    if args.out is None and not args.spawn and not args.serve_web:
+        print("rgbdman view: error: give --out FILE.rrd, --spawn or --serve-web", file=sys.stderr)
+        return 2
+    where = {"host": args.host, "grpc_port": args.grpc_port, "web_port": args.web_port}
+    with recording(
+        args.out, what="recording for Rerun", spawn=args.spawn, serve_web=args.serve_web, **where
+    ) as recorder:
+        from rgbdman.view.sources import view_path
+
+        assert recorder is not None, "view asks for a file or a viewer"
+        summary = view_path(
+            args.path, recorder, pairs=args.pairs, calibration=args.calibration, frames=args.frames,
+            progress=not args.quiet,
+        )  # fmt: skip
+        print(f"{summary.kind} {summary.source}: {summary.frames} frames recorded")
+        if recorder.web_url is not None:
+            print(f"web viewer: {recorder.web_url} (Ctrl-C stops it)", flush=True)
+            recorder.serve_forever()
+    if args.out is not None:
+        print(f"recording: {args.out} (open it with: rerun {args.out})")
     return 0
 
 
@@ -351,9 +498,14 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from rgbdman.deploy.server import ServerLimits
     from rgbdman.deploy.service import load_token, serve
 
     token = load_token(args.token_file)  # before the model loads: a bad token file stops at once
+    try:
+        limits = ServerLimits(args.header_timeout_s, args.keep_alive_timeout_s, args.max_connections)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     predictor = _load_predictor(args)
     serve(
         predictor,
@@ -362,6 +514,8 @@ def _serve(args: argparse.Namespace) -> int:
         model_name=_model_name(args, short=True),
         max_request_bytes=int(args.max_request_mb * 1024 * 1024),
         token=token,
+        limits=limits,
+        decode_budget_s=args.decode_budget_s,
     )
     return 0
 
@@ -477,8 +631,9 @@ def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p = sub.add_parser(
         "synth",
         help="make a capture with the digital twin of the rig (scenes + checkerboard pairs)",
-        description="Render task-board scenes and checkerboard pairs with the simulated camera and "
-        "depth sensor; writes a capture folder (without calibration.json) plus truth/.",
+        description="Render task-board scenes (or your parts, rig and cell: --parts, --rig, --scene) and "
+        "checkerboard pairs with the simulated camera and depth sensor; writes a capture folder (without "
+        "calibration.json unless --rig gives it) plus truth/.",
     )
     p.add_argument("out", type=Path, help="capture folder to write (continued if it was stopped)")
     p.add_argument("--scenes", type=int, default=None, help="number of scenes (the paper: 301)")
@@ -493,6 +648,7 @@ def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--calibration-pairs", type=int, default=60, help="checkerboard image/cloud pairs (default 60)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_synth_cell_flags(p)
     handlers["synth"] = _synth
 
     _add_calibrate_command(sub, handlers)
@@ -552,8 +708,9 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument(
         "--preset",
         default="paper",
-        choices=["paper", "cpu"],
-        help="paper: R50-FPN, bs 4, SGD 0.001 Nesterov, patience 10; cpu: R18-FPN, small images",
+        choices=["paper", "cpu", "cpu_scratch"],
+        help="paper: R50-FPN from scratch, bs 4, SGD 0.001 Nesterov, patience 10 (a GPU); cpu: EfficientNet-Lite0 "
+        "pretrained at 320x200, 6 epochs (the CPU recipe); cpu_scratch: R18-FPN from scratch at 384x240",
     )
     p.add_argument("--seed", type=int, default=None, help="seed of the run (default 0, or the --config file's)")
     p.add_argument("--out", type=Path, required=True, help="run folder")
@@ -588,7 +745,7 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--modalities", default="rgb,depth,rgbd")
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (the paper: 10)")
     p.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5 (overrides --seeds)")
-    p.add_argument("--preset", default="paper", choices=["paper", "cpu"])
+    p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_scratch"])
     p.add_argument("--out", type=Path, required=True, help="experiment folder (re-running continues it)")
     _add_training_flags(p)
     p.add_argument("--accelerator", default="auto")
@@ -675,6 +832,9 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("inputs", nargs="+", type=Path, metavar="INPUT")
     p.add_argument("--out", type=Path, required=True, help="folder for detections.json and overlays/")
     p.add_argument("--no-overlays", action="store_true", help="skip the overlay PNGs")
+    p.add_argument(
+        "--rerun", type=Path, metavar="FILE.rrd", help="also record each frame for the Rerun viewer (docs/view.md)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     handlers["detect"] = _detect
 
@@ -697,6 +857,10 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
         type=Path,
         help="file holding the bearer token every request but GET /health must carry (default: $RGBDMAN_TOKEN)",
     )
+    p.add_argument("--header-timeout-s", type=float, default=10.0, help="a request head must arrive within (10)")
+    p.add_argument("--keep-alive-timeout-s", type=float, default=5.0, help="idle kept-alive connections close (5)")
+    p.add_argument("--max-connections", type=int, default=64, help="connections served at once; beyond, 503 (64)")
+    p.add_argument("--decode-budget-s", type=float, default=10.0, help="decoding + projection per request; 503 (10)")
     handlers["serve"] = _serve
 
     p = sub.add_parser("capture", help="grab image/cloud pairs from the sensors into a capture folder")
@@ -713,6 +877,28 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     handlers["capture"] = _capture
 
 
+def _add_view_command(sub: Any, handlers: dict[str, Handler]) -> None:
+    """The view command: a capture, calibration, dataset or detections.json as a Rerun recording."""
+    p = sub.add_parser(
+        "view",
+        help="look at a capture, calibration, dataset or detections.json in 3D (Rerun; pip install 'rgbdman[view]')",
+        description="Record PATH for the Rerun viewer: a capture or dataset folder, a calibration.json (its report "
+        "and pairs beside it) or a detections.json; one frame after another on the 'frame' timeline (docs/view.md).",
+    )
+    p.add_argument("path", type=Path, metavar="PATH")
+    p.add_argument("--out", type=Path, metavar="FILE.rrd", help="write the recording (open it with: rerun FILE.rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the native viewer (needs a display)")
+    p.add_argument("--serve-web", action="store_true", help="serve the web viewer until Ctrl-C")
+    p.add_argument("--host", default="127.0.0.1", help="with --serve-web: the address to serve on (127.0.0.1)")
+    p.add_argument("--web-port", type=int, default=9090, help="with --serve-web: the web viewer's port (9090)")
+    p.add_argument("--grpc-port", type=int, default=9877, help="with --serve-web: the recording's port (9877)")
+    p.add_argument("--pairs", type=Path, help="a calibration's pairs folder (default: calibration/ beside it)")
+    p.add_argument("--calibration", type=Path, help="a detections.json's calibration (default: the one it names)")
+    p.add_argument("--frames", type=int, metavar="N", help="only the first N frames (default: all)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    handlers["view"] = _view
+
+
 def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     parser = argparse.ArgumentParser(
         prog="rgbdman",
@@ -727,10 +913,29 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     _add_report_commands(sub, handlers)
     _add_interchange_commands(sub, handlers)
     _add_deploy_commands(sub, handlers)
+    _add_view_command(sub, handlers)
     from rgbdman.picking import add_pick_eval_command
 
     add_pick_eval_command(sub, handlers)
     return parser, handlers
+
+
+def os_error_line(e: OSError) -> str | None:
+    """One line for an operating-system error about a file (a full disk, no permission); None for others.
+
+    Example:
+        >>> import errno
+        >>> os_error_line(OSError(errno.ENOSPC, "No space left on device", "out/dataset/rgbd/a.png"))
+        "out/dataset/rgbd/a.png: no space left on that file's device (free some and re-run: finished work is kept)"
+    """
+    import errno
+
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        where = e.filename or "the output"
+        return f"{where}: no space left on that file's device (free some and re-run: finished work is kept)"
+    if e.filename is not None and e.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.EISDIR):
+        return f"{e.filename}: {(e.strerror or 'cannot be used').lower()}"
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -740,6 +945,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return handlers[args.command](args)
     except RgbdmanError as e:  # bad input or settings, said in one line (DataError names the file)
         print(f"rgbdman {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        line = os_error_line(e)
+        if line is None:
+            raise
+        print(f"rgbdman {args.command}: error: {line}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"rgbdman {args.command}: interrupted; re-run the same command to continue", file=sys.stderr)

@@ -639,9 +639,9 @@ def effective_warmup_steps(config: TrainConfig, steps_an_epoch: int) -> int:
     steps an epoch), but would never end on a small dataset (12 steps in all).
 
     Example:
-        >>> effective_warmup_steps(PRESETS["cpu"].replace(max_epochs=2), 6)
+        >>> effective_warmup_steps(PRESETS["cpu_scratch"].replace(max_epochs=2), 6)
         3
-        >>> effective_warmup_steps(PRESETS["cpu"], 190)
+        >>> effective_warmup_steps(PRESETS["cpu_scratch"], 190)
         100
     """
     if config.warmup_steps <= 0:
@@ -780,7 +780,7 @@ def _new_module(config: TrainConfig, manifest: DatasetManifest, record: dict[str
     """The untrained DetectorModule of a run: the config's model, the dataset's classes, normalisation and encoding.
 
     ``record`` is the run's ``config.json`` record (classes, image mean and std); the
-    ``init_weights`` of the config are loaded when given.
+    ``init_weights`` or ``init_from`` of the config are loaded when given.
     """
     module = DetectorModule(
         dataclasses.asdict(config),
@@ -794,10 +794,83 @@ def _new_module(config: TrainConfig, manifest: DatasetManifest, record: dict[str
         pretrained=config.pretrained,
     )
     module.hparams["pretrained"] = False  # the weights are in the checkpoint: rebuilding needs no wheel
+    if config.init_weights and config.init_from:
+        raise ConfigError("give init_weights (a torchvision state dict) or init_from (an rgbdman checkpoint), not both")
     if config.init_weights:
         sd = torch.load(config.init_weights, map_location="cpu", weights_only=True)
         load_init_weights(module.model, sd, config.modality)
+    if config.init_from:
+        line = init_from_checkpoint(module.model, config.init_from, record["classes"])
+        if _local_rank() == 0:
+            print(line)
     return module
+
+
+#: the box predictor's tensors: a row (cls_score) or four (bbox_pred) per class, the background's first
+_BOX_PREDICTOR = "roi_heads.box_predictor."
+
+
+def init_from_checkpoint(model: FasterRCNN, path: PathLike, classes: Sequence[str]) -> str:
+    """Start ``model`` (a detector of ``classes``) from an rgbdman checkpoint; return one line saying what was kept.
+
+    The checkpoint is read by :func:`read_checkpoint` (``weights_only``, its digest verified). Every
+    tensor whose name and shape match is copied. When the class lists differ, classes are matched by
+    name: the box predictor is new (its fresh initialisation), with the rows of the background and of
+    the classes both lists have copied from the checkpoint's. Tensors of another shape (the first conv
+    of another modality) keep their initialisation and are named in the line.
+
+    Raises:
+        DataError: the file is not a readable, intact rgbdman checkpoint.
+        ConfigError: no tensor fits (another backbone or head size).
+    """
+    p = Path(path)
+    ckpt = read_checkpoint(p)
+    hp = ckpt.get("hyper_parameters")
+    source_classes = hp.get("classes") if isinstance(hp, dict) else None
+    if not isinstance(source_classes, list):
+        raise DataError(p, "not an rgbdman checkpoint (no classes in its hyper_parameters)")
+    source = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    own = model.state_dict()
+    same = list(source_classes) == list(classes)
+    rows = [0] + [source_classes.index(c) + 1 if c in source_classes else -1 for c in classes]
+    load: dict[str, torch.Tensor] = {}
+    for key, mine in own.items():
+        theirs = source.get(key)
+        if theirs is not None and key.startswith(_BOX_PREDICTOR) and not same:
+            merged = _predictor_rows(mine, theirs, rows, 4 if ".bbox_pred." in key else 1)
+            if merged is not None:
+                load[key] = merged
+        elif theirs is not None and theirs.shape == mine.shape:
+            load[key] = theirs
+    if not load:
+        backbone = hp.get("config", {}).get("backbone") if isinstance(hp, dict) else None
+        raise ConfigError(f"init_from {p}: no tensor fits this model (the checkpoint's backbone: {backbone})")
+    model.load_state_dict(load, strict=False)
+    line = f"init from {p}: {len(load)} of {len(own)} tensors kept"
+    if not same:
+        matched = [c for c in classes if c in source_classes]
+        new = [c for c in classes if c not in source_classes]
+        line += (
+            f"; classes matched by name: {len(matched)} of {len(classes)}"
+            + (f" (new: {', '.join(new)})" if new else "")
+            + "; a new box predictor, the matched classes' rows copied"
+        )
+    missed = [k for k in own if k not in load]
+    if missed:
+        more = f" and {len(missed) - 3} more" if len(missed) > 3 else ""
+        line += f"; left as initialised: {', '.join(missed[:3])}{more}"
+    return line
+
+
+def _predictor_rows(mine: torch.Tensor, theirs: torch.Tensor, rows: Sequence[int], per: int) -> torch.Tensor | None:
+    """``mine`` with the checkpoint's rows of each matched class (``rows[j]``: its row there, -1: none)."""
+    if mine.shape[1:] != theirs.shape[1:]:
+        return None
+    out = mine.clone()
+    for j, r in enumerate(rows):
+        if r >= 0 and per * (r + 1) <= theirs.shape[0]:
+            out[per * j : per * (j + 1)] = theirs[per * r : per * (r + 1)]
+    return out
 
 
 def _data_loaders(

@@ -19,7 +19,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -30,6 +30,9 @@ from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
 from rgbdman.deploy.predictor import Detection, Predictor
 from rgbdman.files import DataError, PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import check_rigid
+
+if TYPE_CHECKING:
+    from rgbdman.view.recorder import Recorder
 
 SCHEMA_ID = "rgbdman.detections/1"
 
@@ -165,12 +168,20 @@ def run_detect(
     calibration: PathLike | None,
     overlays: bool = True,
     progress: bool = True,
+    recorder: Recorder | None = None,
 ) -> Path:
-    """Detect on every input frame; write ``detections.json`` (atomically) and overlays; return the JSON path."""
+    """Detect on every input frame; write ``detections.json`` (atomically) and overlays; return the JSON path.
+
+    With a ``recorder`` (:func:`rgbdman.view.recording`), each frame is also recorded for the Rerun
+    viewer as it is detected, as ``rgbdman view detections.json`` would record it.
+    """
     frames = collect_inputs(inputs)
     out = Path(out_dir)
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     records = []
+    if recorder is not None:
+        recorder.rig(predictor.calibration, T_world_from_cam=predictor.T_robot_from_cam,
+                     classes=dict(enumerate(predictor.classes, 1)))  # fmt: skip
     for frame in tqdm(frames, desc="detect", unit="image", disable=not progress):
         rgb, dets, seconds = detect_frame(predictor, frame)
         overlay = None
@@ -178,6 +189,8 @@ def run_detect(
             overlay = out / "overlays" / f"{frame.image.stem}.png"
             write_png(overlay, draw_detections(rgb, dets))
         records.append(image_record(frame, rgb.shape[1], rgb.shape[0], dets, seconds, overlay, out))
+        if recorder is not None:
+            recorder.detections(len(records) - 1, records[-1])
     doc = document(predictor, records, model=model, calibration=calibration)
     path = out / "detections.json"
     atomic_write_json(path, doc)

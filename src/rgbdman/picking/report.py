@@ -82,19 +82,23 @@ def write_report(out: Path, results: PickResults, pictures: Sequence[tuple[str, 
 
 def _pick_eval_command(args: argparse.Namespace) -> int:
     from rgbdman.picking.run import pick_eval
+    from rgbdman.view import recording
 
     if args.scenes is not None and args.scenes < 1:
         print(f"rgbdman pick-eval: error: --scenes must be at least 1, got {args.scenes}", file=sys.stderr)
         return 2
-    r = pick_eval(
-        args.capture, args.out, checkpoint=args.checkpoint, oracle=args.oracle, scenes=args.scenes, seed=args.seed,
-        progress=not args.quiet, dataset=args.dataset, split=args.split, score_threshold=args.score_threshold,
-        pictures=args.pictures,
-    )  # fmt: skip
+    with recording(args.rerun, what="--rerun") as recorder:
+        r = pick_eval(
+            args.capture, args.out, checkpoint=args.checkpoint, oracle=args.oracle, scenes=args.scenes,
+            seed=args.seed, progress=not args.quiet, dataset=args.dataset, split=args.split,
+            score_threshold=args.score_threshold, pictures=args.pictures, recorder=recorder,
+        )  # fmt: skip
     print(f"picks: {r.successes} / {r.attempts} succeeded ({_pct(r.success_rate)}), {r.seconds_per_attempt} s each")
     print("  failures: " + ", ".join(f"{c} {r.failures[c]}" for c in CAUSES))
     print(f"  position error: median {r.position_error_mm['median']} mm, p95 {r.position_error_mm['p95']} mm")
     print(f"results: {Path(args.out) / RESULTS_NAME}; report: {Path(args.out) / REPORT_NAME}")
+    if args.rerun is not None:
+        print(f"recording: {args.rerun} (open it with: rerun {args.rerun})")
     return 0
 
 
@@ -122,6 +126,7 @@ def add_pick_eval_command(sub: Any, handlers: dict[str, Callable[[argparse.Names
     p.add_argument("--score-threshold", type=float, default=0.5, help="detections below it are dropped (default 0.5)")
     p.add_argument("--pictures", type=int, default=6, help="before/after pictures of this many picks (default 6)")
     p.add_argument("--out", type=Path, required=True, help="folder for pick_results.json, pick_report.md, pictures/")
+    p.add_argument("--rerun", type=Path, metavar="FILE.rrd", help="also record each attempt for Rerun (docs/view.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_pick_eval_command)
     if handlers is not None:

@@ -28,6 +28,7 @@ from rgbdman.picking.evaluate import (
 
 if TYPE_CHECKING:
     from rgbdman.picking.cell import Cell, CellSettings
+    from rgbdman.view.recorder import Recorder
 
 #: pictures (before and after) of at most this many attempts go into the report by default
 DEFAULT_PICTURES = 6
@@ -149,17 +150,23 @@ def _pick_scene(
     T_world_from_cam: NDArray[np.float64],
     picture_budget: dict[str, Any],
     out: Path,
+    recorder: Recorder | None = None,
 ) -> list[PickAttempt]:
-    """Every labelled part of one scene picked once from the settled scene; pictures of a few (re-run, not timed)."""
+    """Every labelled part of one scene picked once from the settled scene; pictures of a few (re-run, not timed);
+    each attempt recorded for the Rerun viewer with a ``recorder``."""
     truth = read_json(capture / "truth" / "scenes" / f"{stem}.json")
     cell.load_scene(scene_from_truth(truth))
     depth, detections = perception.frame(stem)
+    if recorder is not None:
+        recorder.pick_scene(stem, capture / "images" / f"{stem}.png", depth)
     poses = {int(o["instance_id"]): np.asarray(o["T_world_from_obj"]) for o in truth["objects"]}
     records = []
     for target in match_targets(truth, detections):
         attempt, command = _pick_target(cell, perception, depth, target, stem, T_world_from_cam,
                                         poses[target.instance_id])  # fmt: skip
         records.append(attempt)
+        if recorder is not None:
+            recorder.pick_attempt(attempt, target.box_px, command, poses[target.instance_id])
         if command is not None and _wants_picture(picture_budget, attempt):
             _picture(cell, attempt, command, out, picture_budget)
     return records
@@ -229,6 +236,7 @@ def pick_eval(
     score_threshold: float = 0.5,
     pictures: int = DEFAULT_PICTURES,
     settings: CellSettings | None = None,
+    recorder: Recorder | None = None,
 ) -> PickResults:
     """Pick every labelled part of a twin capture's scenes in the simulated cell; write the results.
 
@@ -242,6 +250,8 @@ def pick_eval(
             dataset the checkpoint was trained on).
         pictures: before/after pictures of at most this many attempts.
         settings: the cell's physics (default :class:`~rgbdman.picking.cell.CellSettings`).
+        recorder: also record each attempt for the Rerun viewer (:func:`rgbdman.view.recording`):
+            the scene's image and depth, the box, the grasp pose, the outcome, on the ``attempt`` timeline.
 
     Raises:
         ConfigError: neither or both of ``checkpoint`` and ``oracle``.
@@ -261,10 +271,12 @@ def pick_eval(
     settings = settings or CellSettings()
     budget: dict[str, Any] = {"max": pictures, "seen": set(), "taken": []}
     records: list[PickAttempt] = []
+    if recorder is not None:
+        recorder.rig(perception.calibration, T_world_from_cam=T_world_from_cam)
     start = time.perf_counter()
     with Cell(settings) as cell:
         for stem in tqdm(stems, desc="pick-eval", unit="scene", disable=not progress):
-            records += _pick_scene(cell, perception, cap, stem, T_world_from_cam, budget, out_dir)
+            records += _pick_scene(cell, perception, cap, stem, T_world_from_cam, budget, out_dir, recorder)
     meta = {
         "capture": str(cap), "mode": "oracle" if oracle else "checkpoint",
         "checkpoint": None if checkpoint is None else str(checkpoint), "score_threshold": score_threshold,
