@@ -1,10 +1,13 @@
-"""The digital twin of the rig: task-board scenes and checkerboard pairs, rendered and sensed.
+"""The digital twin of the rig: task-board scenes (or a user's own cell) and checkerboard pairs, rendered and sensed.
 
 It stands in for the paper's cameras (``docs/twin.md``): :mod:`~rgbdman.twin.rig` (the two
-sensors and their frames), :mod:`~rgbdman.twin.parts` (the nine parts' meshes and materials),
+sensors and their frames, a user's rig from its calibration), :mod:`~rgbdman.twin.parts` (the
+parts file: meshes or shapes, materials, counts, rest poses; the nine parts of the paper by
+default), :mod:`~rgbdman.twin.meshes` (mesh files read and checked, simplified, stable poses),
 :mod:`~rgbdman.twin.render` (the renderers), :mod:`~rgbdman.twin.depth_sensor` (the depth
-sensor's noise model), :mod:`~rgbdman.twin.checkerboard` (calibration pairs) and
-:mod:`~rgbdman.twin.synth` (a capture folder of scenes, ``rgbdman synth``). The twin's heavy
-dependencies (trimesh, pybullet, Mitsuba) are imported only inside this package; the pipeline
-(``rgbdman.capture`` ... ``rgbdman.training``) never imports it.
+sensors' noise models), :mod:`~rgbdman.twin.physics` (dropped parts settled),
+:mod:`~rgbdman.twin.randomize` (domain randomisation), :mod:`~rgbdman.twin.checkerboard`
+(calibration pairs) and :mod:`~rgbdman.twin.synth` (a capture folder of scenes, ``rgbdman synth``).
+The twin's heavy dependencies (trimesh, pybullet, Mitsuba) are imported only inside this package;
+the pipeline (``rgbdman.capture`` ... ``rgbdman.training``) never imports it.
 """

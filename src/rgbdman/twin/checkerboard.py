@@ -28,7 +28,7 @@ from tqdm import tqdm
 from rgbdman.calibration import Board
 from rgbdman.files import atomic_open, atomic_write_json, write_png
 from rgbdman.projection import Camera, pixel_rays, undistort_pixels
-from rgbdman.twin.depth_sensor import sense
+from rgbdman.twin.depth_sensor import DepthSensorModel, sense
 from rgbdman.twin.rig import Rig
 
 #: The twin's board: 10x7 squares (9x6 inner corners) of 25 mm on a 300 x 225 mm plate.
@@ -93,9 +93,13 @@ def render_board_image(
 
 
 def board_cloud(
-    depth_camera: Camera, T_depth_from_board: NDArray[np.float64], spec: Board, rng: np.random.Generator
+    depth_camera: Camera,
+    T_depth_from_board: NDArray[np.float64],
+    spec: Board,
+    rng: np.random.Generator,
+    model: DepthSensorModel | None = None,
 ) -> NDArray[np.float32]:
-    """The depth sensor's cloud of the board in front of the wall (z = 1.5 m), in its frame."""
+    """The depth sensor's cloud of the board in front of the wall (z = 1.5 m), in its frame (noise: ``model``)."""
     rays = pixel_rays(depth_camera)
     z, bx, by = _intersect(rays, T_depth_from_board)
     _, on = _board_colour(bx, by, spec)
@@ -103,7 +107,9 @@ def board_cloud(
     wall = np.full(z.shape, 1.5, dtype=np.float32)
     z_map = np.where(hit & (z < wall), z, wall).astype(np.float32)
     instance = np.where(hit, 1, 0).astype(np.int32)
-    return sense(z_map, instance, depth_camera, metal={1: False}, albedo={1: 0.5}, background_albedo=0.45, rng=rng)
+    return sense(
+        z_map, instance, depth_camera, metal={1: False}, albedo={1: 0.5}, background_albedo=0.45, rng=rng, model=model
+    )
 
 
 def sample_board_pose(rng: np.random.Generator, *, out_of_view: bool = False) -> NDArray[np.float64]:
@@ -163,7 +169,7 @@ def write_calibration_pairs(
             moved[:3, :3] = Rotation.from_rotvec(prng.normal(size=3) * 0.03).as_matrix()
             moved[:3, 3] = prng.normal(size=3) / np.sqrt(3) * prng.uniform(0.02, 0.04)
             T_cloud = moved @ T_cam_from_board
-        cloud = board_cloud(rig.depth_camera, T_depth_from_cam @ T_cloud, spec, prng)
+        cloud = board_cloud(rig.depth_camera, T_depth_from_cam @ T_cloud, spec, prng, rig.sensor)
         write_png(folder / "images" / f"{stem}.png", image, compression=4)
         with atomic_open(folder / "clouds" / f"{stem}.npy") as f:
             np.save(f, cloud.astype(np.float32))

@@ -11,7 +11,11 @@ and returns what such a sensor delivers: a point cloud in its own frame with
 * no return on shiny metal at grazing angles (the projector's pattern is
   reflected away) and often none on dark surfaces (too little signal).
 
-No colour is returned.
+No colour is returned. Other sensors are presets of the same model (:data:`SENSORS`,
+``rgbdman synth --depth-sensor``): a structured-light sensor (long projector baseline, low
+noise, wide shadows), a time-of-flight camera (noise ``sigma_m + sigma_rel * z``, no stereo
+shadow, flying pixels at edges dropped, dark surfaces lose many returns), and ``aligned``, a
+D4xx whose depth comes already in the colour camera's pixel grid (``depth/<stem>.png``).
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ class DepthSensorModel:
         dark_albedo: surfaces darker than this lose ``dark_dropout`` of their pixels.
         edge_px: width of the band without returns at depth edges, pixels.
         edge_step_m: depth step that counts as an edge.
+        noise: ``"stereo"`` (``sigma_z`` grows with z squared, the D4xx formula) or ``"tof"``
+            (``sigma_m + sigma_rel * z``).
+        sigma_m, sigma_rel: the time-of-flight noise, metres and a fraction of z.
+        occlusion: the second imager or projector (``baseline_m`` to the right) casts shadows.
     """
 
     baseline_m: float = 0.050
@@ -47,10 +55,85 @@ class DepthSensorModel:
     dark_dropout: float = 0.6
     edge_px: int = 1
     edge_step_m: float = 0.004
+    noise: str = "stereo"
+    sigma_m: float = 0.0
+    sigma_rel: float = 0.0
+    occlusion: bool = True
 
     def sigma_z_m(self, z_m: NDArray[np.floating] | float, fx_px: float) -> NDArray[np.floating]:
-        """Depth noise RMS, metres, at depth ``z_m``."""
+        """Depth noise RMS, metres, at depth ``z_m``.
+
+        Example:
+            >>> round(float(DepthSensorModel().sigma_z_m(0.6, 250.0)) * 1000, 2)   # mm, a D435 at 0.6 m
+            2.3
+            >>> round(float(SENSORS["tof"].model.sigma_z_m(0.6, 500.0)) * 1000, 2)
+            1.6
+        """
+        if self.noise == "tof":
+            return self.sigma_m + self.sigma_rel * np.asarray(z_m, dtype=np.float64)
         return self.subpixel * np.asarray(z_m) ** 2 / (fx_px * self.baseline_m)
+
+
+@dataclass(frozen=True)
+class SensorPreset:
+    """A depth sensor of ``--depth-sensor``: its noise model and default image.
+
+    Attributes:
+        model: the noise model.
+        size_px: ``(width, height)`` of its depth image; None: the colour camera's (``aligned``).
+        f_px: its focal length at ``size_px``, pixels (``f = (width / 2) / tan(hfov / 2)``).
+        aligned: depth in the colour camera's frame and pixel grid (``T_cam_from_depth`` = identity).
+    """
+
+    model: DepthSensorModel
+    size_px: tuple[int, int] | None
+    f_px: float | None
+    aligned: bool = False
+    description: str = ""
+
+
+#: ``rgbdman synth --depth-sensor NAME``
+SENSORS: dict[str, SensorPreset] = {
+    "d435": SensorPreset(DepthSensorModel(), (480, 270), 250.0, description="RealSense D435-like stereo, 87 deg"),
+    "structured_light": SensorPreset(
+        DepthSensorModel(
+            baseline_m=0.15,
+            subpixel=0.05,
+            metal_dropout=0.4,
+            metal_grazing_dropout=0.95,
+            dark_albedo=0.08,
+            dark_dropout=0.5,
+            edge_px=1,
+        ),
+        (800, 600),
+        693.0,
+        description="industrial structured light (projector 15 cm beside the camera), 60 deg",
+    ),
+    "tof": SensorPreset(
+        DepthSensorModel(
+            noise="tof",
+            sigma_m=0.001,
+            sigma_rel=0.001,
+            occlusion=False,
+            metal_dropout=0.3,
+            metal_grazing_dropout=0.9,
+            dark_albedo=0.1,
+            dark_dropout=0.7,
+            edge_px=2,
+            edge_step_m=0.01,
+        ),
+        (640, 576),
+        417.0,
+        description="time of flight (Azure Kinect NFOV-like), 75 deg",
+    ),
+    "aligned": SensorPreset(
+        DepthSensorModel(),
+        None,
+        None,
+        aligned=True,
+        description="D4xx depth aligned to the colour camera (depth/<stem>.png)",
+    ),
+}
 
 
 def sense(
@@ -75,11 +158,32 @@ def sense(
         rng: the random source (seeded by the caller: same seed, same cloud).
         model: noise parameters.
     """
+    noisy = sense_depth(
+        z_m, instance, camera, metal=metal, albedo=albedo, background_albedo=background_albedo, rng=rng, model=model
+    )
+    points, _ = points_from_depth_map(noisy, camera)
+    return points
+
+
+def sense_depth(
+    z_m: NDArray[np.float32],
+    instance: NDArray[np.int32],
+    camera: Camera,
+    *,
+    metal: dict[int, bool],
+    albedo: dict[int, float],
+    background_albedo: float,
+    rng: np.random.Generator,
+    model: DepthSensorModel | None = None,
+) -> NDArray[np.float32]:
+    """What :func:`sense` measures as a ``(H, W)`` float32 depth map (z, metres, 0 = no return) in
+    ``camera``'s pixel grid: an aligned sensor's ``depth/<stem>.png``. Arguments as :func:`sense`."""
     model = model or DepthSensorModel()
     z = z_m.astype(np.float32).copy()
     valid = z > 0
     fx = float(camera.K_px[0, 0])
-    valid &= ~_stereo_occlusion(z, fx * model.baseline_m)
+    if model.occlusion:
+        valid &= ~_stereo_occlusion(z, fx * model.baseline_m)
     valid &= ~_edge_band(z, model.edge_step_m, model.edge_px)
 
     ids = np.unique(instance)
@@ -100,8 +204,7 @@ def sense(
 
     noisy = z + rng.normal(size=z.shape).astype(np.float32) * model.sigma_z_m(z, fx).astype(np.float32)
     noisy[~valid] = 0.0
-    points, _ = points_from_depth_map(noisy, camera)
-    return points
+    return noisy
 
 
 def _stereo_occlusion(z: NDArray[np.float32], f_times_b: float) -> NDArray[np.bool_]:

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from rgbdman.projection import Camera, pixel_rays
 from rgbdman.twin.parts import Material
+from rgbdman.twin.rig import quat_xyzw
 
 NEAR_M, FAR_M = 0.05, 10.0
 
@@ -44,7 +45,8 @@ class SceneObject:
     """A rigid object: a mesh in its own frame, its pose in the world, its surface.
 
     ``instance_id`` > 0 marks a labelled part; 0 is background (table, board).
-    ``texture`` is a ``(H, W, 3)`` uint8 image mapped onto a box's faces (boxes only).
+    ``texture_key`` names a ``(H, W, 3)`` uint8 image of :attr:`Scene.textures`, mapped onto a box's
+    faces, or onto a mesh with ``uv`` (``(V, 2)`` texture coordinates in 0..1, one per vertex).
     """
 
     mesh: trimesh.Trimesh
@@ -53,6 +55,7 @@ class SceneObject:
     instance_id: int = 0
     box_half_extents_m: tuple[float, float, float] | None = None
     texture_key: str | None = None
+    uv: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -184,6 +187,7 @@ class TinyRenderer:
                 physicsClientId=c,
             )
         else:
+            uv = {} if obj.uv is None else {"uvs": obj.uv.tolist()}
             vis = p.createVisualShape(
                 p.GEOM_MESH,
                 vertices=obj.mesh.vertices.tolist(),
@@ -191,9 +195,10 @@ class TinyRenderer:
                 rgbaColor=color,
                 specularColor=spec,
                 physicsClientId=c,
+                **uv,
             )
         T = obj.T_world_from_obj
-        quat = _quat_xyzw(T[:3, :3])
+        quat = quat_xyzw(T[:3, :3])
         body = int(
             p.createMultiBody(
                 baseVisualShapeIndex=vis,
@@ -262,12 +267,6 @@ def _rays_cached(model: str, w: int, h: int, K: tuple[float, ...], dist: tuple[f
 
 def _rays(camera: Camera) -> NDArray[np.float32]:
     return _rays_cached(camera.model, camera.width_px, camera.height_px, tuple(camera.K_px.ravel()), tuple(camera.dist))
-
-
-def _quat_xyzw(R: NDArray[np.float64]) -> list[float]:
-    from scipy.spatial.transform import Rotation
-
-    return [float(v) for v in Rotation.from_matrix(R).as_quat()]
 
 
 def _find_libllvm() -> str | None:
@@ -401,25 +400,42 @@ class MitsubaRenderer:
             mesh = obj.mesh
             T = obj.T_world_from_obj
             path = self._dir / f"{name}.ply"
-            tm.Trimesh(mesh.vertices @ T[:3, :3].T + T[:3, 3], mesh.faces, process=False).export(path)
-            desc[name] = {"type": "ply", "filename": str(path), "bsdf": self._bsdf(obj, scene)}
+            world = tm.Trimesh(mesh.vertices @ T[:3, :3].T + T[:3, 3], mesh.faces, process=False)
+            bsdf = self._bsdf(obj, scene)
+            if obj.uv is not None and obj.texture_key is not None:
+                world.visual = tm.visual.TextureVisuals(uv=obj.uv)
+                bsdf = self._textured_bsdf(obj, scene)
+            world.export(path)
+            desc[name] = {"type": "ply", "filename": str(path), "bsdf": bsdf}
             if obj.texture_key is not None and obj.box_half_extents_m is not None:
                 hx, hy, hz = obj.box_half_extents_m  # the printed top face: a textured rectangle
                 top = T @ np.array([[hx, 0, 0, 0], [0, hy, 0, 0], [0, 0, 1, hz + 2e-5], [0, 0, 0, 1]])
-                tex = self._dir / texture_file_name(obj.texture_key, scene.textures[obj.texture_key])
-                if not tex.exists():
-                    cv2.imwrite(str(tex), cv2.cvtColor(scene.textures[obj.texture_key], cv2.COLOR_RGB2BGR))
                 desc[name + "_top"] = {
                     "type": "rectangle",
                     "to_world": mi.ScalarTransform4f(top),
                     "bsdf": {
                         "type": "roughplastic",
                         "alpha": 0.25,
-                        "diffuse_reflectance": {"type": "bitmap", "filename": str(tex)},
+                        "diffuse_reflectance": {"type": "bitmap", "filename": self._texture_file(obj, scene)},
                     },
                 }
                 names[name + "_top"] = obj.instance_id
         return desc, names
+
+    def _texture_file(self, obj: SceneObject, scene: Scene) -> str:
+        """The object's texture as a PNG in this renderer's folder (named by its pixels: written once)."""
+        assert obj.texture_key is not None
+        tex = self._dir / texture_file_name(obj.texture_key, scene.textures[obj.texture_key])
+        if not tex.exists():
+            cv2.imwrite(str(tex), cv2.cvtColor(scene.textures[obj.texture_key], cv2.COLOR_RGB2BGR))
+        return str(tex)
+
+    def _textured_bsdf(self, obj: SceneObject, scene: Scene) -> dict[str, object]:
+        """A mesh's texture (its ``uv``) as the base colour: rough conductor for metal, rough plastic otherwise."""
+        bitmap = {"type": "bitmap", "filename": self._texture_file(obj, scene)}
+        if obj.material.metal:
+            return {"type": "roughconductor", "material": "none", "alpha": 0.12, "specular_reflectance": bitmap}
+        return {"type": "roughplastic", "alpha": 0.3, "diffuse_reflectance": bitmap}
 
     @staticmethod
     def _bsdf(obj: SceneObject, scene: Scene) -> dict[str, object]:

@@ -5,6 +5,11 @@ board's centre, z up); ``T_cam_from_depth`` is what calibration estimates. Both 
 metres. Shared by the scenes (:mod:`rgbdman.twin.synth`) and the checkerboard pairs
 (:mod:`rgbdman.twin.checkerboard`), so neither imports the other.
 
+:func:`make_rig` builds a user's rig (``rgbdman synth --rig calibration.json``): the camera
+model and ``T_cam_from_depth`` of a real calibration, a depth sensor of
+:data:`~rgbdman.twin.depth_sensor.SENSORS`, and the cell's working distance and viewing angle
+ranges, from which :func:`sample_camera_pose` draws each scene's camera pose.
+
 Example:
     >>> rig = default_rig("cpu")
     >>> (rig.camera.width_px, rig.camera.height_px), rig.T_world_from_depth.shape
@@ -14,25 +19,49 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.errors import ConfigError
+from rgbdman.files import PathLike, read_json
 from rgbdman.projection import Camera
+from rgbdman.twin.depth_sensor import SENSORS, DepthSensorModel
 
 #: camera image size (width, height) in pixels of each ``--size``
 SIZES = {"cpu": (640, 400), "full": (1920, 1200)}
+#: the default camera pose: 0.62 m from the board's centre, 15.8 deg from straight down, on the -y side
+NOMINAL_EYE_M, NOMINAL_TARGET_M = (0.0, -0.16, 0.60), (0.0, 0.01, 0.0)
 
 
 @dataclass(frozen=True)
 class Rig:
-    """The two sensors, fixed for a dataset."""
+    """The two sensors, fixed to each other for a dataset.
+
+    Attributes:
+        camera, depth_camera: the colour camera and the depth sensor's (rectified, pinhole) image.
+        T_world_from_cam: the camera's nominal pose (each scene's when no range is given).
+        T_cam_from_depth: depth sensor -> camera, metres (identity for an aligned sensor).
+        sensor: the depth sensor's noise model; ``sensor_name`` its preset.
+        aligned: depth comes in the camera's pixel grid (``depth/<stem>.png``), not as a cloud.
+        calibration: the user's ``calibration.json`` object (``--rig``), written back as the truth.
+        working_distance_m, view_angle_deg: ``(min, max)`` of the camera's distance to the workspace
+            centre and its angle from straight down, drawn per scene; None: the nominal pose.
+    """
 
     camera: Camera
     depth_camera: Camera
     T_world_from_cam: NDArray[np.float64]
     T_cam_from_depth: NDArray[np.float64]
+    sensor: DepthSensorModel = field(default_factory=DepthSensorModel)
+    sensor_name: str = "d435"
+    aligned: bool = False
+    calibration: dict[str, Any] | None = None
+    working_distance_m: tuple[float, float] | None = None
+    view_angle_deg: tuple[float, float] | None = None
 
     @property
     def T_world_from_depth(self) -> NDArray[np.float64]:
@@ -51,7 +80,7 @@ def default_rig(size: str = "cpu") -> Rig:
     camera = Camera("pinhole", w, h, K, np.array([-0.09, 0.11, 4e-4, -3e-4, 0.0]))
     Kd = np.array([[250.0, 0.0, 239.5], [0.0, 250.0, 134.5], [0.0, 0.0, 1.0]])
     depth_camera = Camera("pinhole", 480, 270, Kd)
-    T_world_from_cam = _look_at(eye=np.array([0.0, -0.16, 0.60]), target=np.array([0.0, 0.01, 0.0]))
+    T_world_from_cam = _look_at(eye=np.array(NOMINAL_EYE_M), target=np.array(NOMINAL_TARGET_M))
     T_cam_from_depth = np.eye(4)
     T_cam_from_depth[:3, :3] = rot_xyz(0.012, np.deg2rad(9.0), -0.008)
     T_cam_from_depth[:3, 3] = [-0.12, 0.015, 0.01]
@@ -77,6 +106,13 @@ def rot_xyz(rx: float, ry: float, rz: float) -> NDArray[np.float64]:
     return np.asarray(Rotation.from_euler("xyz", [rx, ry, rz]).as_matrix())
 
 
+def quat_xyzw(R: NDArray[np.float64]) -> list[float]:
+    """The quaternion ``[x, y, z, w]`` of a 3x3 rotation (pybullet's order)."""
+    from scipy.spatial.transform import Rotation
+
+    return [float(v) for v in Rotation.from_matrix(R).as_quat()]
+
+
 def rot_z(a: float) -> NDArray[np.float64]:
     """3x3 rotation by ``a`` radians about z."""
     return rot_xyz(0.0, 0.0, a)
@@ -88,3 +124,172 @@ def pose(R: NDArray[np.float64], t: Sequence[float]) -> NDArray[np.float64]:
     T[:3, :3] = R
     T[:3, 3] = t
     return T
+
+
+def make_rig(
+    size: str = "cpu",
+    *,
+    calibration: PathLike | None = None,
+    sensor: str = "d435",
+    depth_size_px: tuple[int, int] | None = None,
+    depth_hfov_deg: float | None = None,
+    working_distance_m: tuple[float, float] | None = None,
+    view_angle_deg: tuple[float, float] | None = None,
+) -> Rig:
+    """The rig of a twin: :func:`default_rig` or a user's, with a depth sensor and pose ranges.
+
+    Args:
+        size: ``--size`` of the default camera (ignored with ``calibration``).
+        calibration: a ``calibration.json`` (what ``rgbdman calibrate`` writes): its camera model and
+            ``T_cam_from_depth`` replace the default ones.
+        sensor: a preset of :data:`~rgbdman.twin.depth_sensor.SENSORS`.
+        depth_size_px: ``(width, height)`` of the depth image (the preset's field of view kept).
+        depth_hfov_deg: its horizontal field of view, degrees.
+        working_distance_m, view_angle_deg: ranges the camera pose is drawn from per scene.
+
+    Raises:
+        DataError: a calibration file that cannot be read or is not valid.
+        ConfigError: an unknown sensor or a range out of bounds.
+    """
+    from rgbdman.capture import Calibration
+
+    if sensor not in SENSORS:
+        raise ConfigError(f"unknown depth sensor {sensor!r}; choose one of {list(SENSORS)}")
+    for name, rng, lo, hi in (
+        ("working distance (m)", working_distance_m, 0.1, 5.0),
+        ("view angle (deg)", view_angle_deg, 0.0, 70.0),
+    ):
+        if rng is not None and not lo <= rng[0] <= rng[1] <= hi:
+            raise ConfigError(f"the {name} range must be min,max within {lo:g}..{hi:g}, got {rng}")
+    base = default_rig(size)
+    preset = SENSORS[sensor]
+    camera, T_cam_from_depth, cal_json = base.camera, base.T_cam_from_depth, None
+    if calibration is not None:
+        cal_json = read_json(calibration)
+        cal = Calibration.from_json(cal_json, source=calibration)
+        camera, T_cam_from_depth = cal.camera, cal.T_cam_from_depth
+    if preset.aligned:
+        if depth_size_px is not None or depth_hfov_deg is not None:
+            raise ConfigError("an aligned depth sensor has the colour camera's image: drop --depth-size/--depth-hfov")
+        depth_camera, T_cam_from_depth = camera, np.eye(4)
+    else:
+        depth_camera = _depth_camera(preset.size_px, preset.f_px, depth_size_px, depth_hfov_deg)
+    return Rig(
+        camera,
+        depth_camera,
+        base.T_world_from_cam,
+        T_cam_from_depth,
+        preset.model,
+        sensor,
+        preset.aligned,
+        cal_json,
+        working_distance_m,
+        view_angle_deg,
+    )
+
+
+def _depth_camera(
+    size_px: tuple[int, int] | None, f_px: float | None, new_size: tuple[int, int] | None, hfov_deg: float | None
+) -> Camera:
+    """A pinhole depth image of the preset's size and focal length, resized (same field of view) or re-fielded."""
+    assert size_px is not None and f_px is not None
+    w, h = new_size or size_px
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise ConfigError(f"the depth image must be 16..4096 pixels a side, got {w}x{h}")
+    f = f_px * w / size_px[0]
+    if hfov_deg is not None:
+        if not 20 <= hfov_deg <= 150:
+            raise ConfigError(f"the depth sensor's field of view must be 20..150 degrees, got {hfov_deg}")
+        f = (w / 2) / float(np.tan(np.deg2rad(hfov_deg) / 2))
+    return Camera("pinhole", w, h, np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]]))
+
+
+def look_from(
+    distance_m: float,
+    tilt_deg: float,
+    azimuth_deg: float,
+    target_m: Sequence[float] = NOMINAL_TARGET_M,
+    roll_deg: float = 0.0,
+) -> NDArray[np.float64]:
+    """``T_world_from_cam`` of a camera ``distance_m`` from ``target_m``, looking at it.
+
+    ``tilt_deg`` from straight down; ``azimuth_deg`` the direction (from the world's x axis, about z)
+    in which the camera stands off the target; ``roll_deg`` about its optical axis. Image x runs
+    along the world's ``(-sin az, cos az)`` before the roll, as :func:`default_rig`'s camera.
+
+    Example:
+        >>> T = look_from(0.5, 0.0, -90.0)       # straight down from 0.5 m
+        >>> T[:3, 3].round(3).tolist(), float(T[:3, 2] @ [0, 0, -1])
+        ([0.0, 0.01, 0.5], 1.0)
+    """
+    tilt, az = np.deg2rad(tilt_deg), np.deg2rad(azimuth_deg)
+    out = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])  # target -> eye
+    z = -out
+    x = np.array([-np.sin(az), np.cos(az), 0.0])
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1) @ rot_z(np.deg2rad(roll_deg))
+    return pose(R, (np.asarray(target_m, dtype=np.float64) + distance_m * out).tolist())
+
+
+def sample_camera_pose(
+    rig: Rig, rng: np.random.Generator, *, jitter: bool = False
+) -> tuple[NDArray[np.float64], dict[str, float | list[float]] | None]:
+    """A scene's ``T_world_from_cam`` and what was drawn (None: the rig's nominal pose, nothing drawn).
+
+    Within the rig's ranges when it has them: distance and angle from straight down uniform in their
+    ranges, any azimuth. ``jitter`` (domain randomisation) adds a roll of +-5 deg, a target moved
+    +-2 cm, and, without ranges, varies the nominal pose (distance +-8 %, angle +-5 deg, azimuth +-15 deg).
+    """
+    ranged = rig.working_distance_m is not None or rig.view_angle_deg is not None
+    if not ranged and not jitter:
+        return rig.T_world_from_cam, None
+    eye, target = np.array(NOMINAL_EYE_M), np.array(NOMINAL_TARGET_M)
+    nominal_d = float(np.linalg.norm(eye - target))
+    nominal_tilt = float(np.degrees(np.arctan2(np.hypot(*(eye - target)[:2]), (eye - target)[2])))
+    nominal_az = float(np.degrees(np.arctan2((eye - target)[1], (eye - target)[0])))
+    if ranged:
+        d_lo, d_hi = rig.working_distance_m or (nominal_d, nominal_d)
+        t_lo, t_hi = rig.view_angle_deg or (nominal_tilt, nominal_tilt)
+        distance, tilt, azimuth = rng.uniform(d_lo, d_hi), rng.uniform(t_lo, t_hi), rng.uniform(-180.0, 180.0)
+    else:
+        distance = nominal_d * rng.uniform(0.92, 1.08)
+        tilt = max(0.0, nominal_tilt + rng.uniform(-5.0, 5.0))
+        azimuth = nominal_az + rng.uniform(-15.0, 15.0)
+    roll, shift = (rng.uniform(-5.0, 5.0), rng.uniform(-0.02, 0.02, size=2)) if jitter else (0.0, np.zeros(2))
+    target = target + np.r_[shift, 0.0]
+    record = {
+        "distance_m": float(distance),
+        "view_angle_deg": float(tilt),
+        "azimuth_deg": float(azimuth),
+        "roll_deg": float(roll),
+        "target_m": target.tolist(),
+    }
+    return look_from(float(distance), float(tilt), float(azimuth), target, float(roll)), record
+
+
+def rig_from_truth(folder: PathLike) -> Rig:
+    """The rig of a twin capture, rebuilt from its ``truth/`` (calibration.json, rig.json, synth_settings.json)."""
+    from rgbdman.capture import load_calibration
+
+    truth = Path(folder) / "truth"
+    settings = read_json(truth / "synth_settings.json")
+    if "rig" not in settings:
+        return default_rig(settings["size"])
+    rig_json = read_json(truth / "rig.json")
+    cal = load_calibration(truth / "calibration.json")
+    d = rig_json["depth_camera"]
+    depth_camera = Camera("pinhole", int(d["width"]), int(d["height"]), np.asarray(d["K"], dtype=np.float64))
+    name = settings["rig"]["sensor"]
+    preset = SENSORS[name]
+    T_cam_from_depth = cal.T_cam_from_depth
+    if preset.aligned:  # depth in the camera's frame, whatever the file's T_cam_from_depth says
+        depth_camera, T_cam_from_depth = cal.camera, np.eye(4)
+    return Rig(
+        cal.camera,
+        depth_camera,
+        np.asarray(rig_json["T_world_from_cam"], dtype=np.float64),
+        T_cam_from_depth,
+        preset.model,
+        name,
+        preset.aligned,
+    )
