@@ -502,3 +502,12 @@ def test_running_out_of_file_descriptors_is_one_log_line_not_a_traceback_per_soc
     lines = [r.getMessage() for r in caplog.records if r.name == "rgbdman.serve"]
     assert len(lines) == 1 and "Too many open files" in lines[0] and "--max-connections (now 8)" in lines[0]
     assert all(r.exc_info is None for r in caplog.records)
+
+
+def test_a_parts_file_alias_bomb_is_refused(tmp_path: Path) -> None:
+    from rgbdman.twin.parts import load_parts
+
+    path = tmp_path / "parts.yaml"
+    path.write_text('a: &a ["x","x","x","x","x","x","x","x","x"]\nparts: [*a, *a, *a]\n')
+    with pytest.raises(DataError, match=r"parts\.yaml: YAML anchors are not allowed"):
+        load_parts(path)

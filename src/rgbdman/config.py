@@ -313,13 +313,19 @@ def load_yaml(path: PathLike, *, max_bytes: int = MAX_YAML_BYTES) -> Any:
     Raises:
         ConfigError: naming the file: missing, unreadable, too large, or not such YAML.
     """
-    import yaml
-
     p = Path(path)
     try:
         raw = read_regular_bytes(p, max_bytes=max_bytes)
     except DataError as e:
         raise ConfigError(str(e)) from None
+    return parse_yaml(raw, source=p)
+
+
+def parse_yaml(raw: bytes, *, source: PathLike) -> Any:
+    """:func:`load_yaml` of bytes already read (UTF-8); errors name ``source``."""
+    import yaml
+
+    p = source
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:

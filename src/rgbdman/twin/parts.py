@@ -313,21 +313,18 @@ def load_parts(path: PathLike) -> PartSet:
         DataError: naming the file and the field: not YAML, unknown or missing fields, wrong types,
             duplicate names, and every problem of a mesh or texture file (:func:`read_mesh`).
     """
-    import yaml
+    from rgbdman.config import parse_yaml
+    from rgbdman.errors import ConfigError
+    from rgbdman.files import read_regular_bytes
 
     p = Path(path)
+    if not p.exists():
+        raise DataError(p, "parts file not found")
+    data = read_regular_bytes(p, max_bytes=MAX_PARTS_FILE_BYTES)  # a FIFO or device refused, size bounded
     try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise DataError(p, "parts file not found") from None
-    except OSError as e:
-        raise DataError(p, f"cannot read ({e.strerror})") from None
-    if len(data) > MAX_PARTS_FILE_BYTES:
-        raise DataError(p, f"a parts file of {len(data)} bytes is over the {MAX_PARTS_FILE_BYTES} allowed")
-    try:
-        obj = yaml.safe_load(data.decode("utf-8"))
-    except (UnicodeDecodeError, yaml.YAMLError) as e:
-        raise DataError(p, f"not valid YAML ({' '.join(str(e).split())[:160]})") from None
+        obj = parse_yaml(data, source=p)  # no aliases (a kilobyte cannot expand), shallow, no Python tags
+    except ConfigError as e:
+        raise DataError(p, str(e).removeprefix(f"{p}: ")) from None
     reader = _Reader(p)
     reader.digest.update(data)
     top = reader.keys(obj, _TOP_KEYS, "")
