@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from rgbdman.calibration import Board, calibrate, write_outputs
+from rgbdman.calibration import Board, calibrate
+from rgbdman.calibration_report import write_outputs
 from rgbdman.capture import Calibration, save_calibration
 from rgbdman.files import read_json
 from rgbdman.twin.checkerboard import write_calibration_pairs
@@ -40,10 +41,11 @@ def main() -> None:
         save_calibration(Calibration(rig.camera, rig.T_cam_from_depth), twin / "truth" / "calibration.json")
     board = Board.from_json(read_json(twin / "calibration" / "board.json"))
     t0 = time.perf_counter()
-    cal, report, draw = calibrate(twin / "calibration", board=board)
+    result = calibrate(twin / "calibration", board=board)
+    cal, report = result.calibration, result.to_dict()
     t_solve = time.perf_counter() - t0
     out = Path(tempfile.mkdtemp(prefix="rgbdman-bench-cal-out-")) / "calibration.json"
-    write_outputs(cal, report, draw, out, board=board)
+    write_outputs(result, out)
     t_all = time.perf_counter() - t0
     truth = Calibration.from_json(read_json(twin / "truth" / "calibration.json"))
     T, Tt = cal.T_cam_from_depth, truth.T_cam_from_depth

@@ -14,8 +14,8 @@ import time
 
 import torch
 
+from rgbdman.config import PRESETS
 from rgbdman.model import build_model
-from rgbdman.training import PRESETS
 
 CPU = PRESETS["cpu"]
 SETTINGS = {

@@ -54,7 +54,8 @@ def inference_ratio(backbone: str, repeats: int) -> None:
 def loader_overhead(dataset: str, steps: int) -> None:
     import lightning as L  # noqa: N812
 
-    from rgbdman.training import PRESETS, train
+    from rgbdman.config import PRESETS
+    from rgbdman.training import train
 
     class StepTimer(L.Callback):
         def __init__(self) -> None:
@@ -90,8 +91,8 @@ def loader_overhead(dataset: str, steps: int) -> None:
 
 
 def _one_paper_step() -> None:
+    from rgbdman.config import PRESETS
     from rgbdman.model import build_model
-    from rgbdman.training import PRESETS
 
     torch.set_flush_denormal(True)
     cfg = PRESETS["paper"]

@@ -22,8 +22,9 @@ from collections.abc import Callable
 
 import torch
 
+from rgbdman.config import PRESETS
 from rgbdman.fusion import LateFusionParams, weighted_boxes_fusion
-from rgbdman.training import PRESETS, model_from_config
+from rgbdman.training import model_from_config
 
 SIZES = {"cpu": (640, 400), "paper": (1920, 1200)}
 

@@ -30,11 +30,12 @@ from typing import Any
 import torch
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.dataset import MODALITY_CHANNELS
+from rgbdman.config import PRESETS
 from rgbdman.deploy.export import export_model
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.files import read_rgb
-from rgbdman.training import PRESETS, model_from_config
+from rgbdman.modality import MODALITY_CHANNELS
+from rgbdman.training import model_from_config
 from rgbdman.twin.synth import synthesize
 
 

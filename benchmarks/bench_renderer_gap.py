@@ -56,10 +56,12 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from rgbdman.experiments import run_dir_of, run_experiment
+from rgbdman.config import PRESETS
+from rgbdman.experiments import run_experiment
 from rgbdman.files import atomic_write_json, read_json
+from rgbdman.results import run_dir_of
 from rgbdman.stats import ground_truth_from_coco, match_run, paired_interval
-from rgbdman.training import PRESETS, train
+from rgbdman.training import train
 from rgbdman.twin.synth import synthesize
 
 MODALITIES = ("rgb", "depth", "rgbd")

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from rgbdman.results import RunRecord
 from rgbdman.stats import DEFAULT_SAMPLES, GroundTruth, compare, ground_truth_from_coco, match_run
 
 
@@ -66,8 +67,10 @@ def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float,
         for s in range(seeds)
     }
     t_match = time.perf_counter() - t0
-    records = [{"modality": m, "seed": s, "map_50": stats.map_50(t), "mean_precision": stats.mean_precision(t),
-                "run_dir": f"/nonexistent/{m}_s{s}"} for (m, s), t in tables.items()]  # fmt: skip
+    records = [
+        RunRecord(m, s, stats.map_50(t), stats.mean_precision(t), run_dir=f"/nonexistent/{m}_s{s}")
+        for (m, s), t in tables.items()
+    ]
     original = stats._tables
     stats._tables = lambda recs, split: (tables, {})  # the runs' files are in memory here
     try:
@@ -88,7 +91,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {platform.processor() or platform.machine()}, {platform.python_version()}")
     if args.exp is not None:
-        from rgbdman.experiments import read_results
+        from rgbdman.results import read_results
         from rgbdman.stats import summarize_experiment
 
         records = read_results(args.exp)

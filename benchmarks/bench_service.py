@@ -58,15 +58,16 @@ def run_server(port: int, calibration: Path, checkpoint: Path | None, max_reques
     from rgbdman.deploy.service import create_app
 
     if checkpoint is not None:
-        from rgbdman.deploy.detect import load_predictor
+        from rgbdman.deploy.predictor import Predictor
 
-        predictor = load_predictor(checkpoint, calibration=calibration)
+        predictor = Predictor.load(checkpoint, calibration=calibration)
     else:
         import torch
 
-        from rgbdman.dataset import MODALITY_CHANNELS
+        from rgbdman.config import PRESETS
         from rgbdman.deploy.predictor import Predictor
-        from rgbdman.training import PRESETS, model_from_config
+        from rgbdman.modality import MODALITY_CHANNELS
+        from rgbdman.training import model_from_config
 
         torch.manual_seed(0)
         cam = load_calibration(calibration).camera

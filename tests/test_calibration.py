@@ -226,7 +226,7 @@ def _copy_pairs(calib_dir: Path, dst: Path, n: int) -> Path:
     return dst
 
 
-def test_calibrate_returns_a_typed_result_that_still_unpacks(twin_pairs, tmp_path: Path) -> None:
+def test_calibrate_returns_a_typed_result(twin_pairs, tmp_path: Path) -> None:
     small = _copy_pairs(twin_pairs[0], tmp_path / "small", 6)
     board = resolve_board(small)
     result = calibrate(small, board=board)
@@ -244,17 +244,11 @@ def test_calibrate_returns_a_typed_result_that_still_unpacks(twin_pairs, tmp_pat
     np.testing.assert_array_equal(result.calibration.T_cam_from_depth, ext.T_cam_from_depth)
     assert result.calibration.extra["rgbdman_calibrate"]["pairs_used"] == len(ext.kept)
     assert summary_lines(result)[1].startswith(f"extrinsics: {len(ext.kept)} pairs kept of 6 (")
-    # the old tuple form, and write_outputs' old call with it, give the same files
-    cal, old_report, draw = result
-    assert cal is result.calibration and old_report == report and set(draw["pairs"]) == set(ext.kept)
     new = write_outputs(result, tmp_path / "new" / "calibration.json")
-    old = write_outputs(cal, old_report, draw, tmp_path / "old" / "calibration.json", board=board)
-    assert [p.relative_to(tmp_path / "new") for p in new] == [p.relative_to(tmp_path / "old") for p in old]
     assert len(new) == len(ext.kept) + 4 and new[-1].name == "calibration.json"
-    assert all(a.read_bytes() == b.read_bytes() for a, b in zip(new, old, strict=True))
     assert json.loads((tmp_path / "new" / "calibration_report.json").read_text()) == report
     with pytest.raises(TypeError):
-        write_outputs(result, tmp_path / "x.json", board=board)  # type: ignore[call-overload]
+        iter(result)  # type: ignore[call-overload]  # no tuple form: read by attribute
     # without the plate's size: the intrinsics only, and the report says why
     intrinsics_only = calibrate(small, board=dataclasses.replace(board, board_size_m=None))
     assert intrinsics_only.extrinsics is None and intrinsics_only.extrinsics_skipped == "no board size given"

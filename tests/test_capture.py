@@ -16,7 +16,7 @@ from rgbdman.capture import (
     read_cloud,
     save_calibration,
 )
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 from rgbdman.projection import Camera
 
 POINTS = np.array([[0.1, -0.2, 1.5], [1.0, 2.0, 3.0], [-0.5, 0.25, 0.75]], dtype=np.float32)

@@ -16,7 +16,7 @@ import pytest
 
 from rgbdman.cluster import RunsFailedError, run_on_ray, train_command
 from rgbdman.errors import ConfigError
-from rgbdman.experiments import read_results
+from rgbdman.results import read_results
 from rgbdman.training import read_metrics_csv
 
 FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
@@ -93,11 +93,11 @@ def test_runs_are_ray_tasks_recorded_once_retried_after_a_crash_and_skipped_when
     try:
         run_on_ray(tiny_dataset, exp, [("rgb", 0), ("depth", 0)], **kw)
         records = read_results(exp)
-        assert sorted((r["modality"], r["seed"]) for r in records) == [("depth", 0), ("rgb", 0)]
+        assert sorted(r.key for r in records) == [("depth", 0), ("rgb", 0)]
         assert len((exp / "results.jsonl").read_text().splitlines()) == 2
         for r in records:
-            metrics = json.loads((Path(r["run_dir"]) / "test_metrics.json").read_text())
-            assert r["map_50"] == metrics["map_50"] and r["mean_precision"] == metrics["mean_precision"]
+            metrics = json.loads((Path(r.run_dir) / "test_metrics.json").read_text())
+            assert r.map_50 == metrics["map_50"] and r.mean_precision == metrics["mean_precision"]
         # rgb_s0 crashed after epoch 0; its retry resumed from last.ckpt (epoch 0 kept, not trained again)
         assert _starts(starts) == [("depth_s0", False), ("rgb_s0", False), ("rgb_s0", True)]
         assert [r["epoch"] for r in read_metrics_csv(exp / "runs" / "rgb_s0" / "metrics.csv")] == ["0", "1"]
@@ -131,7 +131,7 @@ def test_rgbdman_experiment_with_ray_records_each_run_once_and_a_rerun_trains_no
     cmd += ["--max-epochs", "1", "--out", str(exp), "--quiet", "--ray", "--retries", "1"]  # --ray alone: local
     assert main(cmd) == 0
     assert "results: " in capsys.readouterr().out
-    assert sorted((r["modality"], r["seed"]) for r in read_results(exp)) == [("depth", 0), ("rgb", 0)]
+    assert sorted(r.key for r in read_results(exp)) == [("depth", 0), ("rgb", 0)]
     logs = {p.name: p.read_text().count("=== start") for p in (exp / "logs").iterdir()}
     assert logs == {"rgb_s0.log": 1, "depth_s0.log": 1}
     assert json.loads((exp / "experiment.json").read_text())["modalities"] == ["rgb", "depth"]

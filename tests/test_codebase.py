@@ -61,9 +61,88 @@ def test_the_core_pipeline_imports_neither_the_twin_nor_deploy(module: str) -> N
     assert not {m for m in imported if m.startswith(("rgbdman.twin", "rgbdman.deploy"))}, module
 
 
-def test_moved_modules_are_the_same_objects_under_their_old_names() -> None:
-    from rgbdman import MOVED_MODULES
+def test_old_module_names_are_gone_and_nothing_hooks_the_import_system() -> None:
+    """No compatibility shims in a 0.x project: a moved module has one name, where it lives."""
+    import sys
 
-    assert {"rgbdman.synth", "rgbdman.predictor", "rgbdman.service"} <= set(MOVED_MODULES)
-    for old, new in MOVED_MODULES.items():
-        assert importlib.import_module(old) is importlib.import_module(new), old
+    import rgbdman
+
+    assert not any(type(f).__module__.startswith("rgbdman") for f in sys.meta_path)
+    assert not hasattr(rgbdman, "MOVED_MODULES")
+    for old in ("rgbdman.synth", "rgbdman.predictor", "rgbdman.service"):
+        with pytest.raises(ModuleNotFoundError):
+            importlib.import_module(old)
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the rgbdman modules it imports, imports inside functions included (``TYPE_CHECKING`` blocks not)."""
+    modules = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {m: set() for m in modules}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text())
+        typing_only = {
+            id(n)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING"
+            for n in ast.walk(node)
+        }
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
+            targets: list[str] = []
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("rgbdman"):
+                targets = [str(node.module), *(f"{node.module}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            graph[name] |= {t for t in targets if t in modules and t not in (name, "rgbdman")}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted.
+
+    Example:
+        >>> cycles({"a": {"b"}, "b": {"a", "c"}, "c": set()})
+        [['a', 'b']]
+    """
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_import_graph_has_no_cycle_not_even_through_imports_inside_functions() -> None:
+    graph = import_graph()
+    assert "rgbdman.results" in graph["rgbdman.stats"], "the graph sees module-level imports"
+    assert "rgbdman.picking.run" in graph["rgbdman.picking.command"], "and those inside functions"
+    assert cycles(graph) == []
+    assert cycles({"a": {"b"}, "b": {"a"}}) == [["a", "b"]], "a cycle is found"

@@ -9,12 +9,14 @@ import pytest
 import torch
 from tiny_capture import write_tiny_capture
 
+from rgbdman.config import PRESETS
 from rgbdman.costs import experiment_costs
 from rgbdman.dataset import build_dataset
 from rgbdman.loader import class_names
 from rgbdman.report import write_report
+from rgbdman.results import RunRecord
 from rgbdman.splits import SplitSpec
-from rgbdman.training import PRESETS, DetectorModule
+from rgbdman.training import DetectorModule
 
 TINY = PRESETS["cpu_scratch"].replace(min_size=48, max_size=64, fpn_channels=16, box_head_size=32)
 
@@ -37,13 +39,16 @@ def _run(exp: Path, ds: Path, variant: str, seed: int, epoch_s: tuple[float, ...
     (run / "config.json").write_text(json.dumps(record))
     rows = "".join(f"{e},1.0,0.5,0.5,0.001,{s}\n" for e, s in enumerate(epoch_s))
     (run / "metrics.csv").write_text("epoch,train_loss,val_map_50,val_mean_precision,lr,seconds\n" + rows)
-    params = sum(p.numel() for p in module.model.parameters())
-    return {"modality": variant, "seed": seed, "map_50": 0.5, "mean_precision": 0.5, "run_dir": str(run),
-            "_params": params}  # fmt: skip
+    PARAMS[(variant, seed)] = sum(p.numel() for p in module.model.parameters())
+    return RunRecord(variant, seed, 0.5, 0.5, run_dir=str(run))
+
+
+#: parameters of each (variant, seed) checkpoint written by _run
+PARAMS: dict[tuple[str, int], int] = {}
 
 
 @pytest.fixture(scope="module")
-def costed(tmp_path_factory) -> tuple[Path, list[dict]]:
+def costed(tmp_path_factory) -> tuple[Path, list[RunRecord]]:
     root = tmp_path_factory.mktemp("costs")
     capture = write_tiny_capture(root / "capture", n_images=9)
     ds = root / "dataset"
@@ -60,13 +65,13 @@ def costed(tmp_path_factory) -> tuple[Path, list[dict]]:
     sources = {m: str(exp / "runs" / f"{m}_s0") for m in ("rgb", "depth")}
     params = {"weights": [2.0, 1.0], "iou_threshold": 0.5, "skip_score": 0.0}
     (late / "late_fusion.json").write_text(json.dumps({"sources": sources, "params": params, "tuned_on": "val"}))
-    records.append({"modality": "rgbd_late", "seed": 0, "map_50": 0.5, "mean_precision": 0.5, "run_dir": str(late)})
+    records.append(RunRecord("rgbd_late", 0, 0.5, 0.5, run_dir=str(late)))
     return exp, records
 
 
-def test_costs_count_the_checkpoints_parameters_and_read_the_epoch_times(costed: tuple[Path, list[dict]]) -> None:
+def test_costs_count_the_checkpoints_parameters_and_read_the_epoch_times(costed: tuple[Path, list[RunRecord]]) -> None:
     _, records = costed
-    p = {r["modality"]: r["_params"] for r in records if r["seed"] == 0 and "_params" in r}
+    p = {v: n for (v, seed), n in PARAMS.items() if seed == 0}
     costs = experiment_costs(records, latency_images=0)
     assert costs["rgb"].parameters == p["rgb"] and costs["rgbd_mid"].parameters == p["rgbd_mid"]
     assert p["rgbd_mid"] > p["rgb"], "two bodies"
@@ -78,13 +83,13 @@ def test_costs_count_the_checkpoints_parameters_and_read_the_epoch_times(costed:
 
 
 @pytest.mark.slow
-def test_costs_time_every_variant_and_the_report_shows_the_table(costed: tuple[Path, list[dict]]) -> None:
+def test_costs_time_every_variant_and_the_report_shows_the_table(costed: tuple[Path, list[RunRecord]]) -> None:
     exp, records = costed
     costs = experiment_costs(records, latency_images=2, rounds=1)
     assert costs["rgb"].ms_vs_rgb == pytest.approx(1.0)
     assert all(c.ms_per_image is not None and c.ms_per_image > 0 for c in costs.values())
     assert costs["rgbd_late"].ms_per_image > costs["depth"].ms_per_image, "late fusion runs the depth model too"
-    (exp / "results.jsonl").write_text("\n".join(json.dumps(r) for r in records) + "\n")
+    (exp / "results.jsonl").write_text("\n".join(json.dumps(r.to_json()) for r in records) + "\n")
     write_report(exp, latency_images=1, bootstrap_samples=50)
     text = (exp / "report.md").read_text()
     table = text.split("## Cost and accuracy")[1].split("\n\n")[1].splitlines()

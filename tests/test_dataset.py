@@ -13,7 +13,6 @@ import rgbdman.dataset as dataset_module
 from rgbdman.cli import main
 from rgbdman.dataset import (
     FORMAT_VERSION,
-    MODALITY_CHANNELS,
     DatasetManifest,
     build_dataset,
     encode_depth,
@@ -21,7 +20,9 @@ from rgbdman.dataset import (
     normalization,
     split_sizes,
 )
-from rgbdman.files import DataError, read_png_unchanged, read_rgb, write_png
+from rgbdman.errors import DataError
+from rgbdman.files import read_png_unchanged, read_rgb, write_png
+from rgbdman.modality import MODALITY_CHANNELS
 
 
 def test_split_sizes_match_the_paper() -> None:

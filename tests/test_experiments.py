@@ -7,9 +7,10 @@ import lightning as L  # noqa: N812
 import pytest
 
 import rgbdman.experiments as experiments_module
-from rgbdman.experiments import read_results, run_experiment
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
+from rgbdman.experiments import run_experiment
 from rgbdman.report import write_report
+from rgbdman.results import read_results
 
 FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
 
@@ -41,7 +42,7 @@ def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_pat
     assert (killed / "last.ckpt").exists() and not (killed / "test_metrics.json").exists()
     monkeypatch.setattr(experiments_module, "train", real_train)
     records = run_experiment(tiny_dataset, exp, **kw)
-    assert sorted((r["modality"], r["seed"]) for r in records) == [("rgb", 0), ("rgb", 1), ("rgbd", 0), ("rgbd", 1)]
+    assert sorted(r.key for r in records) == [("rgb", 0), ("rgb", 1), ("rgbd", 0), ("rgbd", 1)]
     assert all({"map_50", "mean_precision", "run_dir"} <= set(r) for r in records)
     rows = (killed / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1"], "the killed run resumed, not restarted"
@@ -79,7 +80,7 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
     overrides = {"max_epochs": 3, "lr": 0.01, "anchor_sizes": (16, 32, 64, 128, 256), "num_workers": 2,
                  "activation_checkpointing": False, "fpn_channels": 128}  # fmt: skip
     exp = tmp_path / "exp"
-    experiments_module._run_on_gpus(tmp_path / "ds", exp, [("rgb", 0), ("rgbd", 1)], "cpu", overrides, 2)
+    experiments_module._run_on_gpus(tmp_path / "ds", exp, [("rgb", 0), ("rgbd", 1)], "cpu_scratch", overrides, 2)
     assert sorted(gpu for _, gpu in calls) == ["0", "1"]
     parser, _ = _parser()
     seen = set()

@@ -10,8 +10,9 @@ import pytest
 from tiny_capture import write_tiny_capture
 
 from rgbdman.dataset import build_dataset
-from rgbdman.experiments import late_fusion_run, read_results, run_experiment
+from rgbdman.experiments import late_fusion_run, run_experiment
 from rgbdman.fusion import LateFusionParams, fuse_coco_results, tune_late_fusion, weighted_boxes_fusion
+from rgbdman.results import read_results
 from rgbdman.splits import SplitSpec
 from rgbdman.stats import read_ground_truth
 
@@ -81,11 +82,11 @@ def test_late_fusion_run_tunes_on_val_and_scores_the_test_split(late_experiment:
     assert n_test >= 2, "the fixture needs boxes for both detectors"
     record = late_fusion_run(ds, exp, 0)
     run = exp / "runs" / "rgbd_late_s0"
-    assert record["modality"] == "rgbd_late" and record["run_dir"] == str(run)
+    assert record.variant == "rgbd_late" and record.run_dir == str(run)
     fused = json.loads((run / "test_predictions.json").read_text())
     assert len(fused) == n_test, "each box found by one detector: kept once"
     assert all(d["score"] == pytest.approx(0.4) for d in fused), "one of two equal models: half the score"
-    assert record["map_50"] == pytest.approx(1.0) and record["mean_precision"] == pytest.approx(1.0)
+    assert record.map_50 == pytest.approx(1.0) and record.mean_precision == pytest.approx(1.0)
     info = json.loads((run / "late_fusion.json").read_text())
     assert info["tuned_on"] == "val" and len(info["grid"]) == 25
     assert info["params"]["iou_threshold"] in [g["iou_threshold"] for g in info["grid"]]
@@ -109,9 +110,9 @@ def test_experiment_adds_the_late_variant_to_finished_runs(late_experiment: tupl
     (exp / "results.jsonl").write_text("\n".join(lines) + "\n")
     monkeypatch.setattr("rgbdman.experiments.train", lambda *a, **k: pytest.fail("nothing is trained"))
     records = run_experiment(ds, exp, modalities=["rgbd_late"], seeds=[0], preset="cpu_scratch", progress=False)
-    assert [r["modality"] for r in records] == ["rgb", "depth", "rgbd_late"]
+    assert [r.variant for r in records] == ["rgb", "depth", "rgbd_late"]
     assert json.loads((exp / "experiment.json").read_text())["modalities"] == ["rgb", "depth", "rgbd_late"]
-    assert read_results(exp)[-1]["map_50"] == pytest.approx(1.0)
+    assert read_results(exp)[-1].map_50 == pytest.approx(1.0)
 
 
 def _tiny_mid(mode: str, seed: int | None = 0):
@@ -167,7 +168,7 @@ def test_mid_fusion_starts_from_the_rgb_and_depth_models_of_its_seed() -> None:
 def test_mid_fusion_settings_are_checked() -> None:
     from rgbdman.config import PRESETS
     from rgbdman.errors import ConfigError
-    from rgbdman.experiments import run_config
+    from rgbdman.variants import run_config
 
     assert run_config(PRESETS["cpu_scratch"], "rgbd_mid", 1).replace(mid_fusion="max").fusion == "mid"
     with pytest.raises(ConfigError, match="fusion mid needs modality rgbd"):
@@ -179,7 +180,8 @@ def test_mid_fusion_settings_are_checked() -> None:
 @pytest.fixture(scope="module")
 def rgb_and_depth_runs(tmp_path_factory) -> tuple[Path, Path, Path, Path]:
     """The tiny capture, and an rgb and a depth run of one short epoch on it (their checkpoints' weights)."""
-    from rgbdman.training import PRESETS, train
+    from rgbdman.config import PRESETS
+    from rgbdman.training import train
 
     root = tmp_path_factory.mktemp("late")
     capture = write_tiny_capture(root / "capture", n_images=10)

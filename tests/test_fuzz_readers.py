@@ -19,7 +19,8 @@ from hypothesis import strategies as st
 from tiny_capture import write_tiny_capture
 
 from rgbdman.capture import load_capture, read_cloud
-from rgbdman.files import DataError, read_png_unchanged, read_rgb
+from rgbdman.errors import DataError
+from rgbdman.files import read_png_unchanged, read_rgb
 
 FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 _TMP = Path(tempfile.mkdtemp(prefix="rgbdman-fuzz-"))

@@ -19,7 +19,8 @@ import pytest
 from rgbdman.capture import load_capture, read_cloud
 from rgbdman.cli import main
 from rgbdman.dataset import build_dataset, load_manifest
-from rgbdman.files import MAX_IMAGE_PIXELS, DataError, image_header, read_png_unchanged, read_rgb
+from rgbdman.errors import DataError
+from rgbdman.files import MAX_IMAGE_PIXELS, image_header, read_png_unchanged, read_rgb
 
 
 def _edit_coco(cap: Path, edit) -> None:

@@ -11,10 +11,10 @@ import torch
 from tiny_capture import write_tiny_capture
 
 from rgbdman.cli import main
+from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
-from rgbdman.errors import ConfigError
-from rgbdman.files import DataError
-from rgbdman.training import PRESETS, AtomicCheckpointIO, DetectorModule, init_from_checkpoint
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.training import AtomicCheckpointIO, DetectorModule, init_from_checkpoint
 
 CFG = PRESETS["cpu_scratch"].replace(modality="rgbd", min_size=48, max_size=64, box_head_size=64, fpn_channels=32)
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rgbdman.training import PRESETS, read_metrics_csv, train
+from rgbdman.config import PRESETS
+from rgbdman.training import read_metrics_csv, train
 
 TINY = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2,

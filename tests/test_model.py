@@ -4,7 +4,8 @@ import pytest
 import torch
 from torchvision.ops.misc import FrozenBatchNorm2d
 
-from rgbdman.model import build_model, expand_first_conv_weight, first_conv, load_init_weights
+from rgbdman.backbones import expand_first_conv_weight
+from rgbdman.model import build_model, first_conv, load_init_weights
 
 
 def _tiny(modality: str, **kw) -> torch.nn.Module:

@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 
 from rgbdman.errors import ConfigError, DataError
-from rgbdman.picking import add_pick_eval_command, pick_eval, pick_success_rate
 from rgbdman.picking.cell import Cell, SimPart, SimScene, board_boxes
+from rgbdman.picking.command import add_pick_eval_command
 from rgbdman.picking.evaluate import PickAttempt, _record_json, attempt_cause, match_targets, summarize
 from rgbdman.picking.grasp import PartPoints, grasp_misses, plan_grasp
+from rgbdman.picking.motion import pick
+from rgbdman.picking.run import pick_eval, pick_success_rate
 from rgbdman.twin.parts import part_mesh
 from rgbdman.twin.rig import pose, rot_z
 
@@ -54,7 +56,7 @@ def test_an_oracle_pick_of_a_gear_lying_on_a_table_succeeds(gear_cell: Cell) -> 
     assert plan is not None
     assert plan.width_m == pytest.approx(0.0615, abs=0.004)  # the gear's 2.42 in across the fingers
     assert plan.support_z_m == pytest.approx(0.0, abs=1e-6) and plan.command.position_m[2] == pytest.approx(0.0102)
-    outcome = gear_cell.pick(1, plan.command)
+    outcome = pick(gear_cell, 1, plan.command)
     assert outcome.lifted_m > 0.10 and outcome.held and outcome.others_moved_m == 0.0
     assert outcome.finger_gap_m == pytest.approx(0.0615, abs=0.004)  # closed on the gear, not on air
     assert not grasp_misses(_true_vertices(gear_cell, 1), plan.command)
@@ -76,7 +78,7 @@ def test_a_pick_aimed_5_cm_off_fails_as_a_position_error(gear_cell: Cell) -> Non
     yaw = c.closing_yaw_rad
     off = (c.position_m[0] + 0.05 * math.cos(yaw), c.position_m[1] + 0.05 * math.sin(yaw), c.position_m[2])
     aimed = dataclasses.replace(c, position_m=off)
-    outcome = gear_cell.pick(1, aimed)
+    outcome = pick(gear_cell, 1, aimed)
     missed = grasp_misses(_true_vertices(gear_cell, 1), aimed)
     assert outcome.lifted_m < 0.01 and missed
     cause = attempt_cause(detected=True, class_ok=True, outcome=outcome, missed=missed, settings=gear_cell.settings)
@@ -94,11 +96,11 @@ def test_picks_are_deterministic_in_one_cell_and_across_cells(gear_cell: Cell) -
     def numbers(o):
         return {k: v for k, v in dataclasses.asdict(o).items() if k != "seconds"}
 
-    first = [numbers(gear_cell.pick(1, c)) for c in (plan.command, nudged)]
-    again = [numbers(gear_cell.pick(1, c)) for c in (plan.command, nudged)]
+    first = [numbers(pick(gear_cell, 1, c)) for c in (plan.command, nudged)]
+    again = [numbers(pick(gear_cell, 1, c)) for c in (plan.command, nudged)]
     with Cell() as fresh:
         fresh.load_scene(gear_on_table())
-        other = [numbers(fresh.pick(1, c)) for c in (plan.command, nudged)]
+        other = [numbers(pick(fresh, 1, c)) for c in (plan.command, nudged)]
     assert first == again == other
 
 
@@ -126,7 +128,7 @@ def test_a_pin_stands_in_its_hole_and_is_picked_out_of_it() -> None:
         points, position = seen_from_above(scene, 1)
         plan = plan_grasp(points, position, table_z_m=0.012)
         assert plan is not None
-        outcome = cell.pick(1, plan.command)
+        outcome = pick(cell, 1, plan.command)
     assert outcome.lifted_m > 0.10 and outcome.held
 
 

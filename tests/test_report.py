@@ -8,8 +8,9 @@ import pytest
 from PIL import Image
 
 from rgbdman.dataset import BuildStats, DatasetManifest, DepthInfo, ImageSize, SplitInfo
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 from rgbdman.report import comparison_sentence, summarize, write_report
+from rgbdman.results import read_results
 from rgbdman.stats import holm, read_summary
 
 # three seeds of each modality, written by hand
@@ -51,7 +52,7 @@ def _write_results(exp: Path) -> None:
 def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     exp = tmp_path / "exp"
     _write_results(exp)
-    records = [json.loads(x) for x in (exp / "results.jsonl").read_text().splitlines()]
+    records = read_results(exp)
     s = summarize(records)
     rgb, depth, rgbd = (s["per_modality"][m] for m in ("rgb", "depth", "rgbd"))
     assert rgb["map_50"]["mean"] == pytest.approx(0.42)

@@ -385,6 +385,22 @@ def pretrained_state_dict(name: str) -> dict[str, torch.Tensor]:
     return dict(state)
 
 
+def expand_first_conv_weight(weight_rgb: torch.Tensor, modality: str) -> torch.Tensor:
+    """Adapt an RGB first-conv kernel ``(out, 3, k, k)`` to ``modality``'s channels.
+
+    RGB kernels are copied; the depth kernel is the mean of the three RGB kernels.
+
+    Example:
+        >>> w = torch.arange(6.0).reshape(1, 3, 1, 2)
+        >>> expand_first_conv_weight(w, "rgbd")[0, :, 0, 0].tolist()
+        [0.0, 2.0, 4.0, 2.0]
+    """
+    if weight_rgb.ndim != 4 or weight_rgb.shape[1] != 3:
+        raise ValueError(f"expected an RGB kernel (out, 3, k, k), got {tuple(weight_rgb.shape)}")
+    depth = weight_rgb.mean(dim=1, keepdim=True)
+    return {"rgb": weight_rgb, "depth": depth, "rgbd": torch.cat([weight_rgb, depth], dim=1)}[modality].clone()
+
+
 def load_efficientnet_lite_weights(
     net: EfficientNetLite,
     state_dict: Mapping[str, torch.Tensor],
@@ -396,15 +412,13 @@ def load_efficientnet_lite_weights(
     Every key of ``net`` must be in ``state_dict`` with the same shape, and every key of
     ``state_dict`` must be used, except those in ``allow_unused`` (e.g. :data:`UNUSED_BY_FPN`).
     The stem's RGB kernel ``(32, 3, 3, 3)`` becomes ``net.in_channels`` channels with
-    :func:`rgbdman.model.expand_first_conv_weight` (depth: the mean of the RGB kernels; RGB-D: RGB
+    :func:`expand_first_conv_weight` (depth: the mean of the RGB kernels; RGB-D: RGB
     copied and that mean as the 4th). ``num_batches_tracked`` keys are not needed by a
     ``FrozenBatchNorm2d``.
 
     Raises:
         ValueError: a missing, unexpected or wrongly shaped key (named), or ``in_channels`` not 1, 3 or 4.
     """
-    from rgbdman.model import expand_first_conv_weight  # here: rgbdman.model may import this module
-
     if net.in_channels not in _IN_CHANNELS_MODALITY:
         raise ValueError(f"pretrained weights need 1, 3 or 4 input channels, got {net.in_channels}")
     own = net.state_dict()

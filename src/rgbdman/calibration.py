@@ -22,7 +22,7 @@
 
 :func:`calibrate` returns a :class:`CalibrationResult`; :func:`resolve_board` finds the board
 the way the command does. The report (``calibration_report.{md,json}``) and the overlay pictures
-are written by :mod:`rgbdman.calibration_report` (``write_outputs``, also importable from here).
+are written by :mod:`rgbdman.calibration_report` (``write_outputs``).
 
 Frames: the board frame has its origin at the centre of the printed pattern,
 x along the pattern's columns, y along its rows, z out of the printed face.
@@ -34,10 +34,10 @@ from __future__ import annotations
 
 import glob
 from collections import Counter
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
@@ -49,11 +49,6 @@ from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, Calibration, read_cl
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, read_json
 from rgbdman.projection import Camera, project_points, transform_points, undistort_pixels
-
-if TYPE_CHECKING:  # moved to calibration_report; re-exported lazily below (that module imports this one)
-    from rgbdman.calibration_report import overlay as overlay
-    from rgbdman.calibration_report import report_markdown as report_markdown
-    from rgbdman.calibration_report import write_outputs as write_outputs
 
 MIN_PAIRS = 4
 
@@ -492,7 +487,7 @@ class RemovedPair:
         }
 
 
-def _camera_board(pair: Pair, board: Board) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+def board_in_camera(pair: Pair, board: Board) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Normal (towards the camera), plate centre and plate corners of the board in the camera frame."""
     T = pair.T_cam_from_board
     corners = transform_points(T, board.plate_corners()).astype(np.float64)
@@ -509,7 +504,7 @@ def initial_extrinsics(pairs: list[Pair], board: Board) -> NDArray[np.float64]:
     Raises:
         CalibrationError: the boards' normals are nearly parallel (degenerate).
     """
-    cam = [_camera_board(p, board) for p in pairs]
+    cam = [board_in_camera(p, board) for p in pairs]
     nc = np.array([c[0] for c in cam])
     cc = np.array([c[1] for c in cam])
     nl = np.array([p.cloud_board.normal for p in pairs])
@@ -569,7 +564,7 @@ def refine_extrinsics(
 
 def pair_errors(T: NDArray[np.float64], pair: Pair, board: Board, camera: Camera) -> PairErrors:
     """MATLAB's per-pair errors of an extrinsic estimate ``T`` (cam from depth)."""
-    n_c, c_c, corners_c = _camera_board(pair, board)
+    n_c, c_c, corners_c = board_in_camera(pair, board)
     cb = pair.cloud_board
     c_l = T[:3, :3] @ cb.centre + T[:3, 3]
     n_l = T[:3, :3] @ cb.normal
@@ -708,9 +703,8 @@ class CalibrationResult:
         extrinsics: the extrinsics step; None when not estimated (``extrinsics_skipped`` says why).
         extrinsics_skipped: why the extrinsics were not estimated ("" when they were).
 
-    ``to_dict()`` is ``calibration_report.json``. The old tuple form still unpacks:
-    ``cal, report, draw = calibrate(...)`` gives ``(calibration, to_dict(), drawing data)``, the
-    form :func:`rgbdman.calibration_report.write_outputs` also still takes.
+    ``to_dict()`` is ``calibration_report.json``; :func:`rgbdman.calibration_report.write_outputs`
+    writes it with the overlays.
     """
 
     calibration: Calibration
@@ -754,14 +748,6 @@ class CalibrationResult:
             "clouds_without_image": list(self.clouds_without_image),
             "extrinsics": {"estimated": False, "why": self.extrinsics_skipped} if ext is None else ext.to_dict(),
         }
-
-    def __iter__(self) -> Iterator[Any]:
-        """The old return value ``(calibration, report, draw)``; ``draw`` holds ``corners``,
-        ``images``, ``clouds`` and (when the extrinsics were estimated) the kept ``pairs``, by stem."""
-        draw: dict[str, Any] = {"corners": dict(self.corners), "images": dict(self.images), "clouds": dict(self.clouds)}
-        if self.extrinsics is not None:
-            draw["pairs"] = dict(self.extrinsics.kept_pairs)
-        return iter((self.calibration, self.to_dict(), draw))
 
 
 def list_pairs(calib_dir: Path) -> tuple[dict[str, Path], dict[str, Path]]:
@@ -1002,18 +988,3 @@ def load_intrinsics(path: PathLike) -> Camera:
         obj = {"camera": obj}
     obj.setdefault("T_cam_from_depth", np.eye(4).tolist())
     return Calibration.from_json(obj, source=path).camera
-
-
-# ---------------------------------------------------------------- moved names
-
-_MOVED_TO_REPORT = ("write_outputs", "overlay", "report_markdown")
-
-
-def __getattr__(name: str) -> Any:
-    """``write_outputs``, ``overlay`` and ``report_markdown`` now live in :mod:`rgbdman.calibration_report`;
-    imported from here on first use, as that module imports this one."""
-    if name in _MOVED_TO_REPORT:
-        from rgbdman import calibration_report
-
-        return getattr(calibration_report, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -6,66 +6,39 @@ success), ``calibration_report.json`` (:meth:`CalibrationResult.to_dict`),
 ``calibration_overlays/`` (:func:`overlay` per kept pair, and ``summary.png``).
 :func:`summary_lines` are what ``rgbdman calibrate`` prints.
 
-The solver (:mod:`rgbdman.calibration`) does not import this module at import time; it
-re-exports ``write_outputs``, ``overlay`` and ``report_markdown`` lazily.
+The solver (:mod:`rgbdman.calibration`) does not know this module: the report reads its result.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, overload
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from rgbdman.calibration import Board, CalibrationResult, Pair, _camera_board
+from rgbdman.calibration import Board, CalibrationResult, Pair, board_in_camera
 from rgbdman.capture import Calibration, read_cloud
 from rgbdman.files import PathLike
 from rgbdman.projection import project_points
 
 
-@overload
-def write_outputs(result: CalibrationResult, out_path: PathLike, /) -> list[Path]: ...
-
-
-@overload
-def write_outputs(
-    result: Calibration, report: Mapping[str, Any], draw: Mapping[str, Any], out_path: PathLike, *, board: Board
-) -> list[Path]: ...
-
-
-def write_outputs(
-    result: CalibrationResult | Calibration,
-    report: Mapping[str, Any] | PathLike,
-    draw: Mapping[str, Any] | None = None,
-    out_path: PathLike | None = None,
-    *,
-    board: Board | None = None,
-) -> list[Path]:
+def write_outputs(result: CalibrationResult, out_path: PathLike) -> list[Path]:
     """Write ``calibration.json`` (``out_path``), ``calibration_report.{md,json}`` and the overlay PNGs beside it.
 
-    Call it as ``write_outputs(result, out_path)`` with :func:`rgbdman.calibration.calibrate`'s
-    result; the old form ``write_outputs(cal, report, draw, out_path, board=board)`` (the
-    result unpacked as a tuple) still works. Returns the files written, ``calibration.json`` last.
+    ``result`` is :func:`rgbdman.calibration.calibrate`'s. Returns the files written,
+    ``calibration.json`` last.
 
     The overlays (``calibration_overlays/<stem>.png``, one per kept pair, and
     ``summary.png``) show the cloud projected into the image, coloured by depth,
     the plate's outline from the image (green) and from the cloud (magenta).
     """
-    if isinstance(result, CalibrationResult):
-        if draw is not None or out_path is not None or board is not None or isinstance(report, Mapping):
-            raise TypeError("write_outputs(result, out_path) takes a CalibrationResult and the output path")
-        kept = result.extrinsics.kept_pairs if result.extrinsics is not None else {}
-        shots = [(s, result.images[s], result.clouds[s], kept[s]) for s in sorted(kept)]
-        return _write(result.calibration, result.to_dict(), shots, Path(report), result.board)
-    if not isinstance(report, Mapping) or draw is None or out_path is None or board is None:
-        raise TypeError("write_outputs(cal, report, draw, out_path, *, board) needs all five")
-    pairs: Mapping[str, Pair] = draw.get("pairs", {})
-    shots = [(s, draw["images"][s], draw["clouds"][s], pairs[s]) for s in sorted(pairs)]
-    return _write(result, report, shots, Path(out_path), board)
+    kept = result.extrinsics.kept_pairs if result.extrinsics is not None else {}
+    shots = [(s, result.images[s], result.clouds[s], kept[s]) for s in sorted(kept)]
+    return _write(result.calibration, result.to_dict(), shots, Path(out_path), result.board)
 
 
 def _write(
@@ -135,7 +108,7 @@ def overlay(cal: Calibration, image_path: Path, cloud_path: Path, pair: Pair, bo
         grown = cv2.dilate(valid.astype(np.uint8), np.ones((2, 2), np.uint8)) > 0
         colour = cv2.dilate(colour, np.ones((2, 2), np.uint8))
         out[grown] = colour[grown]
-    _, _, corners_c = _camera_board(pair, board)
+    _, _, corners_c = board_in_camera(pair, board)
     T = cal.T_cam_from_depth
     corners_l = pair.cloud_board.corners @ T[:3, :3].T + T[:3, 3]
     thick = max(1, round(rgb.shape[1] / 640))

@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.cloud_formats import READERS
-from rgbdman.files import DataError, PathLike, atomic_write_json, check_regular_file, image_header, read_json
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike, atomic_write_json, check_regular_file, image_header, read_json
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
 CLOUD_SUFFIXES = tuple(READERS)

@@ -32,6 +32,8 @@ from typing import Any
 from rgbdman.config import PRESETS, write_config_yaml
 from rgbdman.errors import ConfigError
 from rgbdman.files import PathLike, read_json
+from rgbdman.results import RunRecord, append_result, run_dir_of
+from rgbdman.variants import run_config
 
 #: what ``--ray`` needs installed
 INSTALL_HINT = "pip install 'rgbdman[cluster]'"
@@ -106,7 +108,6 @@ def run_on_ray(
         ConfigError: Ray is not installed.
         RunsFailedError: some runs failed on every attempt (the others are recorded).
     """
-    from rgbdman import experiments
 
     ray = import_ray()
     if not todo:
@@ -116,10 +117,10 @@ def run_on_ray(
     base = PRESETS[preset].replace(**overrides)
     args = []
     for m, s in todo:
-        config = experiments.run_config(base, m, s)
+        config = run_config(base, m, s)
         config_file = where / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
         write_config_yaml(config, config_file)
-        run = experiments.run_dir_of(where, m, s)
+        run = run_dir_of(where, m, s)
         args.append(
             (str(dataset), str(run), str(config_file), preset, accelerator, str(where / "logs" / f"{run.name}.log"))
         )
@@ -179,20 +180,19 @@ def _record_as_they_finish(
     ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, bar: Any, failures: dict[str, str]
 ) -> None:
     """Take each task out of ``pending`` as it ends: its record into ``results.jsonl``, or its failure."""
-    from rgbdman import experiments
 
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
             m, s = pending.pop(ref)
-            run = experiments.run_dir_of(exp, m, s)
+            run = run_dir_of(exp, m, s)
             try:
                 metrics = ray.get(ref)
             except ray.exceptions.RayError as e:
                 failures[run.name] = _reason(e)
                 bar.write(f"failed: {run.name}: {failures[run.name]}", file=sys.stderr)
             else:
-                experiments._append_result(exp, experiments._record(m, s, run, metrics))
+                append_result(exp, RunRecord.from_metrics(m, s, run, metrics))
                 bar.set_postfix_str(f"{run.name} mAP@0.5 {metrics['map_50']:.3f}")
             bar.update(1)
 
@@ -203,11 +203,10 @@ def _stop_tasks(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, grace_
     Waits (at most ``grace_s``) until each started run's log says its process ended: once this
     driver is gone, Ray kills what its tasks left running.
     """
-    from rgbdman import experiments
 
     for ref in pending:
         ray.cancel(ref)
-    logs = [exp / "logs" / f"{experiments.run_dir_of(exp, m, s).name}.log" for m, s in pending.values()]
+    logs = [exp / "logs" / f"{run_dir_of(exp, m, s).name}.log" for m, s in pending.values()]
     print(f"rgbdman experiment: stopping {len(logs)} run(s) after their step in progress", file=sys.stderr)
     deadline = time.monotonic() + grace_s
     while time.monotonic() < deadline and not all(_ended(log) for log in logs):

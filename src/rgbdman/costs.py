@@ -28,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman.files import read_json
-
-LATE = "rgbd_late"
+from rgbdman.results import RunRecord
+from rgbdman.variants import LATE, VARIANTS
 
 
 @dataclass(frozen=True)
@@ -47,23 +47,23 @@ class VariantCost:
         return asdict(self)
 
 
-def _lowest_seed_runs(records: Sequence[dict[str, Any]]) -> dict[str, Path]:
+def _lowest_seed_runs(records: Sequence[RunRecord]) -> dict[str, Path]:
     runs: dict[str, tuple[int, Path]] = {}
     for r in records:
-        m, s = r["modality"], int(r["seed"])
+        m, s = r.variant, r.seed
         if m not in runs or s < runs[m][0]:
-            runs[m] = (s, Path(r["run_dir"]))
+            runs[m] = (s, Path(r.run_dir))
     return {m: p for m, (_, p) in runs.items()}
 
 
-def _epoch_seconds(records: Sequence[dict[str, Any]], variant: str) -> float | None:
+def _epoch_seconds(records: Sequence[RunRecord], variant: str) -> float | None:
     """Median ``seconds`` over every epoch row of every seed's ``metrics.csv``."""
     from rgbdman.training import read_metrics_csv
 
     secs: list[float] = []
     for r in records:
-        path = Path(r["run_dir"]) / "metrics.csv"
-        if r["modality"] == variant and path.is_file():
+        path = Path(r.run_dir) / "metrics.csv"
+        if r.variant == variant and path.is_file():
             secs += [float(row["seconds"]) for row in read_metrics_csv(path) if row.get("seconds") not in (None, "")]
     return statistics.median(secs) if secs else None
 
@@ -157,12 +157,12 @@ def _time_interleaved(fns: dict[str, Callable[[Any], Any]], images: Sequence[Any
 
 
 def experiment_costs(
-    records: Sequence[dict[str, Any]], *, latency_images: int = 3, rounds: int = 2
+    records: Sequence[RunRecord], *, latency_images: int = 3, rounds: int = 2
 ) -> dict[str, VariantCost]:
     """The cost of every variant in an experiment's ``results.jsonl`` records, by variant.
 
     Args:
-        records: the experiment's result records (``rgbdman.experiments.read_results``).
+        records: the experiment's result records (``rgbdman.results.read_results``).
         latency_images: test images to time each variant on (0: no latency measurement).
         rounds: timing rounds over those images.
 
@@ -183,9 +183,11 @@ def experiment_costs(
         if images:
             ms = _time_interleaved(fns, images, rounds)
     epoch_s = {v: _epoch_seconds(records, v) for v in runs}
-    if LATE in runs:
-        parts = [epoch_s.get("rgb"), epoch_s.get("depth")]
-        epoch_s[LATE] = None if None in parts else sum(p for p in parts if p is not None)
+    for v in runs:  # a combined variant trains nothing: its sources' epochs, added
+        sources = VARIANTS[v].combines if v in VARIANTS else ()
+        if sources:
+            parts = [epoch_s.get(m) for m in sources]
+            epoch_s[v] = None if None in parts else sum(p for p in parts if p is not None)
     return {
         v: VariantCost(
             variant=v,

@@ -44,8 +44,8 @@ from tqdm import tqdm
 from rgbdman import __version__
 from rgbdman.capture import Capture, Frame, load_capture, read_cloud
 from rgbdman.depth_fill import fill_depth, fill_params
+from rgbdman.errors import DataError
 from rgbdman.files import (
-    DataError,
     PathLike,
     atomic_write_json,
     read_json,
@@ -54,9 +54,7 @@ from rgbdman.files import (
     remove_stale_temporaries,
     write_png,
 )
-from rgbdman.modality import CHANNELS as CHANNELS  # re-exported: the table's old home
-from rgbdman.modality import MODALITY_CHANNELS as MODALITY_CHANNELS
-from rgbdman.modality import check_modality
+from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 from rgbdman.projection import depth_map_from_points
 from rgbdman.splits import (
     DEFAULT_SPLIT_FRACTIONS,
@@ -68,7 +66,6 @@ from rgbdman.splits import (
     near_duplicates,
     split_warnings,
 )
-from rgbdman.splits import assign_splits as assign_splits  # re-exported: the split's old home
 from rgbdman.splits import split_sizes as split_sizes
 
 #: ``dataset.json``'s ``format`` and ``format_version``: a reader refuses any other.

@@ -41,7 +41,8 @@ QUICK = DemoConfig(
 
 def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int = 0) -> Path:
     """Run every stage into ``out_dir``; return the report's path."""
-    from rgbdman.calibration import Board, calibrate, write_outputs
+    from rgbdman.calibration import Board, calibrate
+    from rgbdman.calibration_report import write_outputs
     from rgbdman.dataset import build_dataset
     from rgbdman.experiments import run_experiment
     from rgbdman.files import read_json

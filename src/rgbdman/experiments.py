@@ -22,77 +22,21 @@ of ``rgbdman train`` calls, or Lightning's multi-node support).
 
 from __future__ import annotations
 
-import json
 import os
 import queue
 import subprocess
 import sys
-import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 from rgbdman.config import PRESETS, TrainConfig, write_config_yaml
-from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
-from rgbdman.modality import MODALITY_CHANNELS, check_modality
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike, atomic_write_json, read_json
+from rgbdman.results import RunRecord, append_result, read_results, run_dir_of
 from rgbdman.training import train
-
-#: the variant made by fusing the detections of the rgb and depth runs of a seed (rgbdman.fusion)
-LATE = "rgbd_late"
-#: trained variants that are a modality plus settings: their name -> the TrainConfig changes
-VARIANT_SETTINGS: dict[str, dict[str, Any]] = {"rgbd_mid": {"modality": "rgbd", "fusion": "mid"}}
-#: every variant an experiment runs, in report order
-VARIANT_ORDER = (*MODALITY_CHANNELS, *VARIANT_SETTINGS, LATE)
-
-
-def run_config(base: TrainConfig, variant: str, seed: int) -> TrainConfig:
-    """The TrainConfig of one run: ``base`` with the variant's modality (and settings) and the seed.
-
-    Example:
-        >>> c = run_config(PRESETS["cpu_scratch"], "rgbd_mid", 3)
-        >>> c.modality, c.fusion, c.seed
-        ('rgbd', 'mid', 3)
-    """
-    return base.replace(**VARIANT_SETTINGS.get(variant, {"modality": variant}), seed=seed)
-
-
-def read_results(exp_dir: PathLike) -> list[dict[str, Any]]:
-    """The records of ``EXP/results.jsonl`` (a damaged line is an error naming its number)."""
-    path = Path(exp_dir) / "results.jsonl"
-    if not path.exists():
-        return []
-    out = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise DataError(path, f"line {i} is not JSON ({e})") from None
-        missing = [k for k in ("modality", "seed", "map_50", "mean_precision") if k not in rec]
-        if missing:
-            raise DataError(path, f"line {i} lacks {missing}")
-        out.append(rec)
-    return out
-
-
-_RESULTS_LOCK = threading.Lock()
-
-
-def _append_result(exp_dir: Path, record: dict[str, Any]) -> None:
-    with _RESULTS_LOCK:
-        _append_result_locked(exp_dir, record)
-
-
-def _append_result_locked(exp_dir: Path, record: dict[str, Any]) -> None:
-    records = [r for r in read_results(exp_dir) if (r["modality"], r["seed"]) != (record["modality"], record["seed"])]
-    records.append(record)
-    atomic_write_bytes(exp_dir / "results.jsonl", "".join(json.dumps(r) + "\n" for r in records).encode())
-
-
-def run_dir_of(exp_dir: PathLike, modality: str, seed: int) -> Path:
-    return Path(exp_dir) / "runs" / f"{modality}_s{seed}"
+from rgbdman.variants import LATE, ORDER, VARIANTS, run_config, variant
 
 
 def run_experiment(
@@ -107,7 +51,7 @@ def run_experiment(
     accelerator: str = "auto",
     ray: str | None = None,
     retries: int = 0,
-) -> list[dict[str, Any]]:
+) -> list[RunRecord]:
     """Train and test every modality x seed; return all records of ``results.jsonl``.
 
     ``ray``: each training run is a Ray task (:func:`rgbdman.cluster.run_on_ray`, docs/cluster.md):
@@ -120,8 +64,7 @@ def run_experiment(
     """
     modalities = _with_late_sources(modalities)
     for m in modalities:
-        if m not in VARIANT_SETTINGS and m != LATE:
-            check_modality(m)
+        variant(m)
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     overrides = dict(overrides or {})
@@ -143,12 +86,12 @@ def run_experiment(
         if not same:
             raise DataError(exp, "holds an experiment with another dataset, preset or overrides; use another --out")
         known: set[str] = set(old["modalities"]) | set(modalities)
-        spec["modalities"] = [m for m in VARIANT_ORDER if m in known]
+        spec["modalities"] = [m for m in ORDER if m in known]
         spec["seeds"] = sorted(set(old["seeds"]) | set(seeds))
     exp.mkdir(parents=True, exist_ok=True)
     atomic_write_json(spec_path, spec)
-    done = {(r["modality"], r["seed"]) for r in read_results(exp)}
-    todo = [(m, s) for s in seeds for m in modalities if (m, s) not in done and m != LATE]
+    done = {r.key for r in read_results(exp)}
+    todo = [(m, s) for s in seeds for m in modalities if (m, s) not in done and VARIANTS[m].trained]
     n_gpus = _gpu_count() if ray is None and accelerator in ("auto", "gpu", "cuda") else 0
     if ray is not None:
         from rgbdman.cluster import run_on_ray
@@ -169,21 +112,21 @@ def run_experiment(
             if (LATE, s) not in done:
                 if progress:
                     print(f"late fusion seed {s} -> {run_dir_of(exp, LATE, s)}", file=sys.stderr)
-                _append_result(exp, late_fusion_run(dataset_dir, exp, s))
+                append_result(exp, late_fusion_run(dataset_dir, exp, s))
     return read_results(exp)
 
 
 def _with_late_sources(modalities: Sequence[str]) -> list[str]:
-    """``modalities`` with the rgb and depth runs that late fusion is made of added (in front of it)."""
+    """``modalities`` with the variants a combined one is made of added (in front of it)."""
     out = list(modalities)
-    if LATE in out:
-        for m in ("rgb", "depth"):
-            if m not in out:
-                out.insert(out.index(LATE), m)
+    for m in list(out):
+        for source in VARIANTS[m].combines if m in VARIANTS else ():
+            if source not in out:
+                out.insert(out.index(m), source)
     return out
 
 
-def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> dict[str, Any]:
+def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> RunRecord:
     """The ``rgbd_late`` run of ``seed``: the seed's rgb and depth detections fused (:mod:`rgbdman.fusion`).
 
     The fusion's weights and IoU threshold are tuned on the validation split (the two runs'
@@ -229,7 +172,7 @@ def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> dict
     atomic_write_json(
         run / "config.json", {**config, "config": {"score_threshold": threshold}, "late_fusion": params.to_dict()}
     )
-    return _record(LATE, seed, run, metrics)
+    return RunRecord.from_metrics(LATE, seed, run, metrics)
 
 
 def _one_run(
@@ -245,20 +188,7 @@ def _one_run(
         accelerator=accelerator,
         devices=1,
     )
-    _append_result(exp, _record(modality, seed, run, metrics))
-
-
-def _record(modality: str, seed: int, run: Path, metrics: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "modality": modality,
-        "seed": seed,
-        "map_50": metrics["map_50"],
-        "mean_precision": metrics["mean_precision"],
-        "map_50_95": metrics["map_50_95"],
-        "ap_50_per_class": metrics["ap_50_per_class"],
-        "best_epoch": metrics.get("best_epoch"),
-        "run_dir": str(run),
-    }
+    append_result(exp, RunRecord.from_metrics(modality, seed, run, metrics))
 
 
 def _gpu_count() -> int:
@@ -287,7 +217,7 @@ def _run_on_gpus(
             if (run / "last.ckpt").exists():
                 cmd.append("--resume")
             subprocess.run(cmd, check=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": str(g)})
-            _append_result(exp, _record(m, s, run, read_json(run / "test_metrics.json")))
+            append_result(exp, RunRecord.from_metrics(m, s, run, read_json(run / "test_metrics.json")))
         finally:
             gpus.put(g)
 

@@ -38,8 +38,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.config import FUSIONS, MID_FUSION_MODES  # noqa: F401 (re-exported)
-
 #: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
 WEIGHT_GRID = ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0), (3.0, 1.0), (1.0, 3.0))
 IOU_GRID = (0.4, 0.5, 0.55, 0.6, 0.7)

@@ -49,7 +49,8 @@ from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
 from rgbdman.dataset import DatasetManifest
-from rgbdman.files import DataError, PathLike, read_json, read_png_unchanged
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike, read_json, read_png_unchanged
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
 
 Target = dict[str, Any]

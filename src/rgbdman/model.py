@@ -44,6 +44,7 @@ from rgbdman.backbones import (
     EFFICIENTNET_LITE_NAMES,
     MidFusionBackbone,
     efficientnet_lite_fpn,
+    expand_first_conv_weight,
     pretrained_weights_path,
 )
 from rgbdman.errors import ConfigError
@@ -434,22 +435,6 @@ def _set_in_channels(body: nn.Module, channels: int) -> None:
             if child is conv:
                 setattr(module, child_name, new)
                 return
-
-
-def expand_first_conv_weight(weight_rgb: torch.Tensor, modality: str) -> torch.Tensor:
-    """Adapt an RGB first-conv kernel ``(out, 3, k, k)`` to ``modality``'s channels.
-
-    RGB kernels are copied; the depth kernel is the mean of the three RGB kernels.
-
-    Example:
-        >>> w = torch.arange(6.0).reshape(1, 3, 1, 2)
-        >>> expand_first_conv_weight(w, "rgbd")[0, :, 0, 0].tolist()
-        [0.0, 2.0, 4.0, 2.0]
-    """
-    if weight_rgb.ndim != 4 or weight_rgb.shape[1] != 3:
-        raise ValueError(f"expected an RGB kernel (out, 3, k, k), got {tuple(weight_rgb.shape)}")
-    depth = weight_rgb.mean(dim=1, keepdim=True)
-    return {"rgb": weight_rgb, "depth": depth, "rgbd": torch.cat([weight_rgb, depth], dim=1)}[modality].clone()
 
 
 def load_init_weights(model: FasterRCNN, state_dict: dict[str, torch.Tensor], modality: str) -> list[str]:

@@ -34,22 +34,22 @@ from typing import Any
 import numpy as np
 
 from rgbdman.costs import VariantCost, experiment_costs
-from rgbdman.experiments import read_results
-from rgbdman.files import DataError, PathLike, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json
+from rgbdman.results import RunRecord, read_results
 from rgbdman.stats import DEFAULT_SAMPLES, describe_variants, summarize_experiment
+from rgbdman.variants import ORDER, PAIRINGS, VARIANTS
 
-ORDER = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
-LABEL = {"rgb": "RGB", "depth": "Depth", "rgbd": "RGB-D", "rgbd_mid": "RGB-D mid", "rgbd_late": "RGB-D late"}
-COLOUR = {"rgb": "#1f77b4", "depth": "#ff7f0e", "rgbd": "#2ca02c", "rgbd_mid": "#8c564b", "rgbd_late": "#9467bd"}
-PAPER = {"rgbd": (0.480, 0.474), "rgb": (0.425, 0.424), "depth": (0.269, 0.301)}
+LABEL = {n: v.label for n, v in VARIANTS.items()}
+COLOUR = {n: v.colour for n, v in VARIANTS.items()}
+PAPER = {n: v.paper for n, v in VARIANTS.items() if v.paper is not None}
 
 
-def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def summarize(records: Sequence[RunRecord]) -> dict[str, Any]:
     """Per modality: n, mean and std of mAP@0.5 and Mean Precision (``stats.describe_variants``); improvements.
 
     Example:
-        >>> recs = [{"modality": "rgb", "seed": 0, "map_50": 0.4, "mean_precision": 0.5},
-        ...         {"modality": "rgb", "seed": 1, "map_50": 0.6, "mean_precision": 0.5}]
+        >>> recs = [RunRecord("rgb", 0, 0.4, 0.5), RunRecord("rgb", 1, 0.6, 0.5)]
         >>> s = summarize(recs)["per_modality"]["rgb"]
         >>> round(s["map_50"]["mean"], 3), round(s["map_50"]["std"], 4)
         (0.5, 0.1414)
@@ -68,16 +68,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 METRIC_NAME = {"map_50": "mAP@0.5", "mean_precision": "Mean Precision"}
-#: what a difference a - b that the CI puts above (below) 0 means
-MEANING = {
-    ("rgbd", "rgb"): ("depth helps", "adding depth hurts"),
-    ("rgbd", "depth"): ("colour helps", "adding colour hurts"),
-    ("depth", "rgb"): ("depth alone beats RGB alone", "RGB alone beats depth alone"),
-    ("rgbd_late", "rgb"): ("fusing the depth detector's boxes helps", "fusing the depth detector's boxes hurts"),
-    ("rgbd", "rgbd_late"): ("early fusion beats late fusion", "late fusion beats early fusion"),
-    ("rgbd_mid", "rgb"): ("mid fusion of depth helps", "mid fusion of depth hurts"),
-    ("rgbd", "rgbd_mid"): ("early fusion beats mid fusion", "mid fusion beats early fusion"),
-}
+#: what a difference a - b above (below) 0 means (rgbdman.variants.PAIRINGS)
+MEANING = {(p.a, p.b): (p.helps, p.hurts) for p in PAIRINGS}
 
 
 #: below this many seeds the report says that training randomness is known only roughly
@@ -142,12 +134,12 @@ def comparison_sentence(c: dict[str, Any]) -> str:
     return text
 
 
-def per_class_ap(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+def per_class_ap(records: Sequence[RunRecord]) -> dict[str, dict[str, float]]:
     """Mean AP@0.5 per class and modality over seeds: ``{class: {modality: value}}``."""
     table: dict[str, dict[str, list[float]]] = {}
     for r in records:
-        for cls, ap in (r.get("ap_50_per_class") or {}).items():
-            table.setdefault(cls, {}).setdefault(r["modality"], []).append(float(ap))
+        for cls, ap in r.ap_50_per_class.items():
+            table.setdefault(cls, {}).setdefault(r.variant, []).append(float(ap))
     return {c: {m: float(np.mean(v)) for m, v in ms.items()} for c, ms in table.items()}
 
 
@@ -202,7 +194,7 @@ def results_chart(summary: dict[str, Any], path: Path) -> None:
     _save(fig, path)
 
 
-def training_curves(records: Sequence[dict[str, Any]], path: Path) -> None:
+def training_curves(records: Sequence[RunRecord], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -211,19 +203,19 @@ def training_curves(records: Sequence[dict[str, Any]], path: Path) -> None:
     from rgbdman.training import read_metrics_csv
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
-    for r in sorted(records, key=lambda r: (ORDER.index(r["modality"]), r["seed"])):
-        rows = read_metrics_csv(Path(r["run_dir"]) / "metrics.csv")
+    for r in sorted(records, key=lambda r: (ORDER.index(r.variant), r.seed)):
+        rows = read_metrics_csv(Path(r.run_dir) / "metrics.csv")
         if not rows:
             continue
         ax.plot(
             [int(x["epoch"]) for x in rows],
             [float(x["val_map_50"]) for x in rows],
-            marker="os^Dv*"[r["seed"] % 6],
+            marker="os^Dv*"[r.seed % 6],
             ms=4,
-            linestyle=("-", "--", ":", "-.")[r["seed"] % 4],
-            color=COLOUR[r["modality"]],
+            linestyle=("-", "--", ":", "-.")[r.seed % 4],
+            color=COLOUR[r.variant],
             alpha=0.85,
-            label=f"{LABEL[r['modality']]} seed {r['seed']}",
+            label=f"{LABEL[r.variant]} seed {r.seed}",
         )
     from matplotlib.ticker import MaxNLocator
 
@@ -239,9 +231,7 @@ def training_curves(records: Sequence[dict[str, Any]], path: Path) -> None:
     _save(fig, path)
 
 
-def qualitative(
-    records: Sequence[dict[str, Any]], path: Path, *, scenes: int = 3, score_threshold: float = 0.5
-) -> bool:
+def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, score_threshold: float = 0.5) -> bool:
     """GT | RGB | RGB-D | Depth on the same test scenes, from each modality's first seed's best checkpoint.
 
     Returns False (and writes nothing) when a modality's checkpoint is missing.
@@ -256,13 +246,13 @@ def qualitative(
     from rgbdman.loader import FusedDetectionDataset
     from rgbdman.training import load_checkpoint
 
-    first: dict[str, dict[str, Any]] = {}
-    for r in sorted(records, key=lambda r: r["seed"]):
-        first.setdefault(r["modality"], r)
+    first: dict[str, RunRecord] = {}
+    for r in sorted(records, key=lambda r: r.seed):
+        first.setdefault(r.variant, r)
     mods = [m for m in ("rgb", "rgbd", "depth") if m in first]
-    if not mods or any(not (Path(first[m]["run_dir"]) / "best.ckpt").exists() for m in mods):
+    if not mods or any(not (Path(first[m].run_dir) / "best.ckpt").exists() for m in mods):
         return False
-    cfg = read_json(Path(first[mods[0]]["run_dir"]) / "config.json")
+    cfg = read_json(Path(first[mods[0]].run_dir) / "config.json")
     ds_dir = Path(cfg["dataset"])
     gt_ds = FusedDetectionDataset(ds_dir, "test", "rgbd")
     idx = list(range(min(scenes, len(gt_ds))))
@@ -275,7 +265,7 @@ def qualitative(
     )
     preds: dict[str, list[dict[str, torch.Tensor]]] = {}
     for m in mods:
-        module = load_checkpoint(Path(first[m]["run_dir"]) / "best.ckpt")
+        module = load_checkpoint(Path(first[m].run_dir) / "best.ckpt")
         ds = FusedDetectionDataset(ds_dir, "test", m)
         with torch.no_grad():
             preds[m] = module([ds[i][0] for i in idx])
@@ -400,10 +390,10 @@ def write_report(
         "| run | best epoch | test mAP@0.5 | test Mean Precision |",
         "| --- | --- | --- | --- |",
     ]
-    for r in sorted(records, key=lambda r: (ORDER.index(r["modality"]), r["seed"])):
+    for r in sorted(records, key=lambda r: (ORDER.index(r.variant), r.seed)):
         lines.append(
-            f"| {r['modality']} seed {r['seed']} | {r.get('best_epoch', '-')} | {r['map_50']:.3f} | "
-            f"{r['mean_precision']:.3f} |"
+            f"| {r.variant} seed {r.seed} | {'-' if r.best_epoch is None else r.best_epoch} | {r.map_50:.3f} | "
+            f"{r.mean_precision:.3f} |"
         )
     lines += ["", *_provenance(records)]
     path = exp / "report.md"
@@ -415,19 +405,19 @@ def write_report(
 PICK_DIR = "pick"
 
 
-def pick_success(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def pick_success(records: Sequence[RunRecord]) -> dict[str, dict[str, Any]]:
     """Per variant, the simulated pick success of its runs that have ``RUN/pick/pick_results.json``.
 
     Returns ``{variant: {"mean": rate, "runs": n}}`` (rates 0..1, the mean over the runs that
     have one); variants without any are left out.
     """
-    from rgbdman.picking import pick_success_rate
+    from rgbdman.picking.run import pick_success_rate
 
     rates: dict[str, list[float]] = {}
     for r in records:
-        rate = pick_success_rate(Path(r["run_dir"]) / PICK_DIR)
+        rate = pick_success_rate(Path(r.run_dir) / PICK_DIR)
         if rate is not None:
-            rates.setdefault(r["modality"], []).append(rate)
+            rates.setdefault(r.variant, []).append(rate)
     return {m: {"mean": float(np.mean(v)), "runs": len(v)} for m, v in rates.items()}
 
 
@@ -581,11 +571,11 @@ def _method_label(c: dict[str, Any]) -> str:
     return "test images only" if c.get("covers") == "test images only" else "seeds + images"
 
 
-def _provenance(records: Sequence[dict[str, Any]]) -> list[str]:
+def _provenance(records: Sequence[RunRecord]) -> list[str]:
     """The dataset's manifest and the calibration report summary."""
     from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
 
-    cfg_path = Path(records[0]["run_dir"]) / "config.json"
+    cfg_path = Path(records[0].run_dir) / "config.json"
     if not cfg_path.exists():
         return []
     cfg = read_json(cfg_path)

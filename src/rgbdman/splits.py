@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 
 SPLITS = ("train", "val", "test")
 #: The paper's 226 / 45 / 30 of 301 images.

@@ -67,16 +67,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.dataset import DatasetManifest
-from rgbdman.files import DataError, PathLike, atomic_write_json, read_json
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.matching import greedy_match, iou_xywh
+from rgbdman.results import RunRecord, read_results
+from rgbdman.variants import ORDER, PAIRINGS, VARIANTS
 
-VARIANTS = ("rgb", "depth", "rgbd", "rgbd_mid", "rgbd_late")
 METRICS = ("map_50", "mean_precision")
-#: (a, b) pairs compared, a - b: every variant against RGB, RGB-D against Depth, early against late fusion
-PAIRS = (
-    ("depth", "rgb"), ("rgbd", "rgb"), ("rgbd", "depth"),
-    ("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late"),
-)  # fmt: skip
+#: (a, b) pairs compared, a - b (rgbdman.variants.PAIRINGS)
+PAIRS = tuple((p.a, p.b) for p in PAIRINGS)
 MAX_DETECTIONS = 100  # per image and class, COCO's maxDets[-1]
 SUMMARY_FORMAT = "rgbdman.summary"
 
@@ -603,31 +602,27 @@ def holm(p_values: Sequence[float | None]) -> list[float | None]:
     return out
 
 
-def describe_variants(records: Sequence[dict[str, Any]], variants: Sequence[str] = VARIANTS) -> dict[str, Any]:
+def describe_variants(records: Sequence[RunRecord], variants: Sequence[str] = ORDER) -> dict[str, Any]:
     """Per variant: its runs (seed, map_50, mean_precision), n, seeds, mean and sample std (n - 1) of both metrics.
 
     Example:
-        >>> recs = [{"modality": "rgb", "seed": 0, "map_50": 0.4, "mean_precision": 0.5},
-        ...         {"modality": "rgb", "seed": 1, "map_50": 0.6, "mean_precision": 0.5}]
+        >>> recs = [RunRecord("rgb", 0, 0.4, 0.5), RunRecord("rgb", 1, 0.6, 0.5)]
         >>> v = describe_variants(recs)["rgb"]
         >>> v["n"], round(v["map_50"]["mean"], 3), round(v["map_50"]["std"], 4)
         (2, 0.5, 0.1414)
     """
     out: dict[str, Any] = {}
     for m in variants:
-        rs = sorted((r for r in records if r["modality"] == m), key=lambda r: r["seed"])
+        rs = sorted((r for r in records if r.variant == m), key=lambda r: r.seed)
         if not rs:
             continue
         out[m] = {
             "n": len(rs),
-            "seeds": [int(r["seed"]) for r in rs],
-            "runs": [
-                {"seed": int(r["seed"]), "map_50": float(r["map_50"]), "mean_precision": float(r["mean_precision"])}
-                for r in rs
-            ],
+            "seeds": [r.seed for r in rs],
+            "runs": [{"seed": r.seed, "map_50": r.map_50, "mean_precision": r.mean_precision} for r in rs],
         }
         for key in METRICS:
-            v = np.array([float(r[key]) for r in rs])
+            v = np.array([float(getattr(r, key)) for r in rs])
             out[m][key] = {
                 "mean": float(v.mean()),
                 "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
@@ -636,15 +631,15 @@ def describe_variants(records: Sequence[dict[str, Any]], variants: Sequence[str]
     return out
 
 
-def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[str, int], MatchTable], dict[str, str]]:
+def _tables(records: Sequence[RunRecord], split: str) -> tuple[dict[tuple[str, int], MatchTable], dict[str, str]]:
     """The match table of every run that has ``<split>_predictions.json``; why the others have none."""
     tables: dict[tuple[str, int], MatchTable] = {}
     missing: dict[str, str] = {}
     gts: dict[str, GroundTruth] = {}
     for r in records:
-        run = Path(r["run_dir"])
+        run = Path(r.run_dir)
         pred_path = run / f"{split}_predictions.json"
-        key = f"{r['modality']}_s{r['seed']}"
+        key = f"{r.variant}_s{r.seed}"
         if not pred_path.is_file():
             missing[key] = f"no {pred_path.name}"
             continue
@@ -664,7 +659,7 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
             raise DataError(pred_path, "is not a JSON list of COCO detections")
         threshold = float((cfg.get("config") or {}).get("score_threshold", 0.5))
         try:
-            tables[(r["modality"], int(r["seed"]))] = match_run(gts[ds], preds, score_threshold=threshold)
+            tables[(r.variant, r.seed)] = match_run(gts[ds], preds, score_threshold=threshold)
         except (KeyError, TypeError, ValueError) as e:
             raise DataError(pred_path, f"is not a list of COCO detections of the {split} split ({e})") from None
     truths = list(gts.values())
@@ -677,7 +672,7 @@ def _tables(records: Sequence[dict[str, Any]], split: str) -> tuple[dict[tuple[s
 
 
 def compare(
-    records: Sequence[dict[str, Any]],
+    records: Sequence[RunRecord],
     *,
     samples: int = DEFAULT_SAMPLES,
     rng_seed: int = 0,
@@ -692,7 +687,7 @@ def compare(
     """
     tables, missing = _tables(records, split)
     cache: dict[tuple[Any, ...], FloatArray] = {}
-    value = {(r["modality"], int(r["seed"])): r for r in records}
+    value = {r.key: r for r in records}
     out: list[Comparison] = []
     for a, b in pairs:
         seeds = sorted({s for m, s in value if m == a} & {s for m, s in value if m == b})
@@ -700,8 +695,8 @@ def compare(
             continue
         have = all((m, s) in tables for m in (a, b) for s in seeds)
         for metric in metrics:
-            va = [float(value[(a, s)][metric]) for s in seeds]
-            vb = [float(value[(b, s)][metric]) for s in seeds]
+            va = [float(getattr(value[(a, s)], metric)) for s in seeds]
+            vb = [float(getattr(value[(b, s)], metric)) for s in seeds]
             ci: tuple[float, float] | None
             if have:
                 ta, tb = [tables[(a, s)] for s in seeds], [tables[(b, s)] for s in seeds]
@@ -736,7 +731,7 @@ def compare(
 
 
 def summarize_experiment(
-    records: Sequence[dict[str, Any]], *, samples: int = DEFAULT_SAMPLES, rng_seed: int = 0, split: str = "test"
+    records: Sequence[RunRecord], *, samples: int = DEFAULT_SAMPLES, rng_seed: int = 0, split: str = "test"
 ) -> dict[str, Any]:
     """What ``EXP/summary.json`` holds: per variant its runs and their mean / std; the paired comparisons."""
     variants = describe_variants(records)
@@ -762,8 +757,6 @@ def summarize_experiment(
 
 def write_summary(exp_dir: PathLike, *, samples: int = DEFAULT_SAMPLES, rng_seed: int = 0) -> dict[str, Any]:
     """Compute and write ``EXP/summary.json`` from ``EXP/results.jsonl`` and the runs' files; return it."""
-    from rgbdman.experiments import read_results
-
     exp = Path(exp_dir)
     records = read_results(exp)
     if not records:
@@ -808,7 +801,7 @@ class VariantSpec:
             label, rest = "", text
         exp, colon, modality = rest.rpartition(":")
         if not colon or not exp or modality not in VARIANTS:
-            raise ValueError(f"a variant is [LABEL=]EXP_DIR:MODALITY with a modality of {list(VARIANTS)}, got {text!r}")
+            raise ConfigError(f"a variant is [LABEL=]EXP_DIR:MODALITY with a modality of {list(ORDER)}, got {text!r}")
         return cls(label or f"{Path(exp).name}:{modality}", Path(exp), modality)
 
 
@@ -835,18 +828,16 @@ def compare_experiments(
         DataError: an experiment has no finished runs of the modality.
         ValueError: one label names two different variants.
     """
-    from rgbdman.experiments import read_results
-
     specs: dict[str, VariantSpec] = {}
     for spec in (s for pair in pairs for s in pair):
         if specs.setdefault(spec.label, spec) != spec:
             raise ValueError(f"the label {spec.label!r} names two variants: {specs[spec.label]} and {spec}")
-    records: list[dict[str, Any]] = []
+    records: list[RunRecord] = []
     for spec in specs.values():
-        rs = [r for r in read_results(spec.exp_dir) if r["modality"] == spec.modality]
+        rs = [r for r in read_results(spec.exp_dir) if r.variant == spec.modality]
         if not rs:
             raise DataError(spec.exp_dir / "results.jsonl", f"has no finished {spec.modality} runs")
-        records += [{**r, "modality": spec.label} for r in rs]
+        records += [dataclasses.replace(r, variant=spec.label) for r in rs]
     labels = list(specs)
     variants = describe_variants(records, labels)
     for label, spec in specs.items():

@@ -59,12 +59,11 @@ from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
-from rgbdman.config import PRESETS as PRESETS  # re-exported: their home before rgbdman.config
 from rgbdman.config import TrainConfig, write_config_yaml
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
-from rgbdman.errors import ConfigError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.evaluation import detection_metrics
-from rgbdman.files import DataError, PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
+from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
 from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
 from rgbdman.modality import CHANNELS, check_modality
 from rgbdman.model import build_model, load_init_weights
@@ -639,6 +638,7 @@ def effective_warmup_steps(config: TrainConfig, steps_an_epoch: int) -> int:
     steps an epoch), but would never end on a small dataset (12 steps in all).
 
     Example:
+        >>> from rgbdman.config import PRESETS
         >>> effective_warmup_steps(PRESETS["cpu_scratch"].replace(max_epochs=2), 6)
         3
         >>> effective_warmup_steps(PRESETS["cpu_scratch"], 190)

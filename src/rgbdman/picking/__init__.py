@@ -5,12 +5,8 @@
 * :mod:`rgbdman.picking.grasp`: a top-down grasp from a detection's depth points (no simulator);
 * :mod:`rgbdman.picking.evaluate`: matching, causes of failure, the summary;
 * :mod:`rgbdman.picking.run`: the loop over a capture's scenes (:func:`pick_eval`);
-* :mod:`rgbdman.picking.report`: ``pick_report.md`` and the command's flags (:func:`add_pick_eval_command`).
+* :mod:`rgbdman.picking.report`: ``pick_report.md``;
+* :mod:`rgbdman.picking.command`: the ``pick-eval`` command's flags and handler (:func:`add_pick_eval_command`).
 
 Importing this package is cheap: pybullet, torch and the twin load when a pick runs.
 """
-
-from rgbdman.picking.report import add_pick_eval_command
-from rgbdman.picking.run import pick_eval, pick_success_rate
-
-__all__ = ["add_pick_eval_command", "pick_eval", "pick_success_rate"]

@@ -24,7 +24,6 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -178,7 +177,7 @@ _ShapeIds = tuple[int, int]
 
 
 @dataclass
-class _Bodies:
+class Bodies:
     """The scene's pybullet bodies now, and what every pick starts from."""
 
     table: int = -1
@@ -268,7 +267,7 @@ class Cell:
             )
         )
         self._setup_panda()
-        self._bodies = _Bodies()
+        self._bodies = Bodies()
         self._shapes = _Shapes((-1, -1), [], {})
         self._part_cache: dict[str, tuple[int, int, float]] = {}
         self.scene: SimScene | None = None
@@ -372,7 +371,7 @@ class Cell:
         for body in [b.table, *b.board, *b.parts.values()]:
             if body >= 0:
                 self.p.removeBody(body, physicsClientId=self.client)
-        self._bodies = _Bodies()
+        self._bodies = Bodies()
 
     def _spawn(
         self, poses: dict[int, tuple[list[float], list[float]]], *, overlapping: list[tuple[int, int]] | None
@@ -385,7 +384,7 @@ class Cell:
         sh, scene = self._shapes, self.scene
         assert scene is not None
         self._park()
-        b = self._bodies = _Bodies()
+        b = self._bodies = Bodies()
         b.table = self._static_body(sh.table, np.eye(4))
         if scene.T_world_from_board is not None:
             b.board = [self._static_body(ids, scene.T_world_from_board) for ids in sh.board]
@@ -500,13 +499,10 @@ class Cell:
         """Pairs of parts (instance ids) that interpenetrate at their true poses and so do not collide."""
         return list(self._bodies.overlapping)
 
-    def pick(self, instance_id: int, grasp: GraspCommand, *, snapshots: list[Any] | None = None) -> PickOutcome:
-        """Rebuild the settled scene (:meth:`reset`) and run one top-down pick of part ``instance_id``
-        (:func:`rgbdman.picking.motion.run_pick`)."""
-        from rgbdman.picking.motion import run_pick
-
-        self.reset()
-        return run_pick(self, self._bodies, instance_id, grasp, snapshots=snapshots)
+    @property
+    def bodies(self) -> Bodies:
+        """The pybullet bodies of the scene as built (:meth:`reset` rebuilds them)."""
+        return self._bodies
 
 
 def board_boxes(scene: SimScene) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:

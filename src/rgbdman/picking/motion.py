@@ -31,7 +31,7 @@ from rgbdman.picking.cell import (
 )
 
 if TYPE_CHECKING:
-    from rgbdman.picking.cell import Cell, _Bodies
+    from rgbdman.picking.cell import Bodies, Cell
 
 #: damped-least-squares iterations of :func:`solve_ik` at most
 IK_ITERATIONS = 100
@@ -137,7 +137,7 @@ def plan_joints(cell: Cell, grasp: GraspCommand) -> tuple[list[NDArray[np.float6
     return out, worst
 
 
-def _touches(cell: Cell, bodies: _Bodies) -> set[int]:
+def _touches(cell: Cell, bodies: Bodies) -> set[int]:
     """Bodies the Panda touches now."""
     pts = cell.p.getContactPoints(bodyA=cell.panda, physicsClientId=cell.client)
     return {int(pt[2]) for pt in pts if pt[8] < CONTACT_M}
@@ -149,7 +149,7 @@ def _move(
     q_to: NDArray[np.float64],
     finger_m: float,
     steps: int,
-    watch: _Bodies | None,
+    watch: Bodies | None,
 ) -> set[int]:
     """Drive the arm from ``q_from`` to ``q_to`` (joint-space straight line) over ``steps``; what it touched."""
     p, c = cell.p, cell.client
@@ -171,7 +171,7 @@ def _hold(cell: Cell, q: NDArray[np.float64], finger_m: float, steps: int) -> No
 
 def _descend(
     cell: Cell,
-    bodies: _Bodies,
+    bodies: Bodies,
     plan: list[NDArray[np.float64]],
     position_m: tuple[float, float, float],
     opening_m: float,
@@ -198,8 +198,15 @@ def _descend(
     return touched
 
 
+def pick(cell: Cell, instance_id: int, grasp: GraspCommand, *, snapshots: list[Any] | None = None) -> PickOutcome:
+    """Rebuild the settled scene (:meth:`Cell.reset`) and run one top-down pick of part ``instance_id``
+    (:func:`run_pick`): bit-identical whatever ran before."""
+    cell.reset()
+    return run_pick(cell, cell.bodies, instance_id, grasp, snapshots=snapshots)
+
+
 def run_pick(
-    cell: Cell, bodies: _Bodies, instance_id: int, grasp: GraspCommand, *, snapshots: list[Any] | None = None
+    cell: Cell, bodies: Bodies, instance_id: int, grasp: GraspCommand, *, snapshots: list[Any] | None = None
 ) -> PickOutcome:
     """Pick part ``instance_id`` of the settled scene (:meth:`Cell.reset` just made) with ``grasp``
     (see the module docstring).
@@ -223,7 +230,7 @@ def run_pick(
 
 
 def _outcome(
-    cell: Cell, bodies: _Bodies, instance_id: int, touched: set[int], gap: float, ik_error: float, seconds: float
+    cell: Cell, bodies: Bodies, instance_id: int, touched: set[int], gap: float, ik_error: float, seconds: float
 ) -> PickOutcome:
     p, c = cell.p, cell.client
     target = bodies.parts[instance_id]

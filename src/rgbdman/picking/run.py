@@ -25,6 +25,7 @@ from rgbdman.picking.evaluate import (
     scene_from_truth,
     summarize,
 )
+from rgbdman.picking.motion import pick
 
 if TYPE_CHECKING:
     from rgbdman.picking.cell import Cell, CellSettings
@@ -55,9 +56,9 @@ class _Perception:
         cal = load_calibration(path)
         predictor = None
         if checkpoint is not None:
-            from rgbdman.deploy.detect import load_predictor
+            from rgbdman.deploy.predictor import Predictor
 
-            predictor = load_predictor(checkpoint, calibration=path, score_threshold=score_threshold)
+            predictor = Predictor.load(checkpoint, calibration=path, score_threshold=score_threshold)
         return cls(capture, predictor, cal, pixel_rays(cal.camera))
 
     def frame(self, stem: str) -> tuple[NDArray[np.float32], list[tuple[str, float, Sequence[float]]] | None]:
@@ -125,7 +126,7 @@ def _pick_target(
     plan = plan_grasp(points, pos, part_width_m=class_width_m(target.detected_class))
     outcome = missed = None
     if plan is not None:
-        outcome = cell.pick(target.instance_id, plan.command)
+        outcome = pick(cell, target.instance_id, plan.command)
         T = cell.settled_pose(target.instance_id)
         verts = part_mesh(target.true_class).vertices @ T[:3, :3].T + T[:3, 3]
         missed = grasp_misses(verts, plan.command)
@@ -194,7 +195,7 @@ def _picture(cell: Cell, attempt: PickAttempt, command: Any, out: Path, budget: 
     from rgbdman.picking.pictures import side_by_side
 
     snaps: list[NDArray[np.uint8]] = []
-    cell.pick(attempt.instance_id, command, snapshots=snaps)  # deterministic: the same pick again, with pictures
+    pick(cell, attempt.instance_id, command, snapshots=snaps)  # deterministic: the same pick again, with pictures
     name = f"pictures/{attempt.scene}_part{attempt.instance_id}.png"
     write_png(out / name, side_by_side(snaps))
     budget["taken"].append((name, attempt))

@@ -23,7 +23,8 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from rgbdman.files import MAX_IMAGE_PIXELS, DataError, PathLike, image_header, read_rgb
+from rgbdman.errors import DataError
+from rgbdman.files import MAX_IMAGE_PIXELS, PathLike, image_header, read_rgb
 
 #: metres per unit of a mesh file (``unit:`` of a parts file)
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254, "in": 0.0254}

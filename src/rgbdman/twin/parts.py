@@ -41,7 +41,8 @@ import trimesh
 from numpy.typing import NDArray
 from shapely.geometry import Point, Polygon
 
-from rgbdman.files import DataError, PathLike
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike
 from rgbdman.twin.meshes import UNITS_M, read_mesh, read_texture, simplify, stable_rotations, triplanar_uv
 from rgbdman.twin.rig import rot_xyz
 

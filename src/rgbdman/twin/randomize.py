@@ -26,7 +26,8 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
-from rgbdman.files import DataError, PathLike
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike
 from rgbdman.twin.meshes import read_texture, stable_rotations
 from rgbdman.twin.parts import Material, PartSpec
 from rgbdman.twin.render import Light

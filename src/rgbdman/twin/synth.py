@@ -47,17 +47,8 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.capture import Calibration, save_calibration
-from rgbdman.errors import ConfigError
-from rgbdman.files import (
-    DataError,
-    PathLike,
-    atomic_open,
-    atomic_write_json,
-    read_json,
-    read_png_unchanged,
-    read_rgb,
-    write_png,
-)
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import Camera, pixel_rays, project_points, transform_points
 from rgbdman.twin.checkerboard import write_calibration_pairs
 from rgbdman.twin.depth_sensor import sense, sense_depth
