@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.matching import iou_xyxy
+
 #: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
 WEIGHT_GRID = ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0), (3.0, 1.0), (1.0, 3.0))
 IOU_GRID = (0.4, 0.5, 0.55, 0.6, 0.7)
@@ -73,17 +75,6 @@ class LateFusionParams:
             iou_threshold=float(data["iou_threshold"]),
             skip_score=float(data.get("skip_score", 0.0)),
         )
-
-
-def _iou(box: NDArray[np.float64], boxes: NDArray[np.float64]) -> NDArray[np.float64]:
-    """IoU of one xyxy box with ``boxes [N, 4]``."""
-    x1, y1 = np.maximum(box[0], boxes[:, 0]), np.maximum(box[1], boxes[:, 1])
-    x2, y2 = np.minimum(box[2], boxes[:, 2]), np.minimum(box[3], boxes[:, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    union = area + areas - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def weighted_boxes_fusion(
@@ -128,7 +119,7 @@ def weighted_boxes_fusion(
         for row in r:
             j = -1
             if fused:
-                ious = _iou(row[2:], np.stack(fused))
+                ious = iou_xyxy(row[None, 2:], np.stack(fused))[0]
                 best = int(np.argmax(ious))
                 j = best if ious[best] > params.iou_threshold else -1
             if j < 0:

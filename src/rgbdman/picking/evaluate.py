@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rgbdman.matching import iou_xyxy
+
 if TYPE_CHECKING:
     from rgbdman.picking.cell import CellSettings, PickOutcome, SimScene
 
@@ -229,20 +231,6 @@ def _xyxy(bbox: Sequence[float]) -> tuple[float, float, float, float]:
     return (x, y, x + w, y + h)
 
 
-def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two ``(x1, y1, x2, y2)`` boxes.
-
-    Example:
-        >>> box_iou((0, 0, 2, 2), (1, 0, 3, 2))
-        0.3333333333333333
-    """
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
 def match_targets(
     truth: dict[str, Any], detections: Sequence[tuple[str, float, Sequence[float]]] | None
 ) -> list[Target]:
@@ -268,8 +256,13 @@ def match_targets(
         free = [t for t in targets if t.instance_id not in taken]
         if not free:
             break
-        best = max(free, key=lambda t: box_iou(t.true_box_px, box))
-        if box_iou(best.true_box_px, box) >= MATCH_IOU:
+        best = max(free, key=lambda t: _iou(t.true_box_px, box))
+        if _iou(best.true_box_px, box) >= MATCH_IOU:
             taken[best.instance_id] = Target(**{**asdict(best), "detected_class": name, "score": float(score),
                                                 "box_px": tuple(float(v) for v in box)})  # fmt: skip
     return [taken.get(t.instance_id, t) for t in targets]
+
+
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two ``(x1, y1, x2, y2)`` boxes (:func:`rgbdman.matching.iou_xyxy`)."""
+    return float(iou_xyxy([a], [b])[0, 0])
