@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 from rgbdman.calibration import (
     Board,
     BoardNotFound,
-    CalibrationError,
     CalibrationResult,
     Pair,
     board_pose,
@@ -27,7 +26,7 @@ from rgbdman.calibration import (
 from rgbdman.calibration_report import summary_lines, write_outputs
 from rgbdman.capture import load_calibration
 from rgbdman.cli import main
-from rgbdman.errors import ConfigError, DataError
+from rgbdman.errors import CalibrationError, ConfigError, DataError, RgbdmanError
 from rgbdman.projection import Camera
 from rgbdman.twin.checkerboard import write_calibration_pairs
 from rgbdman.twin.synth import default_rig
@@ -261,7 +260,7 @@ def test_resolve_board_from_flags_or_board_json(tmp_path: Path) -> None:
         resolve_board(tmp_path)
     with pytest.raises(ConfigError, match="--square-mm is needed with --board"):
         resolve_board(tmp_path, board="9x6")
-    with pytest.raises(ValueError, match="--board must look like WxH"):
+    with pytest.raises(RgbdmanError, match="--board must look like WxH"):
         resolve_board(tmp_path, board="9-6", square_mm=25)
     board = resolve_board(tmp_path, board="9x6", square_mm=25, board_size_mm="300x225")
     assert board.inner_corners == (9, 6) and board.square_m == pytest.approx(0.025)

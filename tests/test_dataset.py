@@ -196,7 +196,7 @@ def _empty_cloud(cap: Path) -> str:
 
 def _unreadable_cloud(cap: Path) -> str:
     (cap / "clouds" / "scene_006.npy").write_bytes(b"not numpy")
-    return r"scene_006\.npy: cannot parse NPY point cloud"
+    return r"scene_006\.npy: cannot parse NPY"
 
 
 def _camera_size(cap: Path) -> str:

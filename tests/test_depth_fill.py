@@ -12,6 +12,7 @@ from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.dataset import build_dataset
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.depth_fill import fill_depth, fill_params
+from rgbdman.errors import RgbdmanError
 from rgbdman.files import read_png_unchanged, read_rgb
 from rgbdman.projection import depth_map_from_points
 
@@ -51,7 +52,7 @@ def test_no_fill_and_empty_maps() -> None:
     assert fill_depth(sparse, "none") is sparse
     empty = np.zeros((10, 10), np.uint16)
     np.testing.assert_array_equal(fill_depth(empty, "ipbasic"), empty)
-    with pytest.raises(ValueError, match="depth fill must be one of"):
+    with pytest.raises(RgbdmanError, match="depth fill must be one of"):
         fill_params("bilinear")
 
 
@@ -104,7 +105,7 @@ def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> N
     cal = load_calibration(tiny_capture / "calibration.json")
     predictor = _no_detector_predictor("depth", cal, (0.8, 1.4), {"method": "guided", "params": fill_params("guided")})
     depth = np.full((cal.camera.height_px, cal.camera.width_px), 0.9, np.float32)
-    with pytest.raises(ValueError, match="guided by the camera image: give rgb too"):
+    with pytest.raises(RgbdmanError, match="guided by the camera image: give rgb too"):
         predictor.model_input(None, depth)
     rgb = np.zeros((cal.camera.height_px, cal.camera.width_px, 3), np.uint8)
     assert predictor.model_input(rgb, depth).shape == (1, *depth.shape)

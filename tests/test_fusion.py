@@ -10,6 +10,7 @@ import pytest
 from tiny_capture import write_tiny_capture
 
 from rgbdman.dataset import build_dataset
+from rgbdman.errors import RgbdmanError
 from rgbdman.experiments import late_fusion_run, run_experiment
 from rgbdman.fusion import LateFusionParams, fuse_coco_results, tune_late_fusion, weighted_boxes_fusion
 from rgbdman.results import read_results
@@ -52,7 +53,7 @@ def test_a_hand_built_pair_fuses_to_the_hand_computed_box() -> None:
         [a[0], b[0][:1]], [a[1], b[1][:1]], [a[2], b[2][:1]], LateFusionParams(iou_threshold=0.7)
     )
     assert len(boxes) == 2, "IoU 0.667 <= 0.7: no match"
-    with pytest.raises(ValueError, match="weights"):
+    with pytest.raises(RgbdmanError, match="weights"):
         LateFusionParams(weights=(1.0, 0.0))
 
 

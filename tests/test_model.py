@@ -5,6 +5,7 @@ import torch
 from torchvision.ops.misc import FrozenBatchNorm2d
 
 from rgbdman.backbones import expand_first_conv_weight
+from rgbdman.errors import RgbdmanError
 from rgbdman.model import build_model, first_conv, load_init_weights
 
 
@@ -50,11 +51,11 @@ def test_other_backbones_and_group_norm(backbone: str, norm: str) -> None:
 
 
 def test_bad_arguments() -> None:
-    with pytest.raises(ValueError, match="rgbd has 4 channels but image_mean/image_std have 3/3"):
+    with pytest.raises(RgbdmanError, match="rgbd has 4 channels but image_mean/image_std have 3/3"):
         build_model("rgbd", 3, image_mean=[0.5] * 3, image_std=[0.2] * 3)
-    with pytest.raises(ValueError, match="modality must be one of"):
+    with pytest.raises(RgbdmanError, match="modality must be one of"):
         build_model("thermal", 3, image_mean=[0.5], image_std=[0.2])
-    with pytest.raises(ValueError, match="backbone must be one of"):
+    with pytest.raises(RgbdmanError, match="backbone must be one of"):
         build_model("rgb", 3, backbone="vgg", image_mean=[0.5] * 3, image_std=[0.2] * 3)
 
 

@@ -17,7 +17,8 @@ from rgbdman.capture import load_calibration
 from rgbdman.cli import main
 from rgbdman.deploy.detect import detections_schema
 from rgbdman.deploy.predictor import Predictor, near_group, part_position
-from rgbdman.files import DataError, read_png_unchanged
+from rgbdman.errors import DataError, RgbdmanError
+from rgbdman.files import read_png_unchanged
 from rgbdman.projection import depth_map_from_points, pixel_rays
 
 pytestmark = pytest.mark.slow
@@ -120,23 +121,23 @@ def test_predictor_depth_input_equals_cloud_input(twin_model: TwinModel) -> None
 def test_predictor_rejects_bad_input(twin_model: TwinModel, tmp_path: Path) -> None:
     p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
     rgb, points = twin_model.frame(twin_model.train_stems()[0])
-    with pytest.raises(ValueError, match="320x200 but the calibration's camera is 640x400"):
+    with pytest.raises(RgbdmanError, match="320x200 but the calibration's camera is 640x400"):
         p.predict(rgb[::2, ::2].copy(), cloud=points)
-    with pytest.raises(ValueError, match="not both"):
+    with pytest.raises(RgbdmanError, match="not both"):
         p.predict(rgb, cloud=points, depth=np.zeros(rgb.shape[:2], np.float32))
-    with pytest.raises(ValueError, match="needs a cloud"):
+    with pytest.raises(RgbdmanError, match="needs a cloud"):
         p.predict(rgb)
-    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+    with pytest.raises(RgbdmanError, match=r"\(N, 3\)"):
         p.predict(rgb, cloud=points[:, :2])
-    with pytest.raises(ValueError, match="real-valued"):
+    with pytest.raises(RgbdmanError, match="real-valued"):
         p.predict(rgb, cloud=points.astype(np.complex64))
     depth = np.full(rgb.shape[:2], 0.5, np.float32)
     depth[3, 4] = -0.2
-    with pytest.raises(ValueError, match="1 depth values are negative"):
+    with pytest.raises(RgbdmanError, match="1 depth values are negative"):
         p.predict(rgb, depth=depth)
-    with pytest.raises(ValueError, match="real numbers"):
+    with pytest.raises(RgbdmanError, match="real numbers"):
         p.predict(rgb, depth=depth.astype(np.complex64))
-    with pytest.raises(ValueError, match="needs a calibration"):
+    with pytest.raises(RgbdmanError, match="needs a calibration"):
         Predictor.from_checkpoint(twin_model.checkpoint, calibration=None)
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
@@ -208,9 +209,9 @@ def test_export_cli_reports_parity(twin_model: TwinModel, tmp_path: Path, capsys
 
 @pytest.mark.parametrize("modality", ["depth", "rgb"])
 def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) -> None:
-    from rgbdman.dataset import MODALITY_CHANNELS
     from rgbdman.deploy.export import export_model
     from rgbdman.deploy.predictor import onnx_backend
+    from rgbdman.modality import MODALITY_CHANNELS
     from rgbdman.model import build_model
 
     c = len(MODALITY_CHANNELS[modality])

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from tiny_capture import TINY_K, TINY_T_CAM_FROM_DEPTH, plane_points_in_depth_frame, rigid, rotation
 
+from rgbdman.errors import RgbdmanError
 from rgbdman.projection import (
     Camera,
     check_rigid,
@@ -147,17 +148,17 @@ def test_transform_points_matches_matrix_product() -> None:
 
 
 def test_inputs_are_checked() -> None:
-    with pytest.raises(ValueError, match="distortion"):
+    with pytest.raises(RgbdmanError, match="distortion"):
         Camera("fisheye", 10, 10, TINY_K, np.zeros(5))
-    with pytest.raises(ValueError, match="camera model"):
+    with pytest.raises(RgbdmanError, match="camera model"):
         Camera("orthographic", 10, 10, TINY_K)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="3x3"):
+    with pytest.raises(RgbdmanError, match="3x3"):
         Camera("pinhole", 10, 10, np.eye(4))
-    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+    with pytest.raises(RgbdmanError, match=r"\(N, 3\)"):
         depth_map_from_points(np.zeros((5, 2)), tiny_camera(), np.eye(4))
-    with pytest.raises(ValueError, match="reflection"):
+    with pytest.raises(RgbdmanError, match="reflection"):
         check_rigid(np.diag([1.0, 1.0, -1.0, 1.0]))
-    with pytest.raises(ValueError, match="last row"):
+    with pytest.raises(RgbdmanError, match="last row"):
         check_rigid(np.vstack([np.eye(4)[:3], [0, 0, 1, 1]]))
-    with pytest.raises(ValueError, match=r"depth map is \(10, 5\)"):
+    with pytest.raises(RgbdmanError, match=r"depth map is \(10, 5\)"):
         points_from_depth_map(np.zeros((5, 10)), tiny_camera())

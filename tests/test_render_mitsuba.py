@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from rgbdman.errors import ConfigError
 from rgbdman.projection import Camera
 from rgbdman.twin.parts import Material
 from rgbdman.twin.render import Light, Scene, SceneObject, make_renderer
@@ -19,7 +20,7 @@ def mitsuba_renderer():
     pytest.importorskip("mitsuba", reason="the mitsuba package is not installed (pip install 'rgbdman[mitsuba]')")
     try:
         return make_renderer("mitsuba")
-    except ValueError as e:  # no system libLLVM
+    except ConfigError as e:  # no system libLLVM
         pytest.skip(str(e))
 
 

@@ -11,7 +11,8 @@ import trimesh
 
 from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.cli import main
-from rgbdman.files import DataError, read_json
+from rgbdman.errors import DataError, RgbdmanError
+from rgbdman.files import read_json
 from rgbdman.projection import Camera, pixel_rays
 from rgbdman.twin.checkerboard import TWIN_BOARD, write_calibration_pairs
 from rgbdman.twin.depth_sensor import DepthSensorModel, sense
@@ -234,14 +235,14 @@ def test_part_meshes_have_the_papers_dimensions() -> None:
     nut = part_mesh("hex_nut")
     assert nut.extents[1] == pytest.approx(0.93 * inch, rel=1e-6)  # across flats
     assert nut.is_watertight and part_mesh("small_gear").is_watertight
-    with pytest.raises(ValueError, match="unknown part"):
+    with pytest.raises(RgbdmanError, match="unknown part"):
         part_mesh("bolt")
 
 
 def test_bad_arguments_are_clear_errors(tmp_path: Path, capsys) -> None:
-    with pytest.raises(ValueError, match="at least 1"):
+    with pytest.raises(RgbdmanError, match="at least 1"):
         synthesize(tmp_path / "x", scenes=0)
-    with pytest.raises(ValueError, match="unknown renderer 'blender'"):
+    with pytest.raises(RgbdmanError, match="unknown renderer 'blender'"):
         make_renderer("blender")
     blocker = tmp_path / "file"
     blocker.write_text("")

@@ -46,15 +46,11 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, Calibration, read_cloud
-from rgbdman.errors import ConfigError, DataError
+from rgbdman.errors import CalibrationError, ConfigError, DataError
 from rgbdman.files import PathLike, read_json
 from rgbdman.projection import Camera, project_points, transform_points, undistort_pixels
 
 MIN_PAIRS = 4
-
-
-class CalibrationError(ValueError):
-    """Calibration cannot be done with this input (too few usable pairs, degenerate poses, ...)."""
 
 
 @dataclass(frozen=True)
@@ -78,13 +74,13 @@ class Board:
     def __post_init__(self) -> None:
         c, r = self.inner_corners
         if c < 2 or r < 2:
-            raise ValueError(f"a board needs at least 2x2 inner corners, got {c}x{r}")
+            raise ConfigError(f"a board needs at least 2x2 inner corners, got {c}x{r}")
         if not self.square_m > 0:
-            raise ValueError(f"square size must be positive, got {self.square_m}")
+            raise ConfigError(f"square size must be positive, got {self.square_m}")
         if self.board_size_m is not None:
             w, h = self.board_size_m
             if w < (c + 1) * self.square_m * 0.999 or h < (r + 1) * self.square_m * 0.999:
-                raise ValueError(
+                raise ConfigError(
                     f"board size {w * 1000:.0f}x{h * 1000:.0f} mm is smaller than its pattern "
                     f"({(c + 1) * self.square_m * 1000:.0f}x{(r + 1) * self.square_m * 1000:.0f} mm)"
                 )
@@ -100,7 +96,7 @@ class Board:
     def plate_corners(self) -> NDArray[np.float64]:
         """The plate's 4 corners in the board frame, ``(4, 3)``, counter-clockwise."""
         if self.board_size_m is None:
-            raise ValueError("the board size (--board-size-mm) is needed for this")
+            raise ConfigError("the board size (--board-size-mm) is needed for this")
         w, h = self.board_size_m
         ox, oy = self.pattern_offset_m
         return np.array(
@@ -154,7 +150,7 @@ def parse_size(text: str, what: str) -> tuple[float, float]:
         a, b = text.lower().split("x")
         return float(a), float(b)
     except ValueError:
-        raise ValueError(f"{what} must look like WxH (e.g. 9x6), got {text!r}") from None
+        raise ConfigError(f"{what} must look like WxH (e.g. 9x6), got {text!r}") from None
 
 
 # ---------------------------------------------------------------- corners and intrinsics
@@ -308,7 +304,7 @@ def find_board_in_cloud(
         BoardNotFound: with the sizes of the segments that were found.
     """
     if board.board_size_m is None:
-        raise ValueError("finding the board in a cloud needs its size (--board-size-mm)")
+        raise ConfigError("finding the board in a cloud needs its size (--board-size-mm)")
     pts = np.asarray(points, dtype=np.float64)
     if roi is not None:
         x0, x1, y0, y1, z0, z1 = roi
@@ -775,7 +771,7 @@ def resolve_board(
 
     Raises:
         ConfigError: neither ``board`` nor ``board.json``; ``board`` without ``square_mm``.
-        ValueError: a size that is not ``WxH``, a board smaller than its pattern.
+        ConfigError: a size that is not ``WxH``, a board smaller than its pattern.
         DataError: an unreadable or malformed ``board.json``.
         CalibrationError: ``"auto"`` found no checkerboard in any image.
 

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.cloud_formats import READERS
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError, RgbdmanError
 from rgbdman.files import PathLike, atomic_write_json, check_regular_file, image_header, read_json
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
@@ -95,7 +95,7 @@ class Calibration:
                 dist=np.asarray(cam.get("dist", []), dtype=np.float64),
             )
             T = check_rigid(np.asarray(obj["T_cam_from_depth"], dtype=np.float64), name="T_cam_from_depth")
-        except (ValueError, TypeError) as e:
+        except (RgbdmanError, ValueError, TypeError) as e:
             raise DataError(source, str(e)) from None
         scale = obj.get("depth_scale_m")
         if scale is not None and (not isinstance(scale, int | float) or not scale > 0):
@@ -430,5 +430,5 @@ def _short(value: Any, limit: int = 80) -> str:
 
 def _as_int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
-        raise ValueError(f"{name} must be an integer, got {value!r}")
+        raise ConfigError(f"{name} must be an integer, got {value!r}")
     return int(value)

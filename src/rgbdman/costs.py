@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from rgbdman.errors import ConfigError
 from rgbdman.files import read_json
 from rgbdman.results import RunRecord
 from rgbdman.variants import LATE, VARIANTS
@@ -171,7 +172,7 @@ def experiment_costs(
         is measured from (``best.ckpt``, ``metrics.csv``, ``late_fusion.json``) are missing.
     """
     if latency_images < 0 or rounds < 1:
-        raise ValueError(f"latency_images must be >= 0 and rounds >= 1, got {latency_images}, {rounds}")
+        raise ConfigError(f"latency_images must be >= 0 and rounds >= 1, got {latency_images}, {rounds}")
     runs = _lowest_seed_runs(records)
     fns, params, dataset = _runners(runs)
     ms: dict[str, float] = {}

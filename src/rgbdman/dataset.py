@@ -44,7 +44,7 @@ from tqdm import tqdm
 from rgbdman import __version__
 from rgbdman.capture import Capture, Frame, load_capture, read_cloud
 from rgbdman.depth_fill import fill_depth, fill_params
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import (
     PathLike,
     atomic_write_json,
@@ -795,7 +795,7 @@ def _rgbd_pass(
 
 def _mean_std(parts: Sequence[dict[str, Any]]) -> tuple[list[float], list[float]]:
     if not parts:
-        raise ValueError("the train split is empty; cannot compute the normalisation")
+        raise ConfigError("the train split is empty; cannot compute the normalisation")
     n = sum(p["n"] for p in parts)
     s = np.sum([p["sum"] for p in parts], axis=0)
     ss = np.sum([p["sumsq"] for p in parts], axis=0)

@@ -36,6 +36,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.errors import ConfigError, InputError
+
 #: The fills, by the name build-dataset and the manifest use.
 DEPTH_FILLS = ("none", "ipbasic", "guided")
 
@@ -68,7 +70,7 @@ class GuidedParams:
 def fill_params(method: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """The full parameter set of ``method`` (defaults, updated by ``overrides``), as JSON for the manifest."""
     if method not in DEPTH_FILLS:
-        raise ValueError(f"depth fill must be one of {list(DEPTH_FILLS)}, got {method!r}")
+        raise ConfigError(f"depth fill must be one of {list(DEPTH_FILLS)}, got {method!r}")
     if method == "none":
         return {}
     cls = IpBasicParams if method == "ipbasic" else GuidedParams
@@ -98,7 +100,7 @@ def fill_depth(
     """
     depth_mm = np.asarray(depth_mm)
     if depth_mm.ndim != 2 or depth_mm.dtype != np.uint16:
-        raise ValueError(f"depth_mm must be (H, W) uint16, got {depth_mm.dtype} {depth_mm.shape}")
+        raise InputError("depth_mm", f"depth_mm must be (H, W) uint16, got {depth_mm.dtype} {depth_mm.shape}")
     if method == "none":
         return depth_mm
     p = fill_params(method, params)
@@ -132,7 +134,7 @@ def _ipbasic(
         keep = inv > 0.5
         inv[keep] = cv2.GaussianBlur(inv, (5, 5), 0)[keep]
     else:
-        raise ValueError(f"ipbasic blur must be 'bilateral' or 'gaussian', got {blur!r}")
+        raise ConfigError(f"ipbasic blur must be 'bilateral' or 'gaussian', got {blur!r}")
     return np.where(inv > 0.5, max_mm - inv, 0.0).astype(np.float32)
 
 

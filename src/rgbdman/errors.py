@@ -1,12 +1,15 @@
-"""rgbdman's errors: one base, three kinds.
+"""rgbdman's errors: one base, four kinds.
 
 Every error rgbdman raises on purpose is an :class:`RgbdmanError`, so a caller (the CLI, the
 HTTP service, a user's script) tells "bad input or settings, said clearly" from a bug with one
-``except``. Each kind is also a ``ValueError``, as it was before the base existed.
+``except``. The base is not a ``ValueError``: a ``ValueError`` out of rgbdman is a bug (or a
+library's complaint rgbdman did not expect), and is not answered as bad input. Only
+``rgbdman.cli.main`` (exit status 2) and the HTTP service (4xx) turn them into answers.
 
 * :class:`DataError`: a file or folder is bad; names it and the problem.
-* :class:`InputError`: an in-memory input of the Predictor is bad; names the argument.
+* :class:`InputError`: an in-memory input (an array, a camera, a transform) is bad; names the argument.
 * :class:`ConfigError`: a setting is unknown or out of range; names it (and the closest valid one).
+* :class:`CalibrationError`: calibration cannot be done with this input (too few usable pairs, ...).
 
 Example:
     >>> try:
@@ -22,7 +25,7 @@ import os
 from pathlib import Path
 
 
-class RgbdmanError(ValueError):
+class RgbdmanError(Exception):
     """Base of every error rgbdman raises on purpose (bad input or settings, not a bug)."""
 
 
@@ -54,3 +57,7 @@ class InputError(RgbdmanError):
 
 class ConfigError(RgbdmanError):
     """A setting that does not exist or cannot be used; the message names it."""
+
+
+class CalibrationError(RgbdmanError):
+    """Calibration cannot be done with this input (too few usable pairs, degenerate poses, ...)."""

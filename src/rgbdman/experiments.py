@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman.config import PRESETS, TrainConfig, write_config_yaml
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.results import RunRecord, append_result, read_results, run_dir_of
 from rgbdman.training import train
@@ -60,13 +60,13 @@ def run_experiment(
 
     Raises:
         DataError: ``exp_dir`` holds an experiment of other settings.
-        ValueError: unknown modality or preset, or a bad override.
+        ConfigError: unknown variant or preset, or a bad override.
     """
     modalities = _with_late_sources(modalities)
     for m in modalities:
         variant(m)
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        raise ConfigError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     overrides = dict(overrides or {})
     base = PRESETS[preset].replace(**overrides)
     exp = Path(exp_dir)

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.errors import DataError as DataError  # re-exported: its home before rgbdman.errors
+from rgbdman.errors import InputError
 
 #: A file-system path as the public functions take it.
 PathLike = str | os.PathLike[str]
@@ -295,7 +296,7 @@ def write_png(path: str | os.PathLike[str], img: NDArray[Any], *, compression: i
     elif img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     elif img.ndim != 2:
-        raise ValueError(f"cannot write an image of shape {img.shape} as PNG")
+        raise InputError("img", f"cannot write an image of shape {img.shape} as PNG")
     ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, compression])
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.errors import ConfigError, InputError
 from rgbdman.matching import iou_xyxy
 
 #: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
@@ -55,16 +56,16 @@ class LateFusionParams:
 
     def __post_init__(self) -> None:
         if len(self.weights) != 2 or min(self.weights) <= 0:
-            raise ValueError(f"weights must be two positive numbers, got {self.weights}")
+            raise ConfigError(f"weights must be two positive numbers, got {self.weights}")
         if not 0.0 < self.iou_threshold < 1.0:
-            raise ValueError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
+            raise ConfigError(f"iou_threshold must be in (0, 1), got {self.iou_threshold}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "weights": list(self.weights)}
 
     @classmethod
     def from_dict(cls, data: Any) -> LateFusionParams:
-        """The inverse of :meth:`to_dict` (``late_fusion.json``'s ``params``); KeyError, TypeError or ValueError
+        """The inverse of :meth:`to_dict` (``late_fusion.json``'s ``params``); KeyError, TypeError or ConfigError
         when ``data`` is not one.
 
         >>> LateFusionParams.from_dict(LateFusionParams(weights=(2.0, 1.0)).to_dict()).weights
@@ -101,8 +102,8 @@ def weighted_boxes_fusion(
     """
     w = np.asarray(params.weights, dtype=np.float64)
     if not len(boxes) == len(scores) == len(labels) == len(w):
-        raise ValueError(
-            f"need boxes, scores and labels of {len(w)} models, got {len(boxes)}, {len(scores)}, {len(labels)}"
+        raise InputError(
+            None, f"need boxes, scores and labels of {len(w)} models, got {len(boxes)}, {len(scores)}, {len(labels)}"
         )
     rows = []  # label, weighted score, x1, y1, x2, y2
     for m, (b, s, lab) in enumerate(zip(boxes, scores, labels, strict=True)):

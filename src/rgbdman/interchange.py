@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.dataset import DatasetManifest
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json, read_png_unchanged, write_png
 from rgbdman.loader import class_names, coco_to_xyxy, label_map
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
@@ -77,10 +77,10 @@ def export_dataset(dataset_dir: PathLike, out_dir: PathLike, *, fmt: str, modali
 
     Raises:
         DataError: ``out_dir`` exists, or a dataset file is damaged (named).
-        ValueError: unknown format or modality.
+        ConfigError: unknown format or modality.
     """
     if fmt not in FORMATS:
-        raise ValueError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
+        raise ConfigError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
     check_modality(modality)
     root, out = Path(dataset_dir), Path(out_dir)
     if out.exists():
@@ -199,7 +199,7 @@ def evaluate_predictions(
     root = Path(dataset_dir)
     manifest = DatasetManifest.load(root)
     if split not in manifest.splits:
-        raise ValueError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
+        raise ConfigError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
     coco = read_json(root / manifest.splits[split].annotations)
     labels = label_map(manifest)
     ids = sorted(int(im["id"]) for im in coco["images"])

@@ -49,7 +49,7 @@ from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
 from rgbdman.dataset import DatasetManifest
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, read_json, read_png_unchanged
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
 
@@ -166,7 +166,7 @@ def augment_sample(
     """
     ref = rgb if rgb is not None else depth
     if ref is None:
-        raise ValueError("augment_sample needs rgb or depth")
+        raise InputError(None, "augment_sample needs rgb or depth")
     h, w = ref.shape[-2:]
     bb = tv_tensors.BoundingBoxes(boxes.reshape(-1, 4), format="XYXY", canvas_size=(h, w))
     identity_affine = draw.scale == 1.0 and draw.translate_px == (0, 0)
@@ -226,7 +226,7 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         self.root = Path(root)
         self.manifest = DatasetManifest.load(self.root)
         if split not in self.manifest.splits:
-            raise ValueError(f"split must be one of {sorted(self.manifest.splits)}, got {split!r}")
+            raise ConfigError(f"split must be one of {sorted(self.manifest.splits)}, got {split!r}")
         self.modality = modality
         self.channels = MODALITY_CHANNELS[modality]
         ann_path = self.root / self.manifest.splits[split].annotations

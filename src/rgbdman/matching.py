@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rgbdman.errors import InputError
+
 FloatArray = NDArray[np.float64]
 
 #: a detection is a true positive at IoU >= this (the paper's mAP@0.5 and Mean Precision)
@@ -24,7 +26,7 @@ def _boxes(x: ArrayLike, name: str) -> FloatArray:
     if b.size == 0:
         return b.reshape(0, 4)
     if b.ndim != 2 or b.shape[1] != 4:
-        raise ValueError(f"{name} must be [N, 4] boxes, got shape {b.shape}")
+        raise InputError(None, f"{name} must be [N, 4] boxes, got shape {b.shape}")
     return b
 
 
@@ -77,7 +79,7 @@ def greedy_match(ious: ArrayLike, *, iou_threshold: float = IOU_THRESHOLD) -> ND
     """
     m = np.asarray(ious, dtype=np.float64)
     if m.ndim != 2:
-        raise ValueError(f"ious must be [D, G], got shape {m.shape}")
+        raise InputError(None, f"ious must be [D, G], got shape {m.shape}")
     tp = np.zeros(m.shape[0], dtype=bool)
     if not m.size:
         return tp

@@ -47,7 +47,7 @@ from rgbdman.backbones import (
     expand_first_conv_weight,
     pretrained_weights_path,
 )
-from rgbdman.errors import ConfigError
+from rgbdman.errors import ConfigError, InputError
 from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
 BACKBONES = ("resnet50", "resnet18", "mobilenet_v3_large", *EFFICIENTNET_LITE_NAMES)
@@ -193,12 +193,12 @@ def _check_channels_and_classes(
     check_modality(modality)
     channels = len(MODALITY_CHANNELS[modality])
     if len(image_mean) != channels or len(image_std) != channels:
-        raise ValueError(
+        raise ConfigError(
             f"{modality} has {channels} channels but image_mean/image_std have "
             f"{len(image_mean)}/{len(image_std)} values"
         )
     if num_classes < 1:
-        raise ValueError(f"num_classes must be >= 1, got {num_classes}")
+        raise ConfigError(f"num_classes must be >= 1, got {num_classes}")
     return channels
 
 
@@ -355,7 +355,7 @@ def seeded_init(model: FasterRCNN, seed: int, modality: str) -> None:
     same weights with and without it). Norm layers get weight 1, bias 0 and fresh running statistics.
 
     Raises:
-        ValueError: a module with parameters that no rule covers (a new layer type).
+        NotImplementedError: a module with parameters that no rule covers (a new layer type).
     """
     input_convs = _input_convs(model, modality)
     for raw_name, m in model.named_modules():
@@ -392,7 +392,7 @@ def seeded_init(model: FasterRCNN, seed: int, modality: str) -> None:
                 bound = 1 / math.sqrt(m.weight.shape[1])
                 nn.init.uniform_(m.bias, -bound, bound, generator=g)
         else:
-            raise ValueError(f"seeded_init has no rule for {raw_name} ({type(m).__name__})")
+            raise NotImplementedError(f"seeded_init has no rule for {raw_name} ({type(m).__name__})")
 
 
 class _Checkpointed(nn.Module):
@@ -415,7 +415,7 @@ def first_conv(model: nn.Module) -> nn.Conv2d:
     for m in model.modules():
         if isinstance(m, nn.Conv2d):
             return m
-    raise ValueError("model has no convolution")
+    raise InputError('model', "model has no convolution")
 
 
 def _set_in_channels(body: nn.Module, channels: int) -> None:

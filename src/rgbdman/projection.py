@@ -30,6 +30,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.errors import InputError
+
 CameraModelName = Literal["pinhole", "fisheye"]
 CAMERA_MODELS: tuple[str, ...] = ("pinhole", "fisheye")
 _PINHOLE_DIST_LENGTHS = (0, 4, 5, 8)
@@ -65,21 +67,24 @@ class Camera:
 
     def __post_init__(self) -> None:
         if self.model not in CAMERA_MODELS:
-            raise ValueError(f"camera model must be one of {CAMERA_MODELS}, got {self.model!r}")
+            raise InputError("camera", f"camera model must be one of {CAMERA_MODELS}, got {self.model!r}")
         if int(self.width_px) <= 0 or int(self.height_px) <= 0:
-            raise ValueError(f"image size must be positive, got {self.width_px}x{self.height_px}")
+            raise InputError("camera", f"image size must be positive, got {self.width_px}x{self.height_px}")
         K = np.asarray(self.K_px, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-            raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
+            raise InputError("camera", f"K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
-            raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}")
+            raise InputError(
+                "camera", f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; got {K.tolist()}"
+            )
         dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
         if not np.all(np.isfinite(dist)):
-            raise ValueError("distortion coefficients must be finite")
+            raise InputError("camera", "distortion coefficients must be finite")
         allowed = _PINHOLE_DIST_LENGTHS if self.model == "pinhole" else (0, 4)
         if dist.size not in allowed:
-            raise ValueError(
-                f"a {self.model} camera takes {' or '.join(map(str, allowed))} distortion coefficients, got {dist.size}"
+            raise InputError(
+                "camera",
+                f"a {self.model} camera takes {' or '.join(map(str, allowed))} distortion values, got {dist.size}",
             )
         object.__setattr__(self, "K_px", K)
         object.__setattr__(self, "dist", dist)
@@ -124,7 +129,7 @@ def check_rigid(T_in: NDArray[np.floating], *, name: str = "T", tol: float = 1e-
     """Return ``T`` as float64 ``(4, 4)`` after checking that it is a rigid transform.
 
     Raises:
-        ValueError: when ``T`` is not 4x4, not finite, its rotation is not
+        InputError: when ``T`` is not 4x4, not finite, its rotation is not
             orthonormal with determinant +1 (within ``tol``), or its last row is
             not ``[0, 0, 0, 1]``.
 
@@ -134,21 +139,21 @@ def check_rigid(T_in: NDArray[np.floating], *, name: str = "T", tol: float = 1e-
         >>> check_rigid(np.diag([2.0, 2.0, 2.0, 1.0]))
         Traceback (most recent call last):
         ...
-        ValueError: T is not a rigid transform: R^T R differs from I by 3 (tolerance 0.0001)
+        rgbdman.errors.InputError: T is not a rigid transform: R^T R differs from I by 3 (tolerance 0.0001)
     """
     T: NDArray[np.float64] = np.asarray(T_in, dtype=np.float64)
     if T.shape != (4, 4):
-        raise ValueError(f"{name} must be 4x4, got shape {T.shape}")
+        raise InputError("T", f"{name} must be 4x4, got shape {T.shape}")
     if not np.all(np.isfinite(T)):
-        raise ValueError(f"{name} has non-finite entries")
+        raise InputError("T", f"{name} has non-finite entries")
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
-        raise ValueError(f"{name} is not a rigid transform: last row is {T[3].tolist()}, not [0, 0, 0, 1]")
+        raise InputError("T", f"{name} is not a rigid transform: last row is {T[3].tolist()}, not [0, 0, 0, 1]")
     R = T[:3, :3]
     err = float(np.max(np.abs(R.T @ R - np.eye(3))))
     if err > tol:
-        raise ValueError(f"{name} is not a rigid transform: R^T R differs from I by {err:.3g} (tolerance {tol})")
+        raise InputError("T", f"{name} is not a rigid transform: R^T R differs from I by {err:.3g} (tolerance {tol})")
     if np.linalg.det(R) < 0:
-        raise ValueError(f"{name} is not a rigid transform: its rotation is a reflection (det < 0)")
+        raise InputError("T", f"{name} is not a rigid transform: its rotation is a reflection (det < 0)")
     return T
 
 
@@ -293,7 +298,7 @@ def _transform_columns(
     """``T @ p`` for ``(N, 3)`` float32 points, as three contiguous float32 columns."""
     T = np.asarray(T_b_from_a, dtype=np.float32)
     if T.shape != (4, 4):
-        raise ValueError(f"transform must be 4x4, got shape {T.shape}")
+        raise InputError("T", f"transform must be 4x4, got shape {T.shape}")
     cols = (points[:, 0], points[:, 1], points[:, 2])
     out = []
     tmp = np.empty(points.shape[0], dtype=np.float32)
@@ -401,7 +406,7 @@ def points_from_depth_map(
     """
     depth_m = np.asarray(depth_m)
     if depth_m.shape != (camera.height_px, camera.width_px):
-        raise ValueError(f"depth map is {depth_m.shape[::-1]} (w, h) but the camera is {camera.size}")
+        raise InputError("depth_m", f"depth map is {depth_m.shape[::-1]} (w, h) but the camera is {camera.size}")
     valid = np.isfinite(depth_m) & (depth_m > 0)
     idx = np.argwhere(valid)
     z = depth_m[valid].astype(np.float32)
@@ -409,7 +414,7 @@ def points_from_depth_map(
         xy = undistort_pixels(camera, idx[:, ::-1].astype(np.float64)).astype(np.float32)
     else:
         if rays.shape != (camera.height_px, camera.width_px, 2):
-            raise ValueError(f"rays must be {(camera.height_px, camera.width_px, 2)}, got {rays.shape}")
+            raise InputError("rays", f"rays must be {(camera.height_px, camera.width_px, 2)}, got {rays.shape}")
         xy = rays[valid]
     points = np.stack([xy[:, 0] * z, xy[:, 1] * z, z], axis=1).astype(np.float32)
     return points, idx
@@ -418,7 +423,7 @@ def points_from_depth_map(
 def _check_points(points: FloatArray) -> NDArray[np.float32]:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be (N, 3), got shape {points.shape}")
+        raise InputError("points", f"points must be (N, 3), got shape {points.shape}")
     return points.astype(np.float32, copy=False)
 
 

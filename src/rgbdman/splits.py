@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 
 SPLITS = ("train", "val", "test")
 #: The paper's 226 / 45 / 30 of 301 images.
@@ -70,12 +70,12 @@ class SplitSpec:
         try:
             values = [float(p) for p in parts]
         except ValueError:
-            raise ValueError(f"--split must be 3 numbers separated by commas, got {text!r}") from None
+            raise ConfigError(f"--split must be 3 numbers separated by commas, got {text!r}") from None
         if len(values) != 3 or any(not np.isfinite(v) or v < 0 for v in values):
-            raise ValueError(f"--split must be 3 non-negative numbers (train,val,test), got {text!r}")
+            raise ConfigError(f"--split must be 3 non-negative numbers (train,val,test), got {text!r}")
         counts = all(re.fullmatch(r"\d+", p) for p in parts) and sum(values) > 1
         if not counts and not np.isclose(sum(values), 1.0):
-            raise ValueError(f"--split fractions must sum to 1 (or give 3 whole image counts), got {text!r}")
+            raise ConfigError(f"--split fractions must sum to 1 (or give 3 whole image counts), got {text!r}")
         return cls(sizes=(values[0], values[1], values[2]), counts=counts, **kw)
 
     def to_json(self) -> dict[str, Any]:
@@ -96,11 +96,11 @@ def split_sizes(n: int, fractions: Sequence[float] = DEFAULT_SPLIT_FRACTIONS) ->
         (226, 45, 30)
     """
     if len(fractions) != 3 or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
-        raise ValueError(f"split fractions must be 3 non-negative numbers summing to 1, got {fractions}")
+        raise ConfigError(f"split fractions must be 3 non-negative numbers summing to 1, got {fractions}")
     n_val = round(n * fractions[1])
     n_test = round(n * fractions[2])
     if n_val + n_test > n:
-        raise ValueError(f"{n} images cannot be split as {fractions}")
+        raise ConfigError(f"{n} images cannot be split as {fractions}")
     return n - n_val - n_test, n_val, n_test
 
 
@@ -110,7 +110,7 @@ def target_sizes(n: int, spec: SplitSpec) -> tuple[int, int, int]:
         return split_sizes(n, spec.sizes)
     sizes = tuple(int(v) for v in spec.sizes)
     if sum(sizes) != n:
-        raise ValueError(f"--split counts {list(sizes)} add up to {sum(sizes)}, but the capture has {n} images")
+        raise ConfigError(f"--split counts {list(sizes)} add up to {sum(sizes)}, but the capture has {n} images")
     return sizes[0], sizes[1], sizes[2]
 
 
@@ -277,7 +277,7 @@ def make_split(
         groups = group_of_images(images, spec.by, source=source)
         try:
             splits = group_split(groups, target_sizes(len(stems), spec), spec.seed)
-        except ValueError as e:
+        except ConfigError as e:
             raise DataError(source, str(e)) from None
         record = {
             "method": "group",
@@ -289,7 +289,7 @@ def make_split(
     else:
         try:
             splits = _random_split(stems, target_sizes(len(stems), spec), spec.seed)
-        except ValueError as e:
+        except ConfigError as e:
             raise DataError(source, str(e)) from None
         record = {"method": "random", "seed": spec.seed, "requested": list(target_sizes(len(stems), spec))}
     record["images"] = {s: len(splits[s]) for s in SPLITS}

@@ -67,7 +67,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.dataset import DatasetManifest
-from rgbdman.errors import ConfigError, DataError
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.matching import greedy_match, iou_xywh
 from rgbdman.results import RunRecord, read_results
@@ -126,7 +126,7 @@ def read_ground_truth(dataset_dir: PathLike, split: str = "test") -> GroundTruth
     root = Path(dataset_dir)
     manifest = DatasetManifest.load(root)
     if split not in manifest.splits:
-        raise ValueError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
+        raise ConfigError(f"split must be one of {sorted(manifest.splits)}, got {split!r}")
     coco = read_json(root / manifest.splits[split].annotations)
     return ground_truth_from_coco(coco)
 
@@ -154,14 +154,14 @@ def match_run(gt: GroundTruth, predictions: Sequence[dict[str, Any]], *, score_t
     """Match a run's detections (COCO results: image_id, category_id, bbox xywh, score) to ``gt`` once.
 
     Raises:
-        ValueError: a detection of an image that is not in ``gt``.
+        InputError: a detection of an image that is not in ``gt``.
     """
     index = {image_id: i for i, image_id in enumerate(gt.image_ids)}
     dets: dict[tuple[int, int], list[tuple[float, list[float]]]] = {}
     for p in predictions:
         image_id = int(p["image_id"])
         if image_id not in index:
-            raise ValueError(f"a detection of image {image_id}, which is not in the split's annotations")
+            raise InputError("predictions", f"a detection of image {image_id}, which is not in the split's annotations")
         dets.setdefault((index[image_id], int(p["category_id"])), []).append(
             (float(p["score"]), [float(v) for v in p["bbox"]])
         )
@@ -239,7 +239,7 @@ def _weights(table: MatchTable, weights: FloatArray | None) -> FloatArray:
     w = np.asarray(weights, dtype=np.float64)
     w = w[None] if w.ndim == 1 else w
     if w.ndim != 2 or w.shape[1] != table.n_images:
-        raise ValueError(f"weights must have one value per image ({table.n_images}), got shape {w.shape}")
+        raise InputError("weights", f"weights must have one value per image ({table.n_images}), got shape {w.shape}")
     return w
 
 
@@ -394,9 +394,9 @@ def draw_image_weights(n_images: int, samples: int, rng_seed: int) -> FloatArray
         ((2, 5), [5.0, 5.0])
     """
     if samples < 2:
-        raise ValueError(f"samples must be >= 2, got {samples}")
+        raise ConfigError(f"samples must be >= 2, got {samples}")
     if n_images < 1:
-        raise ValueError(f"need at least one test image, got {n_images}")
+        raise ConfigError(f"need at least one test image, got {n_images}")
     rng = np.random.default_rng(rng_seed)
     draws = rng.integers(0, n_images, (samples, n_images))
     offsets = (np.arange(samples) * n_images)[:, None]
@@ -485,9 +485,11 @@ def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> 
     reps = np.asarray(replicate_diffs, dtype=np.float64)
     n_seeds = len(d)
     if n_seeds < 1 or reps.ndim != 2 or reps.shape[1] != n_seeds or reps.shape[0] < 2:
-        raise ValueError(f"need diffs [S >= 1] and replicate_diffs [B >= 2, S], got {d.shape} and {reps.shape}")
+        raise InputError(
+            "diffs", f"need diffs [S >= 1] and replicate_diffs [B >= 2, S], got {d.shape} and {reps.shape}"
+        )
     if not (np.isfinite(d).all() and np.isfinite(reps).all()):
-        raise ValueError("the differences must be finite")
+        raise InputError("diffs", "the differences must be finite")
     diff = float(d.mean())
     tiny = (1e-12 * max(1.0, abs(diff))) ** 2  # rounding, not noise
     image_var = float(reps.mean(axis=1).var(ddof=1))
@@ -537,9 +539,9 @@ def paired_interval(
         the interval and the replicates ``[samples, S]``, ``metric(a[k], w_r) - metric(b[k], w_r)``.
     """
     if len(a) != len(b) or not a:
-        raise ValueError(f"need the same number (>= 1) of runs of a and b, got {len(a)} and {len(b)}")
+        raise InputError("a", f"need the same number (>= 1) of runs of a and b, got {len(a)} and {len(b)}")
     if any(t.image_ids != a[0].image_ids for t in (*a, *b)):
-        raise ValueError("the runs were tested on different images")
+        raise InputError("b", "the runs were tested on different images")
     fn = METRIC_FUNCTIONS[metric]
     n = a[0].n_images
     diffs = [fn(x) - fn(y) for x, y in zip(a, b, strict=True)]
@@ -573,7 +575,7 @@ def paired_t(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
 
     x, y = np.asarray(a, float), np.asarray(b, float)
     if x.shape != y.shape:
-        raise ValueError(f"paired samples must have the same length, got {len(x)} and {len(y)}")
+        raise InputError("b", f"paired samples must have the same length, got {len(x)} and {len(y)}")
     d = x - y
     out: dict[str, float | None] = {"diff": float(d.mean()) if len(d) else math.nan, "df": float(len(d) - 1)}
     sd = float(d.std(ddof=1)) if len(d) > 1 else 0.0
@@ -826,12 +828,12 @@ def compare_experiments(
 
     Raises:
         DataError: an experiment has no finished runs of the modality.
-        ValueError: one label names two different variants.
+        ConfigError: one label names two different variants.
     """
     specs: dict[str, VariantSpec] = {}
     for spec in (s for pair in pairs for s in pair):
         if specs.setdefault(spec.label, spec) != spec:
-            raise ValueError(f"the label {spec.label!r} names two variants: {specs[spec.label]} and {spec}")
+            raise ConfigError(f"the label {spec.label!r} names two variants: {specs[spec.label]} and {spec}")
     records: list[RunRecord] = []
     for spec in specs.values():
         rs = [r for r in read_results(spec.exp_dir) if r.variant == spec.modality]

@@ -41,7 +41,7 @@ import trimesh
 from numpy.typing import NDArray
 from shapely.geometry import Point, Polygon
 
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike
 from rgbdman.twin.meshes import UNITS_M, read_mesh, read_texture, simplify, stable_rotations, triplanar_uv
 from rgbdman.twin.rig import rot_xyz
@@ -162,7 +162,7 @@ class PartSet:
         for p in (*self.parts, *self.distractors):
             if p.name == name:
                 return p
-        raise ValueError(f"unknown part {name!r}; the parts are {list(self.names)}")
+        raise ConfigError(f"unknown part {name!r}; the parts are {list(self.names)}")
 
 
 # ---------------------------------------------------------------- shapes
@@ -509,6 +509,6 @@ def part_mesh(name: str) -> trimesh.Trimesh:
     """The mesh of a built-in part, metres, in its own frame (see the module docstring).
 
     Raises:
-        ValueError: ``name`` is not one of :data:`PART_NAMES`.
+        ConfigError: ``name`` is not one of :data:`PART_NAMES`.
     """
     return builtin_parts().spec(name).mesh

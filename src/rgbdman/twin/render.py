@@ -33,6 +33,7 @@ import numpy as np
 import trimesh
 from numpy.typing import NDArray
 
+from rgbdman.errors import ConfigError
 from rgbdman.projection import Camera, pixel_rays
 from rgbdman.twin.parts import Material
 from rgbdman.twin.rig import quat_xyzw
@@ -300,7 +301,7 @@ class MitsubaRenderer:
         if "DRJIT_LIBLLVM_PATH" not in os.environ:
             lib = _find_libllvm()
             if lib is None:
-                raise ValueError(
+                raise ConfigError(
                     "renderer 'mitsuba' needs a system libLLVM >= 16 (Debian: apt-get install libllvm19) "
                     "or DRJIT_LIBLLVM_PATH"
                 )
@@ -309,7 +310,7 @@ class MitsubaRenderer:
             import drjit
             import mitsuba
         except ImportError:
-            raise ValueError("renderer 'mitsuba' needs the mitsuba package: pip install 'rgbdman[mitsuba]'") from None
+            raise ConfigError("renderer 'mitsuba' needs the mitsuba package: pip install 'rgbdman[mitsuba]'") from None
         mitsuba.set_variant("llvm_ad_rgb")
         self._mi, self._dr = mitsuba, drjit
         self.spp = spp
@@ -465,9 +466,9 @@ RENDERERS: dict[str, Callable[[], Renderer]] = {"tiny": TinyRenderer, "mitsuba":
 
 
 def check_renderer(name: str) -> None:
-    """Raise ``ValueError`` unless ``name`` names a renderer."""
+    """Raise :class:`~rgbdman.errors.ConfigError` unless ``name`` names a renderer."""
     if name not in RENDERERS:
-        raise ValueError(f"unknown renderer {name!r}; choose one of {sorted(RENDERERS)}")
+        raise ConfigError(f"unknown renderer {name!r}; choose one of {sorted(RENDERERS)}")
 
 
 def make_renderer(name: str) -> Renderer:

@@ -73,7 +73,7 @@ def default_rig(size: str = "cpu") -> Rig:
     0.62 m above the table, and a RealSense D435-like depth sensor (its 480x270 mode, 87 deg)
     12 cm beside it."""
     if size not in SIZES:
-        raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
+        raise ConfigError(f"size must be one of {sorted(SIZES)}, got {size!r}")
     w, h = SIZES[size]
     s = w / 1920
     K = np.array([[2050.0 * s, 0.0, (963.2 + 0.5) * s - 0.5], [0.0, 2050.0 * s, (603.1 + 0.5) * s - 0.5], [0, 0, 1]])

@@ -755,15 +755,15 @@ def synthesize(
             primitive distractors a scene (default 4 with ``randomize``, else 0).
 
     Raises:
-        ValueError: bad arguments (no scenes, unknown renderer or size).
+        ConfigError: bad arguments (no scenes, unknown renderer or size).
         DataError: ``out_dir`` cannot be written, or holds a twin of other settings; a bad parts,
             calibration or texture file (naming it and the field).
         ConfigError: options that do not fit together.
     """
     if scenes < 1:
-        raise ValueError(f"--scenes must be at least 1, got {scenes}")
+        raise ConfigError(f"--scenes must be at least 1, got {scenes}")
     if calibration_pairs < 0:
-        raise ValueError(f"--calibration-pairs must be >= 0, got {calibration_pairs}")
+        raise ConfigError(f"--calibration-pairs must be >= 0, got {calibration_pairs}")
     check_renderer(renderer)
     custom_rig = (
         rig is not None
