@@ -415,7 +415,7 @@ def first_conv(model: nn.Module) -> nn.Conv2d:
     for m in model.modules():
         if isinstance(m, nn.Conv2d):
             return m
-    raise InputError('model', "model has no convolution")
+    raise InputError("model", "model has no convolution")
 
 
 def _set_in_channels(body: nn.Module, channels: int) -> None:
