@@ -67,6 +67,9 @@ on the idle machine with both modalities and ``--latency-images N``: it reuses t
 and times the ones without a latency (``_yolo-latency``) and ours.
 Timings (budget use and latency) need an otherwise idle machine: next to a busy process, threads
 wait on each other and the same step or image takes several times as long.
+
+Deployment runtimes (ONNX Runtime, OpenVINO fp32 / int8) of both models, timed interleaved at 1, 2 and
+all threads with the end-to-end Predictor: ``bench_runtimes.py`` (it takes a YOLO run of this script).
 """
 
 from __future__ import annotations

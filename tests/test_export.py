@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from rgbdman.dataset import MODALITY_CHANNELS
 from rgbdman.deploy.export import compare_backends, export_model
 from rgbdman.deploy.predictor import onnx_backend
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
+from rgbdman.modality import MODALITY_CHANNELS
 from rgbdman.model import build_model
 
 

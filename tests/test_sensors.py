@@ -13,7 +13,8 @@ import pytest
 from rgbdman.capture import read_cloud
 from rgbdman.cli import main
 from rgbdman.deploy.sensors import capture_pairs, file_clouds, file_images, next_index
-from rgbdman.files import DataError, read_rgb
+from rgbdman.errors import DataError
+from rgbdman.files import read_rgb
 
 
 def test_file_sources_write_a_capture_and_continue_numbering(tiny_capture: Path, tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ from rgbdman import cli
 from rgbdman.deploy.detect import detections_schema
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.deploy.service import MAX_DETAIL_CHARS, create_app, exposure_warning, load_token
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 
 pytestmark = pytest.mark.slow
 LIMIT = 4 * 1024 * 1024

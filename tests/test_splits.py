@@ -10,7 +10,7 @@ import pytest
 
 from rgbdman.cli import main
 from rgbdman.dataset import build_dataset
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 from rgbdman.splits import SplitSpec, dhash, group_split, near_duplicates
 
 

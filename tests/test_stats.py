@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from rgbdman.evaluation import detection_metrics
+from rgbdman.results import RunRecord
 from rgbdman.stats import (
     GroundTruth,
     compare,
@@ -231,13 +232,13 @@ def test_paired_t_test_known_answers() -> None:
     assert paired_t([0.5], [0.4])["p"] is None and paired_t([0.5, 0.6], [0.4, 0.5])["t"] is None
 
 
-def _records(tmp_path, values: dict[str, list[float]]) -> list[dict[str, Any]]:
+def _records(tmp_path, values: dict[str, list[float]]) -> list[RunRecord]:
     recs = []
     for m, vs in values.items():
         for seed, v in enumerate(vs):
             run = tmp_path / f"{m}_s{seed}"
             run.mkdir()
-            recs.append({"modality": m, "seed": seed, "map_50": v, "mean_precision": v / 2, "run_dir": str(run)})
+            recs.append(RunRecord(m, seed, v, v / 2, run_dir=str(run)))
     return recs
 
 

@@ -17,11 +17,11 @@ import pytest
 import torch
 from tiny_capture import write_tiny_capture
 
+from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
-from rgbdman.files import DataError
+from rgbdman.errors import DataError
 from rgbdman.loader import FusedDetectionDataset
 from rgbdman.training import (
-    PRESETS,
     TrainingInterrupted,
     evaluate_run,
     load_checkpoint,

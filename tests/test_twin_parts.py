@@ -16,8 +16,8 @@ import trimesh
 
 from rgbdman.capture import load_calibration
 from rgbdman.cli import main
-from rgbdman.errors import ConfigError
-from rgbdman.files import DataError, read_json, read_png_unchanged
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import read_json, read_png_unchanged
 from rgbdman.twin.meshes import stable_rotations
 from rgbdman.twin.parts import BUILTIN_PARTS_FILE, PART_NAMES, builtin_parts, load_parts
 from rgbdman.twin.synth import synthesize

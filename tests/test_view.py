@@ -269,6 +269,13 @@ class _FixedPredictor:
     classes: tuple[str, ...] = ("hex_nut", "small_gear")
     modality: str = "rgbd"
     score_threshold: float = 0.5
+    runtime: str | None = None
+
+    def prepare(self, rgb: np.ndarray, *, cloud: np.ndarray | None = None, depth: np.ndarray | None = None) -> tuple:
+        return rgb, None  # what rgbdman detect's reader thread hands to detect_input
+
+    def detect_input(self, image: np.ndarray, depth_m: np.ndarray | None) -> list:
+        return self.predict(image)
 
     def predict(self, rgb: np.ndarray, *, cloud: np.ndarray | None = None, depth: np.ndarray | None = None) -> list:
         x, y = (29.5 - TINY_K[0, 2]) / TINY_K[0, 0] * 0.8, (19.5 - TINY_K[1, 2]) / TINY_K[1, 1] * 0.8
@@ -349,7 +356,7 @@ def _components(rows: Rows, entity: str) -> dict[str, list[tuple[int | None, Any
 
 @pytest.mark.slow
 def test_pick_eval_rerun_records_each_attempt(tmp_path: Path) -> None:
-    from rgbdman.picking import pick_eval
+    from rgbdman.picking.run import pick_eval
     from rgbdman.twin.synth import synthesize
 
     cap = synthesize(tmp_path / "capture", scenes=1, seed=5, calibration_pairs=0, workers=2, progress=False)

@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 
 from rgbdman.capture import load_calibration, read_cloud
+from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.files import read_png_unchanged
 from rgbdman.projection import pixel_rays
-from rgbdman.training import PRESETS, train
+from rgbdman.training import train
 from rgbdman.twin.synth import synthesize
 
 #: a tiny over-fit: a few twin scenes, a small input, a pretrained backbone, many epochs. On the 2-core CI

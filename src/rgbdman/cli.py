@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman import __version__
-from rgbdman.errors import ConfigError, DataError, RgbdmanError
+from rgbdman.errors import CalibrationError, ConfigError, RgbdmanError
 from rgbdman.files import atomic_write_json, read_json
 
 Handler = Callable[[argparse.Namespace], int]
@@ -31,7 +31,7 @@ def _build_dataset(args: argparse.Namespace) -> int:
         return 2
     try:
         spec = SplitSpec.parse(args.split or "0.75,0.15,0.10", by=args.split_by, file=args.split_file, seed=args.seed)
-    except ValueError as e:
+    except ConfigError as e:
         print(f"rgbdman build-dataset: error: {e}", file=sys.stderr)
         return 2
     path = Path(args.out) / MANIFEST_NAME
@@ -75,23 +75,17 @@ def _synth(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    try:
-        out = synthesize(
-            args.out,
-            scenes=args.scenes,
-            seed=args.seed,
-            renderer=args.renderer,
-            size=args.size,
-            calibration_pairs=args.calibration_pairs,
-            workers=args.workers,
-            progress=not args.quiet,
-            **_synth_cell_options(args),
-        )
-    except ValueError as e:
-        if isinstance(e, RgbdmanError):
-            raise
-        print(f"rgbdman synth: error: {e}", file=sys.stderr)
-        return 2
+    out = synthesize(
+        args.out,
+        scenes=args.scenes,
+        seed=args.seed,
+        renderer=args.renderer,
+        size=args.size,
+        calibration_pairs=args.calibration_pairs,
+        workers=args.workers,
+        progress=not args.quiet,
+        **_synth_cell_options(args),
+    )
     print(f"capture: {out} ({args.scenes} scenes; checkerboard pairs in {out / 'calibration'})")
     if args.rig is not None:
         print(
@@ -211,7 +205,7 @@ def _add_synth_cell_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from rgbdman.calibration import CalibrationError, calibrate, load_intrinsics, resolve_board
+    from rgbdman.calibration import calibrate, load_intrinsics, resolve_board
     from rgbdman.calibration_report import summary_lines, write_outputs
 
     calib_dir = Path(args.calib_dir)
@@ -229,9 +223,7 @@ def _calibrate(args: argparse.Namespace) -> int:
             plane_threshold_m=args.plane_threshold_m,
             roi=_cloud_roi(args.cloud_roi),
         )
-    except (CalibrationError, ValueError) as e:
-        if isinstance(e, DataError):  # names its file: main prints it
-            raise
+    except CalibrationError as e:
         print(f"rgbdman calibrate: error: {e}", file=sys.stderr)
         return 2
     write_outputs(result, args.out)
@@ -247,7 +239,7 @@ def _cloud_roi(text: str | None) -> tuple[float, float, float, float, float, flo
         return None
     roi = tuple(float(v) for v in text.split(","))
     if len(roi) != 6:
-        raise ValueError("--cloud-roi takes xmin,xmax,ymin,ymax,zmin,zmax (metres, depth-sensor frame)")
+        raise ConfigError("--cloud-roi takes xmin,xmax,ymin,ymax,zmin,zmax (metres, depth-sensor frame)")
     return roi[0], roi[1], roi[2], roi[3], roi[4], roi[5]
 
 
@@ -362,9 +354,9 @@ def _compare(args: argparse.Namespace) -> int:
 
     try:
         if len(args.variants) % 2:
-            raise ValueError(f"variants come in pairs A B (a - b is compared), got {len(args.variants)}")
+            raise ConfigError(f"variants come in pairs A B (a - b is compared), got {len(args.variants)}")
         specs = [VariantSpec.parse(v) for v in args.variants]
-    except ValueError as e:
+    except ConfigError as e:
         print(f"rgbdman compare: error: {e}", file=sys.stderr)
         return 2
     pairs = list(zip(specs[::2], specs[1::2], strict=True))
@@ -407,12 +399,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _load_predictor(args: argparse.Namespace) -> Any:
-    from rgbdman.deploy.detect import load_predictor, read_transform
+    from rgbdman.deploy.detect import read_transform
+    from rgbdman.deploy.predictor import Predictor
 
     T = read_transform(args.robot_transform) if args.robot_transform else None
     if args.late_fusion is not None:
-        from rgbdman.deploy.predictor import Predictor
-
         if args.calibration is None:
             raise ConfigError("--late-fusion needs --calibration (the depth model's cloud is projected through it)")
         rgb_model, depth_model = args.late_fusion
@@ -420,7 +411,7 @@ def _load_predictor(args: argparse.Namespace) -> Any:
             rgb_model, depth_model, calibration=args.calibration, params=args.fusion_params,
             score_threshold=args.score_threshold, T_robot_from_cam=T,
         )  # fmt: skip
-    return load_predictor(
+    return Predictor.load(
         args.checkpoint, calibration=args.calibration, score_threshold=args.score_threshold, T_robot_from_cam=T
     )
 
@@ -450,7 +441,9 @@ def _detect(args: argparse.Namespace) -> int:
         )
     doc = read_json(path)
     n = sum(len(r["detections"]) for r in doc["images"])
-    print(f"{n} detections in {len(doc['images'])} images: {path} (overlays in {Path(args.out) / 'overlays'})")
+    fps = doc["run"]["frames_per_second"]
+    rate = "" if fps is None else f" at {fps:.1f} frames/s"
+    print(f"{n} detections in {len(doc['images'])} images{rate}: {path} (overlays in {Path(args.out) / 'overlays'})")
     if args.rerun is not None:
         print(f"recording: {args.rerun} (open it with: rerun {args.rerun})")
     return 0
@@ -483,17 +476,45 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from rgbdman.deploy.export import export_onnx
+    from rgbdman.deploy.export import export_checkpoint
+    from rgbdman.deploy.predictor import RUNTIME_NAMES, runtime_of
 
-    report = export_onnx(args.checkpoint, args.out, image_size_px=args.size, dataset_dir=args.dataset)
+    runtime = args.format or runtime_of(args.out)
+    if runtime not in ("onnx", "openvino"):
+        raise ConfigError(f"export writes an .onnx or an OpenVINO .xml, not {args.out}")
+    int8_flags = {"calibration_images": args.calibration_images, "max_map_drop": args.max_map_drop}
+    if args.int8:
+        return _export_int8(args, runtime, {k: v for k, v in int8_flags.items() if v is not None})
+    if any(v is not None for v in int8_flags.values()):
+        raise ConfigError("--calibration-images and --max-map-drop go with --int8")
+    report = export_checkpoint(
+        args.checkpoint, args.out, runtime=runtime, image_size_px=args.size, dataset_dir=args.dataset
+    )
+    name = RUNTIME_NAMES[runtime]
     print(
-        f"{args.out}: ONNX Runtime matches PyTorch on {report.samples} inputs from {report.sample_source} "
+        f"{args.out}: {name} matches PyTorch on {report.samples} inputs from {report.sample_source} "
         f"({report.detections} detections): boxes within {report.max_box_diff_px:.2g} px, scores within "
         f"{report.max_score_diff:.2g}; {report.torch_ms:.0f} ms (PyTorch) vs {report.onnx_ms:.0f} ms "
-        "(ONNX Runtime) per image"
+        f"({name}) per image"
     )
     if report.detections == 0:
         print("note: no detections were compared; give --dataset DIR to compare on real images", file=sys.stderr)
+    return 0
+
+
+def _export_int8(args: argparse.Namespace, runtime: str, options: dict[str, Any]) -> int:
+    from rgbdman.deploy.quantize import export_int8, report_path
+
+    r = export_int8(
+        args.checkpoint, args.out, runtime=runtime, dataset_dir=args.dataset, image_size_px=args.size, **options
+    )
+    a, b, d = r["fp32"], r["int8"], r["difference"]["map_50"]
+    print(
+        f"{args.out}: int8 ({r['quantizer']}; calibrated on {r['calibration']['images']} train images): test "
+        f"mAP@0.5 {b['map_50']:.3f} against fp32 {a['map_50']:.3f} on {r['test']['images']} images (int8 - fp32 "
+        f"{d['diff']:+.3f}, 95 % CI [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]); {b['ms_per_image']:.0f} ms vs "
+        f"{a['ms_per_image']:.0f} ms (fp32) per image; report: {report_path(args.out)}"
+    )
     return 0
 
 
@@ -502,10 +523,7 @@ def _serve(args: argparse.Namespace) -> int:
     from rgbdman.deploy.service import load_token, serve
 
     token = load_token(args.token_file)  # before the model loads: a bad token file stops at once
-    try:
-        limits = ServerLimits(args.header_timeout_s, args.keep_alive_timeout_s, args.max_connections)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    limits = ServerLimits(args.header_timeout_s, args.keep_alive_timeout_s, args.max_connections)
     predictor = _load_predictor(args)
     serve(
         predictor,
@@ -558,13 +576,20 @@ def _size(text: str) -> tuple[int, int]:
 
 def _add_model_flags(p: argparse.ArgumentParser) -> None:
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--checkpoint", type=Path, help="best.ckpt of rgbdman train, or an exported .onnx")
+    which.add_argument(
+        "--model",
+        "--checkpoint",
+        dest="checkpoint",
+        type=Path,
+        metavar="MODEL",
+        help="best.ckpt of rgbdman train, or an exported .onnx or OpenVINO .xml (rgbdman export)",
+    )
     which.add_argument(
         "--late-fusion",
         type=Path,
         nargs=2,
         metavar=("RGB_MODEL", "DEPTH_MODEL"),
-        help="late fusion: an rgb and a depth model (.ckpt or .onnx), their detections fused (rgbdman.fusion)",
+        help="late fusion: an rgb and a depth model (.ckpt, .onnx or .xml), their detections fused (rgbdman.fusion)",
     )
     p.add_argument(
         "--fusion-params", type=Path, help="with --late-fusion: an experiment's late_fusion.json (tuned weights, IoU)"
@@ -838,13 +863,31 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     handlers["detect"] = _detect
 
-    p = sub.add_parser("export", help="export a checkpoint to ONNX and check it against ONNX Runtime")
+    p = sub.add_parser(
+        "export", help="export a checkpoint to ONNX or OpenVINO (optionally int8) and check it against PyTorch"
+    )
     p.add_argument("checkpoint", type=Path)
-    p.add_argument("out", type=Path, help="the .onnx file to write")
+    p.add_argument(
+        "out", type=Path, help="the file to write: model.onnx, or model.xml (OpenVINO; weights in model.bin)"
+    )
+    p.add_argument("--format", choices=["onnx", "openvino"], help="default: from OUT's suffix (.onnx, .xml)")
     p.add_argument("--size", type=_size, help="input WIDTHxHEIGHT, for checkpoints that do not record it")
     p.add_argument(
-        "--dataset", type=Path, help="fused dataset whose test images are the samples (default: the run's own)"
+        "--dataset",
+        type=Path,
+        help="fused dataset whose test images are the samples; with --int8 its train images calibrate and its "
+        "test split scores (default: the run's own)",
     )
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="post-training int8 quantisation, kept only if its test mAP@0.5 stays within --max-map-drop of fp32; "
+        "writes OUT.int8.json beside it (docs/deployment.md)",
+    )
+    p.add_argument(
+        "--calibration-images", type=int, metavar="N", help="with --int8: train images to calibrate on (default 64)"
+    )
+    p.add_argument("--max-map-drop", type=float, help="with --int8: the largest fp32 - int8 test mAP@0.5 (0.01)")
     handlers["export"] = _export
 
     p = sub.add_parser("serve", help="HTTP service: POST /detect (image + cloud or depth), GET /health")
@@ -914,7 +957,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, Handler]]:
     _add_interchange_commands(sub, handlers)
     _add_deploy_commands(sub, handlers)
     _add_view_command(sub, handlers)
-    from rgbdman.picking import add_pick_eval_command
+    from rgbdman.picking.command import add_pick_eval_command
 
     add_pick_eval_command(sub, handlers)
     return parser, handlers

@@ -9,6 +9,12 @@ Outputs in ``OUT/``::
 
     detections.json           one record per image (schema: rgbdman/deploy/detections.schema.json)
     overlays/<stem>.png       the image with boxes, class, score and the 3D position (camera frame, m)
+
+Frames are processed as a pipeline (:func:`rgbdman.deploy.pipeline.prefetch`): a reader thread
+decodes the next frames' files, projects their clouds and builds the model's inputs (at most
+:data:`PIPELINE_AHEAD` frames ahead) while the current frame is inferred, and a writer thread
+encodes the overlays; the records stay in input order. ``detections.json``'s ``run`` says how
+many frames per second the whole run gave.
 """
 
 from __future__ import annotations
@@ -16,7 +22,10 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import dataclass
+from functools import partial
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,14 +36,18 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
+from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.predictor import Detection, Predictor
-from rgbdman.files import DataError, PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
+from rgbdman.errors import DataError, InputError
+from rgbdman.files import PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import check_rigid
 
 if TYPE_CHECKING:
     from rgbdman.view.recorder import Recorder
 
 SCHEMA_ID = "rgbdman.detections/1"
+#: frames decoded and projected ahead of the one being inferred (the reader thread's queue)
+PIPELINE_AHEAD = 2
 
 
 def detections_schema() -> dict[str, Any]:
@@ -105,23 +118,59 @@ def _capture_frames(root: Path) -> list[FrameInput]:
     return out
 
 
-def detect_frame(predictor: Predictor, frame: FrameInput) -> tuple[NDArray[np.uint8], list[Detection], float]:
-    """Read one frame's files and detect; returns the RGB image, its detections and the seconds taken."""
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame read and prepared for the detector (:func:`prepare_frame`).
+
+    Attributes:
+        rgb: ``(H, W, 3)`` uint8, the camera image.
+        image: ``(C, H, W)`` float32 0..1, the model's input.
+        depth_m: ``(H, W)`` float32 camera-aligned depth in metres, or None without a cloud or depth.
+        seconds: what the projection and the input took (the files' decoding not counted).
+    """
+
+    rgb: NDArray[np.uint8]
+    image: NDArray[np.float32]
+    depth_m: NDArray[np.float32] | None
+    seconds: float
+
+
+def prepare_frame(predictor: Predictor, frame: FrameInput) -> PreparedFrame:
+    """Read one frame's files, project its cloud (or read its depth) and build the model's input.
+
+    Raises:
+        DataError: naming the frame's image: a file that cannot be read, or an input the model cannot use.
+    """
     rgb = read_rgb(frame.image)
-    t = time.perf_counter()
     try:
         if frame.cloud is not None:
             points, _ = read_cloud(frame.cloud)
-            dets = predictor.predict(rgb, cloud=points)
+            t = time.perf_counter()
+            image, depth_m = predictor.prepare(rgb, cloud=points)
         elif frame.depth is not None:
-            dets = predictor.predict(rgb, depth=read_png_unchanged(frame.depth))
+            depth = read_png_unchanged(frame.depth)
+            t = time.perf_counter()
+            image, depth_m = predictor.prepare(rgb, depth=depth)
         else:
-            dets = predictor.predict(rgb)
-    except ValueError as e:
-        if isinstance(e, DataError):
-            raise
+            t = time.perf_counter()
+            image, depth_m = predictor.prepare(rgb)
+    except DataError:
+        raise
+    except (ValueError, InputError) as e:  # the frame's content: say which frame
         raise DataError(frame.image, str(e)) from None
-    return rgb, dets, time.perf_counter() - t
+    return PreparedFrame(rgb, image, depth_m, time.perf_counter() - t)
+
+
+def detect_frame(predictor: Predictor, frame: FrameInput) -> tuple[NDArray[np.uint8], list[Detection], float]:
+    """Read one frame's files and detect; returns the RGB image, its detections and the seconds taken.
+
+    The seconds are the projection, the input and the detector (as ``detections.json``'s per-image
+    ``seconds``), not the files' decoding.
+    """
+    prepared = prepare_frame(predictor, frame)
+    t = time.perf_counter()
+    dets = predictor.detect_input(prepared.image, prepared.depth_m)
+    return prepared.rgb, dets, prepared.seconds + time.perf_counter() - t
 
 
 def draw_detections(rgb: NDArray[np.uint8], detections: Iterable[Detection]) -> NDArray[np.uint8]:
@@ -172,6 +221,9 @@ def run_detect(
 ) -> Path:
     """Detect on every input frame; write ``detections.json`` (atomically) and overlays; return the JSON path.
 
+    The frames run as a pipeline (the module's docstring): decoding and projection of the next
+    frames overlap the current frame's inference, overlays are written beside it; the records
+    are in input order and ``run`` holds the frames per second of the whole loop.
     With a ``recorder`` (:func:`rgbdman.view.recording`), each frame is also recorded for the Rerun
     viewer as it is detected, as ``rgbdman view detections.json`` would record it.
     """
@@ -182,19 +234,58 @@ def run_detect(
     if recorder is not None:
         recorder.rig(predictor.calibration, T_world_from_cam=predictor.T_robot_from_cam,
                      classes=dict(enumerate(predictor.classes, 1)))  # fmt: skip
-    for frame in tqdm(frames, desc="detect", unit="image", disable=not progress):
-        rgb, dets, seconds = detect_frame(predictor, frame)
-        overlay = None
-        if overlays:
-            overlay = out / "overlays" / f"{frame.image.stem}.png"
-            write_png(overlay, draw_detections(rgb, dets))
-        records.append(image_record(frame, rgb.shape[1], rgb.shape[0], dets, seconds, overlay, out))
-        if recorder is not None:
-            recorder.detections(len(records) - 1, records[-1])
+    start = time.perf_counter()
+    prepared = prefetch(partial(prepare_frame, predictor), frames, ahead=PIPELINE_AHEAD)
+    with ThreadPoolExecutor(1, thread_name_prefix="rgbdman-overlays") as writer, closing(prepared):
+        pending: list[Future[None]] = []
+        for frame, ready in tqdm(zip(frames, prepared, strict=True), total=len(frames), desc="detect",
+                                 unit="image", disable=not progress):  # fmt: skip
+            t = time.perf_counter()
+            dets = predictor.detect_input(ready.image, ready.depth_m)
+            seconds = ready.seconds + time.perf_counter() - t
+            overlay = None
+            if overlays:
+                overlay = out / "overlays" / f"{frame.image.stem}.png"
+                pending = _reap(pending, keep=PIPELINE_AHEAD)
+                pending.append(writer.submit(write_png, overlay, draw_detections(ready.rgb, dets)))
+            records.append(image_record(frame, ready.rgb.shape[1], ready.rgb.shape[0], dets, seconds, overlay, out))
+            if recorder is not None:
+                recorder.detections(len(records) - 1, records[-1])
+        _reap(pending, keep=0)
+    wall_s = time.perf_counter() - start
     doc = document(predictor, records, model=model, calibration=calibration)
+    doc["run"] = run_info(predictor, len(records), wall_s)
     path = out / "detections.json"
     atomic_write_json(path, doc)
     return path
+
+
+def _reap(pending: list[Future[None]], *, keep: int) -> list[Future[None]]:
+    """The writes still running, after waiting until at most ``keep`` are; a failed write raises here."""
+    still = []
+    for i, f in enumerate(pending):
+        if f.done() or len(pending) - i > keep:
+            f.result()
+        else:
+            still.append(f)
+    return still
+
+
+def run_info(predictor: Predictor, frames: int, wall_s: float) -> dict[str, Any]:
+    """``detections.json``'s ``run``: frames, wall-clock seconds of the loop, frames per second, the runtime.
+
+    Example:
+        >>> from types import SimpleNamespace
+        >>> run_info(SimpleNamespace(runtime="onnx"), 20, 2.5)
+        {'frames': 20, 'seconds': 2.5, 'frames_per_second': 8.0, 'runtime': 'onnx', 'pipeline_ahead': 2}
+    """
+    return {
+        "frames": int(frames),
+        "seconds": round(wall_s, 4),
+        "frames_per_second": round(frames / wall_s, 3) if wall_s > 0 else None,
+        "runtime": predictor.runtime,
+        "pipeline_ahead": PIPELINE_AHEAD,
+    }
 
 
 def image_record(
@@ -245,25 +336,6 @@ def document(
     }
 
 
-def load_predictor(
-    model: PathLike,
-    *,
-    calibration: PathLike | None,
-    score_threshold: float = 0.5,
-    T_robot_from_cam: NDArray[np.floating] | None = None,
-) -> Predictor:
-    """A Predictor on a ``.ckpt`` (PyTorch) or ``.onnx`` (ONNX Runtime) file."""
-    p = Path(model)
-    kwargs: dict[str, Any] = {
-        "calibration": calibration,
-        "score_threshold": score_threshold,
-        "T_robot_from_cam": T_robot_from_cam,
-    }
-    if p.suffix.lower() == ".onnx":
-        return Predictor.from_onnx(p, **kwargs)
-    return Predictor.from_checkpoint(p, **kwargs)
-
-
 def read_transform(path: PathLike) -> NDArray[np.float64]:
     """A 4x4 transform from a JSON file: a bare ``[[...] x4]`` or ``{"T_robot_from_cam": [[...] x4]}``."""
     obj = read_json(path)
@@ -271,5 +343,5 @@ def read_transform(path: PathLike) -> NDArray[np.float64]:
         obj = obj.get("T_robot_from_cam")
     try:
         return check_rigid(np.asarray(obj, dtype=np.float64), name="T_robot_from_cam")
-    except (ValueError, TypeError) as e:
+    except (ValueError, TypeError, InputError) as e:
         raise DataError(path, f"is not a 4x4 rigid transform ({e})") from None

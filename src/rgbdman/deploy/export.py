@@ -1,4 +1,4 @@
-"""``rgbdman export CKPT model.onnx``: the detector as ONNX, checked against ONNX Runtime in the same call.
+"""``rgbdman export CKPT model.onnx|model.xml``: the detector as ONNX or OpenVINO IR, checked against PyTorch.
 
 The exported graph takes one image and returns its detections::
 
@@ -12,6 +12,13 @@ as they are inside the PyTorch model. The file's ``metadata_props`` carry what
 :class:`rgbdman.deploy.predictor.Predictor` needs besides (its
 :class:`~rgbdman.deploy.predictor.PredictorMetadata`: modality, classes, depth range,
 image size, depth fill), so ``Predictor.from_onnx`` runs with onnxruntime alone.
+
+OpenVINO (``runtime="openvino"``, ``rgbdman export --format openvino``): the same ONNX graph
+converted by ``openvino.convert_model`` and saved as an IR, ``model.xml`` with its weights in
+``model.bin`` beside it (float32: not compressed to f16), the metadata in its ``rt_info``
+(``rgbdman/<key>``, the same JSON strings); ``Predictor.from_openvino`` runs it without torch.
+Its parity check is the ONNX one, every graph run on OpenVINO instead of ONNX Runtime (f32
+inference precision; :func:`rgbdman.deploy.predictor.openvino_backend`).
 
 The export uses PyTorch's TorchScript-based exporter (opset 17), the path
 torchvision tests its detection models with. Its resize is traced with the
@@ -41,6 +48,7 @@ the weights, on the same inputs:
 from __future__ import annotations
 
 import contextlib
+import shutil
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -52,8 +60,16 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rgbdman.deploy.predictor import Backend, PredictorMetadata, as_metadata, metadata_to_strings, onnx_backend
-from rgbdman.files import DataError, PathLike
+from rgbdman.deploy.predictor import (
+    RUNTIME_NAMES,
+    Backend,
+    PredictorMetadata,
+    as_metadata,
+    load_backend,
+    metadata_to_strings,
+)
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike
 from rgbdman.training import load_checkpoint
 
 OPSET = 17
@@ -77,7 +93,7 @@ PER_PROPOSAL = ("proposals", "roi_class_logits", "roi_box_regression")
 
 @dataclass(frozen=True)
 class ParityReport:
-    """PyTorch vs ONNX Runtime on the same inputs (``rgbdman export`` fails unless ``ok``).
+    """PyTorch vs the exported model's runtime on the same inputs (``rgbdman export`` fails unless ``ok``).
 
     Attributes:
         samples: inputs compared.
@@ -95,7 +111,9 @@ class ParityReport:
             detections were compared).
         sample_source: where the inputs came from ("given", "the dataset's test split", "random":
             a trained model may detect nothing on random inputs, which then proves little).
-        torch_ms, onnx_ms: median latency per image of each runtime (ms).
+        torch_ms, onnx_ms: median latency per image of PyTorch and of the exported model's runtime (ms;
+            ``onnx_ms`` is OpenVINO's for an OpenVINO export).
+        runtime: the exported model's runtime, "onnx" (ONNX Runtime) or "openvino".
     """
 
     samples: int
@@ -115,6 +133,7 @@ class ParityReport:
     score_tolerance: float = SCORE_TOLERANCE
     max_nms_choices: float = MAX_NMS_CHOICES
     sample_source: str = "given"
+    runtime: str = "onnx"
 
     @property
     def max_internal_diff(self) -> float:
@@ -150,21 +169,24 @@ class ParityReport:
         return out
 
 
-def export_onnx(
+def export_checkpoint(
     checkpoint: PathLike,
     out_path: PathLike,
     *,
+    runtime: str = "onnx",
     samples: Sequence[NDArray[np.float32]] | None = None,
     image_size_px: tuple[int, int] | None = None,
     depth_range_m: tuple[float, float] | None = None,
     dataset_dir: PathLike | None = None,
     score_floor: float = 0.05,
 ) -> ParityReport:
-    """Export ``checkpoint`` to ``out_path`` and compare it with PyTorch on ``samples``.
+    """Export ``checkpoint`` to ``out_path`` for ``runtime`` and compare it with PyTorch on ``samples``.
 
     Args:
         checkpoint: a ``best.ckpt`` of ``rgbdman train``.
-        out_path: the ``.onnx`` file to write (written whole or not at all).
+        out_path: the file to write (written whole or not at all): an ``.onnx`` ("onnx"), or an
+            ``.xml`` ("openvino"; its weights go to the ``.bin`` beside it).
+        runtime: "onnx" (ONNX Runtime) or "openvino".
         samples: ``(C, H, W)`` float32 0..1 inputs to compare on; default: the first two
             test images of ``dataset_dir`` or of the dataset the run's ``config.json`` names
             (real detections to compare), else two random images of the training size.
@@ -175,29 +197,58 @@ def export_onnx(
         score_floor: matched detections below this score are not counted in the report.
 
     Raises:
-        DataError: the checkpoint cannot be read, or ONNX Runtime differs from PyTorch
+        DataError: the checkpoint cannot be read, or the runtime differs from PyTorch
             (see the module docstring; the file is not kept).
     """
     module = load_checkpoint(checkpoint)
-    meta = PredictorMetadata.from_checkpoint(module, source=checkpoint, depth_range_m=depth_range_m)
-    size = image_size_px or meta.image_size_px
-    if size is None:
-        raise DataError(checkpoint, "records no image size: pass image_size_px=(width, height) (--size WxH)")
-    meta = replace(meta, image_size_px=(int(size[0]), int(size[1])))
+    meta = export_metadata(module, checkpoint, image_size_px=image_size_px, depth_range_m=depth_range_m)
     source = "given"
     if samples is None:
         samples = dataset_samples(checkpoint, module.cfg.modality, dataset_dir=dataset_dir)
         source = "the dataset's test split" if samples is not None else "random"
-    report = export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor)
+    report = export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor, runtime=runtime)
     return replace(report, sample_source=source)
 
 
-def dataset_samples(
-    checkpoint: PathLike, modality: str, *, dataset_dir: PathLike | None = None, n: int = 2
-) -> list[NDArray[np.float32]] | None:
-    """The first ``n`` test images of the checkpoint's dataset (its run's ``config.json`` names it), or None."""
+def export_onnx(
+    checkpoint: PathLike,
+    out_path: PathLike,
+    *,
+    samples: Sequence[NDArray[np.float32]] | None = None,
+    image_size_px: tuple[int, int] | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+    dataset_dir: PathLike | None = None,
+    score_floor: float = 0.05,
+) -> ParityReport:
+    """:func:`export_checkpoint` to an ``.onnx`` file, checked against ONNX Runtime."""
+    return export_checkpoint(
+        checkpoint, out_path, runtime="onnx", samples=samples, image_size_px=image_size_px,
+        depth_range_m=depth_range_m, dataset_dir=dataset_dir, score_floor=score_floor,
+    )  # fmt: skip
+
+
+def export_metadata(
+    module: Any,
+    checkpoint: PathLike,
+    *,
+    image_size_px: tuple[int, int] | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+) -> PredictorMetadata:
+    """The exported file's metadata: the loaded checkpoint's, with the graph's input size (``image_size_px``).
+
+    Raises:
+        DataError: naming the checkpoint: no image size recorded and none given, or no depth range.
+    """
+    meta = PredictorMetadata.from_checkpoint(module, source=checkpoint, depth_range_m=depth_range_m)
+    size = image_size_px or meta.image_size_px
+    if size is None:
+        raise DataError(checkpoint, "records no image size: pass image_size_px=(width, height) (--size WxH)")
+    return replace(meta, image_size_px=(int(size[0]), int(size[1])))
+
+
+def run_dataset(checkpoint: PathLike, dataset_dir: PathLike | None = None) -> Path | None:
+    """``dataset_dir``, else the dataset the checkpoint's run trained on (its ``config.json``), if it is there."""
     from rgbdman.files import read_json
-    from rgbdman.loader import FusedDetectionDataset
 
     if dataset_dir is None:
         cfg = Path(checkpoint).parent / "config.json"
@@ -206,7 +257,19 @@ def dataset_samples(
         dataset_dir = read_json(cfg).get("dataset")
     if dataset_dir is None or not (Path(dataset_dir) / "dataset.json").is_file():
         return None
-    ds = FusedDetectionDataset(dataset_dir, "test", modality)
+    return Path(dataset_dir)
+
+
+def dataset_samples(
+    checkpoint: PathLike, modality: str, *, dataset_dir: PathLike | None = None, n: int = 2
+) -> list[NDArray[np.float32]] | None:
+    """The first ``n`` test images of the checkpoint's dataset (:func:`run_dataset`), or None."""
+    from rgbdman.loader import FusedDetectionDataset
+
+    root = run_dataset(checkpoint, dataset_dir)
+    if root is None:
+        return None
+    ds = FusedDetectionDataset(root, "test", modality)
     return [ds[i][0].numpy() for i in range(min(n, len(ds)))] or None
 
 
@@ -217,43 +280,62 @@ def export_model(
     *,
     samples: Sequence[NDArray[np.float32]] | None = None,
     score_floor: float = 0.05,
+    runtime: str = "onnx",
 ) -> ParityReport:
-    """:func:`export_onnx` for a torchvision Faster R-CNN in memory.
+    """:func:`export_checkpoint` for a torchvision Faster R-CNN in memory.
 
     ``meta`` is a :class:`~rgbdman.deploy.predictor.PredictorMetadata` (or its dict, as
     :func:`rgbdman.deploy.predictor.checkpoint_metadata` gives) with ``image_size_px`` set:
-    the graph's input size, and the file's ``metadata_props``.
+    the graph's input size, and the file's metadata. ``runtime``: "onnx" writes ``out_path``
+    (an ``.onnx``), "openvino" ``out_path`` (an ``.xml``) and the ``.bin`` beside it.
     """
     metadata = as_metadata(meta, source="meta")
     if metadata.image_size_px is None:
         raise ValueError("meta has no image_size_px: the graph's (width, height) input size is needed")
+    out = Path(out_path)
+    want = {"onnx": ".onnx", "openvino": ".xml"}
+    if runtime not in want:
+        raise ValueError(f"runtime must be 'onnx' or 'openvino', got {runtime!r}")
+    if out.suffix.lower() != want[runtime]:
+        raise DataError(out, f"an export for {RUNTIME_NAMES[runtime]} is a {want[runtime]} file")
     channels = len(model.transform.image_mean)  # type: ignore[union-attr, arg-type]
     samples, source = _samples_or_random(samples, channels, metadata.image_size_px)
     wrapper = WithInternals(model).eval()
     reference, t_ref = _torch_outputs(wrapper, samples)
     levels = (len(reference[0]) - len(DETECTION_OUTPUTS) - 3) // 3
     names = parity_output_names(levels)
-    out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
+    work = out.with_name(f".{out.name}.tmp")  # a folder: the traced graphs, the file before it is accepted
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir()
     try:
-        graph = _trace(wrapper, model, samples[0], tmp, names)
-        parity = _ParityGraphs.of(graph, names)
-        _write_deployed(graph, metadata, tmp)
-        deployed, _ = onnx_backend(tmp)
+        graph = _trace(wrapper, model, samples[0], work / "parity.onnx", names)
+        parity = _ParityGraphs.of(graph, names, runtime=runtime, work=work)
+        deployed_path = _write_deployed(graph, metadata, work / "model.onnx", runtime=runtime)
+        deployed, _ = load_backend(deployed_path, runtime=runtime)
         candidate, t_cand = parity.outputs(deployed, samples, reference)
         report = replace(
-            _compare_with_model(model, reference, candidate, levels, score_floor),
+            _compare_with_model(model, reference, candidate, levels, score_floor, RUNTIME_NAMES[runtime]),
             torch_ms=1000 * float(np.median(t_ref)),
             onnx_ms=1000 * float(np.median(t_cand)),
             sample_source=source,
+            runtime=runtime,
         )
         if not report.ok:
-            raise DataError(out, f"ONNX Runtime differs from PyTorch: {'; '.join(report.problems())}; not written")
-        tmp.replace(out)
+            raise DataError(
+                out, f"{RUNTIME_NAMES[runtime]} differs from PyTorch: {'; '.join(report.problems())}; not written"
+            )
+        move_model(deployed_path, out)
         return report
     finally:
-        tmp.unlink(missing_ok=True)
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def move_model(src: Path, dst: Path) -> None:
+    """Rename a model file into place: an ``.xml``'s ``.bin`` first, so that the ``.xml`` appears last, whole."""
+    if src.suffix.lower() == ".xml":
+        src.with_suffix(".bin").replace(dst.with_suffix(".bin"))
+    src.replace(dst)
 
 
 def _samples_or_random(
@@ -314,10 +396,11 @@ def _trace(
     return onnx.load(str(path))
 
 
-def _write_deployed(graph: Any, meta: PredictorMetadata, path: Path) -> None:
-    """Write the deployed file: the same nodes, only the detections as outputs, ``meta`` in its metadata_props.
+def _write_deployed(graph: Any, meta: PredictorMetadata, path: Path, *, runtime: str = "onnx") -> Path:
+    """Write the deployed file: the same nodes, only the detections as outputs, ``meta`` in its metadata.
 
-    ``graph`` (an ONNX ModelProto) is changed in place.
+    ``path`` is the ``.onnx``; for "openvino" that ONNX is converted to the IR ``path.with_suffix(".xml")``
+    (and ``.bin``), the path returned. ``graph`` (an ONNX ModelProto) is changed in place.
     """
     import onnx
 
@@ -326,27 +409,76 @@ def _write_deployed(graph: Any, meta: PredictorMetadata, path: Path) -> None:
         entry = graph.metadata_props.add()
         entry.key, entry.value = k, v
     onnx.save(graph, str(path))
+    if runtime == "onnx":
+        return path
+    return write_openvino(path, meta, path.with_suffix(".xml"))
+
+
+def write_openvino(onnx_path: Path, meta: PredictorMetadata, xml_path: Path) -> Path:
+    """The ONNX file as an OpenVINO IR (``xml_path`` and its ``.bin``, float32), ``meta`` in its rt_info."""
+    import openvino as ov
+
+    model = ov.convert_model(str(onnx_path))
+    for k, v in metadata_to_strings(meta).items():
+        model.set_rt_info(v, ["rgbdman", k.removeprefix("rgbdman.")])
+    ov.save_model(model, str(xml_path), compress_to_fp16=False)
+    return xml_path
+
+
+@dataclass(frozen=True)
+class _Graph:
+    """One ONNX graph on a runtime: its input names, and ``run(output names, feed) -> arrays``."""
+
+    inputs: list[str]
+    run: Callable[[list[str], dict[str, NDArray[Any]]], list[NDArray[Any]]]
+
+    @classmethod
+    def of(cls, graph: Any, *, runtime: str, path: Path) -> _Graph:
+        """``graph`` (a ModelProto) on ONNX Runtime, or on OpenVINO (saved to ``path`` and converted; f32)."""
+        if runtime == "onnx":
+            session = _session(graph.SerializeToString())
+            return cls([i.name for i in session.get_inputs()], lambda outs, feed: session.run(outs, feed))
+        import onnx
+        import openvino as ov
+
+        onnx.save(graph, str(path))
+        core = ov.Core()
+        compiled = core.compile_model(core.read_model(str(path)), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+
+        def run(outs: list[str], feed: dict[str, NDArray[Any]]) -> list[NDArray[Any]]:
+            result = compiled(feed)
+            return [result[compiled.output(n)] for n in outs]
+
+        onnx_inputs = {i.name for i in graph.graph.input}  # OpenVINO may name a tensor by another of its names
+        inputs = [
+            next((n for n in sorted(i.get_names()) if n in onnx_inputs), i.get_any_name()) for i in compiled.inputs
+        ]
+        return cls(inputs, run)
 
 
 @dataclass(frozen=True)
 class _ParityGraphs:
-    """ONNX Runtime sessions on the parity graph and on its ROI-head sub-graph (fed PyTorch's proposals)."""
+    """The parity graph and its ROI-head sub-graph (fed PyTorch's proposals), on the exported model's runtime."""
 
     names: list[str]
-    parity: Any
-    roi: Any
+    parity: _Graph
+    roi: _Graph
     roi_inputs: list[str]
     roi_outputs: list[str]
 
     @classmethod
-    def of(cls, graph: Any, names: list[str]) -> _ParityGraphs:
-        """Sessions on ``graph`` (the traced parity ModelProto, outputs ``names``) and its ROI sub-graph."""
+    def of(cls, graph: Any, names: list[str], *, runtime: str, work: Path) -> _ParityGraphs:
+        """Graphs of ``graph`` (the traced parity ModelProto, outputs ``names``) and its ROI sub-graph.
+
+        ``work``: a folder for the files OpenVINO reads.
+        """
         import onnx.utils
 
-        parity = _session(graph.SerializeToString())
+        parity = _Graph.of(graph, runtime=runtime, path=work / "parity_graph.onnx")
         roi_inputs = [n for n in names if n.startswith(("features.", "proposals"))]
         roi_outputs = [n for n in names if n.startswith("roi_")]
-        roi = _session(onnx.utils.Extractor(graph).extract_model(roi_inputs, roi_outputs).SerializeToString())
+        sub = onnx.utils.Extractor(graph).extract_model(roi_inputs, roi_outputs)
+        roi = _Graph.of(sub, runtime=runtime, path=work / "roi_graph.onnx")
         return cls(names, parity, roi, roi_inputs, roi_outputs)
 
     def outputs(
@@ -355,7 +487,7 @@ class _ParityGraphs:
         samples: Sequence[NDArray[np.float32]],
         reference: Sequence[Sequence[NDArray[Any]]],
     ) -> tuple[list[list[NDArray[Any]]], list[float]]:
-        """ONNX Runtime's outputs of each sample in :func:`parity_output_names` order, and the deployed file's seconds.
+        """The runtime's outputs of each sample in :func:`parity_output_names` order, and the deployed file's seconds.
 
         The detections come from the deployed file, the internals from the parity graph, the ROI
         head's outputs from the sub-graph on the reference's features and proposals.
@@ -367,9 +499,9 @@ class _ParityGraphs:
             dets = list(deployed(image))
             seconds.append(time.perf_counter() - t)
             internals = self.parity.run(names[len(DETECTION_OUTPUTS) :], {"image": image})
-            feed = {n: ref[names.index(n)] for n in (i.name for i in self.roi.get_inputs())}
-            roi_out = self.roi.run(self.roi_outputs, feed) if len(feed[self.roi_inputs[-1]]) else [ref[-2], ref[-1]]
-            candidate.append(dets + internals[:-2] + roi_out)
+            feed = {n: ref[names.index(n)] for n in self.roi.inputs}
+            roi_out = self.roi.run(self.roi_outputs, feed) if len(ref[names.index("proposals")]) else [ref[-2], ref[-1]]
+            candidate.append(dets + list(internals[:-2]) + list(roi_out))
         return candidate, seconds
 
 
@@ -379,6 +511,7 @@ def _compare_with_model(
     candidate: Sequence[Sequence[NDArray[Any]]],
     levels: int,
     score_floor: float,
+    candidate_name: str = "ONNX Runtime",
 ) -> ParityReport:
     """:func:`compare_outputs` with the model's ROI-head settings (score threshold, detections, NMS IoU)."""
     heads: Any = model.roi_heads
@@ -390,6 +523,7 @@ def _compare_with_model(
         score_thresh=float(getattr(heads, "score_thresh", 0.0)),
         max_detections=int(getattr(heads, "detections_per_img", 0)) or None,
         nms_iou=float(getattr(heads, "nms_thresh", 0.5)),
+        candidate_name=candidate_name,
     )
 
 
@@ -479,6 +613,7 @@ def compare_outputs(
     score_thresh: float = 0.0,
     max_detections: int | None = None,
     nms_iou: float = 0.5,
+    candidate_name: str = "ONNX Runtime",
 ) -> ParityReport:
     """The parity report of two runs' :func:`parity_output_names` outputs, one list per sample.
 
@@ -503,6 +638,7 @@ def compare_outputs(
         score_thresh=score_thresh,
         max_detections=max_detections,
         nms_iou=nms_iou,
+        candidate_name=candidate_name,
     )
     return replace(report, internals=tuple(diffs.items()))
 
@@ -554,8 +690,11 @@ def compare_detections(
     confident_score: float = CONFIDENT_SCORE,
     match_iou: float = MATCH_IOU,
     score_tolerance: float = SCORE_TOLERANCE,
+    candidate_name: str = "ONNX Runtime",
 ) -> ParityReport:
     """Match ``(boxes, labels, scores)`` of each sample by class and IoU; check the confident ones.
+
+    ``reference`` is PyTorch's, ``candidate`` the exported runtime's (``candidate_name`` in the mismatches).
 
     Every detection scoring >= ``confident_score`` on either side needs a match (same class,
     IoU >= ``match_iou``) whose score is within ``score_tolerance``. Without a match it is excused when
@@ -586,7 +725,7 @@ def compare_detections(
                 score_diff = max(score_diff, abs(float(rs[i]) - float(cs[j])))
         for side, (boxes, labels, scores), other, overlap, partner in (
             ("PyTorch", (rb, rl, rs), cs, iou, dict(pairs)),
-            ("ONNX Runtime", (cb, cl, cs), rs, iou.T, {j: i for i, j in pairs}),
+            (candidate_name, (cb, cl, cs), rs, iou.T, {j: i for i, j in pairs}),
         ):
             cut = score_thresh
             if max_detections is not None and len(other) >= max_detections:

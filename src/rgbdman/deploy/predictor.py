@@ -31,8 +31,13 @@ What the model needs besides its weights and the calibration (modality, classes,
 depth range, image size, depth fill) is a :class:`PredictorMetadata`, read from
 the checkpoint or the ONNX file.
 
-The detector runs on PyTorch (:meth:`Predictor.from_checkpoint`) or on ONNX
-Runtime (:meth:`Predictor.from_onnx`, no torch needed; see ``rgbdman.deploy.export``).
+The detector runs on PyTorch (a ``.ckpt`` of ``rgbdman train``), ONNX Runtime (an
+``.onnx``) or OpenVINO (an ``.xml`` IR with its ``.bin``), the last two written by
+``rgbdman export`` and run without torch. :meth:`Predictor.load` (and :func:`load_backend`
+under it) is the one place that tells them apart, by the file's suffix
+(:data:`RUNTIME_OF_SUFFIX`); :meth:`Predictor.from_checkpoint`, :meth:`Predictor.from_onnx`
+and :meth:`Predictor.from_openvino` name the runtime instead. :meth:`Predictor.predict_many`
+prepares the next frame (projection, encoding) while the current one is inferred.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ import json
 import math
 import numbers
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,12 +57,13 @@ from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
 from rgbdman.dataset import encode_depth, metres_to_depth_mm
+from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
 from rgbdman.deploy.positions import background_plane as background_plane
 from rgbdman.deploy.positions import box_pixels as box_pixels
 from rgbdman.deploy.positions import near_group as near_group
 from rgbdman.depth_fill import fill_depth
-from rgbdman.errors import DataError, InputError
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
@@ -71,6 +77,10 @@ METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
 OPTIONAL_METADATA_KEYS = ("depth_fill",)
 #: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
 REQUIRED_METADATA_KEYS = ("modality", "classes")
+#: The runtime of a model file, by its suffix (:func:`runtime_of`): the one table the loaders read.
+RUNTIME_OF_SUFFIX = {".ckpt": "pytorch", ".onnx": "onnx", ".xml": "openvino"}
+#: The runtimes' names in messages.
+RUNTIME_NAMES = {"pytorch": "PyTorch", "onnx": "ONNX Runtime", "openvino": "OpenVINO"}
 
 
 @dataclass(frozen=True)
@@ -206,7 +216,7 @@ class PredictorMetadata:
                 image_size_px=meta.get("image_size_px"),
                 depth_fill=meta.get("depth_fill"),
             )
-        except (ValueError, TypeError) as e:
+        except (ValueError, TypeError, ConfigError, InputError) as e:
             raise DataError(source, f"the model's metadata is not usable: {e}") from None
 
     @classmethod
@@ -278,9 +288,10 @@ def _short(value: Any, limit: int = 80) -> str:
 class Predictor:
     """Detector + calibration + the dataset's normalisation: frames in, parts with 3D positions out.
 
-    Build it with :meth:`from_checkpoint` (PyTorch) or :meth:`from_onnx` (ONNX
-    Runtime). It is safe to call :meth:`predict` from several threads (one
-    inference runs at a time; projection and positions run in parallel).
+    Build it with :meth:`load` (any model file: ``.ckpt``, ``.onnx``, OpenVINO ``.xml``),
+    :meth:`from_checkpoint` (PyTorch), :meth:`from_onnx` (ONNX Runtime), :meth:`from_openvino`
+    or :meth:`from_model` (a model in memory). It is safe to call :meth:`predict` from several
+    threads (one inference runs at a time; projection and positions run in parallel).
 
     Attributes:
         backend: the detector (see ``Backend``).
@@ -293,6 +304,8 @@ class Predictor:
         T_robot_from_cam: optional ``(4, 4)`` rigid transform, camera frame to robot frame (metres).
         depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
             :mod:`rgbdman.depth_fill`), applied as build-dataset applied it; None = none.
+        runtime: what runs the detector ("pytorch", "onnx", "openvino", "late fusion of ...";
+            None: a backend given by the caller).
     """
 
     backend: Backend
@@ -304,6 +317,7 @@ class Predictor:
     T_robot_from_cam: NDArray[np.float64] | None = None
     min_depth_px: int = 5
     depth_fill: dict[str, Any] | None = None
+    runtime: str | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _rays: NDArray[np.float32] | None = field(default=None, repr=False)
 
@@ -317,6 +331,40 @@ class Predictor:
             self._rays = pixel_rays(self.calibration.camera)
 
     @classmethod
+    def load(
+        cls,
+        path: PathLike,
+        *,
+        calibration: Calibration | PathLike | None,
+        score_threshold: float = 0.5,
+        T_robot_from_cam: NDArray[np.floating] | None = None,
+        depth_range_m: tuple[float, float] | None = None,
+        device: str = "cpu",
+        threads: int | None = None,
+        runtime: str | None = None,
+        providers: Sequence[str] = ("CPUExecutionProvider",),
+    ) -> Predictor:
+        """A Predictor on a model file: a ``.ckpt`` (PyTorch), ``.onnx`` (ONNX Runtime) or ``.xml`` (OpenVINO).
+
+        The runtime follows from the suffix (:data:`RUNTIME_OF_SUFFIX`) unless ``runtime`` names it
+        ("pytorch", "onnx", "openvino"). ``device``: PyTorch's ("cpu", "cuda") or OpenVINO's ("CPU",
+        "GPU"); ``threads``: ONNX Runtime's and OpenVINO's inference threads (None: the runtime's
+        default; PyTorch uses the process's ``torch.set_num_threads``); ``providers``: ONNX Runtime's
+        execution providers. ``depth_range_m`` is only
+        needed for checkpoints written before it was stored in them (``dataset.json``'s
+        ``depth.d_min_m, d_max_m``); exported files always carry it.
+
+        Raises:
+            DataError: naming the file: an unknown suffix, a file that is not a model of that
+                runtime, metadata that cannot be used, or a model trained on another camera size.
+        """
+        kind = runtime or runtime_of(path)
+        backend, meta = load_backend(
+            path, runtime=kind, device=device, threads=threads, depth_range_m=depth_range_m, providers=providers
+        )
+        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path, runtime=kind)
+
+    @classmethod
     def from_checkpoint(
         cls,
         path: PathLike,
@@ -327,18 +375,14 @@ class Predictor:
         depth_range_m: tuple[float, float] | None = None,
         device: str = "cpu",
     ) -> Predictor:
-        """A Predictor on a ``best.ckpt`` of ``rgbdman train`` (PyTorch on ``device``).
+        """A Predictor on a ``best.ckpt`` of ``rgbdman train`` (PyTorch on ``device``), whatever its suffix.
 
         ``depth_range_m`` is only needed for checkpoints written before it was
         stored in them (it is ``dataset.json``'s ``depth.d_min_m, d_max_m``).
         """
-        from rgbdman.training import load_checkpoint
-
-        module = load_checkpoint(path)
-        meta = PredictorMetadata.from_checkpoint(module, source=path, depth_range_m=depth_range_m)
-        return cls.from_model(
-            module.model, meta, calibration=calibration, score_threshold=score_threshold,
-            T_robot_from_cam=T_robot_from_cam, device=device, source=path,
+        return cls.load(
+            path, calibration=calibration, score_threshold=score_threshold, T_robot_from_cam=T_robot_from_cam,
+            depth_range_m=depth_range_m, device=device, runtime="pytorch",
         )  # fmt: skip
 
     @classmethod
@@ -362,7 +406,9 @@ class Predictor:
         """
         metadata = as_metadata(meta, source=source)
         backend = torch_backend(model, device=device)
-        return cls._make(backend, metadata, calibration, score_threshold, T_robot_from_cam, source=source)
+        return cls._make(
+            backend, metadata, calibration, score_threshold, T_robot_from_cam, source=source, runtime="pytorch"
+        )
 
     @classmethod
     def from_onnx(
@@ -373,11 +419,30 @@ class Predictor:
         score_threshold: float = 0.5,
         T_robot_from_cam: NDArray[np.floating] | None = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
+        threads: int | None = None,
     ) -> Predictor:
         """A Predictor on a model written by ``rgbdman export`` (ONNX Runtime; torch is not imported)."""
-        backend, props = onnx_backend(path, providers=providers)
-        meta = PredictorMetadata.from_dict(props, source=path)
-        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path)
+        return cls.load(
+            path, calibration=calibration, score_threshold=score_threshold, T_robot_from_cam=T_robot_from_cam,
+            threads=threads, runtime="onnx", providers=providers,
+        )  # fmt: skip
+
+    @classmethod
+    def from_openvino(
+        cls,
+        path: PathLike,
+        *,
+        calibration: Calibration | PathLike | None,
+        score_threshold: float = 0.5,
+        T_robot_from_cam: NDArray[np.floating] | None = None,
+        device: str = "CPU",
+        threads: int | None = None,
+    ) -> Predictor:
+        """A Predictor on ``rgbdman export --format openvino``'s ``.xml`` (OpenVINO on ``device``; no torch)."""
+        return cls.load(
+            path, calibration=calibration, score_threshold=score_threshold, T_robot_from_cam=T_robot_from_cam,
+            device=device, threads=threads, runtime="openvino",
+        )  # fmt: skip
 
     @classmethod
     def from_late_fusion(
@@ -393,7 +458,8 @@ class Predictor:
     ) -> Predictor:
         """Late fusion (``rgbd_late``): an rgb and a depth model, their detections fused per frame.
 
-        Each path is a ``.ckpt`` (PyTorch) or an ``.onnx`` of ``rgbdman export``. The fusion is
+        Each path is a ``.ckpt`` (PyTorch), an ``.onnx`` or an OpenVINO ``.xml`` of ``rgbdman export``
+        (:meth:`load`). The fusion is
         :func:`rgbdman.fusion.weighted_boxes_fusion` with ``params`` (a
         :class:`~rgbdman.fusion.LateFusionParams`, or an experiment's ``late_fusion.json`` path;
         default: equal weights, IoU 0.55). The Predictor then takes RGB and a cloud or depth, as
@@ -407,7 +473,7 @@ class Predictor:
 
         fusion = _late_fusion_params(params) if not isinstance(params, LateFusionParams) else params
         (rgb_backend, rgb_meta), (depth_backend, depth_meta) = (
-            _backend_of(p, device=device) for p in (rgb_model, depth_model)
+            load_backend(p, device=device) for p in (rgb_model, depth_model)
         )
         for path, meta, want in ((rgb_model, rgb_meta, "rgb"), (depth_model, depth_meta, "depth")):
             if meta.modality != want:
@@ -427,7 +493,10 @@ class Predictor:
             "rgbd", rgb_meta.classes, depth_range_m=depth_meta.depth_range_m,
             image_size_px=rgb_meta.image_size_px or depth_meta.image_size_px, depth_fill=depth_meta.depth_fill,
         )  # fmt: skip
-        return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=depth_model)
+        runtime = f"late fusion of {runtime_of(rgb_model)} + {runtime_of(depth_model)}"
+        return cls._make(
+            backend, meta, calibration, score_threshold, T_robot_from_cam, source=depth_model, runtime=runtime
+        )
 
     @classmethod
     def _make(
@@ -439,6 +508,7 @@ class Predictor:
         T_robot_from_cam: NDArray[np.floating] | None,
         *,
         source: PathLike,
+        runtime: str | None = None,
     ) -> Predictor:
         cal = (
             calibration
@@ -463,6 +533,7 @@ class Predictor:
             score_threshold=score_threshold,
             T_robot_from_cam=None if T_robot_from_cam is None else np.asarray(T_robot_from_cam, np.float64),
             depth_fill=meta.depth_fill,
+            runtime=runtime,
         )
 
     # ---------------------------------------------------------------- inputs
@@ -547,9 +618,56 @@ class Predictor:
         depth_m = self.depth_map(cloud=cloud, depth=depth)
         return self.detect(rgb, depth_m)
 
+    def predict_many(
+        self, frames: Iterable[tuple[NDArray[np.uint8] | None, NDArray[Any] | None]], *, ahead: int = 2
+    ) -> list[list[Detection]]:
+        """:meth:`predict` of each frame of a burst, in order; the next frames are prepared while one is inferred.
+
+        Each frame is ``(rgb, cloud_or_depth)``: ``rgb`` an ``(H, W, 3)`` uint8 RGB image (None for a depth
+        model), then an ``(N, 3)`` cloud in the depth sensor's frame (metres), an ``(H, W)`` depth map
+        aligned to the camera image (the calibration's camera size; float metres or uint16 in
+        ``depth_scale_m`` units, 0 = no return), or None. A background thread projects the cloud and
+        builds the model's input of up to ``ahead`` frames while the detector runs
+        (:func:`rgbdman.deploy.pipeline.prefetch`); the detections equal :meth:`predict`'s frame by frame.
+
+        Returns:
+            one ``list[Detection]`` per frame (highest score first), in the order of ``frames``.
+        """
+
+        def prepare(frame: tuple[NDArray[np.uint8] | None, NDArray[Any] | None]) -> tuple[Any, Any]:
+            rgb, second = frame
+            return self.prepare(rgb, **self._cloud_or_depth(second))
+
+        return [self.detect_input(image, depth_m) for image, depth_m in prefetch(prepare, frames, ahead=ahead)]
+
+    def prepare(
+        self,
+        rgb: NDArray[np.uint8] | None = None,
+        cloud: NDArray[np.floating] | None = None,
+        depth: NDArray[Any] | None = None,
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+        """What :meth:`predict` does before the detector: ``(C, H, W)`` model input and ``(H, W)`` depth in metres.
+
+        The depth is None without a cloud or depth map. :meth:`detect_input` takes both.
+        """
+        depth_m = self.depth_map(cloud=cloud, depth=depth)
+        return self.model_input(rgb, depth_m), depth_m
+
+    def _cloud_or_depth(self, value: NDArray[Any] | None) -> dict[str, Any]:
+        """``{"depth": value}`` for an array of the camera's ``(H, W)``, ``{"cloud": value}`` for others, ``{}``."""
+        if value is None:
+            return {}
+        cam = self.calibration.camera if self.calibration is not None else None
+        shape = np.shape(value)
+        is_depth = cam is not None and len(shape) == 2 and shape == (cam.height_px, cam.width_px)
+        return {"depth" if is_depth else "cloud": value}
+
     def detect(self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.float32] | None) -> list[Detection]:
         """:meth:`predict` on an already camera-aligned depth in metres (or None)."""
-        image = self.model_input(rgb, depth_m)
+        return self.detect_input(self.model_input(rgb, depth_m), depth_m)
+
+    def detect_input(self, image: NDArray[np.float32], depth_m: NDArray[np.float32] | None) -> list[Detection]:
+        """The detector on a prepared ``(C, H, W)`` input (:meth:`prepare`), then the 3D positions from ``depth_m``."""
         with self._lock:
             boxes, labels, scores = self.backend(image)
         order = np.argsort(-np.asarray(scores), kind="stable")
@@ -588,15 +706,60 @@ class Predictor:
         return self.calibration
 
 
-def _backend_of(path: PathLike, *, device: str) -> tuple[Backend, PredictorMetadata]:
-    """The backend and metadata of a ``.ckpt`` (PyTorch on ``device``) or ``.onnx`` (ONNX Runtime) model."""
-    if Path(path).suffix == ".onnx":
-        backend, props = onnx_backend(path)
-        return backend, PredictorMetadata.from_dict(props, source=path)
-    from rgbdman.training import load_checkpoint
+def runtime_of(path: PathLike) -> str:
+    """The runtime of a model file by its suffix (:data:`RUNTIME_OF_SUFFIX`): "pytorch", "onnx" or "openvino".
 
-    module = load_checkpoint(path)
-    return torch_backend(module.model, device=device), PredictorMetadata.from_checkpoint(module, source=path)
+    Raises:
+        DataError: naming the file: another suffix.
+
+    Example:
+        >>> runtime_of("runs/rgbd_s0/best.ckpt"), runtime_of("rgbd.onnx"), runtime_of("rgbd.XML")
+        ('pytorch', 'onnx', 'openvino')
+        >>> runtime_of("rgbd.pt")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        rgbdman.errors.DataError: rgbd.pt: unknown model type '.pt': give a .ckpt (rgbdman train), an .onnx or ...
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in RUNTIME_OF_SUFFIX:
+        raise DataError(
+            path,
+            f"unknown model type {suffix or '(no suffix)'!r}: give a .ckpt (rgbdman train), an .onnx or an "
+            "OpenVINO .xml (rgbdman export)",
+        )
+    return RUNTIME_OF_SUFFIX[suffix]
+
+
+def load_backend(
+    path: PathLike,
+    *,
+    runtime: str | None = None,
+    device: str = "cpu",
+    threads: int | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+    providers: Sequence[str] = ("CPUExecutionProvider",),
+) -> tuple[Backend, PredictorMetadata]:
+    """The detector and metadata of a model file: the one place that switches on the runtime.
+
+    ``runtime`` defaults to :func:`runtime_of` the file's suffix. "pytorch": a checkpoint of ``rgbdman
+    train`` on ``device`` (``depth_range_m`` for checkpoints that do not record it); "onnx": ONNX Runtime
+    with ``providers`` and ``threads`` intra-op threads; "openvino": OpenVINO on ``device`` (upper-cased:
+    "CPU", "GPU") with ``threads`` inference threads. None threads: the runtime's default.
+    """
+    kind = runtime or runtime_of(path)
+    if kind == "pytorch":
+        from rgbdman.training import load_checkpoint
+
+        module = load_checkpoint(path)
+        meta = PredictorMetadata.from_checkpoint(module, source=path, depth_range_m=depth_range_m)
+        return torch_backend(module.model, device=device), meta
+    if kind == "onnx":
+        backend, props = onnx_backend(path, providers=providers, threads=threads)
+    elif kind == "openvino":
+        backend, props = openvino_backend(path, device=device.upper(), threads=threads)
+    else:
+        raise ValueError(f"runtime must be one of {sorted(RUNTIME_NAMES)}, got {kind!r}")
+    return backend, PredictorMetadata.from_dict(props, source=path)
 
 
 def torch_backend(model: Any, *, device: str = "cpu") -> Backend:
@@ -662,16 +825,23 @@ def metadata_from_strings(props: Mapping[str, str], *, source: PathLike) -> dict
 
 
 def onnx_backend(
-    path: PathLike, *, providers: Sequence[str] = ("CPUExecutionProvider",)
+    path: PathLike, *, providers: Sequence[str] = ("CPUExecutionProvider",), threads: int | None = None
 ) -> tuple[Backend, dict[str, Any]]:
-    """An ONNX Runtime session on an ``rgbdman export`` file, and the file's metadata."""
+    """An ONNX Runtime session on an ``rgbdman export`` file, and the file's metadata.
+
+    ``threads``: the session's intra-op threads (None: ONNX Runtime's default, one per core).
+    """
     import onnxruntime as ort
 
     p = Path(path)
     if not p.is_file():
         raise DataError(p, "ONNX model not found")
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = int(threads)
+        options.inter_op_num_threads = 1
     try:
-        session = ort.InferenceSession(str(p), providers=list(providers))
+        session = ort.InferenceSession(str(p), options, providers=list(providers))
     except Exception as e:  # onnxruntime raises its own exception types
         raise DataError(p, f"not a readable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
     meta = metadata_from_strings(session.get_modelmeta().custom_metadata_map, source=p)
@@ -680,5 +850,48 @@ def onnx_backend(
     def backend(image: NDArray[np.float32]) -> Any:
         boxes, labels, scores = session.run(None, {name: np.ascontiguousarray(image, dtype=np.float32)})
         return boxes, labels, scores
+
+    return backend, meta
+
+
+def openvino_backend(
+    path: PathLike, *, device: str = "CPU", threads: int | None = None
+) -> tuple[Backend, dict[str, Any]]:
+    """OpenVINO on an ``rgbdman export --format openvino`` file (``.xml``, its weights in the ``.bin`` beside it).
+
+    Returns the backend and the file's metadata (its ``rt_info`` ``rgbdman/<key>``, the strings of
+    :func:`metadata_to_strings`). Float operations run in f32 (``INFERENCE_PRECISION_HINT``: on CPUs
+    with bf16 or f16 units OpenVINO would pick those, which the export's parity check did not see);
+    an int8 model's quantised operations stay int8. ``threads``: ``INFERENCE_NUM_THREADS`` (None:
+    OpenVINO's default, one per core); one stream, the latency hint. torch is not imported.
+    """
+    import openvino as ov
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(p, "OpenVINO model not found")
+    if not p.with_suffix(".bin").is_file():
+        raise DataError(p, f"its weights {p.with_suffix('.bin').name} are not beside it (an IR is a .xml and a .bin)")
+    core = ov.Core()
+    config: dict[str, Any] = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
+    if threads is not None:
+        config["INFERENCE_NUM_THREADS"] = int(threads)
+    try:
+        model = core.read_model(str(p))
+        compiled = core.compile_model(model, device, config)
+        outputs = [compiled.output(name) for name in ("boxes", "labels", "scores")]
+    except Exception as e:  # OpenVINO raises RuntimeError and its own types
+        raise DataError(p, f"not a readable OpenVINO model ({type(e).__name__}: {str(e)[:200]})") from None
+    props = {
+        f"rgbdman.{k}": str(model.get_rt_info(["rgbdman", k]).astype(str))
+        for k in (*METADATA_KEYS, *OPTIONAL_METADATA_KEYS)
+        if model.has_rt_info(["rgbdman", k])
+    }
+    meta = metadata_from_strings(props, source=p)
+    request = compiled.create_infer_request()
+
+    def backend(image: NDArray[np.float32]) -> Any:
+        result = request.infer([np.ascontiguousarray(image, dtype=np.float32)])  # copies the outputs
+        return result[outputs[0]], result[outputs[1]], result[outputs[2]]
 
     return backend, meta

@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from rgbdman.errors import ConfigError
+
 #: the longest request head (request line and headers) a client may take, seconds
 DEFAULT_HEADER_TIMEOUT_S = 10.0
 DEFAULT_KEEP_ALIVE_TIMEOUT_S = 5.0
@@ -48,7 +50,7 @@ class ServerLimits:
 
     def __post_init__(self) -> None:
         if not (self.header_timeout_s > 0 and self.keep_alive_timeout_s > 0 and self.max_connections >= 1):
-            raise ValueError(
+            raise ConfigError(
                 f"header and keep-alive timeouts must be > 0 s and max_connections >= 1, got {self.header_timeout_s}, "
                 f"{self.keep_alive_timeout_s}, {self.max_connections}"
             )

@@ -1,0 +1,546 @@
+"""Our detector on every CPU runtime beside Ultralytics YOLO26n on its own (issue 28): latency, end to end, accuracy.
+
+    nice -n 15 .venv/bin/python benchmarks/bench_runtimes.py DATASET --checkpoint RUN/best.ckpt \\
+        --yolo-weights YOLO_RUN/weights/best.pt --work OUT [--peer-python /work/peer-venv/bin/python] \\
+        [--threads 1,2,all] [--images 20] [--warmup 3] [--repeats 3] [--e2e-frames 20] \\
+        [--calibration-images 64] [--imgsz PX] [--yolo-int8] [--no-yolo]
+
+Models, all on DATASET's test split:
+
+* ours, the checkpoint in PyTorch (``module.model``), ONNX Runtime and OpenVINO fp32 (``rgbdman
+  export``, each checked against PyTorch) and OpenVINO int8 (``rgbdman export --int8``, calibrated
+  on train images; written with ``--max-map-drop 1`` whatever it loses, so that the table shows it;
+  whether it passes the default 0.01 is a column). The exports are made once in ``OUT/ours/`` and
+  reused when the script runs again.
+* YOLO26n, ``--yolo-weights`` (a ``bench_peer_yolo.py`` run's best.pt, trained on this dataset's
+  YOLO export), copied to ``OUT/yolo/`` and exported there by Ultralytics itself (``YOLO.export``, in
+  the peer venv: its own export, its own runtime code) to ONNX and to OpenVINO fp32 (and int8 with
+  ``--yolo-int8``: NNCF, calibrated by Ultralytics on the export's val images; needs nncf in the peer
+  venv), plus its PyTorch weights.
+
+The same input size: ours resize the 640x400 image to their ``max_size`` on the long side (the cpu
+preset: 320); YOLO gets ``imgsz`` = that, rounded up to a multiple of 32 (``--imgsz`` changes it).
+
+**Latency** per model and thread count: the median ms over ``--images`` test images (decoded, in
+memory) x ``--repeats``, after ``--warmup`` untimed, **interleaved**: for every image every model
+once, the order rotated from image to image, our models and YOLO's in one loop (YOLO's run in a
+persistent worker of the peer venv, ``_yolo-serve``, which times its own call). What is timed: ours
+the detector on the decoded ``(C, H, W)`` input (resize, normalisation, network, post-processing:
+the exported graph, or ``module.model([x])``); YOLO ``model.predict(image)`` (letterbox, network,
+box decoding and scaling). Threads: PyTorch ``torch.set_num_threads`` (both processes), ONNX Runtime
+``intra_op_num_threads`` and OpenVINO ``INFERENCE_NUM_THREADS`` (ours: a session or compiled model
+per count; Ultralytics': its backend's session / compiled model replaced by one with the count).
+
+**End to end** (ours, each runtime, each thread count): ``Predictor.predict`` on the capture's test
+frames with the files' decoding (image PNG, cloud) included: decode, projection, encoding,
+inference, 3D positions; interleaved as above. And ``rgbdman detect``'s pipelined frames per second
+on the same frames (``run_detect``, no overlays), each runtime one after the other.
+
+**Accuracy**: every model's test mAP@0.5 and Mean Precision with rgbdman's evaluator
+(``rgbdman.stats``; YOLO at conf 0.001, max_det 100, as ``bench_peer_yolo.py``); paired intervals
+over the test images (``rgbdman.stats.paired_interval``, one run each, so the test images' noise
+only): each of ours - YOLO26n (its OpenVINO export), and OpenVINO int8 - fp32.
+
+Output: Markdown tables (printed), the goals of issue 28 evaluated at 2 threads, and
+``OUT/runtimes.json`` (every sample, the settings, the machine, the load average). Timings need an
+otherwise idle machine. ``--no-yolo`` runs ours alone (no peer venv needed).
+
+The peer venv is ``bench_peer_yolo.py``'s (``benchmarks/peer_yolo_requirements.txt`` has the runtimes
+Ultralytics exports to, the versions of rgbdman's requirements.lock; ``--yolo-int8`` also needs
+``/work/peer-venv/bin/pip install nncf==3.4.0``). Ultralytics' OpenVINO backend compiles with the
+latency hint only, ours with f32 inference precision: on a CPU with bf16 units (AMX) YOLO's would run
+in bf16 and ours not; ``machine.cpu`` in the JSON says which CPU it was.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from bench_peer_yolo import _peer_threads, _predict_kw, to_coco_results  # sibling script, stdlib at import
+
+HERE = Path(__file__).resolve()
+REPLY = "@@bench "  # the worker's answers on stdout; Ultralytics may print other lines there
+OURS = ("pytorch", "onnx", "openvino", "openvino int8")
+
+
+# --------------------------------------------------------------------------- peer side (peer venv)
+
+
+def yolo_serve(argv: list[str]) -> int:
+    """Peer venv: answer one JSON command per stdin line with a ``REPLY`` + JSON line. Imports ultralytics only."""
+    del argv
+    _peer_threads(1)
+    os.environ.setdefault("YOLO_VERBOSE", "False")
+    handlers = {"export": _yolo_export, "load": _yolo_load, "images": _yolo_images, "threads": _yolo_set_threads,
+                "time": _yolo_time, "detect": _yolo_detect}  # fmt: skip
+    state: dict[str, Any] = {"models": {}, "images": []}
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        if cmd["cmd"] == "quit":
+            break
+        try:
+            out = handlers[cmd["cmd"]](state, cmd)
+        except Exception as e:  # the caller stops with it
+            out = {"error": f"{type(e).__name__}: {e}"}
+        print(REPLY + json.dumps(out), flush=True)
+    return 0
+
+
+def _yolo_export(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """Ultralytics' own exports of ``cmd["weights"]`` at ``imgsz``: ONNX, OpenVINO fp32 (and int8); their paths."""
+    from ultralytics import YOLO
+
+    out = {"pytorch": cmd["weights"]}
+    kw = {"imgsz": cmd["imgsz"], "device": "cpu", "verbose": False}
+    out["onnx"] = str(YOLO(cmd["weights"]).export(format="onnx", simplify=False, dynamic=False, **kw))
+    out["openvino"] = str(YOLO(cmd["weights"]).export(format="openvino", half=False, **kw))
+    if cmd.get("int8"):
+        out["openvino int8"] = str(YOLO(cmd["weights"]).export(format="openvino", int8=True, data=cmd["data"], **kw))
+    return out
+
+
+def _yolo_load(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """A YOLO model on an exported file, its predictor set up by one predict() on the first image."""
+    from ultralytics import YOLO
+
+    model = YOLO(cmd["path"], task="detect")
+    model.predict(state["images"][0], **_predict_kw(cmd["imgsz"]))
+    state["models"][cmd["name"]] = {"model": model, "path": cmd["path"], "imgsz": cmd["imgsz"]}
+    return {"loaded": cmd["name"]}
+
+
+def _yolo_images(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """Decode the timed images as Ultralytics' loader does (grey, colour, or all pages of an rgbd TIFF)."""
+    from ultralytics.utils.patches import imread
+
+    flag = {1: 0, 3: 1}.get(cmd["channels"], -1)
+    state["images"] = [imread(f, flag) for f in cmd["files"]]
+    return {"images": len(state["images"])}
+
+
+def _yolo_set_threads(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """Every loaded model on ``n`` threads: torch's, or a new ORT session / OpenVINO compiled model in its backend."""
+    import torch
+
+    n = int(cmd["n"])
+    torch.set_num_threads(n)
+    how = {}
+    for name, entry in state["models"].items():
+        backend = entry["model"].predictor.model.backend
+        how[name] = type(backend).__name__
+        if hasattr(backend, "session"):
+            import onnxruntime as ort
+
+            options = ort.SessionOptions()
+            options.intra_op_num_threads, options.inter_op_num_threads = n, 1
+            backend.session = ort.InferenceSession(entry["path"], options, providers=["CPUExecutionProvider"])
+        elif hasattr(backend, "ov_compiled_model"):
+            import openvino as ov
+
+            core = ov.Core()
+            xml = next(Path(entry["path"]).glob("*.xml"))
+            config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": n}
+            backend.ov_compiled_model = core.compile_model(core.read_model(str(xml)), "CPU", config)
+            how[name] += f" (INFERENCE_NUM_THREADS {backend.ov_compiled_model.get_property('INFERENCE_NUM_THREADS')})"
+        if hasattr(backend, "session"):
+            how[name] += f" (intra_op_num_threads {n})"
+    return {"threads": n, "torch": torch.get_num_threads(), "backends": how}
+
+
+def _yolo_time(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    entry = state["models"][cmd["name"]]
+    image = state["images"][cmd["index"]]
+    t = time.perf_counter()
+    entry["model"].predict(image, **_predict_kw(entry["imgsz"]))
+    return {"s": time.perf_counter() - t}
+
+
+def _yolo_detect(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """The model's detections on every test image (file stem, xyxy px, class, score), for our evaluator."""
+    entry = state["models"][cmd["name"]]
+    dets = []
+    for r in entry["model"].predict(source=cmd["test_dir"], stream=True, batch=1, **_predict_kw(entry["imgsz"])):
+        b = r.boxes
+        for xyxy, c, s in zip(b.xyxy.tolist(), b.cls.tolist(), b.conf.tolist(), strict=True):
+            dets.append({"stem": Path(r.path).stem, "xyxy": xyxy, "cls": int(c), "score": float(s)})
+    return {"detections": dets}
+
+
+# --------------------------------------------------------------------------- our side (rgbdman venv)
+
+
+class YoloWorker:
+    """The peer venv's ``_yolo-serve`` process: one JSON command, one answer."""
+
+    def __init__(self, python: str, work: Path, threads: int) -> None:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+        env.update(OMP_NUM_THREADS=str(threads), YOLO_OFFLINE="1", YOLO_CONFIG_DIR=str(work / "ultralytics_config"))
+        self.log = open(work / "yolo_worker.log", "w")  # closed in close()
+        self.proc = subprocess.Popen(
+            [python, str(HERE), "_yolo-serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log,
+            text=True, env=env, cwd=str(work),
+        )  # fmt: skip
+
+    def call(self, cmd: str, **kw: Any) -> dict[str, Any]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps({"cmd": cmd, **kw}) + "\n")
+        self.proc.stdin.flush()
+        for line in self.proc.stdout:
+            if line.startswith(REPLY):
+                out: dict[str, Any] = json.loads(line[len(REPLY) :])
+                if "error" in out:
+                    raise SystemExit(f"the YOLO worker failed on {cmd}: {out['error']} (log: {self.log.name})")
+                return out
+        raise SystemExit(f"the YOLO worker exited (log: {self.log.name})")
+
+    def close(self) -> None:
+        if self.proc.poll() is None and self.proc.stdin is not None:
+            self.proc.stdin.write(json.dumps({"cmd": "quit"}) + "\n")
+            self.proc.stdin.close()
+            self.proc.wait(timeout=60)
+        self.log.close()
+
+
+def _args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("dataset", type=Path, help="the fused dataset both models were trained on")
+    p.add_argument("--checkpoint", type=Path, required=True, help="our run's best.ckpt")
+    p.add_argument("--yolo-weights", type=Path, help="YOLO26n best.pt trained on the dataset's YOLO export")
+    p.add_argument("--no-yolo", action="store_true", help="ours only (no peer venv)")
+    p.add_argument("--work", type=Path, required=True, help="output folder: exports, worker log, runtimes.json")
+    p.add_argument("--peer-python", default="/work/peer-venv/bin/python")
+    p.add_argument("--threads", default="1,2,all", help="thread counts, comma list; 'all' = every core")
+    p.add_argument("--images", type=int, default=20, help="timed test images per model and thread count")
+    p.add_argument("--warmup", type=int, default=3, help="untimed images first (each thread count)")
+    p.add_argument("--repeats", type=int, default=3, help="passes over the timed images")
+    p.add_argument("--e2e-frames", type=int, default=20, help="capture frames for the end-to-end timing")
+    p.add_argument("--calibration-images", type=int, default=64, help="our int8 export's train images")
+    p.add_argument("--imgsz", type=int, help="YOLO's input size (default: our max_size, rounded up to 32)")
+    p.add_argument("--yolo-int8", action="store_true", help="also YOLO26n OpenVINO int8 (nncf in the peer venv)")
+    p.add_argument("--capture", type=Path, help="the capture of the dataset (default: dataset.json's)")
+    a = p.parse_args(argv)
+    if not a.no_yolo and a.yolo_weights is None:
+        p.error("give --yolo-weights (or --no-yolo)")
+    return a
+
+
+def thread_counts(text: str) -> list[int]:
+    """``"1,2,all"`` -> ``[1, 2, os.cpu_count()]`` (duplicates dropped)."""
+    counts = [(os.cpu_count() or 1) if t.strip() == "all" else int(t) for t in text.split(",") if t.strip()]
+    return list(dict.fromkeys(counts))
+
+
+def our_exports(a: argparse.Namespace) -> tuple[dict[str, Path], dict[str, Any]]:
+    """Our model files (exported once into WORK/ours, reused after) and the int8 report."""
+    from rgbdman.deploy.export import export_checkpoint
+    from rgbdman.deploy.quantize import export_int8, report_path
+
+    folder = a.work / "ours"
+    source = {"checkpoint": str(a.checkpoint.resolve()), "mtime_ns": a.checkpoint.stat().st_mtime_ns,
+              "dataset": str(a.dataset.resolve()), "calibration_images": a.calibration_images}  # fmt: skip
+    if (folder / "source.json").is_file() and json.loads((folder / "source.json").read_text()) != source:
+        shutil.rmtree(folder)  # exports of another checkpoint or dataset
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "source.json").write_text(json.dumps(source))
+    files = {"pytorch": a.checkpoint, "onnx": folder / "rgbdman.onnx", "openvino": folder / "rgbdman.xml",
+             "openvino int8": folder / "rgbdman_int8.xml"}  # fmt: skip
+    for runtime in ("onnx", "openvino"):
+        if not files[runtime].is_file():
+            print(f"export: {runtime}", flush=True)
+            export_checkpoint(a.checkpoint, files[runtime], runtime=runtime, dataset_dir=a.dataset)
+    if not files["openvino int8"].is_file():
+        print("export: openvino int8", flush=True)
+        export_int8(a.checkpoint, files["openvino int8"], dataset_dir=a.dataset,
+                    calibration_images=a.calibration_images, max_map_drop=1.0)  # fmt: skip
+    return files, json.loads(report_path(files["openvino int8"]).read_text())
+
+
+def yolo_exports(a: argparse.Namespace, worker: YoloWorker, imgsz: int, modality: str) -> tuple[dict[str, str], Path]:
+    """YOLO26n's files (Ultralytics' exports of a copy of the weights in WORK/yolo) and the YOLO export's test dir."""
+    export = a.work / f"yolo_{modality}"
+    if not (export / "data.yaml").is_file():
+        cmd = [sys.executable, "-m", "rgbdman.cli", "export-dataset", str(a.dataset), str(export), "--format", "yolo"]
+        subprocess.run([*cmd, "--modality", modality, "--quiet"], check=True)
+    folder = a.work / "yolo"
+    folder.mkdir(parents=True, exist_ok=True)
+    weights = folder / "best.pt"
+    shutil.copy(a.yolo_weights, weights)  # Ultralytics writes its exports beside the weights: here, not in the run
+    print("export: YOLO26n (Ultralytics, peer venv)", flush=True)
+    files = worker.call("export", weights=str(weights), imgsz=imgsz, int8=a.yolo_int8, data=str(export / "data.yaml"))
+    return files, export / "images" / "test"
+
+
+def timed_images(dataset: Path, modality: str, n: int) -> tuple[list[Any], list[str]]:
+    """The first ``n`` test images (by id) as our ``(C, H, W)`` float32 inputs, and their file stems."""
+    from rgbdman.loader import FusedDetectionDataset
+
+    ds = FusedDetectionDataset(dataset, "test", modality)
+    picks = range(min(n, len(ds)))
+    return [ds[i][0].numpy() for i in picks], [Path(ds.images[i]["file_name"]).stem for i in picks]
+
+
+def our_backends(files: dict[str, Path], threads: int) -> dict[str, Any]:
+    """Our detectors on ``threads`` threads (PyTorch: the process's; the others a session per count)."""
+    import torch
+
+    from rgbdman.deploy.predictor import load_backend
+
+    torch.set_num_threads(threads)
+    return {name: load_backend(path, threads=threads)[0] for name, path in files.items()}
+
+
+def interleaved_latency(
+    ours: dict[str, Any], worker: YoloWorker | None, yolo_names: list[str], images: list[Any], a: argparse.Namespace
+) -> dict[str, list[float]]:
+    """Seconds per call of every model on every image, ``a.repeats`` passes, models in a rotating order.
+
+    ``ours``: label -> detector; ``yolo_names``: the worker's models, labelled ``YOLO26n <name>``.
+    """
+    worker_name = {f"YOLO26n {n}": n for n in yolo_names}
+    names = [*ours, *worker_name]
+    out: dict[str, list[float]] = {n: [] for n in names}
+    for rep in range(a.repeats):
+        for i, image in enumerate(images):
+            shift = (i + rep) % len(names)
+            for name in names[shift:] + names[:shift]:
+                if name in ours:
+                    t = time.perf_counter()
+                    ours[name](image)
+                    s = time.perf_counter() - t
+                else:
+                    assert worker is not None
+                    s = worker.call("time", name=worker_name[name], index=i)["s"]
+                if i >= a.warmup or rep > 0:
+                    out[name].append(s)
+    return out
+
+
+def end_to_end(files: dict[str, Path], frames: list[Any], cal: Path, threads: int, a: argparse.Namespace) -> Any:
+    """Per runtime: seconds of decode + ``Predictor.predict`` per frame (interleaved), and detect's pipelined fps."""
+    import torch
+
+    from rgbdman.capture import read_cloud
+    from rgbdman.deploy.detect import run_detect
+    from rgbdman.deploy.predictor import Predictor
+    from rgbdman.files import read_rgb
+
+    torch.set_num_threads(threads)
+    predictors = {n: Predictor.load(p, calibration=cal, threads=threads) for n, p in files.items()}
+    seconds: dict[str, list[float]] = {n: [] for n in predictors}
+    names = list(predictors)
+    for i, frame in enumerate(frames):
+        shift = i % len(names)
+        for name in names[shift:] + names[:shift]:
+            t = time.perf_counter()
+            predictors[name].predict(read_rgb(frame.image), cloud=read_cloud(frame.cloud)[0])
+            if i >= min(a.warmup, len(frames) - 1):
+                seconds[name].append(time.perf_counter() - t)
+    fps = {}
+    inputs = [str(p) for f in frames for p in (f.image, f.cloud)]
+    for name, predictor in predictors.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            doc = json.loads(run_detect(predictor, inputs, tmp, model=name, calibration=None, overlays=False,
+                                        progress=False).read_text())  # fmt: skip
+            fps[name] = doc["run"]["frames_per_second"]
+    return seconds, fps
+
+
+def capture_frames(dataset: Path, stems: list[str], capture: Path | None) -> tuple[list[Any], Path]:
+    """The capture's frames (image + cloud) of ``stems``, and its calibration.json."""
+    from rgbdman.deploy.detect import collect_inputs
+    from rgbdman.files import read_json
+
+    root = capture or Path(read_json(dataset / "dataset.json")["capture"])
+    by_stem = {f.image.stem: f for f in collect_inputs([root]) if f.cloud is not None}
+    return [by_stem[s] for s in stems if s in by_stem], root / "calibration.json"
+
+
+def accuracy(
+    files: dict[str, Path], yolo_dets: dict[str, list[Any]], dataset: Path, modality: str, score_threshold: float
+) -> dict[str, Any]:
+    """Every model's MatchTable on the test split: ours through our detectors, YOLO's from its detections."""
+    from rgbdman.deploy.predictor import load_backend
+    from rgbdman.deploy.quantize import score_backends
+    from rgbdman.stats import match_run, read_ground_truth
+
+    scores = score_backends({n: load_backend(p) for n, p in files.items()}, dataset, modality,
+                            score_threshold=score_threshold)  # fmt: skip
+    tables = {f"rgbdman {n}": s.table for n, s in scores.items()}
+    gt = read_ground_truth(dataset, "test")
+    for name, dets in yolo_dets.items():
+        tables[f"YOLO26n {name}"] = match_run(gt, to_coco_results(dets, dataset), score_threshold=score_threshold)
+    return tables
+
+
+def accuracy_rows(tables: dict[str, Any], reference: str | None) -> list[dict[str, Any]]:
+    """mAP@0.5, Mean Precision, and the paired interval against ``reference`` (and int8 against fp32)."""
+    from rgbdman.stats import map_50, mean_precision, paired_interval
+
+    rows = []
+    for name, t in tables.items():
+        row: dict[str, Any] = {"model": name, "map_50": map_50(t), "mean_precision": mean_precision(t)}
+        against = {"reference": reference, "fp32": "rgbdman openvino" if name == "rgbdman openvino int8" else None}
+        for key, other in against.items():
+            if other is not None and other != name and other in tables:
+                iv, _ = paired_interval([t], [tables[other]])
+                row[f"vs_{key}"] = {"against": other, "diff": iv.diff, "ci95": list(iv.ci95), "p": iv.p}
+        rows.append(row)
+    return rows
+
+
+def median_ms(samples: list[float]) -> float:
+    return round(1000 * statistics.median(samples), 2) if samples else math.nan
+
+
+def goals(
+    latency: dict[int, dict[str, float]], e2e: dict[int, dict[str, float]], acc: list[dict[str, Any]]
+) -> list[str]:
+    """Issue 28's goals at 2 threads (or the first count measured), in words."""
+    t = 2 if 2 in latency else next(iter(latency))
+    ms = latency[t]
+    rows = {r["model"]: r for r in acc}
+    yolo = {n: v for n, v in ms.items() if n.startswith("YOLO26n")}
+    ours_ok = [
+        n for n in ms if n.startswith("rgbdman") and rows.get(n, {}).get("vs_reference", {}).get("ci95", [-1])[0] >= 0
+    ]
+    lines = []
+    if yolo:
+        best_yolo = min(yolo, key=lambda n: yolo[n])
+        if ours_ok:
+            fastest = min(ours_ok, key=lambda n: ms[n])
+            ratio = ms[fastest] / yolo[best_yolo]
+            lines.append(f"goal 1 ({t} threads): our fastest with mAP@0.5 not below YOLO26n's is {fastest}, "
+                         f"{ms[fastest]:.1f} ms = {ratio:.2f}x {best_yolo} ({yolo[best_yolo]:.1f} ms): "
+                         f"{'met' if ratio <= 1.0 else 'not met'} (<= 1.0x)")  # fmt: skip
+        else:
+            lines.append(
+                f"goal 1 ({t} threads): no model of ours has an interval of mAP@0.5 - YOLO26n above 0: not met"
+            )
+    i8, fp = rows.get("rgbdman openvino int8"), ms.get("rgbdman openvino")
+    if i8 and fp and "vs_fp32" in i8:
+        speed = fp / ms["rgbdman openvino int8"]
+        drop = -i8["vs_fp32"]["diff"]
+        lines.append(f"goal 2 ({t} threads): int8 loses {drop:+.3f} mAP@0.5 (<= 0.01) and runs {speed:.2f}x fp32 "
+                     f"(>= 1.5x): {'met' if drop <= 0.01 and speed >= 1.5 else 'not met'}")  # fmt: skip
+    if t in e2e:
+        best = min(e2e[t], key=lambda n: e2e[t][n])
+        lines.append(f"goal 3 ({t} threads): end to end {e2e[t][best]:.1f} ms per frame ({best}; decode, projection, "
+                     f"inference, 3D positions): {'met' if e2e[t][best] <= 50 else 'not met'} (<= 50 ms)")  # fmt: skip
+    return lines
+
+
+def markdown(report: dict[str, Any]) -> str:
+    threads = sorted(report["latency_ms"], key=int)
+    ref = report["reference"]
+    lines = [f"| model | test mAP@0.5 | Mean Precision | mAP@0.5 - {ref} [95 % CI] | int8 - fp32 [95 % CI] |",
+             "|---|---|---|---|---|"]  # fmt: skip
+
+    def cell(iv: dict[str, Any] | None) -> str:
+        return "" if iv is None else f"{iv['diff']:+.3f} [{iv['ci95'][0]:+.3f}, {iv['ci95'][1]:+.3f}]"
+
+    for r in report["accuracy"]:
+        lines.append(f"| {r['model']} | {r['map_50']:.3f} | {r['mean_precision']:.3f} | {cell(r.get('vs_reference'))} "
+                     f"| {cell(r.get('vs_fp32'))} |")  # fmt: skip
+    lines += ["", "| model | " + " | ".join(f"{t} threads ms" for t in threads) + " |",
+              "|---|" + "---|" * len(threads)]  # fmt: skip
+    for name in report["latency_ms"][threads[0]]:
+        lines.append(f"| {name} | " + " | ".join(f"{report['latency_ms'][t][name]:.1f}" for t in threads) + " |")
+    lines += ["", "| ours, runtime | threads | end to end ms / frame | detect frames / s (pipelined) |",
+              "|---|---|---|---|"]  # fmt: skip
+    for t in threads:
+        for name, ms in report["end_to_end_ms"].get(t, {}).items():
+            lines.append(f"| {name} | {t} | {ms:.1f} | {report['detect_fps'][t][name]:.1f} |")
+    return "\n".join(lines + [""] + report["goals"])
+
+
+def machine() -> dict[str, Any]:
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "unknown")  # fmt: skip
+    return {"cpu": model, "cores": os.cpu_count(), "loadavg_start": os.getloadavg()}
+
+
+def versions() -> dict[str, str]:
+    import onnxruntime
+    import openvino
+    import torch
+
+    return {"torch": torch.__version__, "onnxruntime": onnxruntime.__version__, "openvino": openvino.__version__}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_yolo-serve"]:
+        return yolo_serve(argv[1:])
+    a = _args(argv)
+    from rgbdman.training import load_checkpoint
+
+    a.work.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"machine": machine(), "versions": versions()}
+    cfg = load_checkpoint(a.checkpoint).cfg
+    imgsz = a.imgsz or 32 * math.ceil(int(cfg.max_size) / 32)
+    files, int8_report = our_exports(a)
+    images, stems = timed_images(a.dataset, cfg.modality, a.warmup + a.images)
+    worker = None if a.no_yolo else YoloWorker(a.peer_python, a.work, 1)
+    try:
+        yolo_files, yolo_dets, yolo_test = {}, {}, None
+        if worker is not None:
+            yolo_files, yolo_test = yolo_exports(a, worker, imgsz, cfg.modality)
+            channels = {"rgb": 3, "depth": 1}.get(cfg.modality, 4)
+            worker.call("images", files=[str(next(yolo_test.glob(f"{s}.*"))) for s in stems], channels=channels)
+            for name, path in yolo_files.items():
+                worker.call("load", name=name, path=path, imgsz=imgsz)
+                yolo_dets[name] = worker.call("detect", name=name, test_dir=str(yolo_test))["detections"]
+        report.update(run_timings(a, files, worker, list(yolo_files), images, stems))
+    finally:
+        if worker is not None:
+            worker.close()
+    tables = accuracy(files, yolo_dets, a.dataset, cfg.modality, float(cfg.score_threshold))
+    reference = "YOLO26n openvino" if "YOLO26n openvino" in tables else None
+    report["accuracy"] = accuracy_rows(tables, reference)
+    report["reference"] = reference
+    report["int8_report"] = int8_report
+    report["goals"] = goals(report["latency_ms"], report["end_to_end_ms"], report["accuracy"])
+    report["settings"] = {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, "imgsz": imgsz,
+                          "max_size": int(cfg.max_size), "yolo_files": yolo_files}  # fmt: skip
+    report["machine"]["loadavg_end"] = os.getloadavg()
+    text = markdown(report)
+    print(text)
+    (a.work / "runtimes.json").write_text(json.dumps({**report, "table": text}, indent=2, default=str))
+    print(f"written: {a.work / 'runtimes.json'}")
+    return 0
+
+
+def run_timings(
+    a: argparse.Namespace, files: dict[str, Path], worker: YoloWorker | None, yolo_names: list[str],
+    images: list[Any], stems: list[str],
+) -> dict[str, Any]:  # fmt: skip
+    """Latency (interleaved, ours and YOLO's) and our end to end, at each thread count."""
+    frames, cal = capture_frames(a.dataset, stems, a.capture)
+    out: dict[str, Any] = {"latency_ms": {}, "latency_s": {}, "end_to_end_ms": {}, "detect_fps": {}}
+    for threads in thread_counts(a.threads):
+        print(f"timing at {threads} threads", flush=True)
+        ours = our_backends(files, threads)
+        if worker is not None:
+            out.setdefault("yolo_threads", {})[threads] = worker.call("threads", n=threads)
+        samples = interleaved_latency({f"rgbdman {n}": b for n, b in ours.items()}, worker, yolo_names, images, a)
+        out["latency_s"][threads] = samples
+        out["latency_ms"][threads] = {n: median_ms(s) for n, s in samples.items()}
+        seconds, fps = end_to_end(files, frames[: a.warmup + a.e2e_frames], cal, threads, a)
+        out["end_to_end_ms"][threads] = {n: median_ms(s) for n, s in seconds.items()}
+        out["detect_fps"][threads] = fps
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
