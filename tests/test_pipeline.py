@@ -21,7 +21,7 @@ from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.deploy.detect import detections_schema, run_detect
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.predictor import Predictor
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import read_png_unchanged, read_rgb
 
 
@@ -32,7 +32,7 @@ def test_prefetch_keeps_the_order_and_raises_at_the_failing_item() -> None:
         for v in prefetch(lambda x: 1 // x, [1, 1, 0, 1]):
             seen.append(v)
     assert seen == [1, 1]  # the items before the failing one, then its error
-    with pytest.raises(ValueError, match="ahead must be >= 1"):
+    with pytest.raises(ConfigError, match="ahead must be >= 1"):
         next(prefetch(lambda x: x, [1], ahead=0))
 
 

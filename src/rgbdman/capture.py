@@ -12,7 +12,7 @@
 This module reads and checks it: :func:`load_calibration` /
 :func:`save_calibration`, :func:`read_cloud`, and :func:`load_capture`, which
 checks the whole folder up front so a later stage fails on no input it has not
-seen. Every problem is a :class:`~rgbdman.files.DataError` naming the file.
+seen. Every problem is a :class:`~rgbdman.errors.DataError` naming the file.
 """
 
 from __future__ import annotations

@@ -545,7 +545,7 @@ def _capture(args: argparse.Namespace) -> int:
     try:
         camera = open_camera(args.camera, source=args.camera_source, serial=args.camera_serial)
         depth = open_depth(args.depth, source=args.depth_source, serial=args.depth_serial)
-    except (RuntimeError, ValueError) as e:
+    except (RuntimeError, ConfigError) as e:
         if camera is not None:
             camera.close()
         print(f"rgbdman capture: error: {e}", file=sys.stderr)

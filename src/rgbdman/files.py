@@ -23,8 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.errors import DataError as DataError  # re-exported: its home before rgbdman.errors
-from rgbdman.errors import InputError
+from rgbdman.errors import DataError, InputError
 
 #: A file-system path as the public functions take it.
 PathLike = str | os.PathLike[str]

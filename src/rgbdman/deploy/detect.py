@@ -38,7 +38,7 @@ from tqdm import tqdm
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.predictor import Detection, Predictor
-from rgbdman.errors import DataError, InputError
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import check_rigid
 
@@ -156,7 +156,7 @@ def prepare_frame(predictor: Predictor, frame: FrameInput) -> PreparedFrame:
             image, depth_m = predictor.prepare(rgb)
     except DataError:
         raise
-    except (ValueError, InputError) as e:  # the frame's content: say which frame
+    except (InputError, ConfigError) as e:  # the frame's content: say which frame
         raise DataError(frame.image, str(e)) from None
     return PreparedFrame(rgb, image, depth_m, time.perf_counter() - t)
 

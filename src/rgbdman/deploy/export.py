@@ -68,7 +68,7 @@ from rgbdman.deploy.predictor import (
     load_backend,
     metadata_to_strings,
 )
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.training import load_checkpoint
 
@@ -291,11 +291,11 @@ def export_model(
     """
     metadata = as_metadata(meta, source="meta")
     if metadata.image_size_px is None:
-        raise ValueError("meta has no image_size_px: the graph's (width, height) input size is needed")
+        raise InputError("meta", "meta has no image_size_px: the graph's (width, height) input size is needed")
     out = Path(out_path)
     want = {"onnx": ".onnx", "openvino": ".xml"}
     if runtime not in want:
-        raise ValueError(f"runtime must be 'onnx' or 'openvino', got {runtime!r}")
+        raise ConfigError(f"runtime must be 'onnx' or 'openvino', got {runtime!r}")
     if out.suffix.lower() != want[runtime]:
         raise DataError(out, f"an export for {RUNTIME_NAMES[runtime]} is a {want[runtime]} file")
     channels = len(model.transform.image_mean)  # type: ignore[union-attr, arg-type]
@@ -352,10 +352,10 @@ def _samples_or_random(
         samples = [rng.random((channels, h, w), dtype=np.float32) for _ in range(2)]
         source = "random"
     if not samples:
-        raise ValueError("samples is empty: give at least one (C, H, W) input")
+        raise InputError("samples", "samples is empty: give at least one (C, H, W) input")
     for s in samples:
         if s.shape != (channels, h, w):
-            raise ValueError(f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
+            raise InputError("samples", f"samples must be ({channels}, {h}, {w}) float32, got {s.shape}")
     return samples, source
 
 

@@ -15,6 +15,8 @@ import threading
 from collections.abc import Callable, Generator, Iterable
 from typing import TypeVar
 
+from rgbdman.errors import ConfigError
+
 T = TypeVar("T")
 R = TypeVar("R")
 
@@ -47,7 +49,7 @@ def prefetch(fn: Callable[[T], R], items: Iterable[T], *, ahead: int = 2) -> Gen
         ZeroDivisionError: integer division or modulo by zero
     """
     if ahead < 1:
-        raise ValueError(f"ahead must be >= 1, got {ahead}")
+        raise ConfigError(f"ahead must be >= 1, got {ahead}")
     results: queue.Queue[object] = queue.Queue(maxsize=ahead)
     stop = threading.Event()
 

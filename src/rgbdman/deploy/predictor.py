@@ -168,21 +168,25 @@ class PredictorMetadata:
         check_modality(self.modality)
         classes = () if isinstance(self.classes, str) else tuple(self.classes)
         if isinstance(self.classes, str) or not all(isinstance(c, str) for c in classes):
-            raise ValueError(f"classes must be a list of class names, got {_short(self.classes)}")
+            raise InputError("metadata", f"classes must be a list of class names, got {_short(self.classes)}")
         object.__setattr__(self, "classes", classes)
         if self.depth_range_m is None:
             if self.modality != "rgb":
-                raise ValueError(f"a {self.modality} model needs the dataset's depth range (depth_range_m)")
+                raise InputError(
+                    "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
+                )
         else:
             object.__setattr__(self, "depth_range_m", _pair(self.depth_range_m, float, "depth_range_m"))
         if self.image_size_px is not None:
             size = _pair(self.image_size_px, int, "image_size_px")
             if min(size) < 1:
-                raise ValueError(f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
+                raise InputError("metadata", f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
             object.__setattr__(self, "image_size_px", size)
         fill = self.depth_fill
         if fill is not None and not (isinstance(fill, dict) and isinstance(fill.get("method"), str)):
-            raise ValueError(f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}')
+            raise InputError(
+                "metadata", f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}'
+            )
 
     @classmethod
     def from_dict(cls, meta: Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
@@ -273,9 +277,11 @@ def _pair(value: Any, kind: type[float] | type[int], name: str) -> tuple[Any, An
     except TypeError:
         values = []
     if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values):
-        raise ValueError(f"{name} must be two numbers, got {_short(value)}")
+        raise InputError(name, f"{name} must be two numbers, got {_short(value)}")
     if not all(math.isfinite(v) for v in values) or (kind is int and any(v != int(v) for v in values)):
-        raise ValueError(f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}")
+        raise InputError(
+            name, f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}"
+        )
     return kind(values[0]), kind(values[1])
 
 
@@ -324,7 +330,9 @@ class Predictor:
     def __post_init__(self) -> None:
         check_modality(self.modality)
         if self.modality != "rgb" and self.depth_range_m is None:
-            raise ValueError(f"a {self.modality} model needs the dataset's depth range (depth_range_m)")
+            raise InputError(
+                "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
+            )
         if self.T_robot_from_cam is not None:
             self.T_robot_from_cam = check_rigid(self.T_robot_from_cam, name="T_robot_from_cam")
         if self.calibration is not None:
@@ -516,7 +524,7 @@ class Predictor:
             else load_calibration(calibration)
         )
         if cal is None and meta.modality != "rgb":
-            raise ValueError(f"a {meta.modality} model needs a calibration (the cloud is projected through it)")
+            raise ConfigError(f"a {meta.modality} model needs a calibration (the cloud is projected through it)")
         size = meta.image_size_px
         if cal is not None and size is not None and size != cal.camera.size:
             raise DataError(
@@ -758,7 +766,7 @@ def load_backend(
     elif kind == "openvino":
         backend, props = openvino_backend(path, device=device.upper(), threads=threads)
     else:
-        raise ValueError(f"runtime must be one of {sorted(RUNTIME_NAMES)}, got {kind!r}")
+        raise ConfigError(f"runtime must be one of {sorted(RUNTIME_NAMES)}, got {kind!r}")
     return backend, PredictorMetadata.from_dict(props, source=path)
 
 
@@ -786,7 +794,7 @@ def _late_fusion_params(params: Any) -> Any:
     data = read_json(params)
     try:
         return LateFusionParams.from_dict(data["params"])
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, ConfigError) as e:
         raise DataError(params, f"is not a late_fusion.json ({e})") from None
 
 

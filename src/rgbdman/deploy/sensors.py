@@ -36,7 +36,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
-from rgbdman.files import DataError, PathLike, atomic_open, read_rgb, write_png
+from rgbdman.errors import ConfigError, DataError
+from rgbdman.files import PathLike, atomic_open, read_rgb, write_png
 
 
 class ImageSource(Protocol):
@@ -207,9 +208,9 @@ def open_camera(kind: str, *, source: PathLike | None = None, serial: str | None
         return BaslerCamera(serial)
     if kind == "file":
         if source is None:
-            raise ValueError("--camera file needs --camera-source DIR")
+            raise ConfigError("--camera file needs --camera-source DIR")
         return file_images(source)
-    raise ValueError(f"camera must be basler or file, got {kind!r}")
+    raise ConfigError(f"camera must be basler or file, got {kind!r}")
 
 
 def open_depth(kind: str, *, source: PathLike | None = None, serial: str | None = None) -> CloudSource:
@@ -218,9 +219,9 @@ def open_depth(kind: str, *, source: PathLike | None = None, serial: str | None 
         return RealSenseCloud(bag=source, serial=serial)
     if kind == "file":
         if source is None:
-            raise ValueError("--depth file needs --depth-source DIR")
+            raise ConfigError("--depth file needs --depth-source DIR")
         return file_clouds(source)
-    raise ValueError(f"depth must be realsense or file, got {kind!r}")
+    raise ConfigError(f"depth must be realsense or file, got {kind!r}")
 
 
 def next_index(out: Path) -> int:

@@ -52,8 +52,8 @@ from rgbdman.capture import CLOUD_SUFFIXES, read_cloud
 from rgbdman.deploy.detect import FrameInput, document, image_record
 from rgbdman.deploy.predictor import InputError, Predictor
 from rgbdman.deploy.server import ServerLimits, run_server
-from rgbdman.errors import RgbdmanError
-from rgbdman.files import MAX_IMAGE_PIXELS, DataError, decode_rgb, decode_unchanged, image_header
+from rgbdman.errors import ConfigError, DataError, RgbdmanError
+from rgbdman.files import MAX_IMAGE_PIXELS, decode_rgb, decode_unchanged, image_header
 
 DEFAULT_MAX_REQUEST_BYTES = 64 * 1024 * 1024
 DEFAULT_DECODE_BUDGET_S = 10.0
@@ -115,7 +115,7 @@ def create_app(
     if token is not None:
         check_token(token, source="token")
     if max_request_bytes <= 0:
-        raise ValueError(f"max_request_bytes must be positive, got {max_request_bytes}")
+        raise ConfigError(f"max_request_bytes must be positive, got {max_request_bytes}")
     cam = predictor.calibration.camera if predictor.calibration is not None else None
     camera_size = None if cam is None else (cam.width_px, cam.height_px)
     app = FastAPI(
