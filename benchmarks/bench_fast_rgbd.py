@@ -9,7 +9,7 @@ proposal, so it is the head's cost; the trained weights do not change):
 
 * test mAP@0.5 and Mean Precision on DATASET's test split (``rgbdman.evaluation``, the score
   threshold of the run), PyTorch;
-* ms per image, PyTorch: ``module.model([x])`` on decoded test images in memory (resize,
+* ms per image, PyTorch: ``detector.model([x])`` on decoded test images in memory (resize,
   normalisation, forward, post-processing), median after ``--warmup`` images, as
   ``bench_peer_yolo.py`` times both models;
 * ms per image, ONNX Runtime: the same model exported by ``rgbdman.deploy.export.export_model``
@@ -33,13 +33,12 @@ from typing import Any
 import torch
 from bench_peer_yolo import timed_s  # the same timer as the peer benchmark (a sibling script, stdlib only)
 
+from rgbdman.checkpoint import PredictorMetadata, load_detector
 from rgbdman.dataset import DatasetManifest
 from rgbdman.deploy.export import export_model
-from rgbdman.deploy.predictor import PredictorMetadata
-from rgbdman.evaluation import detection_metrics
+from rgbdman.evaluation import detection_metrics, predict
 from rgbdman.files import atomic_write_json
 from rgbdman.loader import FusedDetectionDataset, class_names
-from rgbdman.training import load_checkpoint, predict
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:
@@ -62,11 +61,11 @@ def torch_ms(model: torch.nn.Module, images: list[torch.Tensor], warmup: int) ->
 
 def measure_checkpoint(ckpt: Path, dataset: Path, proposals: list[int], a: argparse.Namespace) -> list[dict[str, Any]]:
     """The rows of one checkpoint, one per count of ``proposals``: loaded, decoded and exported-for once each."""
-    module = load_checkpoint(ckpt).eval()
-    ds = FusedDetectionDataset(dataset, "test", module.cfg.modality)
+    module = load_detector(ckpt)
+    ds = FusedDetectionDataset(dataset, "test", module.config.modality)
     names = class_names(DatasetManifest.load(dataset))
     images = [ds[i][0] for i in range(min(len(ds), a.warmup + a.images))]
-    meta = PredictorMetadata.from_checkpoint(module, source=ckpt)
+    meta = module.metadata
     meta = replace(meta, image_size_px=(int(images[0].shape[2]), int(images[0].shape[1])))
     rows = []
     for n in proposals:
@@ -87,8 +86,8 @@ def measure(
     a: argparse.Namespace,
 ) -> dict[str, Any]:
     """One row: ``module`` as it is set now (``proposals`` RPN proposals at inference), accuracy and latency."""
-    cfg = module.cfg
-    preds, targets = predict(module, ds)
+    cfg = module.config
+    preds, targets = predict(module.model, ds)
     m = detection_metrics(preds, targets, class_names=names, score_threshold=cfg.score_threshold)
     pt_ms = torch_ms(module.model, images, a.warmup)
     onnx: dict[str, Any] = {"onnx_ms": None, "export_torch_ms": None, "onnx_error": None}

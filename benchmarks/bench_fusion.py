@@ -24,7 +24,7 @@ import torch
 
 from rgbdman.config import PRESETS
 from rgbdman.fusion import LateFusionParams, weighted_boxes_fusion
-from rgbdman.training import model_from_config
+from rgbdman.model import model_from_config
 
 SIZES = {"cpu": (640, 400), "paper": (1920, 1200)}
 

@@ -35,7 +35,7 @@ from rgbdman.deploy.export import export_model
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.files import read_rgb
 from rgbdman.modality import MODALITY_CHANNELS
-from rgbdman.training import model_from_config
+from rgbdman.model import model_from_config
 from rgbdman.twin.synth import synthesize
 
 
@@ -142,11 +142,10 @@ def main() -> None:
                 "image_size_px": size}  # fmt: skip
         results: dict[str, Any] = {"frames": len(frames), "image_size_px": size}
         if args.checkpoint:
-            from rgbdman.deploy.predictor import checkpoint_metadata
-            from rgbdman.training import load_checkpoint
+            from rgbdman.checkpoint import load_detector
 
-            module = load_checkpoint(args.checkpoint)
-            cpu_model, meta = module.model, checkpoint_metadata(module, source=args.checkpoint)
+            detector = load_detector(args.checkpoint)
+            cpu_model, meta = detector.model, detector.metadata.to_dict()
             results["cpu_weights"] = str(args.checkpoint)
         else:
             cpu_model, results["cpu_weights"] = random_model("cpu", 9), "random"

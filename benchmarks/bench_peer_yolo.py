@@ -298,7 +298,7 @@ def _cli(*args: str) -> None:
 def our_runs(exps: list[Path], dataset: Path, modalities: list[str]) -> list[dict[str, Any]]:
     """Our runs of ``modalities`` in the experiments' results.jsonl, with their run folder's settings and times."""
     from rgbdman.files import read_json
-    from rgbdman.training import read_metrics_csv
+    from rgbdman.results import read_metrics_csv
 
     runs = []
     for exp in exps:
@@ -335,11 +335,11 @@ def our_latency_ms(run_dir: Path, dataset: Path, modality: str, threads: int, n:
     """Median ms of ``module.model([x])`` per test image (decoded, in memory) for the run's best.ckpt."""
     import torch
 
+    from rgbdman.checkpoint import load_detector
     from rgbdman.loader import FusedDetectionDataset
-    from rgbdman.training import load_checkpoint
 
     torch.set_num_threads(threads)
-    module = load_checkpoint(run_dir / "best.ckpt").eval()
+    module = load_detector(run_dir / "best.ckpt")
     ds = FusedDetectionDataset(dataset, "test", modality)
     images = [ds[i][0] for i in range(min(len(ds), warmup + n))]
     with torch.no_grad():

@@ -483,11 +483,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["_yolo-serve"]:
         return yolo_serve(argv[1:])
     a = _args(argv)
-    from rgbdman.training import load_checkpoint
+    from rgbdman.checkpoint import load_detector
 
     a.work.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"machine": machine(), "versions": versions()}
-    cfg = load_checkpoint(a.checkpoint).cfg
+    cfg = load_detector(a.checkpoint).config
     imgsz = a.imgsz or 32 * math.ceil(int(cfg.max_size) / 32)
     files, int8_report = our_exports(a)
     images, stems = timed_images(a.dataset, cfg.modality, a.warmup + a.images)

@@ -67,7 +67,7 @@ def run_server(port: int, calibration: Path, checkpoint: Path | None, max_reques
         from rgbdman.config import PRESETS
         from rgbdman.deploy.predictor import Predictor
         from rgbdman.modality import MODALITY_CHANNELS
-        from rgbdman.training import model_from_config
+        from rgbdman.model import model_from_config
 
         torch.manual_seed(0)
         cam = load_calibration(calibration).camera

@@ -15,9 +15,9 @@ from rgbdman.cli import main
 from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.errors import DataError
-from rgbdman.evaluation import detection_metrics
+from rgbdman.evaluation import detection_metrics, evaluate_run, predict
 from rgbdman.loader import FusedDetectionDataset, coco_to_xyxy, label_map
-from rgbdman.training import evaluate_run, load_checkpoint, predict, train
+from rgbdman.training import load_checkpoint, train
 
 CFG = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, lr=0.01

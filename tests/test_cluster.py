@@ -16,8 +16,7 @@ import pytest
 
 from rgbdman.cluster import RunsFailedError, run_on_ray, train_command
 from rgbdman.errors import ConfigError
-from rgbdman.results import read_results
-from rgbdman.training import read_metrics_csv
+from rgbdman.results import read_metrics_csv, read_results
 
 FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
 

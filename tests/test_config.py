@@ -134,7 +134,7 @@ def test_values_a_run_cannot_use_are_refused_up_front(change: dict, message: str
 
 
 def test_model_settings_errors_are_config_errors() -> None:
-    from rgbdman.training import model_from_config
+    from rgbdman.model import model_from_config
 
     lite = PRESETS["paper"].replace(backbone="efficientnet_lite0")
     with pytest.raises(ConfigError, match="give 4 anchor sizes"):
@@ -149,7 +149,7 @@ def test_model_settings_errors_are_config_errors() -> None:
 
 def test_the_cpu_preset_trains_the_fast_pretrained_recipe_and_a_backbone_brings_its_anchors() -> None:
     """`train --preset cpu --backbone efficientnet_lite0 --pretrained` once stopped on ResNet anchors (issue 28)."""
-    from rgbdman.training import model_from_config
+    from rgbdman.model import model_from_config
 
     c = PRESETS["cpu"]
     assert (c.backbone, c.pretrained, c.min_size, c.max_size, c.rpn_post_nms_top_n_test) == (

@@ -24,10 +24,12 @@ from typing import Any
 import pytest
 from tiny_capture import write_tiny_capture
 
+from rgbdman.checkpoint import read_checkpoint
 from rgbdman.config import PRESETS, write_config_yaml
 from rgbdman.dataset import build_dataset
+from rgbdman.evaluation import evaluate_run
+from rgbdman.results import read_metrics_csv
 from rgbdman.splits import SplitSpec
-from rgbdman.training import evaluate_run, read_checkpoint, read_metrics_csv
 
 pytestmark = pytest.mark.slow
 

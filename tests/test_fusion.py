@@ -225,9 +225,9 @@ def test_late_fusion_predictor_fuses_the_two_models_detections(rgb_and_depth_run
 def test_late_fusion_predictor_refuses_models_of_other_datasets(rgb_and_depth_runs, tmp_path: Path) -> None:
     import shutil
 
+    from rgbdman.checkpoint import CHECKPOINT_RECORD, checkpoint_record, read_checkpoint
     from rgbdman.deploy.predictor import Predictor
     from rgbdman.errors import DataError
-    from rgbdman.training import CHECKPOINT_RECORD, checkpoint_record, read_checkpoint
 
     capture, _, rgb_ckpt, depth_ckpt = rgb_and_depth_runs
     cal = capture / "calibration.json"

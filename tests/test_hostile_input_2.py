@@ -282,7 +282,7 @@ def test_disk_full_during_build_dataset_is_one_line_and_leaves_no_partial_output
 def test_checkpoint_without_its_digest_record_is_said(tmp_path: Path) -> None:
     import torch
 
-    from rgbdman.training import read_checkpoint
+    from rgbdman.checkpoint import read_checkpoint
 
     torch.save({"state_dict": {"w": torch.zeros(2)}}, tmp_path / "bare.ckpt")
     with pytest.warns(UserWarning, match="has no 'rgbdman' digest record"):

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from rgbdman.config import PRESETS
-from rgbdman.training import read_metrics_csv, train
+from rgbdman.results import read_metrics_csv
+from rgbdman.training import train
 
 TINY = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2,

@@ -16,7 +16,8 @@ from twin_model import TwinModel, iou, object_centre_cam, surface_truth
 from rgbdman.capture import load_calibration
 from rgbdman.cli import main
 from rgbdman.deploy.detect import detections_schema
-from rgbdman.deploy.predictor import Predictor, near_group, part_position
+from rgbdman.deploy.positions import near_group, part_position
+from rgbdman.deploy.predictor import Predictor
 from rgbdman.errors import DataError, RgbdmanError
 from rgbdman.files import read_png_unchanged
 from rgbdman.projection import depth_map_from_points, pixel_rays
@@ -229,13 +230,8 @@ def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) ->
 
 def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
     """PredictorMetadata -> dict -> JSON -> dict -> PredictorMetadata, and -> ONNX strings -> back, are identities."""
-    from rgbdman.deploy.predictor import (
-        PredictorMetadata,
-        checkpoint_metadata,
-        metadata_from_strings,
-        metadata_to_strings,
-    )
-    from rgbdman.training import load_checkpoint
+    from rgbdman.checkpoint import PredictorMetadata, checkpoint_metadata, load_detector, read_checkpoint
+    from rgbdman.deploy.predictor import metadata_from_strings, metadata_to_strings
 
     fill = {"method": "ipbasic", "params": {"kernel": 5}}
     m = PredictorMetadata("rgbd", ["a", "b"], depth_range_m=[0.5, 0.7], image_size_px=(96, 64), depth_fill=fill)
@@ -251,12 +247,13 @@ def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
     rgb = PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
     assert rgb.depth_range_m is None and rgb.image_size_px is None and rgb.depth_fill is None
     assert PredictorMetadata.from_dict(rgb.to_dict()) == rgb
-    # a real checkpoint: what the Predictor reads from it, and the dict form older callers use
-    module = load_checkpoint(twin_model.checkpoint)
-    meta = PredictorMetadata.from_checkpoint(module, source=twin_model.checkpoint)
-    assert meta.modality == "rgbd" and list(meta.classes) == module.classes
-    assert meta.depth_range_m == tuple(module.depth_range_m) and meta.image_size_px == (640, 400)
-    assert checkpoint_metadata(module, source=twin_model.checkpoint) == meta.to_dict()
+    # a real checkpoint: its one typed record is what the Predictor reads
+    detector = load_detector(twin_model.checkpoint)
+    meta = detector.metadata
+    hp = detector.hyper_parameters
+    assert meta.modality == "rgbd" and list(meta.classes) == hp["classes"]
+    assert meta.depth_range_m == tuple(hp["depth_range_m"]) and meta.image_size_px == (640, 400)
+    assert checkpoint_metadata(read_checkpoint(twin_model.checkpoint), source=twin_model.checkpoint) == meta
     assert PredictorMetadata.from_dict(meta.to_dict()) == meta
     p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
     assert (p.modality, p.classes, p.depth_range_m, p.depth_fill) == (
@@ -265,16 +262,15 @@ def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
 
 def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> None:
     """A checkpoint (or dict, or ONNX metadata) without what inference needs: a DataError naming it and the field."""
-    from types import SimpleNamespace
-
-    from rgbdman.deploy.predictor import PredictorMetadata, metadata_from_strings
+    from rgbdman.checkpoint import PredictorMetadata, checkpoint_metadata
+    from rgbdman.deploy.predictor import metadata_from_strings
 
     ckpt = tmp_path / "old.ckpt"
-    old = SimpleNamespace(cfg=SimpleNamespace(modality="rgbd"), classes=["a"], depth_range_m=None)
+    old = {"hyper_parameters": {"config": {"modality": "rgbd"}, "classes": ["a"]}}  # no record, no depth range
     with pytest.raises(DataError, match=r"old\.ckpt: holds no depth range .*depth_range_m=\(d_min_m, d_max_m\)"):
-        PredictorMetadata.from_checkpoint(old, source=ckpt)
+        checkpoint_metadata(old, source=ckpt)
     # the range given by the caller fills the gap (checkpoints written before it was stored)
-    assert PredictorMetadata.from_checkpoint(old, source=ckpt, depth_range_m=(0.5, 0.7)).depth_range_m == (0.5, 0.7)
+    assert checkpoint_metadata(old, source=ckpt, depth_range_m=(0.5, 0.7)).depth_range_m == (0.5, 0.7)
     with pytest.raises(DataError, match=r"m\.json: the model's metadata lacks 'classes'"):
         PredictorMetadata.from_dict({"modality": "rgbd", "depth_range_m": [0.5, 0.7]}, source=tmp_path / "m.json")
     with pytest.raises(DataError, match=r"^model: the model's metadata lacks 'modality', 'classes'"):
@@ -294,12 +290,3 @@ def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> Non
     with pytest.raises(DataError, match=r"m\.onnx: its metadata rgbdman.classes is not JSON"):
         metadata_from_strings({f"rgbdman.{k}": "null" for k in ("modality", "depth_range_m", "image_size_px")}
                               | {"rgbdman.classes": "[oops"}, source="m.onnx")  # fmt: skip
-
-
-def test_positions_module_is_reexported_from_predictor() -> None:
-    """The geometry lives in rgbdman.deploy.positions; the old imports from rgbdman.deploy.predictor still work."""
-    import rgbdman.deploy.positions as positions
-    import rgbdman.deploy.predictor as predictor
-
-    for name in ("part_position", "near_group", "background_plane", "box_pixels"):
-        assert getattr(predictor, name) is getattr(positions, name)

@@ -30,7 +30,7 @@ from tiny_capture import TINY_H, TINY_W, write_tiny_capture
 from rgbdman.config import PRESETS
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.deploy.service import MAX_DETAIL_CHARS, create_app
-from rgbdman.training import model_from_config
+from rgbdman.model import model_from_config
 
 pytestmark = pytest.mark.slow
 TOKEN = "fuzz-token-0123456789abcdef"

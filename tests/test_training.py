@@ -17,18 +17,14 @@ import pytest
 import torch
 from tiny_capture import write_tiny_capture
 
+from rgbdman.checkpoint import read_checkpoint
 from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.errors import DataError
+from rgbdman.evaluation import evaluate_run
 from rgbdman.loader import FusedDetectionDataset
-from rgbdman.training import (
-    TrainingInterrupted,
-    evaluate_run,
-    load_checkpoint,
-    read_checkpoint,
-    read_metrics_csv,
-    train,
-)
+from rgbdman.results import read_metrics_csv
+from rgbdman.training import TrainingInterrupted, load_checkpoint, train
 
 TINY = PRESETS["cpu_scratch"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01

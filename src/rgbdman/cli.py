@@ -298,7 +298,7 @@ def _print_split_metrics(split: str, m: dict[str, Any]) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from rgbdman.training import evaluate_run, evaluation_outputs
+    from rgbdman.evaluation import evaluate_run, evaluation_outputs
 
     where = {"split": args.split, "dataset_dir": args.dataset, "checkpoint": args.checkpoint, "out": args.out}
     m = evaluate_run(args.run, **where)

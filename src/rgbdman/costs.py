@@ -59,7 +59,7 @@ def _lowest_seed_runs(records: Sequence[RunRecord]) -> dict[str, Path]:
 
 def _epoch_seconds(records: Sequence[RunRecord], variant: str) -> float | None:
     """Median ``seconds`` over every epoch row of every seed's ``metrics.csv``."""
-    from rgbdman.training import read_metrics_csv
+    from rgbdman.results import read_metrics_csv
 
     secs: list[float] = []
     for r in records:
@@ -109,7 +109,7 @@ _CHANNELS = {"rgb": slice(0, 3), "depth": slice(3, 4), "rgbd": slice(0, 4)}
 
 def _runners(runs: dict[str, Path]) -> tuple[dict[str, Callable[[Any], Any]], dict[str, int], Path | None]:
     """A forward function and a parameter count per variant whose checkpoints exist; the dataset they used."""
-    from rgbdman.training import load_checkpoint
+    from rgbdman.checkpoint import load_detector
 
     fns: dict[str, Callable[[Any], Any]] = {}
     params: dict[str, int] = {}
@@ -118,7 +118,7 @@ def _runners(runs: dict[str, Path]) -> tuple[dict[str, Callable[[Any], Any]], di
 
     def module_of(run: Path) -> Any:
         if run not in modules:
-            modules[run] = load_checkpoint(run / "best.ckpt").model.eval()
+            modules[run] = load_detector(run / "best.ckpt").model
         return modules[run]
 
     for variant, run in runs.items():

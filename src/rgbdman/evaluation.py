@@ -20,13 +20,22 @@ Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
+from torch.utils.data import DataLoader
 
+from rgbdman.checkpoint import load_detector
+from rgbdman.dataset import DatasetManifest
+from rgbdman.errors import DataError
+from rgbdman.files import PathLike, atomic_write_json, read_json
+from rgbdman.loader import FusedDetectionDataset, class_names, collate, label_map
 from rgbdman.matching import greedy_match, iou_xyxy
+from rgbdman.results import read_metrics_csv
 
 Detections = dict[str, torch.Tensor]
 
@@ -120,3 +129,159 @@ def detection_metrics(
 def _clean(v: float) -> float:
     """torchmetrics reports -1 where a value is undefined (no ground truth): that is 0 here."""
     return max(float(v), 0.0)
+
+
+# ---------------------------------------------------------------- scoring a run
+
+
+def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any], source: PathLike) -> None:
+    """The checkpoint's classes must be the dataset's."""
+    names = class_names(manifest)
+    if module.classes != names:
+        raise DataError(source, f"the checkpoint's classes {module.classes} differ from the dataset's {names}")
+
+
+@torch.no_grad()
+def predict(
+    module: nn.Module, dataset: FusedDetectionDataset, *, batch_size: int = 4
+) -> tuple[list[Any], list[Any]]:
+    """Predictions and targets of a whole split (``module``: a detector taking ``list[(C, H, W)]`` images)."""
+    module.eval()
+    dl = DataLoader(dataset, batch_size=batch_size, collate_fn=collate)
+    preds, targets = [], []
+    for images, tgts in dl:
+        preds.extend(module(images))
+        targets.extend(tgts)
+    return preds, targets
+
+
+def xyxy_to_coco(box: Sequence[float]) -> list[float]:
+    """``[x1, y1, x2, y2]`` to COCO ``[x, y, w, h]`` (pixels): the inverse of :func:`rgbdman.loader.coco_to_xyxy`.
+
+    Example:
+        >>> xyxy_to_coco([10.0, 20.0, 15.0, 28.0])
+        [10.0, 20.0, 5.0, 8.0]
+    """
+    x1, y1, x2, y2 = (float(v) for v in box)
+    return [x1, y1, x2 - x1, y2 - y1]
+
+
+def coco_results(
+    preds: Sequence[Any], targets: Sequence[Any], manifest: DatasetManifest | Mapping[str, Any]
+) -> list[dict[str, Any]]:
+    """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
+
+    ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
+    dataset's COCO category id of the model's label; every detection, no threshold.
+    """
+    category_of = {label: cat for cat, label in label_map(manifest).items()}
+    out: list[dict[str, Any]] = []
+    for p, t in zip(preds, targets, strict=True):
+        image_id = int(t["image_id"])
+        for box, label, score in zip(p["boxes"].tolist(), p["labels"].tolist(), p["scores"].tolist(), strict=True):
+            out.append(
+                {
+                    "image_id": image_id,
+                    "category_id": category_of[int(label)],
+                    "bbox": xyxy_to_coco(box),
+                    "score": float(score),
+                }
+            )
+    return out
+
+
+def evaluation_outputs(
+    run_dir: PathLike,
+    *,
+    split: str = "test",
+    checkpoint: PathLike | None = None,
+    dataset_dir: PathLike | None = None,
+    out: PathLike | None = None,
+) -> tuple[Path, Path]:
+    """Where :func:`evaluate_run` writes its metrics and its detections.
+
+    The run's own record, ``RUN/<split>_metrics.json`` and ``RUN/<split>_predictions.json``,
+    is for the run's ``best.ckpt`` on the run's dataset only. Any other checkpoint or
+    dataset goes to ``out`` or, by default, beside the checkpoint:
+    ``<checkpoint stem>_<split>_metrics.json`` and ``..._predictions.json``. The
+    detections always sit beside the metrics file (``X_metrics.json`` -> ``X_predictions.json``).
+    """
+    run = Path(run_dir)
+    ckpt = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
+    if out is not None:
+        metrics = Path(out)
+    elif _is_run_record(run, ckpt, dataset_dir):
+        metrics = run / f"{split}_metrics.json"
+    else:
+        metrics = ckpt.with_name(f"{ckpt.stem}_{split}_metrics.json")
+    stem = metrics.name.removesuffix(".json").removesuffix("_metrics")
+    return metrics, metrics.with_name(f"{stem}_predictions.json")
+
+
+def _is_run_record(run: Path, checkpoint: Path, dataset_dir: PathLike | None) -> bool:
+    """Is this the evaluation the run records (its best.ckpt on its own dataset)?"""
+    if checkpoint.resolve() != (run / "best.ckpt").resolve():
+        return False
+    if dataset_dir is None:
+        return True
+    return Path(dataset_dir).resolve() == Path(read_json(run / "config.json")["dataset"]).resolve()
+
+
+def evaluate_run(
+    run_dir: PathLike,
+    *,
+    split: str = "test",
+    dataset_dir: PathLike | None = None,
+    checkpoint: PathLike | None = None,
+    out: PathLike | None = None,
+) -> dict[str, Any]:
+    """Score a checkpoint on a split of the run's dataset (or ``dataset_dir``); write metrics and detections.
+
+    ``checkpoint`` defaults to ``RUN/best.ckpt``; a relative path is relative to the
+    working directory. Where the files go: :func:`evaluation_outputs` (the run's
+    ``RUN/test_metrics.json`` is only ever written for its own best checkpoint and dataset).
+    The detections are a COCO results list (:func:`coco_results`), written atomically.
+    """
+    run = Path(run_dir)
+    record = read_json(run / "config.json")
+    ds_dir = Path(dataset_dir or record["dataset"])
+    manifest = DatasetManifest.load(ds_dir)
+    ckpt_path = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
+    if not ckpt_path.is_file() and not ckpt_path.is_absolute() and (run / ckpt_path).is_file():
+        raise DataError(
+            ckpt_path,
+            f"checkpoint not found (paths are relative to the working directory: did you mean {run / ckpt_path}?)",
+        )
+    own = _is_run_record(run, ckpt_path, dataset_dir)
+    metrics_path, predictions_path = evaluation_outputs(
+        run, split=split, checkpoint=ckpt_path, dataset_dir=dataset_dir, out=out
+    )
+    detector = load_detector(ckpt_path)
+    check_compatible(detector, manifest, ckpt_path)
+    ds = FusedDetectionDataset(ds_dir, split, detector.config.modality)
+    preds, targets = predict(detector.model, ds)
+    metrics = detection_metrics(
+        preds, targets, class_names=detector.classes, score_threshold=detector.config.score_threshold
+    )
+    metrics.update(
+        {
+            "split": split,
+            "checkpoint": "best.ckpt" if own else str(ckpt_path.resolve()),
+            "modality": detector.config.modality,
+            "best_epoch": _best_epoch(run) if own else None,
+            "checkpoint_epoch": detector.epoch,
+            "weights_sha256": detector.weights_sha256,
+            "dataset": str(ds_dir.resolve()),
+            "predictions": predictions_path.name,
+        }
+    )
+    atomic_write_json(predictions_path, coco_results(preds, targets, manifest))
+    atomic_write_json(metrics_path, metrics)
+    return metrics
+
+
+def _best_epoch(run: Path) -> int | None:
+    rows = read_metrics_csv(run / "metrics.csv")
+    if not rows:
+        return None
+    return int(max(rows, key=lambda r: float(r["val_map_50"]))["epoch"])

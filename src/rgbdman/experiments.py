@@ -135,10 +135,10 @@ def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> RunR
     fused ``val_``/``test_predictions.json``, ``test_metrics.json``, ``config.json``); returns the
     result record. Nothing is trained.
     """
+    from rgbdman.evaluation import evaluate_run
     from rgbdman.fusion import fuse_coco_results, tune_late_fusion
     from rgbdman.interchange import evaluate_predictions
     from rgbdman.stats import read_ground_truth
-    from rgbdman.training import evaluate_run
 
     exp = Path(exp_dir)
     sources = {m: run_dir_of(exp, m, seed) for m in ("rgb", "depth")}

@@ -47,6 +47,7 @@ from rgbdman.backbones import (
     expand_first_conv_weight,
     pretrained_weights_path,
 )
+from rgbdman.config import TrainConfig
 from rgbdman.errors import ConfigError, InputError
 from rgbdman.modality import CHANNELS, MODALITY_CHANNELS, check_modality
 
@@ -460,3 +461,29 @@ def load_init_weights(model: FasterRCNN, state_dict: dict[str, torch.Tensor], mo
         loadable[key] = v
     model.load_state_dict(loadable, strict=False)
     return skipped
+
+
+def model_from_config(
+    config: TrainConfig,
+    num_classes: int,
+    *,
+    image_mean: Sequence[float],
+    image_std: Sequence[float],
+    pretrained: bool = False,
+) -> FasterRCNN:
+    """The untrained detector of a TrainConfig (``build_model`` with the config's model fields).
+
+    Its initial weights are drawn from the config's seed (the same for every modality except the
+    first conv's extra or missing channels). ``pretrained`` loads the body's shipped ImageNet weights
+    (``config.pretrained`` at the start of training; a model rebuilt for a checkpoint needs none).
+    """
+    c = config
+    return build_model(
+        c.modality, num_classes, backbone=c.backbone, norm=c.norm, image_mean=image_mean, image_std=image_std,
+        min_size=c.min_size, max_size=c.max_size, rpn_pre_nms_top_n_train=c.rpn_pre_nms_top_n_train,
+        rpn_post_nms_top_n_train=c.rpn_post_nms_top_n_train, rpn_post_nms_top_n_test=c.rpn_post_nms_top_n_test,
+        box_batch_size_per_image=c.box_batch_size_per_image, box_detections_per_img=c.box_detections_per_img,
+        fpn_channels=c.fpn_channels, box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
+        activation_checkpointing=c.activation_checkpointing, init_seed=c.seed, pretrained=pretrained,
+        fusion=c.fusion, mid_fusion=c.mid_fusion,
+    )  # fmt: skip

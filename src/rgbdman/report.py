@@ -200,7 +200,7 @@ def training_curves(records: Sequence[RunRecord], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rgbdman.training import read_metrics_csv
+    from rgbdman.results import read_metrics_csv
 
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
     for r in sorted(records, key=lambda r: (ORDER.index(r.variant), r.seed)):
@@ -243,8 +243,8 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
     import matplotlib.pyplot as plt
     import torch
 
+    from rgbdman.checkpoint import load_detector
     from rgbdman.loader import FusedDetectionDataset
-    from rgbdman.training import load_checkpoint
 
     first: dict[str, RunRecord] = {}
     for r in sorted(records, key=lambda r: r.seed):
@@ -265,10 +265,10 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
     )
     preds: dict[str, list[dict[str, torch.Tensor]]] = {}
     for m in mods:
-        module = load_checkpoint(Path(first[m].run_dir) / "best.ckpt")
+        model = load_detector(Path(first[m].run_dir) / "best.ckpt").model
         ds = FusedDetectionDataset(ds_dir, "test", m)
         with torch.no_grad():
-            preds[m] = module([ds[i][0] for i in idx])
+            preds[m] = model([ds[i][0] for i in idx])
     for row, i in enumerate(idx):
         image, target = gt_ds[i]
         rgb = image[:3].permute(1, 2, 0).numpy()

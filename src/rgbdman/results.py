@@ -1,4 +1,4 @@
-"""An experiment's finished runs: ``EXP/results.jsonl``, read and written here only.
+"""An experiment's runs (``EXP/results.jsonl``) and a run's epochs (``RUN/metrics.csv``): read and written here only.
 
 One JSON line per finished run (``docs/experiments.md``)::
 
@@ -18,6 +18,8 @@ Example:
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import threading
 from collections.abc import Mapping
@@ -26,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman.errors import DataError
-from rgbdman.files import PathLike, atomic_write_bytes, read_regular_bytes
+from rgbdman.files import PathLike, atomic_open, atomic_write_bytes, read_regular_bytes
 
 RESULTS_NAME = "results.jsonl"
 _REQUIRED = ("modality", "seed", "map_50", "mean_precision")
@@ -145,3 +147,26 @@ def append_result(exp_dir: PathLike, record: RunRecord) -> None:
     with _LOCK:
         records = [r for r in read_results(exp) if r.key != record.key] + [record]
         atomic_write_bytes(exp / RESULTS_NAME, "".join(json.dumps(r.to_json()) + "\n" for r in records).encode())
+
+
+# ---------------------------------------------------------------- a run's metrics.csv
+
+
+def append_metrics_row(path: Path, row: dict[str, Any]) -> None:
+    """Add (or replace) the row of ``row["epoch"]`` in ``metrics.csv``, rewriting it atomically."""
+    rows = [r for r in read_metrics_csv(path) if int(r["epoch"]) != row["epoch"]] + [row]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(row))
+    w.writeheader()
+    w.writerows(rows)
+    with atomic_open(path, "w") as f:
+        f.write(buf.getvalue())
+
+
+def read_metrics_csv(path: PathLike) -> list[dict[str, Any]]:
+    """Rows of a run's ``metrics.csv`` (empty if there is none yet)."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    with open(p, newline="") as f:
+        return list(csv.DictReader(f))

@@ -30,22 +30,18 @@ finishes, ``last.ckpt`` is written and :class:`TrainingInterrupted` is raised
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
 import io
 import json
 import math
 import os
-import pickle
-import re
 import signal
 import subprocess
 import sys
 import threading
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -59,40 +55,21 @@ from torch.utils.data import DataLoader
 from torchvision.models.detection import FasterRCNN
 
 from rgbdman import __version__
+from rgbdman.checkpoint import (
+    CHECKPOINT_RECORD,
+    checkpoint_record,
+    one_line,
+    read_checkpoint,
+)
 from rgbdman.config import TrainConfig, write_config_yaml
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
 from rgbdman.errors import ConfigError, DataError
-from rgbdman.evaluation import detection_metrics
+from rgbdman.evaluation import detection_metrics, evaluate_run
 from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
-from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate, label_map
+from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate
 from rgbdman.modality import CHANNELS, check_modality
-from rgbdman.model import build_model, load_init_weights
-
-
-def model_from_config(
-    config: TrainConfig,
-    num_classes: int,
-    *,
-    image_mean: Sequence[float],
-    image_std: Sequence[float],
-    pretrained: bool = False,
-) -> FasterRCNN:
-    """The untrained detector of a TrainConfig (``build_model`` with the config's model fields).
-
-    Its initial weights are drawn from the config's seed (the same for every modality except the
-    first conv's extra or missing channels). ``pretrained`` loads the body's shipped ImageNet weights
-    (``config.pretrained`` at the start of training; a model rebuilt for a checkpoint needs none).
-    """
-    c = config
-    return build_model(
-        c.modality, num_classes, backbone=c.backbone, norm=c.norm, image_mean=image_mean, image_std=image_std,
-        min_size=c.min_size, max_size=c.max_size, rpn_pre_nms_top_n_train=c.rpn_pre_nms_top_n_train,
-        rpn_post_nms_top_n_train=c.rpn_post_nms_top_n_train, rpn_post_nms_top_n_test=c.rpn_post_nms_top_n_test,
-        box_batch_size_per_image=c.box_batch_size_per_image, box_detections_per_img=c.box_detections_per_img,
-        fpn_channels=c.fpn_channels, box_head_size=c.box_head_size, anchor_sizes=c.anchor_sizes,
-        activation_checkpointing=c.activation_checkpointing, init_seed=c.seed, pretrained=pretrained,
-        fusion=c.fusion, mid_fusion=c.mid_fusion,
-    )  # fmt: skip
+from rgbdman.model import load_init_weights, model_from_config
+from rgbdman.results import append_metrics_row, read_metrics_csv
 
 
 class DetectorModule(L.LightningModule):
@@ -189,126 +166,6 @@ class DetectorModule(L.LightningModule):
         warm = self.warmup_steps
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: min(1.0, (step + 1) / warm))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
-
-
-#: The key of rgbdman's own record in a checkpoint: the SHA-256 of its weights and of its settings.
-CHECKPOINT_RECORD = "rgbdman"
-
-
-def weights_sha256(state_dict: Mapping[str, Any]) -> str:
-    """SHA-256 of a state dict: every tensor's name, dtype, shape and bytes, in name order.
-
-    It does not depend on the device, the pickle or the zip layout of the file, so it
-    survives copying and re-saving; any changed byte of any tensor changes it.
-
-    Example:
-        >>> a = {"w": torch.zeros(2, 3), "b": torch.ones(3)}
-        >>> weights_sha256(a) == weights_sha256({"b": torch.ones(3), "w": torch.zeros(2, 3)})
-        True
-        >>> weights_sha256(a) == weights_sha256({"w": torch.zeros(3, 2), "b": torch.ones(3)})
-        False
-    """
-    h = hashlib.sha256()
-    for name in sorted(state_dict):
-        t = state_dict[name]
-        if not isinstance(t, torch.Tensor):
-            raise TypeError(f"state_dict entry {name!r} is a {type(t).__name__}, not a tensor")
-        t = t.detach().to("cpu").contiguous()
-        h.update(f"{name}\0{str(t.dtype).removeprefix('torch.')}\0{list(t.shape)}\0".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().data)
-    return h.hexdigest()
-
-
-def _settings_sha256(hyper_parameters: Any) -> str:
-    text = json.dumps(hyper_parameters, sort_keys=True, default=str)  # tuples and lists hash alike
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def checkpoint_record(checkpoint: Mapping[str, Any]) -> dict[str, Any]:
-    """What :class:`AtomicCheckpointIO` stores under :data:`CHECKPOINT_RECORD` and every load verifies."""
-    return {
-        "format_version": 1,
-        "weights_sha256": weights_sha256(checkpoint["state_dict"]),
-        "hyper_parameters_sha256": _settings_sha256(checkpoint.get("hyper_parameters")),
-    }
-
-
-def _one_line(text: str, limit: int = 200) -> str:
-    return " ".join(text.split())[:limit]
-
-
-def read_checkpoint(path: PathLike) -> dict[str, Any]:
-    """A checkpoint's contents, read safely and verified.
-
-    ``torch.load(weights_only=True)``: tensors and plain data only, so a crafted
-    file cannot run code; then the SHA-256 of the weights (and of the settings)
-    recorded when the file was written is checked. A checkpoint without the record
-    (an rgbdman version before it, or a removed one) loads unverified, with a warning.
-    The digest catches damage (a truncated copy, a flipped byte), not a forger: anyone
-    who can write the file can write a matching record.
-
-    Raises:
-        DataError: naming the file: missing, unreadable, holding other objects, or damaged.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(p, "checkpoint not found")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        text = str(e)
-        detail = text.split("WeightsUnpickler error:")[-1].split("Check the documentation of torch.load")[0]
-        if re.search(r"GLOBAL|unrecognized function|Can only (create|build)", detail):
-            found = re.search(r"GLOBAL ([\w.]+)", detail)
-            what = found.group(1) if found else _one_line(detail, 100)
-            raise DataError(
-                p,
-                f"refused: it holds Python objects ({what}) besides tensors and plain data, which could run code "
-                "when loaded; rgbdman reads checkpoints with torch.load(weights_only=True) only",
-            ) from None
-        raise DataError(p, f"not a readable rgbdman checkpoint (UnpicklingError: {_one_line(detail)})") from None
-    except Exception as e:  # torch raises many kinds on a damaged file
-        raise DataError(p, f"not a readable rgbdman checkpoint ({type(e).__name__}: {_one_line(str(e))})") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
-        raise DataError(p, "not an rgbdman checkpoint (no state_dict)")
-    if not verify_checkpoint(ckpt, p):
-        warnings.warn(
-            f"{p}: has no {CHECKPOINT_RECORD!r} digest record (written before rgbdman recorded one, or the record "
-            "was removed): loaded unverified",
-            stacklevel=2,
-        )
-    return ckpt
-
-
-def verify_checkpoint(checkpoint: Mapping[str, Any], source: PathLike) -> bool:
-    """Check the weights (and settings) against the SHA-256 recorded in the checkpoint.
-
-    Returns False for a checkpoint without a record (written before rgbdman recorded one).
-
-    Raises:
-        DataError: naming ``source`` when a digest does not match.
-    """
-    record = checkpoint.get(CHECKPOINT_RECORD)
-    if record is None:
-        return False
-    if not isinstance(record, dict) or not isinstance(record.get("weights_sha256"), str):
-        raise DataError(source, f"its {CHECKPOINT_RECORD!r} record is damaged (no weights_sha256)")
-    try:
-        got = weights_sha256(checkpoint["state_dict"])
-    except TypeError as e:
-        raise DataError(source, f"damaged weights ({e})") from None
-    if got != record["weights_sha256"]:
-        raise DataError(
-            source,
-            f"damaged: the SHA-256 of its model weights is {got[:16]}..., not the {record['weights_sha256'][:16]}... "
-            "recorded when it was written; use another copy of the file",
-        )
-    want = record.get("hyper_parameters_sha256")
-    if want is not None and _settings_sha256(checkpoint.get("hyper_parameters")) != want:
-        raise DataError(
-            source, "damaged: its settings (hyper_parameters) differ from those recorded when it was written"
-        )
-    return True
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -477,26 +334,6 @@ class _TimeBudget(Callback):
             trainer.should_stop = True
 
 
-def append_metrics_row(path: Path, row: dict[str, Any]) -> None:
-    """Add (or replace) the row of ``row["epoch"]`` in ``metrics.csv``, rewriting it atomically."""
-    rows = [r for r in read_metrics_csv(path) if int(r["epoch"]) != row["epoch"]] + [row]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(row))
-    w.writeheader()
-    w.writerows(rows)
-    with atomic_open(path, "w") as f:
-        f.write(buf.getvalue())
-
-
-def read_metrics_csv(path: PathLike) -> list[dict[str, Any]]:
-    """Rows of a run's ``metrics.csv`` (empty if there is none yet)."""
-    p = Path(path)
-    if not p.exists():
-        return []
-    with open(p, newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def make_logger(kind: str, run: Path) -> Any:
     """Lightning's logger of ``kind``: csv (``RUN/logs``), tensorboard (``RUN/logs``) or mlflow (``RUN/mlruns``).
 
@@ -535,7 +372,6 @@ def _git_revision() -> str | None:
 def _quiet_lightning() -> None:
     """Keep Lightning's banners and known-harmless warnings out of the user's terminal."""
     import logging
-    import warnings
 
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     for pattern in (
@@ -574,11 +410,11 @@ def load_checkpoint(path: PathLike) -> DetectorModule:
     try:
         module = DetectorModule(**hp)
     except (TypeError, ValueError, KeyError) as e:
-        raise DataError(p, f"holds settings this rgbdman cannot build a detector from ({_one_line(str(e))})") from None
+        raise DataError(p, f"holds settings this rgbdman cannot build a detector from ({one_line(str(e))})") from None
     try:
         module.load_state_dict(ckpt["state_dict"], strict=True)
     except RuntimeError as e:
-        raise DataError(p, f"its weights do not fit the detector its settings describe ({_one_line(str(e))})") from None
+        raise DataError(p, f"its weights do not fit the detector its settings describe ({one_line(str(e))})") from None
     record = ckpt.get(CHECKPOINT_RECORD)
     module.checkpoint_info = {
         "epoch": ckpt.get("epoch"),
@@ -587,13 +423,6 @@ def load_checkpoint(path: PathLike) -> DetectorModule:
     }
     module.eval()
     return module
-
-
-def check_compatible(module: DetectorModule, manifest: DatasetManifest | Mapping[str, Any], source: PathLike) -> None:
-    """The checkpoint's classes must be the dataset's."""
-    names = class_names(manifest)
-    if module.classes != names:
-        raise DataError(source, f"the checkpoint's classes {module.classes} differ from the dataset's {names}")
 
 
 #: The lr warm-up takes at most this fraction of a run's steps (max_epochs x steps an epoch).
@@ -950,148 +779,3 @@ def _print_warmup(config: TrainConfig, warmup_steps: int, steps: int) -> None:
         file=sys.stderr,
         flush=True,
     )
-
-
-@torch.no_grad()
-def predict(
-    module: DetectorModule, dataset: FusedDetectionDataset, *, batch_size: int = 4
-) -> tuple[list[Any], list[Any]]:
-    """Predictions and targets of a whole split."""
-    module.eval()
-    dl = DataLoader(dataset, batch_size=batch_size, collate_fn=collate)
-    preds, targets = [], []
-    for images, tgts in dl:
-        preds.extend(module(images))
-        targets.extend(tgts)
-    return preds, targets
-
-
-def xyxy_to_coco(box: Sequence[float]) -> list[float]:
-    """``[x1, y1, x2, y2]`` to COCO ``[x, y, w, h]`` (pixels): the inverse of :func:`rgbdman.loader.coco_to_xyxy`.
-
-    Example:
-        >>> xyxy_to_coco([10.0, 20.0, 15.0, 28.0])
-        [10.0, 20.0, 5.0, 8.0]
-    """
-    x1, y1, x2, y2 = (float(v) for v in box)
-    return [x1, y1, x2 - x1, y2 - y1]
-
-
-def coco_results(
-    preds: Sequence[Any], targets: Sequence[Any], manifest: DatasetManifest | Mapping[str, Any]
-) -> list[dict[str, Any]]:
-    """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
-
-    ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
-    dataset's COCO category id of the model's label; every detection, no threshold.
-    """
-    category_of = {label: cat for cat, label in label_map(manifest).items()}
-    out: list[dict[str, Any]] = []
-    for p, t in zip(preds, targets, strict=True):
-        image_id = int(t["image_id"])
-        for box, label, score in zip(p["boxes"].tolist(), p["labels"].tolist(), p["scores"].tolist(), strict=True):
-            out.append(
-                {
-                    "image_id": image_id,
-                    "category_id": category_of[int(label)],
-                    "bbox": xyxy_to_coco(box),
-                    "score": float(score),
-                }
-            )
-    return out
-
-
-def evaluation_outputs(
-    run_dir: PathLike,
-    *,
-    split: str = "test",
-    checkpoint: PathLike | None = None,
-    dataset_dir: PathLike | None = None,
-    out: PathLike | None = None,
-) -> tuple[Path, Path]:
-    """Where :func:`evaluate_run` writes its metrics and its detections.
-
-    The run's own record, ``RUN/<split>_metrics.json`` and ``RUN/<split>_predictions.json``,
-    is for the run's ``best.ckpt`` on the run's dataset only. Any other checkpoint or
-    dataset goes to ``out`` or, by default, beside the checkpoint:
-    ``<checkpoint stem>_<split>_metrics.json`` and ``..._predictions.json``. The
-    detections always sit beside the metrics file (``X_metrics.json`` -> ``X_predictions.json``).
-    """
-    run = Path(run_dir)
-    ckpt = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
-    if out is not None:
-        metrics = Path(out)
-    elif _is_run_record(run, ckpt, dataset_dir):
-        metrics = run / f"{split}_metrics.json"
-    else:
-        metrics = ckpt.with_name(f"{ckpt.stem}_{split}_metrics.json")
-    stem = metrics.name.removesuffix(".json").removesuffix("_metrics")
-    return metrics, metrics.with_name(f"{stem}_predictions.json")
-
-
-def _is_run_record(run: Path, checkpoint: Path, dataset_dir: PathLike | None) -> bool:
-    """Is this the evaluation the run records (its best.ckpt on its own dataset)?"""
-    if checkpoint.resolve() != (run / "best.ckpt").resolve():
-        return False
-    if dataset_dir is None:
-        return True
-    return Path(dataset_dir).resolve() == Path(read_json(run / "config.json")["dataset"]).resolve()
-
-
-def evaluate_run(
-    run_dir: PathLike,
-    *,
-    split: str = "test",
-    dataset_dir: PathLike | None = None,
-    checkpoint: PathLike | None = None,
-    out: PathLike | None = None,
-) -> dict[str, Any]:
-    """Score a checkpoint on a split of the run's dataset (or ``dataset_dir``); write metrics and detections.
-
-    ``checkpoint`` defaults to ``RUN/best.ckpt``; a relative path is relative to the
-    working directory. Where the files go: :func:`evaluation_outputs` (the run's
-    ``RUN/test_metrics.json`` is only ever written for its own best checkpoint and dataset).
-    The detections are a COCO results list (:func:`coco_results`), written atomically.
-    """
-    run = Path(run_dir)
-    record = read_json(run / "config.json")
-    ds_dir = Path(dataset_dir or record["dataset"])
-    manifest = DatasetManifest.load(ds_dir)
-    ckpt_path = run / "best.ckpt" if checkpoint is None else Path(checkpoint)
-    if not ckpt_path.is_file() and not ckpt_path.is_absolute() and (run / ckpt_path).is_file():
-        raise DataError(
-            ckpt_path,
-            f"checkpoint not found (paths are relative to the working directory: did you mean {run / ckpt_path}?)",
-        )
-    own = _is_run_record(run, ckpt_path, dataset_dir)
-    metrics_path, predictions_path = evaluation_outputs(
-        run, split=split, checkpoint=ckpt_path, dataset_dir=dataset_dir, out=out
-    )
-    module = load_checkpoint(ckpt_path)
-    check_compatible(module, manifest, ckpt_path)
-    ds = FusedDetectionDataset(ds_dir, split, module.cfg.modality)
-    preds, targets = predict(module, ds)
-    metrics = detection_metrics(preds, targets, class_names=module.classes, score_threshold=module.cfg.score_threshold)
-    info = module.checkpoint_info or {}
-    metrics.update(
-        {
-            "split": split,
-            "checkpoint": "best.ckpt" if own else str(ckpt_path.resolve()),
-            "modality": module.cfg.modality,
-            "best_epoch": _best_epoch(run) if own else None,
-            "checkpoint_epoch": info.get("epoch"),
-            "weights_sha256": info.get("weights_sha256"),
-            "dataset": str(ds_dir.resolve()),
-            "predictions": predictions_path.name,
-        }
-    )
-    atomic_write_json(predictions_path, coco_results(preds, targets, manifest))
-    atomic_write_json(metrics_path, metrics)
-    return metrics
-
-
-def _best_epoch(run: Path) -> int | None:
-    rows = read_metrics_csv(run / "metrics.csv")
-    if not rows:
-        return None
-    return int(max(rows, key=lambda r: float(r["val_map_50"]))["epoch"])

@@ -60,17 +60,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rgbdman.deploy.predictor import (
-    RUNTIME_NAMES,
-    Backend,
-    PredictorMetadata,
-    as_metadata,
-    load_backend,
-    metadata_to_strings,
-)
+from rgbdman.checkpoint import Detector, PredictorMetadata, as_metadata, load_detector
+from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend, metadata_to_strings
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
-from rgbdman.training import load_checkpoint
 
 OPSET = 17
 #: largest difference of an internal tensor, relative to its largest magnitude (at least 1)
@@ -200,13 +193,13 @@ def export_checkpoint(
         DataError: the checkpoint cannot be read, or the runtime differs from PyTorch
             (see the module docstring; the file is not kept).
     """
-    module = load_checkpoint(checkpoint)
-    meta = export_metadata(module, checkpoint, image_size_px=image_size_px, depth_range_m=depth_range_m)
+    detector = load_detector(checkpoint, depth_range_m=depth_range_m)
+    meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     source = "given"
     if samples is None:
-        samples = dataset_samples(checkpoint, module.cfg.modality, dataset_dir=dataset_dir)
+        samples = dataset_samples(checkpoint, detector.config.modality, dataset_dir=dataset_dir)
         source = "the dataset's test split" if samples is not None else "random"
-    report = export_model(module.model, meta, out_path, samples=samples, score_floor=score_floor, runtime=runtime)
+    report = export_model(detector.model, meta, out_path, samples=samples, score_floor=score_floor, runtime=runtime)
     return replace(report, sample_source=source)
 
 
@@ -228,18 +221,14 @@ def export_onnx(
 
 
 def export_metadata(
-    module: Any,
-    checkpoint: PathLike,
-    *,
-    image_size_px: tuple[int, int] | None = None,
-    depth_range_m: tuple[float, float] | None = None,
+    detector: Detector, checkpoint: PathLike, *, image_size_px: tuple[int, int] | None = None
 ) -> PredictorMetadata:
     """The exported file's metadata: the loaded checkpoint's, with the graph's input size (``image_size_px``).
 
     Raises:
-        DataError: naming the checkpoint: no image size recorded and none given, or no depth range.
+        DataError: naming the checkpoint: no image size recorded and none given.
     """
-    meta = PredictorMetadata.from_checkpoint(module, source=checkpoint, depth_range_m=depth_range_m)
+    meta = detector.metadata
     size = image_size_px or meta.image_size_px
     if size is None:
         raise DataError(checkpoint, "records no image size: pass image_size_px=(width, height) (--size WxH)")
@@ -285,7 +274,7 @@ def export_model(
     """:func:`export_checkpoint` for a torchvision Faster R-CNN in memory.
 
     ``meta`` is a :class:`~rgbdman.deploy.predictor.PredictorMetadata` (or its dict, as
-    :func:`rgbdman.deploy.predictor.checkpoint_metadata` gives) with ``image_size_px`` set:
+    :meth:`~rgbdman.checkpoint.PredictorMetadata.to_dict` gives) with ``image_size_px`` set:
     the graph's input size, and the file's metadata. ``runtime``: "onnx" writes ``out_path``
     (an ``.onnx``), "openvino" ``out_path`` (an ``.xml``) and the ``.bin`` beside it.
     """

@@ -21,8 +21,8 @@ Data contract (numpy in, numpy/dataclasses out):
 visible surface inside the box. The background inside the box (the table, the
 board, seen through holes or beside the part) is the plane fitted to the depth
 around the box; the part is what stands above it (see
-:func:`rgbdman.deploy.positions.part_position`; that module holds the geometry, and its
-names are importable from here too). Pixels without depth (holes, 0) are ignored.
+:func:`rgbdman.deploy.positions.part_position`; that module holds the geometry). Pixels
+without depth (holes, 0) are ignored.
 With fewer than ``min_depth_px`` valid pixels the position is NaN and
 ``position_note`` says why. ``T_robot_from_cam`` adds the same point in a robot
 frame.
@@ -42,10 +42,8 @@ prepares the next frame (projection, encoding) while the current one is inferred
 
 from __future__ import annotations
 
-import copy
 import json
 import math
-import numbers
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -56,12 +54,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
+from rgbdman.checkpoint import METADATA_KEYS, OPTIONAL_METADATA_KEYS, PredictorMetadata, as_metadata
 from rgbdman.dataset import encode_depth, metres_to_depth_mm
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
-from rgbdman.deploy.positions import background_plane as background_plane
-from rgbdman.deploy.positions import box_pixels as box_pixels
-from rgbdman.deploy.positions import near_group as near_group
 from rgbdman.depth_fill import fill_depth
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
@@ -71,12 +67,6 @@ from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 #: A detector backend: ``(C, H, W)`` float32 image in 0..1 -> boxes ``(N, 4)``, labels ``(N,)``, scores ``(N,)``.
 Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np.integer], NDArray[np.floating]]]
 
-#: Keys of the metadata an exported model carries (ONNX ``metadata_props``) and a checkpoint holds.
-METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
-#: Keys older checkpoints and exports lack (read when present).
-OPTIONAL_METADATA_KEYS = ("depth_fill",)
-#: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
-REQUIRED_METADATA_KEYS = ("modality", "classes")
 #: The runtime of a model file, by its suffix (:func:`runtime_of`): the one table the loaders read.
 RUNTIME_OF_SUFFIX = {".ckpt": "pytorch", ".onnx": "onnx", ".xml": "openvino"}
 #: The runtimes' names in messages.
@@ -127,167 +117,6 @@ class Detection:
             "depth_px": self.depth_px,
             "position_note": self.position_note,
         }
-
-
-@dataclass(frozen=True)
-class PredictorMetadata:
-    """What inference needs from a trained model besides its weights and the calibration.
-
-    A checkpoint holds it (:meth:`from_checkpoint`); an ONNX export carries it as
-    ``metadata_props`` (:func:`metadata_to_strings`, :func:`metadata_from_strings`).
-    :meth:`to_dict` gives its JSON-ready dict (lists, not tuples), the dict
-    :meth:`from_dict` reads and :meth:`Predictor.from_model` and
-    :func:`rgbdman.deploy.export.export_model` also take. The values are checked when it is
-    made (``ValueError``; :meth:`from_dict` and :meth:`from_checkpoint` raise a
-    :class:`~rgbdman.errors.DataError` naming the source).
-
-    Attributes:
-        modality: "rgb", "depth" or "rgbd".
-        classes: class names in label order (label 1 = ``classes[0]``).
-        depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range, metres;
-            needed by the depth and rgbd models (None: unknown).
-        image_size_px: ``(width, height)`` of the training images, pixels (None: unknown).
-        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
-            :mod:`rgbdman.depth_fill`); None = none.
-
-    Example:
-        >>> m = PredictorMetadata("rgbd", ["hex_nut", "gear"], depth_range_m=[0.5, 0.7], image_size_px=[640, 400])
-        >>> m.classes, m.depth_range_m, m.image_size_px
-        (('hex_nut', 'gear'), (0.5, 0.7), (640, 400))
-        >>> m.to_dict()["depth_range_m"], PredictorMetadata.from_dict(m.to_dict()) == m
-        ([0.5, 0.7], True)
-    """
-
-    modality: str
-    classes: tuple[str, ...]
-    depth_range_m: tuple[float, float] | None = None
-    image_size_px: tuple[int, int] | None = None
-    depth_fill: dict[str, Any] | None = None
-
-    def __post_init__(self) -> None:
-        check_modality(self.modality)
-        classes = () if isinstance(self.classes, str) else tuple(self.classes)
-        if isinstance(self.classes, str) or not all(isinstance(c, str) for c in classes):
-            raise InputError("metadata", f"classes must be a list of class names, got {_short(self.classes)}")
-        object.__setattr__(self, "classes", classes)
-        if self.depth_range_m is None:
-            if self.modality != "rgb":
-                raise InputError(
-                    "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
-                )
-        else:
-            object.__setattr__(self, "depth_range_m", _pair(self.depth_range_m, float, "depth_range_m"))
-        if self.image_size_px is not None:
-            size = _pair(self.image_size_px, int, "image_size_px")
-            if min(size) < 1:
-                raise InputError("metadata", f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
-            object.__setattr__(self, "image_size_px", size)
-        fill = self.depth_fill
-        if fill is not None and not (isinstance(fill, dict) and isinstance(fill.get("method"), str)):
-            raise InputError(
-                "metadata", f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}'
-            )
-
-    @classmethod
-    def from_dict(cls, meta: Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
-        """Read :meth:`to_dict`'s dict; ``modality`` and ``classes`` are needed, the other keys may be absent.
-
-        Raises:
-            DataError: naming ``source``: a needed key is missing or a value is not usable.
-
-        Example:
-            >>> PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
-            PredictorMetadata(modality='rgb', classes=('a',), depth_range_m=None, image_size_px=None, depth_fill=None)
-            >>> PredictorMetadata.from_dict({"modality": "rgb"}, source="m.onnx")
-            Traceback (most recent call last):
-            ...
-            rgbdman.errors.DataError: m.onnx: the model's metadata lacks 'classes' (it needs 'modality' and 'classes')
-        """
-        if not isinstance(meta, Mapping):
-            raise DataError(source, f"the model's metadata must be a mapping, got {type(meta).__name__}")
-        missing = [k for k in REQUIRED_METADATA_KEYS if k not in meta]
-        if missing:
-            raise DataError(
-                source,
-                f"the model's metadata lacks {', '.join(map(repr, missing))} "
-                f"(it needs {' and '.join(map(repr, REQUIRED_METADATA_KEYS))})",
-            )
-        try:
-            return cls(
-                modality=meta["modality"],
-                classes=meta["classes"],
-                depth_range_m=meta.get("depth_range_m"),
-                image_size_px=meta.get("image_size_px"),
-                depth_fill=meta.get("depth_fill"),
-            )
-        except (ValueError, TypeError, ConfigError, InputError) as e:
-            raise DataError(source, f"the model's metadata is not usable: {e}") from None
-
-    @classmethod
-    def from_checkpoint(
-        cls, module: Any, *, source: PathLike, depth_range_m: tuple[float, float] | None = None
-    ) -> PredictorMetadata:
-        """The metadata of a trained module (``rgbdman.training.load_checkpoint``'s DetectorModule).
-
-        ``depth_range_m`` is used when the module holds none (checkpoints written before it was stored).
-
-        Raises:
-            DataError: naming ``source``: a depth or rgbd checkpoint without a depth range, or a
-                value that is not usable.
-        """
-        rng = getattr(module, "depth_range_m", None) or depth_range_m
-        if rng is None and module.cfg.modality != "rgb":
-            raise DataError(
-                source,
-                "holds no depth range (written by an older rgbdman): pass depth_range_m=(d_min_m, d_max_m) "
-                "from the dataset's dataset.json",
-            )
-        return cls.from_dict(
-            {
-                "modality": module.cfg.modality,
-                "classes": list(module.classes),
-                "depth_range_m": rng,
-                "image_size_px": getattr(module, "image_size_px", None),
-                "depth_fill": getattr(module, "depth_fill", None),
-            },
-            source=source,
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON-ready dict (every key, lists for the tuples, None for what is unknown)."""
-        rng, size = self.depth_range_m, self.image_size_px
-        return {
-            "modality": self.modality,
-            "classes": list(self.classes),
-            "depth_range_m": None if rng is None else [rng[0], rng[1]],
-            "image_size_px": None if size is None else [size[0], size[1]],
-            "depth_fill": copy.deepcopy(self.depth_fill),
-        }
-
-
-def as_metadata(meta: PredictorMetadata | Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
-    """``meta`` itself, or :meth:`PredictorMetadata.from_dict` of a dict (errors name ``source``)."""
-    return meta if isinstance(meta, PredictorMetadata) else PredictorMetadata.from_dict(meta, source=source)
-
-
-def _pair(value: Any, kind: type[float] | type[int], name: str) -> tuple[Any, Any]:
-    """Two finite numbers as a tuple of ``kind`` (float, or int for whole numbers); ValueError otherwise."""
-    try:
-        values = [] if isinstance(value, (str, bytes, Mapping)) else list(value)
-    except TypeError:
-        values = []
-    if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values):
-        raise InputError(name, f"{name} must be two numbers, got {_short(value)}")
-    if not all(math.isfinite(v) for v in values) or (kind is int and any(v != int(v) for v in values)):
-        raise InputError(
-            name, f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}"
-        )
-    return kind(values[0]), kind(values[1])
-
-
-def _short(value: Any, limit: int = 80) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 @dataclass
@@ -407,8 +236,8 @@ class Predictor:
     ) -> Predictor:
         """A Predictor on a torchvision detection model in memory.
 
-        ``meta`` is a :class:`PredictorMetadata` (:meth:`PredictorMetadata.from_checkpoint`)
-        or its dict (:meth:`PredictorMetadata.to_dict`, :func:`checkpoint_metadata`):
+        ``meta`` is a :class:`~rgbdman.checkpoint.PredictorMetadata` (a
+        :class:`~rgbdman.checkpoint.Detector`'s ``metadata``) or its dict (:meth:`PredictorMetadata.to_dict`):
         ``modality``, ``classes``, ``depth_range_m`` and ``image_size_px`` (None when
         unknown), ``depth_fill`` optional. A bad ``meta`` is a DataError naming ``source``.
         """
@@ -756,11 +585,10 @@ def load_backend(
     """
     kind = runtime or runtime_of(path)
     if kind == "pytorch":
-        from rgbdman.training import load_checkpoint
+        from rgbdman.checkpoint import load_detector
 
-        module = load_checkpoint(path)
-        meta = PredictorMetadata.from_checkpoint(module, source=path, depth_range_m=depth_range_m)
-        return torch_backend(module.model, device=device), meta
+        detector = load_detector(path, depth_range_m=depth_range_m)
+        return torch_backend(detector.model, device=device), detector.metadata
     if kind == "onnx":
         backend, props = onnx_backend(path, providers=providers, threads=threads)
     elif kind == "openvino":
@@ -796,13 +624,6 @@ def _late_fusion_params(params: Any) -> Any:
         return LateFusionParams.from_dict(data["params"])
     except (KeyError, TypeError, ValueError, AttributeError, ConfigError) as e:
         raise DataError(params, f"is not a late_fusion.json ({e})") from None
-
-
-def checkpoint_metadata(
-    module: Any, *, source: PathLike, depth_range_m: tuple[float, float] | None = None
-) -> dict[str, Any]:
-    """What inference needs from a trained module, as a dict (:meth:`PredictorMetadata.from_checkpoint`)."""
-    return PredictorMetadata.from_checkpoint(module, source=source, depth_range_m=depth_range_m).to_dict()
 
 
 def metadata_to_strings(meta: PredictorMetadata | Mapping[str, Any]) -> dict[str, str]:

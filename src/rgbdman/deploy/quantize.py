@@ -44,8 +44,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.checkpoint import PredictorMetadata
 from rgbdman.deploy.export import ParityReport, dataset_samples, export_metadata, export_model, move_model, run_dataset
-from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, PredictorMetadata, load_backend
+from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json
 
@@ -173,9 +174,9 @@ def score_backends(
         DataError: naming the dataset: its images are not the size a model takes, or its test split is empty.
     """
     from rgbdman.dataset import DatasetManifest
+    from rgbdman.evaluation import coco_results
     from rgbdman.loader import FusedDetectionDataset
     from rgbdman.stats import match_run, read_ground_truth
-    from rgbdman.training import coco_results
 
     ds = FusedDetectionDataset(dataset_dir, "test", modality)
     preds: dict[str, list[dict[str, Any]]] = {name: [] for name in backends}
@@ -232,7 +233,7 @@ def export_int8(
         ConfigError: no dataset to calibrate on; DataError: naming ``out_path``: the float32 export
             failed its parity check, or int8 loses more than ``max_map_drop`` (nothing written).
     """
-    from rgbdman.training import load_checkpoint
+    from rgbdman.checkpoint import load_detector
 
     out = Path(out_path)
     if runtime not in QUANTIZERS:
@@ -244,21 +245,21 @@ def export_int8(
         raise ConfigError(
             "--int8 needs the dataset (its train images calibrate, its test split scores): give --dataset"
         )
-    module = load_checkpoint(checkpoint)
-    modality = module.cfg.modality
-    meta = export_metadata(module, checkpoint, image_size_px=image_size_px, depth_range_m=depth_range_m)
+    detector = load_detector(checkpoint, depth_range_m=depth_range_m)
+    modality = detector.config.modality
+    meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     work = out.with_name(f".{out.name}.int8.tmp")
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     try:
         fp32, int8 = work / f"fp32{SUFFIX[runtime]}", work / f"int8{SUFFIX[runtime]}"
         samples = dataset_samples(checkpoint, modality, dataset_dir=dataset)
-        parity = export_model(module.model, meta, fp32, samples=samples, runtime=runtime)
+        parity = export_model(detector.model, meta, fp32, samples=samples, runtime=runtime)
         images, ids = calibration_inputs(dataset, modality, calibration_images)
         quantizer = QUANTIZERS[runtime](fp32, images, int8)
         backends = {name: load_backend(path, runtime=runtime, threads=threads) for name, path in
                     (("fp32", fp32), ("int8", int8))}  # fmt: skip
-        scores = score_backends(backends, dataset, modality, score_threshold=float(module.cfg.score_threshold))
+        scores = score_backends(backends, dataset, modality, score_threshold=float(detector.config.score_threshold))
         report = int8_report(scores, parity, out=out, runtime=runtime, quantizer=quantizer, threads=threads,
                              dataset=dataset, calibration_ids=ids, max_map_drop=max_map_drop)  # fmt: skip
         if not report["accepted"]:

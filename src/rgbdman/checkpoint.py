@@ -1,0 +1,405 @@
+"""Checkpoints: read safely and verified, and the detector they describe built, without Lightning.
+
+A checkpoint (``RUN/best.ckpt``, ``RUN/last.ckpt``: what ``rgbdman train`` writes through
+Lightning) is a ``torch.save`` dict::
+
+    state_dict          the weights: "model." + the torchvision detector's parameter names
+    hyper_parameters    {"config": TrainConfig dict, "num_classes", "classes", "image_mean",
+                        "image_std", "depth_range_m", "image_size_px", "depth_fill", "pretrained"}
+    rgbdman             {"format_version", "weights_sha256", "hyper_parameters_sha256"}  (CHECKPOINT_RECORD)
+    epoch, global_step, optimizer_states, ...   Lightning's, for resuming
+
+:func:`read_checkpoint` loads it with ``torch.load(weights_only=True)`` (tensors and plain data:
+a crafted file cannot run code) and checks the digests; :func:`load_detector` builds the detector
+its settings describe and loads its weights strictly; :class:`PredictorMetadata` is the one
+typed record of what inference needs (modality, classes, depth encoding range, image size,
+depth fill), read from the ``hyper_parameters`` (:func:`checkpoint_metadata`): one home, which
+the digest covers. Importing this module does not import Lightning.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import hashlib
+import json
+import math
+import numbers
+import pickle
+import re
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from rgbdman.config import TrainConfig
+from rgbdman.errors import ConfigError, DataError, InputError
+from rgbdman.files import PathLike
+from rgbdman.modality import check_modality
+from rgbdman.model import model_from_config
+
+#: Keys of the metadata an exported model carries (ONNX ``metadata_props``) and a checkpoint holds.
+METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
+#: Keys older checkpoints and exports lack (read when present).
+OPTIONAL_METADATA_KEYS = ("depth_fill",)
+#: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
+REQUIRED_METADATA_KEYS = ("modality", "classes")
+
+
+#: The key of rgbdman's own record in a checkpoint: the SHA-256 of its weights and of its settings.
+CHECKPOINT_RECORD = "rgbdman"
+
+
+def weights_sha256(state_dict: Mapping[str, Any]) -> str:
+    """SHA-256 of a state dict: every tensor's name, dtype, shape and bytes, in name order.
+
+    It does not depend on the device, the pickle or the zip layout of the file, so it
+    survives copying and re-saving; any changed byte of any tensor changes it.
+
+    Example:
+        >>> a = {"w": torch.zeros(2, 3), "b": torch.ones(3)}
+        >>> weights_sha256(a) == weights_sha256({"b": torch.ones(3), "w": torch.zeros(2, 3)})
+        True
+        >>> weights_sha256(a) == weights_sha256({"w": torch.zeros(3, 2), "b": torch.ones(3)})
+        False
+    """
+    h = hashlib.sha256()
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"state_dict entry {name!r} is a {type(t).__name__}, not a tensor")
+        t = t.detach().to("cpu").contiguous()
+        h.update(f"{name}\0{str(t.dtype).removeprefix('torch.')}\0{list(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    return h.hexdigest()
+
+
+def _settings_sha256(hyper_parameters: Any) -> str:
+    text = json.dumps(hyper_parameters, sort_keys=True, default=str)  # tuples and lists hash alike
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def checkpoint_record(checkpoint: Mapping[str, Any]) -> dict[str, Any]:
+    """What :class:`AtomicCheckpointIO` stores under :data:`CHECKPOINT_RECORD` and every load verifies."""
+    return {
+        "format_version": 1,
+        "weights_sha256": weights_sha256(checkpoint["state_dict"]),
+        "hyper_parameters_sha256": _settings_sha256(checkpoint.get("hyper_parameters")),
+    }
+
+
+def one_line(text: str, limit: int = 200) -> str:
+    """``text`` on one line, at most ``limit`` characters (an error message's detail)."""
+    return " ".join(text.split())[:limit]
+
+
+def read_checkpoint(path: PathLike) -> dict[str, Any]:
+    """A checkpoint's contents, read safely and verified.
+
+    ``torch.load(weights_only=True)``: tensors and plain data only, so a crafted
+    file cannot run code; then the SHA-256 of the weights (and of the settings)
+    recorded when the file was written is checked. A checkpoint without the record
+    (an rgbdman version before it, or a removed one) loads unverified, with a warning.
+    The digest catches damage (a truncated copy, a flipped byte), not a forger: anyone
+    who can write the file can write a matching record.
+
+    Raises:
+        DataError: naming the file: missing, unreadable, holding other objects, or damaged.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(p, "checkpoint not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        text = str(e)
+        detail = text.split("WeightsUnpickler error:")[-1].split("Check the documentation of torch.load")[0]
+        if re.search(r"GLOBAL|unrecognized function|Can only (create|build)", detail):
+            found = re.search(r"GLOBAL ([\w.]+)", detail)
+            what = found.group(1) if found else one_line(detail, 100)
+            raise DataError(
+                p,
+                f"refused: it holds Python objects ({what}) besides tensors and plain data, which could run code "
+                "when loaded; rgbdman reads checkpoints with torch.load(weights_only=True) only",
+            ) from None
+        raise DataError(p, f"not a readable rgbdman checkpoint (UnpicklingError: {one_line(detail)})") from None
+    except Exception as e:  # torch raises many kinds on a damaged file
+        raise DataError(p, f"not a readable rgbdman checkpoint ({type(e).__name__}: {one_line(str(e))})") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+        raise DataError(p, "not an rgbdman checkpoint (no state_dict)")
+    if not verify_checkpoint(ckpt, p):
+        warnings.warn(
+            f"{p}: has no {CHECKPOINT_RECORD!r} digest record (written before rgbdman recorded one, or the record "
+            "was removed): loaded unverified",
+            stacklevel=2,
+        )
+    return ckpt
+
+
+def verify_checkpoint(checkpoint: Mapping[str, Any], source: PathLike) -> bool:
+    """Check the weights (and settings) against the SHA-256 recorded in the checkpoint.
+
+    Returns False for a checkpoint without a record (written before rgbdman recorded one).
+
+    Raises:
+        DataError: naming ``source`` when a digest does not match.
+    """
+    record = checkpoint.get(CHECKPOINT_RECORD)
+    if record is None:
+        return False
+    if not isinstance(record, dict) or not isinstance(record.get("weights_sha256"), str):
+        raise DataError(source, f"its {CHECKPOINT_RECORD!r} record is damaged (no weights_sha256)")
+    try:
+        got = weights_sha256(checkpoint["state_dict"])
+    except TypeError as e:
+        raise DataError(source, f"damaged weights ({e})") from None
+    if got != record["weights_sha256"]:
+        raise DataError(
+            source,
+            f"damaged: the SHA-256 of its model weights is {got[:16]}..., not the {record['weights_sha256'][:16]}... "
+            "recorded when it was written; use another copy of the file",
+        )
+    want = record.get("hyper_parameters_sha256")
+    if want is not None and _settings_sha256(checkpoint.get("hyper_parameters")) != want:
+        raise DataError(
+            source, "damaged: its settings (hyper_parameters) differ from those recorded when it was written"
+        )
+    return True
+
+
+@dataclass(frozen=True)
+class PredictorMetadata:
+    """What inference needs from a trained model besides its weights and the calibration.
+
+    A checkpoint holds it in its ``hyper_parameters`` (:func:`checkpoint_metadata`); an
+    ONNX or OpenVINO export carries it as ``metadata_props`` / ``rt_info``
+    (:func:`rgbdman.deploy.predictor.metadata_to_strings`).
+    :meth:`to_dict` gives its JSON-ready dict (lists, not tuples), the dict
+    :meth:`from_dict` reads and :meth:`Predictor.from_model` and
+    :func:`rgbdman.deploy.export.export_model` also take. The values are checked when it is
+    made (:class:`~rgbdman.errors.InputError`; :meth:`from_dict` raises a
+    :class:`~rgbdman.errors.DataError` naming the source).
+
+    Attributes:
+        modality: "rgb", "depth" or "rgbd".
+        classes: class names in label order (label 1 = ``classes[0]``).
+        depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range, metres;
+            needed by the depth and rgbd models (None: unknown).
+        image_size_px: ``(width, height)`` of the training images, pixels (None: unknown).
+        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
+            :mod:`rgbdman.depth_fill`); None = none.
+
+    Example:
+        >>> m = PredictorMetadata("rgbd", ["hex_nut", "gear"], depth_range_m=[0.5, 0.7], image_size_px=[640, 400])
+        >>> m.classes, m.depth_range_m, m.image_size_px
+        (('hex_nut', 'gear'), (0.5, 0.7), (640, 400))
+        >>> m.to_dict()["depth_range_m"], PredictorMetadata.from_dict(m.to_dict()) == m
+        ([0.5, 0.7], True)
+    """
+
+    modality: str
+    classes: tuple[str, ...]
+    depth_range_m: tuple[float, float] | None = None
+    image_size_px: tuple[int, int] | None = None
+    depth_fill: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        check_modality(self.modality)
+        classes = () if isinstance(self.classes, str) else tuple(self.classes)
+        if isinstance(self.classes, str) or not all(isinstance(c, str) for c in classes):
+            raise InputError("metadata", f"classes must be a list of class names, got {_short(self.classes)}")
+        object.__setattr__(self, "classes", classes)
+        if self.depth_range_m is None:
+            if self.modality != "rgb":
+                raise InputError(
+                    "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
+                )
+        else:
+            object.__setattr__(self, "depth_range_m", _pair(self.depth_range_m, float, "depth_range_m"))
+        if self.image_size_px is not None:
+            size = _pair(self.image_size_px, int, "image_size_px")
+            if min(size) < 1:
+                raise InputError("metadata", f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
+            object.__setattr__(self, "image_size_px", size)
+        fill = self.depth_fill
+        if fill is not None and not (isinstance(fill, dict) and isinstance(fill.get("method"), str)):
+            raise InputError(
+                "metadata", f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}'
+            )
+
+    @classmethod
+    def from_dict(cls, meta: Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
+        """Read :meth:`to_dict`'s dict; ``modality`` and ``classes`` are needed, the other keys may be absent.
+
+        Raises:
+            DataError: naming ``source``: a needed key is missing or a value is not usable.
+
+        Example:
+            >>> PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
+            PredictorMetadata(modality='rgb', classes=('a',), depth_range_m=None, image_size_px=None, depth_fill=None)
+            >>> PredictorMetadata.from_dict({"modality": "rgb"}, source="m.onnx")
+            Traceback (most recent call last):
+            ...
+            rgbdman.errors.DataError: m.onnx: the model's metadata lacks 'classes' (it needs 'modality' and 'classes')
+        """
+        if not isinstance(meta, Mapping):
+            raise DataError(source, f"the model's metadata must be a mapping, got {type(meta).__name__}")
+        missing = [k for k in REQUIRED_METADATA_KEYS if k not in meta]
+        if missing:
+            raise DataError(
+                source,
+                f"the model's metadata lacks {', '.join(map(repr, missing))} "
+                f"(it needs {' and '.join(map(repr, REQUIRED_METADATA_KEYS))})",
+            )
+        try:
+            return cls(
+                modality=meta["modality"],
+                classes=meta["classes"],
+                depth_range_m=meta.get("depth_range_m"),
+                image_size_px=meta.get("image_size_px"),
+                depth_fill=meta.get("depth_fill"),
+            )
+        except (ValueError, TypeError, ConfigError, InputError) as e:
+            raise DataError(source, f"the model's metadata is not usable: {e}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready dict (every key, lists for the tuples, None for what is unknown)."""
+        rng, size = self.depth_range_m, self.image_size_px
+        return {
+            "modality": self.modality,
+            "classes": list(self.classes),
+            "depth_range_m": None if rng is None else [rng[0], rng[1]],
+            "image_size_px": None if size is None else [size[0], size[1]],
+            "depth_fill": copy.deepcopy(self.depth_fill),
+        }
+
+
+def as_metadata(meta: PredictorMetadata | Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
+    """``meta`` itself, or :meth:`PredictorMetadata.from_dict` of a dict (errors name ``source``)."""
+    return meta if isinstance(meta, PredictorMetadata) else PredictorMetadata.from_dict(meta, source=source)
+
+
+def _pair(value: Any, kind: type[float] | type[int], name: str) -> tuple[Any, Any]:
+    """Two finite numbers as a tuple of ``kind`` (float, or int for whole numbers); ValueError otherwise."""
+    try:
+        values = [] if isinstance(value, (str, bytes, Mapping)) else list(value)
+    except TypeError:
+        values = []
+    if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values):
+        raise InputError(name, f"{name} must be two numbers, got {_short(value)}")
+    if not all(math.isfinite(v) for v in values) or (kind is int and any(v != int(v) for v in values)):
+        raise InputError(
+            name, f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}"
+        )
+    return kind(values[0]), kind(values[1])
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def checkpoint_metadata(
+    checkpoint: Mapping[str, Any], *, source: PathLike, depth_range_m: tuple[float, float] | None = None
+) -> PredictorMetadata:
+    """The :class:`PredictorMetadata` of a checkpoint's ``hyper_parameters``.
+
+    ``depth_range_m`` is used when the checkpoint holds none (written before it was stored).
+
+    Raises:
+        DataError: naming ``source``: a depth or rgbd checkpoint without a depth range, or a value
+            that is not usable.
+    """
+    hp = checkpoint.get("hyper_parameters") or {}
+    config = hp.get("config") or {}
+    meta = {
+        "modality": config.get("modality"),
+        "classes": hp.get("classes"),
+        "depth_range_m": hp.get("depth_range_m"),
+        "image_size_px": hp.get("image_size_px"),
+        "depth_fill": hp.get("depth_fill"),
+    }
+    if meta.get("depth_range_m") is None and depth_range_m is not None:
+        meta["depth_range_m"] = list(depth_range_m)
+    if meta.get("depth_range_m") is None and meta.get("modality") not in (None, "rgb"):
+        raise DataError(
+            source,
+            "holds no depth range (written by an older rgbdman): pass depth_range_m=(d_min_m, d_max_m) "
+            "from the dataset's dataset.json",
+        )
+    return PredictorMetadata.from_dict(meta, source=source)
+
+
+@dataclass
+class Detector:
+    """A trained detector read from a checkpoint by :func:`load_detector` (in eval mode).
+
+    Attributes:
+        model: the torchvision Faster R-CNN (``images: list[(C, H, W) float 0..1]`` -> detections).
+        config: the run's settings.
+        source: the checkpoint's path (errors name it).
+        epoch, global_step: where training was when the file was written (None: unknown).
+        weights_sha256: the digest recorded in the file (None: an older file without one).
+        hyper_parameters: the checkpoint's settings as stored.
+        depth_range_m: the caller's depth range for checkpoints that record none.
+    """
+
+    model: nn.Module
+    config: TrainConfig
+    source: Path
+    epoch: int | None = None
+    global_step: int | None = None
+    weights_sha256: str | None = None
+    hyper_parameters: dict[str, Any] = field(default_factory=dict)
+    depth_range_m: tuple[float, float] | None = None
+
+    @functools.cached_property
+    def metadata(self) -> PredictorMetadata:
+        """What inference needs (:func:`checkpoint_metadata`): read on first use (a DataError without a depth range)."""
+        ckpt = {"hyper_parameters": self.hyper_parameters}
+        return checkpoint_metadata(ckpt, source=self.source, depth_range_m=self.depth_range_m)
+
+    @property
+    def classes(self) -> list[str]:
+        return [str(c) for c in self.hyper_parameters.get("classes") or []]
+
+
+def load_detector(path: PathLike, *, depth_range_m: tuple[float, float] | None = None) -> Detector:
+    """The detector of a checkpoint (read by :func:`read_checkpoint`: safe and verified), in eval mode.
+
+    The model is built from the checkpoint's settings (``hyper_parameters``) and its weights
+    loaded strictly; a damaged or foreign file is a clear error naming it.
+    """
+    p = Path(path)
+    ckpt = read_checkpoint(p)
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict) or not isinstance(hp.get("config"), dict):
+        raise DataError(p, "not an rgbdman checkpoint (no hyper_parameters with a config)")
+    try:
+        config = TrainConfig(**hp["config"])
+        model = model_from_config(
+            config, int(hp["num_classes"]), image_mean=hp["image_mean"], image_std=hp["image_std"]
+        )
+    except (TypeError, KeyError, ValueError, ConfigError, InputError) as e:
+        raise DataError(p, f"holds settings this rgbdman cannot build a detector from ({one_line(str(e))})") from None
+    weights = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
+    try:
+        model.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise DataError(p, f"its weights do not fit the detector its settings describe ({one_line(str(e))})") from None
+    model.eval()
+    record = ckpt.get(CHECKPOINT_RECORD)
+    return Detector(
+        model=model,
+        config=config,
+        source=p,
+        epoch=ckpt.get("epoch"),
+        global_step=ckpt.get("global_step"),
+        weights_sha256=record.get("weights_sha256") if isinstance(record, dict) else None,
+        hyper_parameters=hp,
+        depth_range_m=depth_range_m,
+    )
