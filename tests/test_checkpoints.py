@@ -224,3 +224,21 @@ def test_test_predictions_round_trip(tiny_run: Path) -> None:
     again = detection_metrics(file_preds, file_targets, class_names=module.classes, score_threshold=0.5)
     assert again["map_50"] == pytest.approx(recorded["map_50"], abs=1e-6)
     assert recorded["predictions"] == "test_predictions.json"
+
+
+def test_reading_a_checkpoint_and_predicting_does_not_import_lightning(tiny_run: Path) -> None:
+    """deploy, export, the report and the costs read checkpoints: Lightning is for training only."""
+    import subprocess
+    import sys
+
+    cal = tiny_run.parent / "capture" / "calibration.json"
+    code = (
+        "import sys\n"
+        "from rgbdman.checkpoint import load_detector\n"
+        "from rgbdman.deploy.predictor import Predictor\n"
+        f"d = load_detector({str(tiny_run / 'best.ckpt')!r})\n"
+        f"p = Predictor.load({str(tiny_run / 'best.ckpt')!r}, calibration={str(cal)!r})\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('lightning', 'pytorch_lightning')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
