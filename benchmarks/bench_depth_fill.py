@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.dataset import metres_to_depth_mm
+from rgbdman.depth_encoding import metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
 from rgbdman.files import read_json, read_rgb
 from rgbdman.projection import depth_map_from_points

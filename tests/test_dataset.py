@@ -15,11 +15,11 @@ from rgbdman.dataset import (
     FORMAT_VERSION,
     DatasetManifest,
     build_dataset,
-    encode_depth,
     load_manifest,
     normalization,
     split_sizes,
 )
+from rgbdman.depth_encoding import encode_depth
 from rgbdman.errors import DataError
 from rgbdman.files import read_png_unchanged, read_rgb, write_png
 from rgbdman.modality import MODALITY_CHANNELS

@@ -109,3 +109,22 @@ def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> N
         predictor.model_input(None, depth)
     rgb = np.zeros((cal.camera.height_px, cal.camera.width_px, 3), np.uint8)
     assert predictor.model_input(rgb, depth).shape == (1, *depth.shape)
+
+
+def test_one_depth_encoding_for_the_dataset_and_every_predictor() -> None:
+    """build-dataset and the Predictor encode depth with the same DepthEncoding: no second copy of the steps."""
+    import ast
+    from pathlib import Path as P
+
+    import rgbdman
+
+    root = P(rgbdman.__file__).parent
+    for module in ("dataset.py", "deploy/predictor.py", "deploy/export.py", "deploy/quantize.py"):
+        tree = ast.parse((root / module).read_text())
+        called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+        assert not called & {"encode_depth", "fill_depth", "metres_to_depth_mm"} or module == "dataset.py", module
+    from rgbdman.depth_encoding import DepthEncoding
+
+    enc = DepthEncoding.from_range_m(0.5, 0.7, {"method": "none", "params": {}})
+    assert enc.fill is None and (enc.d_min_mm, enc.d_max_mm) == (500, 700)
+    assert enc.encode_m(np.array([[0.6, 0.0]])).tolist() == [[128, 0]]

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 from rgbdman.config import TrainConfig
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.modality import check_modality
@@ -265,6 +266,13 @@ class PredictorMetadata:
             )
         except (ValueError, TypeError, ConfigError, InputError) as e:
             raise DataError(source, f"the model's metadata is not usable: {e}") from None
+
+    @property
+    def depth_encoding(self) -> DepthEncoding | None:
+        """How a frame's depth becomes this model's depth channel (None: an rgb model)."""
+        if self.depth_range_m is None:
+            return None
+        return DepthEncoding.from_range_m(self.depth_range_m[0], self.depth_range_m[1], self.depth_fill)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready dict (every key, lists for the tuples, None for what is unknown)."""

@@ -43,7 +43,8 @@ from tqdm import tqdm
 
 from rgbdman import __version__
 from rgbdman.capture import Capture, Frame, load_capture, read_cloud
-from rgbdman.depth_fill import fill_depth, fill_params
+from rgbdman.depth_encoding import DEPTH_MM_SCALE_M, DepthEncoding, metres_to_depth_mm
+from rgbdman.depth_fill import fill_params
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import (
     PathLike,
@@ -73,9 +74,7 @@ FORMAT = "rgbdman.dataset"
 FORMAT_VERSION = 1
 #: The manifest's file name in a dataset folder (written last: its presence means "complete").
 MANIFEST_NAME = "dataset.json"
-DEPTH_MM_SCALE_M = 0.001
 _BUILD_DIR = ".rgbdman-build"
-_UINT16_MAX = 65535
 
 
 #: The metadata of a manifest field added during format version 1: None when absent (older datasets), and
@@ -429,31 +428,6 @@ class _Reader:
         return {k: _json_of(v) for k, v in self.obj.items() if k not in self.read}
 
 
-def encode_depth(depth_mm: NDArray[np.uint16], *, d_min_mm: float, d_max_mm: float) -> NDArray[np.uint8]:
-    """The paper's 8-bit depth: ``round(255 * (D - D_min) / (D_max - D_min))``, 0 where ``D == 0``.
-
-    Note that a valid pixel at ``D_min`` also encodes as 0; ``depth_mm`` keeps
-    the distinction.
-
-    Example:
-        >>> encode_depth(np.array([[0, 500, 750, 1000]], np.uint16), d_min_mm=500, d_max_mm=1000).tolist()
-        [[0, 0, 128, 255]]
-    """
-    span = max(float(d_max_mm) - float(d_min_mm), 1e-9)
-    norm = (depth_mm.astype(np.float32) - np.float32(d_min_mm)) * np.float32(255.0 / span)
-    d8 = np.clip(np.rint(norm), 0, 255).astype(np.uint8)
-    d8[depth_mm == 0] = 0
-    return d8
-
-
-def metres_to_depth_mm(depth_m: NDArray[np.floating]) -> tuple[NDArray[np.uint16], int]:
-    """Depth in metres to uint16 millimetres; pixels beyond 65.535 m become 0 and are counted."""
-    mm = np.rint(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
-    far = mm > _UINT16_MAX
-    mm[far | (mm < 0)] = 0
-    return mm.astype(np.uint16), int(np.count_nonzero(far))
-
-
 def normalization(manifest: DatasetManifest | Mapping[str, Any], modality: str) -> tuple[list[float], list[float]]:
     """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1) of a manifest (or its dict)."""
     if not isinstance(manifest, DatasetManifest):
@@ -777,8 +751,9 @@ def _rgbd_pass(
             return sums
     rgb = read_rgb(frame.image_path)
     depth_mm = read_png_unchanged(out / "depth_mm" / f"{frame.stem}.png")
-    depth_mm = fill_depth(depth_mm, fill["method"], fill["params"], rgb=rgb)
-    d8 = encode_depth(depth_mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)
+    encoding = DepthEncoding(round(d_min_mm), round(d_max_mm), fill)
+    depth_mm = encoding.fill_mm(depth_mm, rgb=rgb)
+    d8 = encoding.encode_filled_mm(depth_mm)
     rgbd = np.dstack([rgb, d8])
     write_png(rgbd_path, rgbd, compression=1)
     x = rgbd.reshape(-1, 4).astype(np.float64) / 255.0

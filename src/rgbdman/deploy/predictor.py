@@ -55,10 +55,9 @@ from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
 from rgbdman.checkpoint import METADATA_KEYS, OPTIONAL_METADATA_KEYS, PredictorMetadata, as_metadata
-from rgbdman.dataset import encode_depth, metres_to_depth_mm
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
-from rgbdman.depth_fill import fill_depth
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
@@ -431,16 +430,8 @@ class Predictor:
             if depth_m is None:
                 raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
             assert self.depth_range_m is not None
-            mm, _ = metres_to_depth_mm(depth_m)
-            if self.depth_fill is not None:
-                if self.depth_fill["method"] == "guided":  # the dataset's fill was guided by the camera image
-                    if rgb is None:
-                        raise InputError("rgb", "this model's depth fill is guided by the camera image: give rgb too")
-                    if np.asarray(rgb).shape[:2] != mm.shape:
-                        raise InputError("rgb", f"the rgb image is {np.asarray(rgb).shape[:2]}, the depth {mm.shape}")
-                mm = fill_depth(mm, self.depth_fill["method"], self.depth_fill["params"], rgb=rgb)
-            d_min_mm, d_max_mm = (round(v * 1000.0) for v in self.depth_range_m)
-            d8 = encode_depth(mm, d_min_mm=d_min_mm, d_max_mm=d_max_mm)
+            encoding = DepthEncoding.from_range_m(self.depth_range_m[0], self.depth_range_m[1], self.depth_fill)
+            d8 = encoding.encode_m(depth_m, rgb=rgb)  # the one encoding build-dataset used
             parts.append(d8[None].astype(np.float32) / np.float32(255.0))
         return np.ascontiguousarray(np.concatenate(parts, axis=0))
 
