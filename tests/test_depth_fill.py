@@ -114,11 +114,10 @@ def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> N
 def test_one_depth_encoding_for_the_dataset_and_every_predictor() -> None:
     """build-dataset and the Predictor encode depth with the same DepthEncoding: no second copy of the steps."""
     import ast
-    from pathlib import Path as P
 
     import rgbdman
 
-    root = P(rgbdman.__file__).parent
+    root = Path(rgbdman.__file__).parent
     for module in ("dataset.py", "deploy/predictor.py", "deploy/export.py", "deploy/quantize.py"):
         tree = ast.parse((root / module).read_text())
         called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
