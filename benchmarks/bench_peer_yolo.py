@@ -298,15 +298,14 @@ def _cli(*args: str) -> None:
 def our_runs(exps: list[Path], dataset: Path, modalities: list[str]) -> list[dict[str, Any]]:
     """Our runs of ``modalities`` in the experiments' results.jsonl, with their run folder's settings and times."""
     from rgbdman.files import read_json
-    from rgbdman.results import read_metrics_csv
+    from rgbdman.results import read_metrics_csv, read_results, run_dir_of
 
     runs = []
     for exp in exps:
-        for line in (exp / "results.jsonl").read_text().splitlines():
-            r = json.loads(line) if line.strip() else None
-            if r is None or r["modality"] not in modalities:
+        for r in read_results(exp):
+            if r.variant not in modalities:
                 continue
-            run_dir = Path(r.get("run_dir") or exp / "runs" / f"{r['modality']}_s{r['seed']}")
+            run_dir = Path(r.run_dir) if r.run_dir else run_dir_of(exp, r.variant, r.seed)
             cfg = read_json(run_dir / "config.json")
             if Path(cfg["dataset"]).resolve() != dataset.resolve():
                 raise SystemExit(f"{run_dir}: trained on {cfg['dataset']}, not {dataset}")
@@ -314,14 +313,14 @@ def our_runs(exps: list[Path], dataset: Path, modalities: list[str]) -> list[dic
             runs.append(
                 {
                     "model": f"rgbdman {cfg['config']['backbone']}-FPN Faster R-CNN",
-                    "modality": r["modality"],
-                    "seed": int(r["seed"]),
+                    "modality": r.variant,
+                    "seed": r.seed,
                     "train_s": round(sum(float(e["seconds"]) for e in epochs), 2),
                     "epochs": len(epochs),
-                    "best_epoch": r.get("best_epoch"),
-                    "map_50": float(r["map_50"]),
-                    "mean_precision": float(r["mean_precision"]),
-                    "map_50_95": float(r["map_50_95"]),
+                    "best_epoch": r.best_epoch,
+                    "map_50": r.map_50,
+                    "mean_precision": r.mean_precision,
+                    "map_50_95": r.map_50_95,
                     "budget_s": cfg["config"].get("max_time_s"),  # --max-time-s, or None: by epochs
                     "max_size": int(cfg["config"]["max_size"]),
                     "score_threshold": float(cfg["config"]["score_threshold"]),

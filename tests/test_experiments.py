@@ -43,7 +43,7 @@ def test_experiment_runs_every_pair_once_and_resumes(tiny_dataset: Path, tmp_pat
     monkeypatch.setattr(experiments_module, "train", real_train)
     records = run_experiment(tiny_dataset, exp, **kw)
     assert sorted(r.key for r in records) == [("rgb", 0), ("rgb", 1), ("rgbd", 0), ("rgbd", 1)]
-    assert all({"map_50", "mean_precision", "run_dir"} <= set(r) for r in records)
+    assert all(r.run_dir and 0 <= r.map_50 <= 1 and 0 <= r.mean_precision <= 1 for r in records)
     rows = (killed / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1"], "the killed run resumed, not restarted"
     # a second invocation trains nothing

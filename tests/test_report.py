@@ -98,6 +98,8 @@ def test_report_shows_the_pick_success_of_the_runs_that_have_one(tmp_path: Path)
     exp = tmp_path / "exp"
     _write_results(exp)
     assert "pick success" not in write_report(exp, latency_images=0).read_text()  # none yet: no column
+    noted = write_report(exp, latency_images=0, notes=["sized to run, not to decide"]).read_text().splitlines()
+    assert noted[:3] == ["# RGBD-Man experiment report", "", "> sized to run, not to decide"]
     for run, rate in (("rgbd_s0", 0.80), ("rgbd_s2", 0.90), ("rgb_s1", 0.50)):
         pick = exp / "runs" / run / "pick"
         pick.mkdir()

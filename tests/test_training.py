@@ -24,7 +24,7 @@ from rgbdman.errors import DataError
 from rgbdman.evaluation import evaluate_run
 from rgbdman.loader import FusedDetectionDataset
 from rgbdman.results import read_metrics_csv
-from rgbdman.training import TrainingInterrupted, load_checkpoint, train
+from rgbdman.training import load_checkpoint, train
 
 TINY = PRESETS["cpu_scratch"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
@@ -221,17 +221,38 @@ class _Signal(L.Callback):
             os.kill(os.getpid(), self.signum)
 
 
+#: the interrupted training of the SIGINT test, in a process of its own: in a pytest process that has run
+#: OpenVINO (tests/test_openvino.py, tests/test_quantize.py run before this file), a signal this process
+#: sends itself during Lightning's training dies in a segmentation fault inside kill() (seen with
+#: OpenVINO 2026.5 on the 2-core CI machine; not with OpenVINO or training alone). `rgbdman train` is always a
+#: process of its own, so users are not exposed; the test keeps to what it checks.
+_SIGINT_CHILD = """
+import json, signal, sys
+from pathlib import Path
+from test_training import TINY, _Signal
+from rgbdman.training import TrainingInterrupted, train
+handler = signal.getsignal(signal.SIGINT)
+try:
+    train(Path(sys.argv[1]), Path(sys.argv[2]), TINY.replace(modality="rgb", max_epochs=3, patience=10),
+          progress=False, callbacks=[_Signal(signal.SIGINT, epoch=1, batch=1)])
+except TrainingInterrupted as e:
+    restored = signal.getsignal(signal.SIGINT) is handler
+    print(json.dumps({"signum": e.signum, "checkpoint": str(e.checkpoint), "state": e.state, "restored": restored}))
+"""
+
+
 @pytest.mark.slow
 def test_sigint_finishes_the_step_writes_last_ckpt_and_resume_continues(tiny_dataset: Path, tmp_path: Path) -> None:
     cfg = TINY.replace(modality="rgb", max_epochs=3, patience=10)
     run = tmp_path / "run"
-    handler = signal.getsignal(signal.SIGINT)
-    with pytest.raises(TrainingInterrupted) as stop:
-        train(tiny_dataset, run, cfg, progress=False, callbacks=[_Signal(signal.SIGINT, epoch=1, batch=1)])
-    assert signal.getsignal(signal.SIGINT) is handler, "the handler is restored"
-    e = stop.value
-    assert (e.signum, e.checkpoint) == (signal.SIGINT, run / "last.ckpt")
-    assert e.state == "epoch 1 after its step 2 of 4 (global step 6)"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.run([sys.executable, "-c", _SIGINT_CHILD, str(tiny_dataset), str(run)], env=env,
+                           capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert child.returncode == 0 and child.stdout.strip(), child.stderr[-2000:]
+    e = json.loads(child.stdout.strip().splitlines()[-1])
+    assert e["restored"], "the handler is restored"
+    assert (e["signum"], e["checkpoint"]) == (signal.SIGINT, str(run / "last.ckpt"))
+    assert e["state"] == "epoch 1 after its step 2 of 4 (global step 6)"
     ckpt = read_checkpoint(run / "last.ckpt")
     assert (ckpt["epoch"], ckpt["global_step"]) == (1, 6), "the state after the step in progress"
     assert [r["epoch"] for r in read_metrics_csv(run / "metrics.csv")] == ["0"]

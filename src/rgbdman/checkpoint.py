@@ -19,12 +19,9 @@ the digest covers. Importing this module does not import Lightning.
 
 from __future__ import annotations
 
-import copy
 import functools
 import hashlib
 import json
-import math
-import numbers
 import pickle
 import re
 import warnings
@@ -37,18 +34,32 @@ import torch
 from torch import nn
 
 from rgbdman.config import TrainConfig
-from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
-from rgbdman.modality import check_modality
+from rgbdman.metadata import (
+    METADATA_KEYS,
+    OPTIONAL_METADATA_KEYS,
+    REQUIRED_METADATA_KEYS,
+    PredictorMetadata,
+    as_metadata,
+)
 from rgbdman.model import model_from_config
 
-#: Keys of the metadata an exported model carries (ONNX ``metadata_props``) and a checkpoint holds.
-METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
-#: Keys older checkpoints and exports lack (read when present).
-OPTIONAL_METADATA_KEYS = ("depth_fill",)
-#: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
-REQUIRED_METADATA_KEYS = ("modality", "classes")
+__all__ = [
+    "CHECKPOINT_RECORD",
+    "METADATA_KEYS",
+    "OPTIONAL_METADATA_KEYS",
+    "REQUIRED_METADATA_KEYS",
+    "Detector",
+    "PredictorMetadata",
+    "as_metadata",
+    "checkpoint_metadata",
+    "checkpoint_record",
+    "load_detector",
+    "read_checkpoint",
+    "verify_checkpoint",
+    "weights_sha256",
+]
 
 
 #: The key of rgbdman's own record in a checkpoint: the SHA-256 of its weights and of its settings.
@@ -170,145 +181,6 @@ def verify_checkpoint(checkpoint: Mapping[str, Any], source: PathLike) -> bool:
             source, "damaged: its settings (hyper_parameters) differ from those recorded when it was written"
         )
     return True
-
-
-@dataclass(frozen=True)
-class PredictorMetadata:
-    """What inference needs from a trained model besides its weights and the calibration.
-
-    A checkpoint holds it in its ``hyper_parameters`` (:func:`checkpoint_metadata`); an
-    ONNX or OpenVINO export carries it as ``metadata_props`` / ``rt_info``
-    (:func:`rgbdman.deploy.predictor.metadata_to_strings`).
-    :meth:`to_dict` gives its JSON-ready dict (lists, not tuples), the dict
-    :meth:`from_dict` reads and :meth:`Predictor.from_model` and
-    :func:`rgbdman.deploy.export.export_model` also take. The values are checked when it is
-    made (:class:`~rgbdman.errors.InputError`; :meth:`from_dict` raises a
-    :class:`~rgbdman.errors.DataError` naming the source).
-
-    Attributes:
-        modality: "rgb", "depth" or "rgbd".
-        classes: class names in label order (label 1 = ``classes[0]``).
-        depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range, metres;
-            needed by the depth and rgbd models (None: unknown).
-        image_size_px: ``(width, height)`` of the training images, pixels (None: unknown).
-        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
-            :mod:`rgbdman.depth_fill`); None = none.
-
-    Example:
-        >>> m = PredictorMetadata("rgbd", ["hex_nut", "gear"], depth_range_m=[0.5, 0.7], image_size_px=[640, 400])
-        >>> m.classes, m.depth_range_m, m.image_size_px
-        (('hex_nut', 'gear'), (0.5, 0.7), (640, 400))
-        >>> m.to_dict()["depth_range_m"], PredictorMetadata.from_dict(m.to_dict()) == m
-        ([0.5, 0.7], True)
-    """
-
-    modality: str
-    classes: tuple[str, ...]
-    depth_range_m: tuple[float, float] | None = None
-    image_size_px: tuple[int, int] | None = None
-    depth_fill: dict[str, Any] | None = None
-
-    def __post_init__(self) -> None:
-        check_modality(self.modality)
-        classes = () if isinstance(self.classes, str) else tuple(self.classes)
-        if isinstance(self.classes, str) or not all(isinstance(c, str) for c in classes):
-            raise InputError("metadata", f"classes must be a list of class names, got {_short(self.classes)}")
-        object.__setattr__(self, "classes", classes)
-        if self.depth_range_m is None:
-            if self.modality != "rgb":
-                raise InputError(
-                    "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
-                )
-        else:
-            object.__setattr__(self, "depth_range_m", _pair(self.depth_range_m, float, "depth_range_m"))
-        if self.image_size_px is not None:
-            size = _pair(self.image_size_px, int, "image_size_px")
-            if min(size) < 1:
-                raise InputError("metadata", f"image_size_px must be (width, height) >= 1 pixels, got {list(size)}")
-            object.__setattr__(self, "image_size_px", size)
-        fill = self.depth_fill
-        if fill is not None and not (isinstance(fill, dict) and isinstance(fill.get("method"), str)):
-            raise InputError(
-                "metadata", f'depth_fill must be {{"method": ..., "params": ...}} or null, got {_short(fill)}'
-            )
-
-    @classmethod
-    def from_dict(cls, meta: Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
-        """Read :meth:`to_dict`'s dict; ``modality`` and ``classes`` are needed, the other keys may be absent.
-
-        Raises:
-            DataError: naming ``source``: a needed key is missing or a value is not usable.
-
-        Example:
-            >>> PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
-            PredictorMetadata(modality='rgb', classes=('a',), depth_range_m=None, image_size_px=None, depth_fill=None)
-            >>> PredictorMetadata.from_dict({"modality": "rgb"}, source="m.onnx")
-            Traceback (most recent call last):
-            ...
-            rgbdman.errors.DataError: m.onnx: the model's metadata lacks 'classes' (it needs 'modality' and 'classes')
-        """
-        if not isinstance(meta, Mapping):
-            raise DataError(source, f"the model's metadata must be a mapping, got {type(meta).__name__}")
-        missing = [k for k in REQUIRED_METADATA_KEYS if k not in meta]
-        if missing:
-            raise DataError(
-                source,
-                f"the model's metadata lacks {', '.join(map(repr, missing))} "
-                f"(it needs {' and '.join(map(repr, REQUIRED_METADATA_KEYS))})",
-            )
-        try:
-            return cls(
-                modality=meta["modality"],
-                classes=meta["classes"],
-                depth_range_m=meta.get("depth_range_m"),
-                image_size_px=meta.get("image_size_px"),
-                depth_fill=meta.get("depth_fill"),
-            )
-        except (ValueError, TypeError, ConfigError, InputError) as e:
-            raise DataError(source, f"the model's metadata is not usable: {e}") from None
-
-    @property
-    def depth_encoding(self) -> DepthEncoding | None:
-        """How a frame's depth becomes this model's depth channel (None: an rgb model)."""
-        if self.depth_range_m is None:
-            return None
-        return DepthEncoding.from_range_m(self.depth_range_m[0], self.depth_range_m[1], self.depth_fill)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON-ready dict (every key, lists for the tuples, None for what is unknown)."""
-        rng, size = self.depth_range_m, self.image_size_px
-        return {
-            "modality": self.modality,
-            "classes": list(self.classes),
-            "depth_range_m": None if rng is None else [rng[0], rng[1]],
-            "image_size_px": None if size is None else [size[0], size[1]],
-            "depth_fill": copy.deepcopy(self.depth_fill),
-        }
-
-
-def as_metadata(meta: PredictorMetadata | Mapping[str, Any], *, source: PathLike = "metadata") -> PredictorMetadata:
-    """``meta`` itself, or :meth:`PredictorMetadata.from_dict` of a dict (errors name ``source``)."""
-    return meta if isinstance(meta, PredictorMetadata) else PredictorMetadata.from_dict(meta, source=source)
-
-
-def _pair(value: Any, kind: type[float] | type[int], name: str) -> tuple[Any, Any]:
-    """Two finite numbers as a tuple of ``kind`` (float, or int for whole numbers); ValueError otherwise."""
-    try:
-        values = [] if isinstance(value, (str, bytes, Mapping)) else list(value)
-    except TypeError:
-        values = []
-    if len(values) != 2 or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in values):
-        raise InputError(name, f"{name} must be two numbers, got {_short(value)}")
-    if not all(math.isfinite(v) for v in values) or (kind is int and any(v != int(v) for v in values)):
-        raise InputError(
-            name, f"{name} must be two finite {'whole ' if kind is int else ''}numbers, got {_short(value)}"
-        )
-    return kind(values[0]), kind(values[1])
-
-
-def _short(value: Any, limit: int = 80) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def checkpoint_metadata(

@@ -19,19 +19,38 @@ from rgbdman.files import PathLike
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores."""
+    """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores.
+
+    The recipe is the one a user trains: the ``cpu`` preset, EfficientNet-Lite0 with its ImageNet
+    weights (from a wheel the install brings, nothing downloaded), here 4 epochs of 75 training
+    images. ``seeds`` x 3 modalities runs: what they can decide is said in the report (``DEMO_NOTE``).
+    """
 
     scenes: int = 290
-    #: train / val / test images: the paper's training size, a test split big enough to decide
+    #: train / val / test images: a small training split, a test split big enough to decide
     split: tuple[int, int, int] = (75, 15, 200)
     calibration_pairs: int = 24
     seeds: int = 2
+    preset: str = "cpu"
     max_epochs: int = 4
-    backbone: str = "resnet18"
+    backbone: str = "efficientnet_lite0"
+    pretrained: bool = True
     min_size: int = 200
     max_size: int = 320
-    lr: float = 0.01
+    lr: float = 0.005
     warmup_steps: int = 20
+
+
+#: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
+TWIN_EFFECT = "+0.0xx [TBD]"
+
+#: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
+DEMO_NOTE = (
+    "This demo is sized to run in about 15 minutes on 2 cores, not to decide. On the twin at the paper's "
+    "training size (226 training images, 200 test images), RGB-D - RGB with this recipe is {effect} "
+    "(docs/results.md); 2 seeds of 75 training images cannot resolve a difference that small, so read this "
+    "report's RGB-D - RGB verdict as the shape of the answer and docs/results.md as the answer."
+)
 
 
 QUICK = DemoConfig(
@@ -70,11 +89,12 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     exp = out / "experiment"
     stage(
         4,
-        f"experiment: rgb, depth, rgbd x {config.seeds} seeds, cpu preset ({config.backbone}, "
-        f"{config.max_epochs} epochs) -> {exp}",
+        f"experiment: rgb, depth, rgbd x {config.seeds} seeds, {config.preset} preset ({config.backbone}"
+        f"{', pretrained' if config.pretrained else ''}, {config.max_epochs} epochs) -> {exp}",
     )
     overrides: dict[str, Any] = {
         "backbone": config.backbone,
+        "pretrained": config.pretrained,
         "max_epochs": config.max_epochs,
         "min_size": config.min_size,
         "max_size": config.max_size,
@@ -86,11 +106,11 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
         exp,
         modalities=("rgb", "depth", "rgbd"),
         seeds=tuple(range(config.seeds)),
-        preset="cpu_scratch",
+        preset=config.preset,
         overrides=overrides,
         accelerator="cpu",
     )
     stage(5, f"report: {exp / 'report.md'}")
-    path = write_report(exp)
+    path = write_report(exp, notes=[DEMO_NOTE.format(effect=TWIN_EFFECT)] if config == DemoConfig() else ())
     print(f"done in {time.perf_counter() - t0:.0f} s; report: {path}", flush=True)
     return path

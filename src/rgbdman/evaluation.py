@@ -142,9 +142,7 @@ def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any],
 
 
 @torch.no_grad()
-def predict(
-    module: nn.Module, dataset: FusedDetectionDataset, *, batch_size: int = 4
-) -> tuple[list[Any], list[Any]]:
+def predict(module: nn.Module, dataset: FusedDetectionDataset, *, batch_size: int = 4) -> tuple[list[Any], list[Any]]:
     """Predictions and targets of a whole split (``module``: a detector taking ``list[(C, H, W)]`` images)."""
     module.eval()
     dl = DataLoader(dataset, batch_size=batch_size, collate_fn=collate)

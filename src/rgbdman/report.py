@@ -91,8 +91,8 @@ def comparison_sentence(c: dict[str, Any]) -> str:
         ...     print(part)
         On these 200 test images and 10 seeds, RGB-D scores 0.031 higher mAP@0.5 than RGB
         +0.012 to +0.050, Holm p 0.004): depth helps.
-        >>> print(comparison_sentence({**c, "p": 0.03, "p_holm": 0.2}).split(": ")[-1])
-        cannot tell (Holm p 0.2 over the report's comparisons).
+        >>> print(comparison_sentence({**c, "p": 0.03, "p_holm": 0.2}).split(": ")[-1].split("; ")[0])
+        cannot tell (Holm p 0.2 over the report's comparisons)
         >>> print(comparison_sentence({**c, "n_seeds": 1, "covers": "test images only"}).split(": ")[-1])
         one seed says nothing about training randomness, so no verdict on RGB-D against RGB.
     """
@@ -124,7 +124,10 @@ def comparison_sentence(c: dict[str, Any]) -> str:
     if p_holm is not None and p_holm < 0.05:
         verdict = helps if diff > 0 else hurts
     else:
-        verdict = f"cannot tell (Holm p {_fmt(p_holm, '.2g')} over the report's comparisons)"
+        verdict = (
+            f"cannot tell (Holm p {_fmt(p_holm, '.2g')} over the report's comparisons); a difference much "
+            f"smaller than the interval's half-width ({(hi - lo) / 2:.3f}) is beyond what this experiment can decide"
+        )
     text = f"{what} (95 % CI {lo:+.3f} to {hi:+.3f}, Holm p {_fmt(p_holm, '.2g')}): {verdict}."
     if n_seeds < FEW_SEEDS:
         text += (
@@ -327,8 +330,11 @@ def write_report(
     bootstrap_samples: int = DEFAULT_SAMPLES,
     bootstrap_seed: int = 0,
     latency_images: int = 3,
+    notes: Sequence[str] = (),
 ) -> Path:
     """Write ``summary.json``, ``report.md`` and the figures of an experiment; return the report's path.
+
+    ``notes``: paragraphs printed under the title (the demo says there what its size can decide).
 
     ``bootstrap_samples`` image resamples of the paired interval, drawn from ``bootstrap_seed``
     (the same files give the same report). The cost table times each variant on
@@ -351,7 +357,10 @@ def write_report(
     training_curves(records, exp / "training_curves.png")
     has_scatter = cost_scatter(s, costs, exp / "cost_scatter.png")
     has_qual = qualitative(records, exp / "qualitative.png", scenes=qualitative_scenes)
-    lines = ["# RGBD-Man experiment report", "", *_results_lines(per, picks)]
+    lines = ["# RGBD-Man experiment report", ""]
+    for note in notes:
+        lines += [f"> {note}", ""]
+    lines += _results_lines(per, picks)
     paper_pct = {"rgbd_vs_rgb": "+12.9 % / +11.8 %", "rgbd_vs_depth": "+78.4 % / +57.5 %"}
     for key, (a, b) in (("rgbd_vs_rgb", ("RGB-D", "RGB")), ("rgbd_vs_depth", ("RGB-D", "Depth"))):
         imp = s["improvement_pct"].get(key)

@@ -54,12 +54,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.capture import Calibration, load_calibration
-from rgbdman.checkpoint import METADATA_KEYS, OPTIONAL_METADATA_KEYS, PredictorMetadata, as_metadata
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
 from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
+from rgbdman.metadata import METADATA_KEYS, OPTIONAL_METADATA_KEYS, PredictorMetadata, as_metadata
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
 

@@ -44,11 +44,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.checkpoint import PredictorMetadata
 from rgbdman.deploy.export import ParityReport, dataset_samples, export_metadata, export_model, move_model, run_dataset
 from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json
+from rgbdman.metadata import PredictorMetadata
 
 REPORT_FORMAT = "rgbdman.int8/1"
 DEFAULT_CALIBRATION_IMAGES = 64
