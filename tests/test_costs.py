@@ -21,7 +21,7 @@ from rgbdman.training import DetectorModule
 TINY = PRESETS["cpu_scratch"].replace(min_size=48, max_size=64, fpn_channels=16, box_head_size=32)
 
 
-def _run(exp: Path, ds: Path, variant: str, seed: int, epoch_s: tuple[float, ...], **changes: str) -> dict:
+def _run(exp: Path, ds: Path, variant: str, seed: int, epoch_s: tuple[float, ...], **changes: str) -> RunRecord:
     """A run folder with an untrained checkpoint of ``variant`` and a metrics.csv of the given epoch times."""
     from rgbdman.dataset import DatasetManifest
 
@@ -94,7 +94,7 @@ def test_costs_time_every_variant_and_the_report_shows_the_table(costed: tuple[P
     text = (exp / "report.md").read_text()
     table = text.split("## Cost and accuracy")[1].split("\n\n")[1].splitlines()
     assert [row.split(" | ")[0] for row in table[2:]] == ["| RGB", "| Depth", "| RGB-D mid", "| RGB-D late"]
-    params_m = records[0]["_params"] / 1e6
+    params_m = PARAMS[("rgb", 0)] / 1e6
     assert f"| {params_m:.1f} |" in table[2]
     assert "| 1.00x |" in table[2] and "| 25 |" in table[2] and "| 31 |" in table[5]
     assert (exp / "cost_scatter.png").stat().st_size > 10_000

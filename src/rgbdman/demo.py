@@ -21,9 +21,11 @@ from rgbdman.files import PathLike
 class DemoConfig:
     """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores.
 
-    The recipe is the one a user trains: the ``cpu`` preset, EfficientNet-Lite0 with its ImageNet
-    weights (from a wheel the install brings, nothing downloaded), here 4 epochs of 75 training
-    images. ``seeds`` x 3 modalities runs: what they can decide is said in the report (``DEMO_NOTE``).
+    The recipe is the paper's (every model from scratch), at a size that fits: the ``cpu_scratch``
+    preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds. The pretrained
+    EfficientNet-Lite0 of the ``cpu`` preset is about twice as slow per image and does not fit the
+    15 minutes with three modalities and two seeds. What the demo can decide is said in its report
+    (``DEMO_NOTE``).
     """
 
     scenes: int = 290
@@ -31,25 +33,24 @@ class DemoConfig:
     split: tuple[int, int, int] = (75, 15, 200)
     calibration_pairs: int = 24
     seeds: int = 2
-    preset: str = "cpu"
+    preset: str = "cpu_scratch"
     max_epochs: int = 4
-    backbone: str = "efficientnet_lite0"
-    pretrained: bool = True
+    backbone: str = "resnet18"
+    pretrained: bool = False
     min_size: int = 200
     max_size: int = 320
-    lr: float = 0.005
+    lr: float = 0.01
     warmup_steps: int = 20
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
-TWIN_EFFECT = "+0.0xx [TBD]"
+TWIN_EFFECT = "+0.035 mAP@0.5 (95 % CI -0.081 to +0.150, 3 seeds of 226 training images, 200 test images)"
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
 DEMO_NOTE = (
-    "This demo is sized to run in about 15 minutes on 2 cores, not to decide. On the twin at the paper's "
-    "training size (226 training images, 200 test images), RGB-D - RGB with this recipe is {effect} "
-    "(docs/results.md); 2 seeds of 75 training images cannot resolve a difference that small, so read this "
-    "report's RGB-D - RGB verdict as the shape of the answer and docs/results.md as the answer."
+    "No recipe that fits 15 minutes on 2 cores can decide RGB-D against RGB at the size of effect the twin "
+    "shows: from scratch at the paper's training size it is {effect}, docs/results.md; so read this report's "
+    "RGB-D - RGB as the shape of the answer, not the answer."
 )
 
 
