@@ -48,9 +48,9 @@ TWIN_EFFECT = "+0.035 mAP@0.5 (95 % CI -0.081 to +0.150, 3 seeds of 226 training
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
 DEMO_NOTE = (
-    "No recipe that fits 15 minutes on 2 cores can decide RGB-D against RGB at the size of effect the twin "
-    "shows: from scratch at the paper's training size it is {effect}, docs/results.md; so read this report's "
-    "RGB-D - RGB as the shape of the answer, not the answer."
+    "No recipe that fits a demo's minutes on 2 cores can decide RGB-D against RGB at the size of effect "
+    "the twin shows: from scratch at the paper's training size it is {effect}, docs/results.md; so read "
+    "this report's RGB-D - RGB as the shape of the answer, not the answer."
 )
 
 
