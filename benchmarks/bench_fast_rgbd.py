@@ -33,12 +33,13 @@ from typing import Any
 import torch
 from bench_peer_yolo import timed_s  # the same timer as the peer benchmark (a sibling script, stdlib only)
 
-from rgbdman.checkpoint import PredictorMetadata, load_detector
+from rgbdman.checkpoint import load_detector
 from rgbdman.dataset import DatasetManifest
 from rgbdman.deploy.export import export_model
 from rgbdman.evaluation import detection_metrics, predict
 from rgbdman.files import atomic_write_json
 from rgbdman.loader import FusedDetectionDataset, class_names
+from rgbdman.metadata import PredictorMetadata
 
 
 def _args(argv: list[str] | None) -> argparse.Namespace:

@@ -230,8 +230,9 @@ def test_onnx_export_of_1_and_3_channel_models(modality: str, tmp_path: Path) ->
 
 def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
     """PredictorMetadata -> dict -> JSON -> dict -> PredictorMetadata, and -> ONNX strings -> back, are identities."""
-    from rgbdman.checkpoint import PredictorMetadata, checkpoint_metadata, load_detector, read_checkpoint
+    from rgbdman.checkpoint import checkpoint_metadata, load_detector, read_checkpoint
     from rgbdman.deploy.predictor import metadata_from_strings, metadata_to_strings
+    from rgbdman.metadata import PredictorMetadata
 
     fill = {"method": "ipbasic", "params": {"kernel": 5}}
     m = PredictorMetadata("rgbd", ["a", "b"], depth_range_m=[0.5, 0.7], image_size_px=(96, 64), depth_fill=fill)
@@ -262,8 +263,9 @@ def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
 
 def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> None:
     """A checkpoint (or dict, or ONNX metadata) without what inference needs: a DataError naming it and the field."""
-    from rgbdman.checkpoint import PredictorMetadata, checkpoint_metadata
+    from rgbdman.checkpoint import checkpoint_metadata
     from rgbdman.deploy.predictor import metadata_from_strings
+    from rgbdman.metadata import PredictorMetadata
 
     ckpt = tmp_path / "old.ckpt"
     old = {"hyper_parameters": {"config": {"modality": "rgbd"}, "classes": ["a"]}}  # no record, no depth range

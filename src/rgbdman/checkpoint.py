@@ -11,7 +11,7 @@ Lightning) is a ``torch.save`` dict::
 
 :func:`read_checkpoint` loads it with ``torch.load(weights_only=True)`` (tensors and plain data:
 a crafted file cannot run code) and checks the digests; :func:`load_detector` builds the detector
-its settings describe and loads its weights strictly; :class:`PredictorMetadata` is the one
+its settings describe and loads its weights strictly; :class:`~rgbdman.metadata.PredictorMetadata` is the one
 typed record of what inference needs (modality, classes, depth encoding range, image size,
 depth fill), read from the ``hyper_parameters`` (:func:`checkpoint_metadata`): one home, which
 the digest covers. Importing this module does not import Lightning.
@@ -36,31 +36,8 @@ from torch import nn
 from rgbdman.config import TrainConfig
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
-from rgbdman.metadata import (
-    METADATA_KEYS,
-    OPTIONAL_METADATA_KEYS,
-    REQUIRED_METADATA_KEYS,
-    PredictorMetadata,
-    as_metadata,
-)
+from rgbdman.metadata import PredictorMetadata
 from rgbdman.model import model_from_config
-
-__all__ = [
-    "CHECKPOINT_RECORD",
-    "METADATA_KEYS",
-    "OPTIONAL_METADATA_KEYS",
-    "REQUIRED_METADATA_KEYS",
-    "Detector",
-    "PredictorMetadata",
-    "as_metadata",
-    "checkpoint_metadata",
-    "checkpoint_record",
-    "load_detector",
-    "read_checkpoint",
-    "verify_checkpoint",
-    "weights_sha256",
-]
-
 
 #: The key of rgbdman's own record in a checkpoint: the SHA-256 of its weights and of its settings.
 CHECKPOINT_RECORD = "rgbdman"

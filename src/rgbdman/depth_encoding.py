@@ -6,7 +6,7 @@ dataset's hole fill (:mod:`rgbdman.depth_fill`; none by default), and the paper'
 encoding over the whole dataset's depth range, ``round(255 (D - D_min) / (D_max - D_min))``, 0
 where there is no depth. ``build-dataset`` stores the encoding in ``dataset.json``
 (``depth.d_min_m``, ``depth.d_max_m``, ``depth.fill``) and every checkpoint and export carries
-it (:class:`rgbdman.checkpoint.PredictorMetadata`); inference encodes with the same object, so
+it (:class:`rgbdman.metadata.PredictorMetadata`); inference encodes with the same object, so
 a frame gives the bytes its training images had (tested).
 
 Example:

@@ -60,10 +60,11 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from rgbdman.checkpoint import Detector, PredictorMetadata, as_metadata, load_detector
+from rgbdman.checkpoint import Detector, load_detector
 from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend, metadata_to_strings
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
+from rgbdman.metadata import PredictorMetadata, as_metadata
 
 OPSET = 17
 #: largest difference of an internal tensor, relative to its largest magnitude (at least 1)
@@ -274,7 +275,7 @@ def export_model(
     """:func:`export_checkpoint` for a torchvision Faster R-CNN in memory.
 
     ``meta`` is a :class:`~rgbdman.deploy.predictor.PredictorMetadata` (or its dict, as
-    :meth:`~rgbdman.checkpoint.PredictorMetadata.to_dict` gives) with ``image_size_px`` set:
+    :meth:`~rgbdman.metadata.PredictorMetadata.to_dict` gives) with ``image_size_px`` set:
     the graph's input size, and the file's metadata. ``runtime``: "onnx" writes ``out_path``
     (an ``.onnx``), "openvino" ``out_path`` (an ``.xml``) and the ``.bin`` beside it.
     """

@@ -235,7 +235,7 @@ class Predictor:
     ) -> Predictor:
         """A Predictor on a torchvision detection model in memory.
 
-        ``meta`` is a :class:`~rgbdman.checkpoint.PredictorMetadata` (a
+        ``meta`` is a :class:`~rgbdman.metadata.PredictorMetadata` (a
         :class:`~rgbdman.checkpoint.Detector`'s ``metadata``) or its dict (:meth:`PredictorMetadata.to_dict`):
         ``modality``, ``classes``, ``depth_range_m`` and ``image_size_px`` (None when
         unknown), ``depth_fill`` optional. A bad ``meta`` is a DataError naming ``source``.
