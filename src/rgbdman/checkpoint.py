@@ -225,6 +225,19 @@ class Detector:
         return [str(c) for c in self.hyper_parameters.get("classes") or []]
 
 
+def read_checkpoint_settings(path: PathLike) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The checkpoint (:func:`read_checkpoint`: safe and verified) and its ``hyper_parameters``.
+
+    Raises:
+        DataError: naming ``path``: it holds no ``hyper_parameters`` with a ``config`` (not rgbdman's).
+    """
+    ckpt = read_checkpoint(path)
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict) or not isinstance(hp.get("config"), dict):
+        raise DataError(path, "not an rgbdman checkpoint (no hyper_parameters with a config)")
+    return ckpt, hp
+
+
 def load_detector(path: PathLike, *, depth_range_m: tuple[float, float] | None = None) -> Detector:
     """The detector of a checkpoint (read by :func:`read_checkpoint`: safe and verified), in eval mode.
 
@@ -232,10 +245,7 @@ def load_detector(path: PathLike, *, depth_range_m: tuple[float, float] | None =
     loaded strictly; a damaged or foreign file is a clear error naming it.
     """
     p = Path(path)
-    ckpt = read_checkpoint(p)
-    hp = ckpt.get("hyper_parameters")
-    if not isinstance(hp, dict) or not isinstance(hp.get("config"), dict):
-        raise DataError(p, "not an rgbdman checkpoint (no hyper_parameters with a config)")
+    ckpt, hp = read_checkpoint_settings(p)
     try:
         config = TrainConfig(**hp["config"])
         model = model_from_config(

@@ -60,6 +60,7 @@ from rgbdman.checkpoint import (
     checkpoint_record,
     one_line,
     read_checkpoint,
+    read_checkpoint_settings,
 )
 from rgbdman.config import TrainConfig, write_config_yaml
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
@@ -403,10 +404,7 @@ def load_checkpoint(path: PathLike) -> DetectorModule:
     and its weights loaded strictly; a damaged or foreign file is a clear error.
     """
     p = Path(path)
-    ckpt = read_checkpoint(p)
-    hp = ckpt.get("hyper_parameters")
-    if not isinstance(hp, dict) or not isinstance(hp.get("config"), dict):
-        raise DataError(p, "not an rgbdman checkpoint (no hyper_parameters with a config)")
+    ckpt, hp = read_checkpoint_settings(p)
     try:
         module = DetectorModule(**hp)
     except (TypeError, ValueError, KeyError) as e:
