@@ -11,6 +11,7 @@ experiment's ``summary.json`` computation instead.
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import time
 from pathlib import Path
@@ -55,17 +56,18 @@ def synthetic_run(gt: GroundTruth, quality: float, seed: int) -> list[dict[str, 
 
 
 def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float, int]:
-    """(seconds matching, seconds comparing, comparisons) for rgb / depth / rgbd x ``seeds``."""
+    """(seconds parsing and matching, seconds comparing, comparisons) for rgb / depth / rgbd x ``seeds``."""
     import rgbdman.stats as stats
 
     gt = ground_truth_from_coco(synthetic_split(images))
     quality = {"rgb": 0.6, "depth": 0.4, "rgbd": 0.65}
-    t0 = time.perf_counter()
-    tables = {
-        (m, s): match_run(gt, synthetic_run(gt, q, 100 * s + k))
+    files = {  # what the runs' test_predictions.json hold (made before the clock starts)
+        (m, s): json.dumps(synthetic_run(gt, q, 100 * s + k))
         for k, (m, q) in enumerate(quality.items())
         for s in range(seeds)
     }
+    t0 = time.perf_counter()
+    tables = {key: match_run(gt, json.loads(text)) for key, text in files.items()}
     t_match = time.perf_counter() - t0
     records = [
         RunRecord(m, s, stats.map_50(t), stats.mean_precision(t), run_dir=f"/nonexistent/{m}_s{s}")
@@ -103,7 +105,7 @@ def main() -> None:
         return
     t_match, t_compare, n = time_synthetic(args.seeds, args.images, args.samples)
     print(f"{args.seeds} seeds x 3 variants x {args.images} images (~100 detections each), {n} comparisons, "
-          f"{args.samples} resamples: matching {t_match:.1f} s, intervals {t_compare:.1f} s, "
+          f"{args.samples} resamples: reading and matching {t_match:.1f} s, intervals {t_compare:.1f} s, "
           f"total {t_match + t_compare:.1f} s (goal <= 30 s)")  # fmt: skip
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from rgbdman.errors import InputError
 from rgbdman.evaluation import detection_metrics
 from rgbdman.results import RunRecord
 from rgbdman.stats import (
@@ -209,6 +210,24 @@ def test_matching_is_cocos_between_equally_overlapping_boxes() -> None:
              {"image_id": 1, "category_id": 1, "bbox": [5, 0, 10, 10], "score": 0.8}]  # fmt: skip
     table = match_run(ground_truth_from_coco(coco), preds)
     assert mean_precision(table) == 0.5
+
+
+def test_matching_follows_the_ground_truths_image_order_and_refuses_unknown_images() -> None:
+    # images 5 and 2 in that order: each detection is matched within its own image and counted there
+    box = [0.0, 0.0, 10.0, 10.0]
+    gt = GroundTruth([5, 2], [[(1, box)], [(1, box), (2, box)]])
+    preds = [{"image_id": 2, "category_id": 2, "bbox": box, "score": 0.9},
+             {"image_id": 5, "category_id": 1, "bbox": [50, 50, 10, 10], "score": 0.8},
+             {"image_id": 2, "category_id": 1, "bbox": box, "score": 0.7}]  # fmt: skip
+    table = match_run(gt, preds)
+    assert table.classes == [1, 2]
+    assert table.n_gt.tolist() == [[1, 0], [1, 1]]
+    assert table.mp_n.tolist() == [[1, 0], [1, 1]] and table.mp_tp.tolist() == [[0, 0], [1, 1]]
+    # class 1: 2 boxes, its TP (image 2) below image 5's FP: precision 1/2 up to recall 0.5 (51 of the 101
+    # thresholds); class 2: AP 1
+    assert map_50(table) == pytest.approx((51 * 0.5 / 101 + 1.0) / 2, abs=1e-12)
+    with pytest.raises(InputError, match="image 7"):
+        match_run(gt, [{"image_id": 7, "category_id": 1, "bbox": box, "score": 0.5}])
 
 
 def test_holm_on_hand_worked_p_values() -> None:

@@ -85,10 +85,14 @@ def greedy_match(ious: ArrayLike, *, iou_threshold: float = IOU_THRESHOLD) -> ND
         return tp
     free = np.ones(m.shape[1], dtype=bool)
     last = m.shape[1] - 1
-    for k in range(m.shape[0]):
+    n_free = m.shape[1]
+    for k in np.flatnonzero(m.max(axis=1) >= iou_threshold):  # the other rows cannot match any box
         cand = np.where(free, m[k], -1.0)
         j = last - int(np.argmax(cand[::-1]))  # the last of the equal maxima
         if cand[j] >= iou_threshold:
             free[j] = False
             tp[k] = True
+            n_free -= 1
+            if not n_free:
+                break
     return tp

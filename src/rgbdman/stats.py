@@ -156,40 +156,48 @@ def match_run(gt: GroundTruth, predictions: Sequence[dict[str, Any]], *, score_t
     Raises:
         InputError: a detection of an image that is not in ``gt``.
     """
-    index = {image_id: i for i, image_id in enumerate(gt.image_ids)}
-    dets: dict[tuple[int, int], list[tuple[float, list[float]]]] = {}
-    for p in predictions:
-        image_id = int(p["image_id"])
-        if image_id not in index:
-            raise InputError("predictions", f"a detection of image {image_id}, which is not in the split's annotations")
-        dets.setdefault((index[image_id], int(p["category_id"])), []).append(
-            (float(p["score"]), [float(v) for v in p["bbox"]])
-        )
-    gts: dict[tuple[int, int], list[list[float]]] = {}
-    for i, image_boxes in enumerate(gt.boxes):
-        for cat, box in image_boxes:
-            gts.setdefault((i, cat), []).append(box)
-    classes = sorted({c for _, c in dets} | {c for _, c in gts})
-    col = {c: k for k, c in enumerate(classes)}
-    n_gt = np.zeros((len(gt.image_ids), len(classes)), dtype=np.int64)
-    for (i, c), gt_boxes in gts.items():
-        n_gt[i, col[c]] = len(gt_boxes)
-    # per (class, image): scores, tp flags, ranks; then one stable sort per class by descending score
-    rows: list[tuple[int, int, int, float, bool]] = []  # class index, image, rank in image, score, tp
-    for (i, c), items in sorted(dets.items()):
-        scores = np.array([s for s, _ in items])
-        order = np.argsort(-scores, kind="mergesort")
-        det_boxes = np.array([items[k][1] for k in order], dtype=np.float64).reshape(-1, 4)
-        tp = greedy_match(iou_xywh(det_boxes, np.array(gts.get((i, c), []), dtype=np.float64).reshape(-1, 4)))
-        rows += [(col[c], i, r, float(scores[k]), bool(tp[r])) for r, k in enumerate(order)]
+    n_img = len(gt.image_ids)
+    image_ids = np.asarray(gt.image_ids, dtype=np.int64)
+    by_id = np.argsort(image_ids, kind="stable")
+    n_det = len(predictions)
+    det_image = np.fromiter((int(p["image_id"]) for p in predictions), dtype=np.int64, count=n_det)
+    det_cat = np.fromiter((int(p["category_id"]) for p in predictions), dtype=np.int64, count=n_det)
+    score = np.fromiter((float(p["score"]) for p in predictions), dtype=np.float64, count=n_det)
+    det_box = np.array([[float(v) for v in p["bbox"]] for p in predictions], dtype=np.float64).reshape(-1, 4)
+    at = np.minimum(np.searchsorted(image_ids, det_image, sorter=by_id), max(n_img - 1, 0))
+    img = by_id[at] if n_img else det_image
+    unknown = np.flatnonzero(image_ids[img] != det_image) if n_img else np.arange(n_det)
+    if len(unknown):
+        image_id = int(det_image[unknown[0]])
+        raise InputError("predictions", f"a detection of image {image_id}, which is not in the split's annotations")
+    gt_image = np.array([i for i, image_boxes in enumerate(gt.boxes) for _ in image_boxes], dtype=np.int64)
+    gt_cat = np.array([c for image_boxes in gt.boxes for c, _ in image_boxes], dtype=np.int64)
+    gt_box = np.array([b for image_boxes in gt.boxes for _, b in image_boxes], dtype=np.float64).reshape(-1, 4)
+    classes = sorted(set(det_cat.tolist()) | set(gt_cat.tolist()))
+    n_cls = len(classes)
+    cls = np.searchsorted(np.asarray(classes, dtype=np.int64), det_cat)
+    g_cls = np.searchsorted(np.asarray(classes, dtype=np.int64), gt_cat)
+    n_gt = np.zeros((n_img, n_cls), dtype=np.int64)
+    np.add.at(n_gt, (gt_image, g_cls), 1)
+    # per (image, class): detections by descending score, stable (COCO's mergesort); rank in the group
+    order = np.lexsort((-score, cls, img))
+    group = img[order] * max(n_cls, 1) + cls[order]
+    first = np.flatnonzero(np.r_[True, group[1:] != group[:-1]]) if n_det else np.zeros(0, dtype=np.int64)
+    sizes = np.diff(np.r_[first, n_det])
+    rank = np.empty(n_det, dtype=np.int64)
+    rank[order] = np.arange(n_det) - np.repeat(first, sizes)
+    tps = np.zeros(n_det, dtype=bool)
+    g_order = np.lexsort((np.arange(len(gt_cat)), g_cls, gt_image))  # the boxes of a group in file order
+    g_group = gt_image[g_order] * max(n_cls, 1) + g_cls[g_order]
+    for f, size in zip(first.tolist(), sizes.tolist(), strict=True):
+        key = int(group[f])
+        lo, hi = np.searchsorted(g_group, [key, key + 1])
+        if hi == lo:
+            continue  # no ground truth of that class in that image: false positives
+        rows = order[f : f + size]
+        tps[rows] = greedy_match(iou_xywh(det_box[rows], gt_box[g_order[lo:hi]]))
     from scipy import sparse
 
-    cls = np.array([r[0] for r in rows], dtype=np.int64)
-    img = np.array([r[1] for r in rows], dtype=np.int64)
-    rank = np.array([r[2] for r in rows], dtype=np.int64)
-    score = np.array([r[3] for r in rows], dtype=np.float64)
-    tps = np.array([r[4] for r in rows], dtype=bool)
-    n_img, n_cls = len(gt.image_ids), len(classes)
     ap = np.flatnonzero(rank < MAX_DETECTIONS)
     ap = ap[np.lexsort((rank[ap], img[ap], -score[ap], cls[ap]))]
     a_cls, a_img, a_tp = cls[ap], img[ap], tps[ap]
@@ -243,14 +251,6 @@ def _weights(table: MatchTable, weights: FloatArray | None) -> FloatArray:
     return w
 
 
-def _min_true_positives(npig: FloatArray, thresholds: FloatArray) -> FloatArray:
-    """Per row and threshold the least whole ``k >= 0`` with ``k / npig >= threshold``, in float64 as COCO divides."""
-    k = np.ceil(thresholds[None, :] * npig[:, None])
-    n = npig[:, None]
-    k = np.where((k >= 1) & ((k - 1) / n >= thresholds[None, :]), k - 1, k)
-    return np.where(k / n < thresholds[None, :], k + 1, k)
-
-
 def _segment_cumsum(x: FloatArray, start: IntArray) -> FloatArray:
     """Cumulative sums along axis 1 that restart at every ``start[k]`` (segments ``start[k]:start[k + 1]``)."""
     cum = np.cumsum(x, axis=1)
@@ -263,35 +263,36 @@ def ap_50_rows(table: MatchTable, weights: FloatArray | None = None) -> FloatArr
 
     Weights are counts (whole numbers): how often each image is in the sample. Per class: the
     precision after each TP (TPs and FPs counted with their image's weight), its running maximum
-    from the right; the mean over the 101 recall thresholds of that envelope at the first TP whose
-    recall reaches the threshold (0 past the last). The search is on whole TP counts: exact.
+    from the right (the envelope); each of the 101 recall thresholds takes the envelope at the first
+    TP whose recall (``TPs / ground truth``, float64 as COCO divides) reaches it, 0 past the last; the
+    AP is their mean. Computed the other way round, for every class at once: each TP's envelope
+    counts for the thresholds that its recall reaches and the previous TP's does not.
     """
     w = _weights(table, weights)
     rows, n_cls = w.shape[0], len(table.classes)
     thr = recall_thresholds()
     npig = w @ table.n_gt  # [rows, classes]
-    out = np.full((rows, n_cls), np.nan)
-    ctp = _segment_cumsum(w[:, table.tp_image], table.tp_start)  # [rows, T]
-    cfp = _segment_cumsum(np.asarray((table.fp_before.T @ w.T).T), table.tp_start)
-    for k in range(n_cls):
-        has = npig[:, k] > 0
-        if not has.any():
-            continue
-        s, e = int(table.tp_start[k]), int(table.tp_start[k + 1])
-        if e == s:
-            out[has, k] = 0.0
-            continue
-        tp, n = ctp[:, s:e], ctp[:, s:e] + cfp[:, s:e]
-        pr = np.divide(tp, n, out=np.zeros_like(n), where=n > 0)  # faster-coco-eval's (no pycocotools eps)
-        env = np.maximum.accumulate(pr[:, ::-1], axis=1)[:, ::-1]
-        need = _min_true_positives(np.where(has, npig[:, k], 1.0), thr)  # [rows, 101]
-        # the first TP whose count reaches `need`: one search over all rows, kept apart by row offsets
-        seg, big = e - s, float(npig[:, k].max() + 2)
-        offs = big * np.arange(rows, dtype=np.float64)[:, None]
-        idx = np.searchsorted((tp + offs).ravel(), (need + offs).ravel(), side="left").reshape(rows, -1)
-        idx -= (np.arange(rows) * seg)[:, None]
-        q = np.where(idx < seg, np.take_along_axis(env, np.minimum(idx, seg - 1), axis=1), 0.0)
-        out[has, k] = q[has].mean(axis=1)
+    out = np.where(npig > 0, 0.0, np.nan)
+    start = table.tp_start
+    sizes = np.diff(start)
+    if not len(table.tp_image):
+        return out
+    tp_cls = np.repeat(np.arange(n_cls), sizes)  # [T] the class of each TP
+    ctp = _segment_cumsum(w[:, table.tp_image], start)  # [rows, T]
+    n = ctp + _segment_cumsum(np.asarray((table.fp_before.T @ w.T).T), start)
+    pr = np.divide(ctp, n, out=np.zeros_like(n), where=n > 0)  # faster-coco-eval's (no pycocotools eps)
+    # the running maximum from the right within each class: offsets keep the classes apart
+    off = 2.0 * tp_cls
+    env = (np.maximum.accumulate((pr - off)[:, ::-1], axis=1)[:, ::-1]) + off
+    gt_of = npig[:, tp_cls]
+    recall = np.divide(ctp, gt_of, out=np.zeros_like(ctp), where=gt_of > 0)
+    reached = np.searchsorted(thr, recall.ravel(), side="right").reshape(rows, -1).astype(np.float64)
+    first = np.zeros(len(tp_cls), dtype=bool)
+    first[start[:-1][sizes > 0]] = True
+    gained = reached - np.where(first, 0.0, np.roll(reached, 1, axis=1))  # thresholds first reached here
+    has_tp = np.flatnonzero(sizes > 0)
+    ap = np.add.reduceat(env * gained, start[has_tp], axis=1) / len(thr)  # [rows, classes with a TP]
+    out[:, has_tp] = np.where(npig[:, has_tp] > 0, ap, np.nan)
     return out
 
 
