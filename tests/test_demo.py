@@ -26,3 +26,10 @@ def test_demo_end_to_end_quick(tmp_path: Path, capsys) -> None:
     for png in ("results_chart.png", "training_curves.png", "qualitative.png"):
         assert (out / "experiment" / png).is_file()
     assert len((out / "experiment" / "results.jsonl").read_text().splitlines()) == 6
+
+
+def test_demo_refuses_an_unknown_modality_before_writing_anything(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "demo"
+    assert main(["demo", "--modalities", "rgb,thermal", "--out", str(out)]) == 2
+    assert "rgb,thermal" in capsys.readouterr().err
+    assert not out.exists()

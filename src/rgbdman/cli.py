@@ -392,9 +392,15 @@ def _evaluate_predictions(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from rgbdman.demo import QUICK, DemoConfig, run_demo
 
-    run_demo(args.out, QUICK if args.quick else DemoConfig(), seed=args.seed)
+    config = QUICK if args.quick else DemoConfig()
+    if args.modalities is not None:
+        modalities = tuple(m.strip() for m in args.modalities.split(",") if m.strip())
+        config = dataclasses.replace(config, modalities=modalities)
+    run_demo(args.out, config, seed=args.seed)
     return 0
 
 
@@ -817,6 +823,10 @@ def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--out", type=Path, default=Path("demo"), help="folder for every stage's files (default ./demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a few scenes and one epoch (a smoke test, ~2 minutes)")
+    p.add_argument(
+        "--modalities", default=None,
+        help="comma list of rgb, depth, rgbd (default rgb,rgbd; rgb,depth,rgbd adds the depth-only model, ~20 min)",
+    )  # fmt: skip
     handlers["demo"] = _demo
 
 

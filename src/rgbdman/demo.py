@@ -8,6 +8,7 @@ and where its files went; re-running continues where it stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -22,10 +23,12 @@ class DemoConfig:
     """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores.
 
     The recipe is the paper's (every model from scratch), at a size that fits: the ``cpu_scratch``
-    preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds. The pretrained
-    EfficientNet-Lite0 of the ``cpu`` preset is about twice as slow per image and does not fit the
-    15 minutes with three modalities and two seeds. What the demo can decide is said in its report
-    (``DEMO_NOTE``).
+    preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds, of the two variants
+    users come to compare, RGB and RGB-D (``modalities``; a run takes ~3 minutes on a 2-core AMD
+    EPYC, so the depth-only variant's two runs would take the demo to ~20 minutes: ``rgbdman demo
+    --modalities rgb,depth,rgbd`` adds them). The pretrained EfficientNet-Lite0 of the ``cpu``
+    preset is about twice as slow per training image and does not fit. What the demo can decide is
+    said in its report (``DEMO_NOTE``).
     """
 
     scenes: int = 290
@@ -41,6 +44,8 @@ class DemoConfig:
     max_size: int = 320
     lr: float = 0.01
     warmup_steps: int = 20
+    #: the variants trained, each with every seed (rgbdman.variants: rgb, depth, rgbd)
+    modalities: tuple[str, ...] = ("rgb", "rgbd")
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
@@ -55,8 +60,9 @@ DEMO_NOTE = (
 
 
 QUICK = DemoConfig(
-    scenes=12, split=(8, 2, 2), calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2
-)
+    scenes=12, split=(8, 2, 2), calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2,
+    modalities=("rgb", "depth", "rgbd"),
+)  # fmt: skip
 
 
 def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int = 0) -> Path:
@@ -64,12 +70,15 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     from rgbdman.calibration import Board, calibrate
     from rgbdman.calibration_report import write_outputs
     from rgbdman.dataset import build_dataset
+    from rgbdman.errors import ConfigError
     from rgbdman.experiments import run_experiment
     from rgbdman.files import read_json
     from rgbdman.report import write_report
     from rgbdman.splits import SplitSpec
     from rgbdman.twin.synth import synthesize
 
+    if not config.modalities or any(m not in ("rgb", "depth", "rgbd") for m in config.modalities):
+        raise ConfigError(f"the demo's modalities are some of rgb, depth, rgbd; got {','.join(config.modalities)!r}")
     out = Path(out_dir)
     t0 = time.perf_counter()
 
@@ -90,7 +99,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     exp = out / "experiment"
     stage(
         4,
-        f"experiment: rgb, depth, rgbd x {config.seeds} seeds, {config.preset} preset ({config.backbone}"
+        f"experiment: {', '.join(config.modalities)} x {config.seeds} seeds, {config.preset} preset ({config.backbone}"
         f"{', pretrained' if config.pretrained else ''}, {config.max_epochs} epochs) -> {exp}",
     )
     overrides: dict[str, Any] = {
@@ -105,13 +114,14 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     run_experiment(
         dataset,
         exp,
-        modalities=("rgb", "depth", "rgbd"),
+        modalities=config.modalities,
         seeds=tuple(range(config.seeds)),
         preset=config.preset,
         overrides=overrides,
         accelerator="cpu",
     )
     stage(5, f"report: {exp / 'report.md'}")
-    path = write_report(exp, notes=[DEMO_NOTE.format(effect=TWIN_EFFECT)] if config == DemoConfig() else ())
+    default = dataclasses.replace(config, modalities=DemoConfig.modalities) == DemoConfig()  # the note's recipe
+    path = write_report(exp, notes=[DEMO_NOTE.format(effect=TWIN_EFFECT)] if default else ())
     print(f"done in {time.perf_counter() - t0:.0f} s; report: {path}", flush=True)
     return path
