@@ -136,18 +136,18 @@ def background_plane(
     if len(p) < 10:
         return None
     rng = np.random.default_rng(0)
-    best: NDArray[np.bool_] | None = None
-    for _ in range(iterations):
-        a, b, c = p[rng.choice(len(p), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        inliers = np.abs((p - a) @ n) < inlier_m
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    if best is None or best.sum() < 3:
+    # the draws one by one (the same as ever), every candidate plane scored at once
+    triples = p[np.array([rng.choice(len(p), 3, replace=False) for _ in range(iterations)]).reshape(-1, 3)]
+    a = triples[:, 0]
+    normals = np.cross(triples[:, 1] - a, triples[:, 2] - a)  # (iterations, 3)
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms >= 1e-12  # three points on a line span no plane
+    if not ok.any():
+        return None
+    normals = normals[ok] / norms[ok, None]
+    inliers = np.abs(((p[None] - a[ok, None]) @ normals[:, :, None])[..., 0]) < inlier_m  # (candidates, N)
+    best = inliers[int(np.argmax(inliers.sum(axis=1)))]  # the first of the best, as drawn
+    if best.sum() < 3:
         return None
     q = p[best]
     centre = q.mean(axis=0)
