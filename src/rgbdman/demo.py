@@ -49,7 +49,7 @@ class DemoConfig:
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
-TWIN_EFFECT = "+0.035 mAP@0.5 (95 % CI -0.081 to +0.150, 3 seeds of 226 training images, 200 test images)"
+TWIN_EFFECT = "+0.045 mAP@0.5 (95 % CI -0.028 to +0.119, 6 seeds of 226 training images, 200 test images)"
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
 DEMO_NOTE = (
