@@ -1,13 +1,14 @@
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import lightning as L  # noqa: N812
 import pytest
 
 import rgbdman.experiments as experiments_module
-from rgbdman.errors import DataError
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.experiments import run_experiment
 from rgbdman.report import write_report
 from rgbdman.results import read_results
@@ -75,12 +76,15 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
         run.mkdir(parents=True, exist_ok=True)
         metrics = {"map_50": 0.5, "mean_precision": 0.4, "map_50_95": 0.2, "ap_50_per_class": {}}
         (run / "test_metrics.json").write_text(json.dumps(metrics))
+        return subprocess.CompletedProcess(cmd, 0)
 
     monkeypatch.setattr(experiments_module.subprocess, "run", fake_run)
     overrides = {"max_epochs": 3, "lr": 0.01, "anchor_sizes": (16, 32, 64, 128, 256), "num_workers": 2,
                  "activation_checkpointing": False, "fpn_channels": 128}  # fmt: skip
     exp = tmp_path / "exp"
-    experiments_module._run_on_gpus(tmp_path / "ds", exp, [("rgb", 0), ("rgbd", 1)], "cpu_scratch", overrides, 2)
+    gpus = [{"CUDA_VISIBLE_DEVICES": "0"}, {"CUDA_VISIBLE_DEVICES": "1"}]
+    todo = [("rgb", 0), ("rgbd", 1)]
+    experiments_module._run_in_processes(tmp_path / "ds", exp, todo, "cpu_scratch", overrides, gpus)
     assert sorted(gpu for _, gpu in calls) == ["0", "1"]
     parser, _ = _parser()
     seen = set()
@@ -91,3 +95,38 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
         assert config == PRESETS["cpu_scratch"].replace(**overrides, modality=config.modality, seed=config.seed)
     assert seen == {("rgb", 0), ("rgbd", 1)}
     assert len(read_results(exp)) == 2
+
+
+def test_parallel_cpu_runs_share_the_cores_and_a_failed_run_is_named(tmp_path: Path, monkeypatch) -> None:
+    """`--parallel 2` on 4 cores: each run a `rgbdman train` process of 2 threads; a failed one named, the rest kept."""
+    from rgbdman.cluster import RunsFailedError
+
+    envs: dict[str, tuple[str, str]] = {}
+
+    def fake_run(cmd, check, env):
+        run = Path(cmd[cmd.index("--out") + 1])
+        envs[run.name] = (env["OMP_NUM_THREADS"], cmd[cmd.index("--accelerator") + 1])
+        if run.name == "rgbd_s1":
+            return subprocess.CompletedProcess(cmd, 1)
+        run.mkdir(parents=True, exist_ok=True)
+        metrics = {"map_50": 0.5, "mean_precision": 0.4, "map_50_95": 0.2, "ap_50_per_class": {}}
+        (run / "test_metrics.json").write_text(json.dumps(metrics))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(experiments_module.subprocess, "run", fake_run)
+    monkeypatch.setattr(experiments_module, "available_cores", lambda: 4)
+    exp = tmp_path / "exp"
+    with pytest.raises(RunsFailedError, match="rgbd_s1"):
+        experiments_module.run_experiment(
+            tmp_path / "ds", exp, modalities=("rgb", "rgbd"), seeds=(0, 1), preset="cpu_scratch",
+            progress=False, accelerator="cpu", parallel=2,
+        )  # fmt: skip
+    assert envs == {name: ("2", "cpu") for name in ("rgb_s0", "rgbd_s0", "rgb_s1", "rgbd_s1")}
+    assert sorted(r.key for r in read_results(exp)) == [("rgb", 0), ("rgb", 1), ("rgbd", 0)]
+
+
+def test_parallel_refuses_nonsense() -> None:
+    with pytest.raises(ConfigError, match="--parallel"):
+        experiments_module.run_experiment("ds", "exp", parallel=0)
+    with pytest.raises(ConfigError, match="--parallel"):
+        experiments_module.run_experiment("ds", "exp", parallel=2, ray="local")

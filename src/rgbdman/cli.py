@@ -332,6 +332,7 @@ def _experiment(args: argparse.Namespace) -> int:
             accelerator=args.accelerator,
             ray=args.ray,
             retries=args.retries,
+            parallel=args.parallel,
         )
     except RunsFailedError as e:  # the other runs are recorded: a re-run tries only these again
         print(f"rgbdman experiment: {e}; re-run the same command to try them again", file=sys.stderr)
@@ -400,6 +401,8 @@ def _demo(args: argparse.Namespace) -> int:
     if args.modalities is not None:
         modalities = tuple(m.strip() for m in args.modalities.split(",") if m.strip())
         config = dataclasses.replace(config, modalities=modalities)
+    if args.parallel is not None:
+        config = dataclasses.replace(config, parallel=args.parallel)
     run_demo(args.out, config, seed=args.seed)
     return 0
 
@@ -790,6 +793,13 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
         "here, HOST:6379 or auto joins a cluster",
     )
     p.add_argument("--retries", type=int, default=0, metavar="N", help="with --ray: attempts after a failed run")
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=1,
+        metavar="N",
+        help="N runs at once on this machine's CPUs, each a process with cores/N torch threads",
+    )
     p.add_argument("--quiet", action="store_true")
     handlers["experiment"] = _experiment
 
@@ -826,6 +836,10 @@ def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument(
         "--modalities", default=None,
         help="comma list of rgb, depth, rgbd (default rgb,rgbd; rgb,depth,rgbd adds the depth-only model, ~20 min)",
+    )  # fmt: skip
+    p.add_argument(
+        "--parallel", type=int, default=None, metavar="N",
+        help="runs trained at once, each with cores/N threads (default 2; 1: one after another)",
     )  # fmt: skip
     handlers["demo"] = _demo
 

@@ -46,6 +46,8 @@ class DemoConfig:
     warmup_steps: int = 20
     #: the variants trained, each with every seed (rgbdman.variants: rgb, depth, rgbd)
     modalities: tuple[str, ...] = ("rgb", "rgbd")
+    #: runs trained at once, each with its share of the cores (rgbdman experiment --parallel)
+    parallel: int = 2
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
@@ -79,6 +81,8 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
 
     if not config.modalities or any(m not in ("rgb", "depth", "rgbd") for m in config.modalities):
         raise ConfigError(f"the demo's modalities are some of rgb, depth, rgbd; got {','.join(config.modalities)!r}")
+    if config.parallel < 1:
+        raise ConfigError(f"the demo's --parallel must be >= 1, got {config.parallel}")
     out = Path(out_dir)
     t0 = time.perf_counter()
 
@@ -119,9 +123,11 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
         preset=config.preset,
         overrides=overrides,
         accelerator="cpu",
+        parallel=config.parallel,
     )
     stage(5, f"report: {exp / 'report.md'}")
-    default = dataclasses.replace(config, modalities=DemoConfig.modalities) == DemoConfig()  # the note's recipe
+    recipe = dataclasses.replace(config, modalities=DemoConfig.modalities, parallel=DemoConfig.parallel)
+    default = recipe == DemoConfig()  # the note's recipe (which variants, and how many at once, aside)
     path = write_report(exp, notes=[DEMO_NOTE.format(effect=TWIN_EFFECT)] if default else ())
     print(f"done in {time.perf_counter() - t0:.0f} s; report: {path}", flush=True)
     return path

@@ -14,9 +14,10 @@ Re-running the same command skips the finished runs and resumes an interrupted
 one from its ``last.ckpt``: a ``kill -9`` at any moment loses at most the epoch
 in progress. ``results.jsonl`` is rewritten atomically, one record at a time.
 
-Runs go one after another on a CPU or one GPU; with several GPUs, one run per
-GPU at a time, each in its own ``rgbdman train`` process pinned with
-``CUDA_VISIBLE_DEVICES``. For a cluster, see docs/experiments.md (a job array
+Runs go one after another on a CPU or one GPU; with ``parallel=N`` (``--parallel N``),
+N at a time on the CPUs, each in its own ``rgbdman train`` process with its share of the
+cores' threads; with several GPUs, one run per GPU at a time, each in its own
+``rgbdman train`` process pinned with ``CUDA_VISIBLE_DEVICES``. For a cluster, see docs/experiments.md (a job array
 of ``rgbdman train`` calls, or Lightning's multi-node support).
 """
 
@@ -51,17 +52,25 @@ def run_experiment(
     accelerator: str = "auto",
     ray: str | None = None,
     retries: int = 0,
+    parallel: int = 1,
 ) -> list[RunRecord]:
     """Train and test every modality x seed; return all records of ``results.jsonl``.
 
     ``ray``: each training run is a Ray task (:func:`rgbdman.cluster.run_on_ray`, docs/cluster.md):
     ``"local"`` starts Ray on this machine, ``HOST:PORT`` or ``auto`` joins a cluster; ``retries``:
     attempts after a failed one (with ``ray``; each resumes from the run's ``last.ckpt``).
+    ``parallel``: runs at once on this machine, each a ``rgbdman train`` process with
+    ``cores // parallel`` torch threads (:func:`cpu_slots`); on 2 cores two 1-thread runs train
+    ~1.3x faster in all than one 2-thread run after another (docs/benchmarks.md). A run's numbers
+    do not depend on it beyond the last digits of its floats.
 
     Raises:
         DataError: ``exp_dir`` holds an experiment of other settings.
-        ConfigError: unknown variant or preset, or a bad override.
+        ConfigError: unknown variant or preset, a bad override, or ``parallel`` < 1 or with ``ray``.
+        RunsFailedError: runs of a ``ray`` or ``parallel`` experiment failed (the others are recorded).
     """
+    if parallel < 1 or (parallel > 1 and ray is not None):
+        raise ConfigError(f"--parallel must be >= 1 and is for one machine (not with --ray), got {parallel}")
     modalities = _with_late_sources(modalities)
     for m in modalities:
         variant(m)
@@ -101,7 +110,11 @@ def run_experiment(
             progress=progress, accelerator=accelerator,
         )  # fmt: skip
     elif n_gpus > 1:
-        _run_on_gpus(dataset_dir, exp, todo, preset, overrides, n_gpus)
+        gpus = [{"CUDA_VISIBLE_DEVICES": str(g)} for g in range(n_gpus)]
+        _run_in_processes(dataset_dir, exp, todo, preset, overrides, gpus, accelerator=accelerator, progress=progress)
+    elif parallel > 1 and len(todo) > 1:
+        slots = cpu_slots(parallel, available_cores())
+        _run_in_processes(dataset_dir, exp, todo, preset, overrides, slots, accelerator=accelerator, progress=progress)
     else:
         for i, (m, s) in enumerate(todo, 1):
             if progress:
@@ -197,29 +210,80 @@ def _gpu_count() -> int:
     return torch.cuda.device_count() if torch.cuda.is_available() else 0
 
 
-def _run_on_gpus(
-    dataset_dir: PathLike, exp: Path, todo: list[tuple[str, int]], preset: str, overrides: dict[str, Any], n_gpus: int
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+def cpu_slots(parallel: int, cores: int) -> list[dict[str, str]]:
+    """``parallel`` process slots sharing ``cores`` CPU cores: each one's torch thread count, as env vars.
+
+    Each slot gets ``max(1, cores // parallel)`` threads (``OMP_NUM_THREADS``, ``MKL_NUM_THREADS``).
+
+    >>> cpu_slots(2, 2)
+    [{'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1'}, {'OMP_NUM_THREADS': '1', 'MKL_NUM_THREADS': '1'}]
+    >>> cpu_slots(2, 8)[0]["OMP_NUM_THREADS"]
+    '4'
+    """
+    if parallel < 1:
+        raise ConfigError(f"--parallel must be >= 1, got {parallel}")
+    threads = str(max(1, cores // parallel))
+    return [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads} for _ in range(parallel)]
+
+
+def _run_in_processes(
+    dataset_dir: PathLike,
+    exp: Path,
+    todo: list[tuple[str, int]],
+    preset: str,
+    overrides: dict[str, Any],
+    slots: Sequence[dict[str, str]],
+    *,
+    accelerator: str = "auto",
+    progress: bool = False,
 ) -> None:
-    """One ``rgbdman train`` process per GPU at a time."""
-    gpus: queue.Queue[int] = queue.Queue()
-    for g in range(n_gpus):
-        gpus.put(g)
+    """One ``rgbdman train`` process per slot at a time (a slot: the env vars that pin it to a GPU or to threads).
+
+    Every run is tried; a failed one is said and the others go on; then :class:`RunsFailedError`
+    names the failed runs (the finished ones are recorded, so a re-run tries only those again).
+    """
+    from rgbdman.cluster import RunsFailedError
+
+    free: queue.Queue[dict[str, str]] = queue.Queue()
+    for slot in slots:
+        free.put(slot)
+    failures: dict[str, str] = {}
 
     def job(item: tuple[str, int]) -> None:
         m, s = item
-        g = gpus.get()
+        slot = free.get()
+        run = run_dir_of(exp, m, s)
         try:
-            run = run_dir_of(exp, m, s)
             config_file = exp / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
             write_config_yaml(run_config(PRESETS[preset].replace(**overrides), m, s), config_file)
             cmd = [sys.executable, "-m", "rgbdman.cli", "train", str(dataset_dir), "--preset", preset]
             cmd += ["--config", str(config_file), "--out", str(run), "--quiet", "--devices", "1"]
+            cmd += ["--accelerator", accelerator]
             if (run / "last.ckpt").exists():
                 cmd.append("--resume")
-            subprocess.run(cmd, check=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": str(g)})
-            append_result(exp, RunRecord.from_metrics(m, s, run, read_json(run / "test_metrics.json")))
+            if progress:
+                pinned = ", ".join(f"{k}={v}" for k, v in slot.items())
+                print(f"start {m} seed {s} -> {run} ({pinned})", file=sys.stderr)
+            done = subprocess.run(cmd, check=False, env={**os.environ, **slot})
+            if done.returncode != 0:
+                failures[run.name] = f"rgbdman train exited with {done.returncode} (its messages are above)"
+                return
+            metrics = read_json(run / "test_metrics.json")
+            append_result(exp, RunRecord.from_metrics(m, s, run, metrics))
+            if progress:
+                print(f"done  {m} seed {s}: test mAP@0.5 {metrics['map_50']:.3f}", file=sys.stderr)
         finally:
-            gpus.put(g)
+            free.put(slot)
 
-    with ThreadPoolExecutor(max_workers=n_gpus) as pool:
+    with ThreadPoolExecutor(max_workers=len(slots)) as pool:
         list(pool.map(job, todo))
+    if failures:
+        raise RunsFailedError(failures, 1)
