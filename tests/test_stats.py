@@ -183,6 +183,18 @@ def test_every_interval_contains_its_estimate_for_both_metrics(seed: int) -> Non
         for n_seeds in (1, 2, 3):
             iv, _ = paired_interval(runs[:n_seeds], runs[3 : 3 + n_seeds], metric=metric, samples=200, rng_seed=seed)
             assert iv.ci95[0] <= iv.diff <= iv.ci95[1], (metric, n_seeds, iv)
+            assert -1.0 <= iv.ci95[0] and iv.ci95[1] <= 1.0, (metric, n_seeds, iv)  # a difference of scores in [0, 1]
+
+
+def test_an_interval_wider_than_the_metric_allows_is_clipped_to_it() -> None:
+    """Two seeds that disagree by a whole perfect-vs-half-shifted gap: t(1 df) = 12.7 would reach past +-1."""
+    coco, truth, shifted = _perfect_and_half_shifted()
+    gt = ground_truth_from_coco(coco)
+    good, bad = match_run(gt, truth), match_run(gt, shifted)
+    gap = map_50(good) - map_50(bad)
+    assert gap > 0.1  # the seeds differ by +-gap, so the unclipped half-width is about 12.7 * gap > 1
+    iv, _ = paired_interval([good, bad], [bad, good], samples=300, rng_seed=0)
+    assert iv.ci95 == (-1.0, 1.0) and iv.diff == 0.0
 
 
 def test_mean_precision_leaves_undefined_classes_out_in_every_resample() -> None:

@@ -24,11 +24,12 @@ class DemoConfig:
 
     The recipe is the paper's (every model from scratch), at a size that fits: the ``cpu_scratch``
     preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds, of the two variants
-    users come to compare, RGB and RGB-D (``modalities``; a run takes ~3 minutes on a 2-core AMD
-    EPYC, so the depth-only variant's two runs would take the demo to ~20 minutes: ``rgbdman demo
-    --modalities rgb,depth,rgbd`` adds them). The pretrained EfficientNet-Lite0 of the ``cpu``
-    preset is about twice as slow per training image and does not fit. What the demo can decide is
-    said in its report (``DEMO_NOTE``).
+    users come to compare, RGB and RGB-D (``modalities``; ``rgbdman demo --modalities
+    rgb,depth,rgbd`` adds the depth-only variant's two runs). Two runs train at once on one torch
+    thread each (``parallel``): on a 2-core AMD EPYC a pair takes ~3.8 minutes and the demo 9.5
+    (16.9 one 2-thread run after another). The pretrained EfficientNet-Lite0 of the ``cpu`` preset
+    is about twice as slow per training image. What the demo can decide is said in its report
+    (``DEMO_NOTE``).
     """
 
     scenes: int = 290
@@ -51,7 +52,10 @@ class DemoConfig:
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
-TWIN_EFFECT = "+0.045 mAP@0.5 (95 % CI -0.028 to +0.119, 6 seeds of 226 training images, 200 test images)"
+TWIN_EFFECT = (
+    "+0.042 mAP@0.5 (95 % CI +0.002 to +0.082, Holm p 0.17: cannot tell; 10 seeds of 226 training images, "
+    "200 test images)"
+)
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
 DEMO_NOTE = (

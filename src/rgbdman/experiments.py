@@ -61,8 +61,10 @@ def run_experiment(
     attempts after a failed one (with ``ray``; each resumes from the run's ``last.ckpt``).
     ``parallel``: runs at once on this machine, each a ``rgbdman train`` process with
     ``cores // parallel`` torch threads (:func:`cpu_slots`); on 2 cores two 1-thread runs train
-    ~1.3x faster in all than one 2-thread run after another (docs/benchmarks.md). A run's numbers
-    do not depend on it beyond the last digits of its floats.
+    1.3-1.5x faster in all than one 2-thread run after another (docs/benchmarks.md). The thread
+    count changes a run's floats in their last digits, and over thousands of SGD steps that grows
+    to about the size of seed-to-seed noise: keep ``parallel`` (so the thread count) fixed across
+    the sessions of one experiment, so that the variants of a seed stay a paired design.
 
     Raises:
         DataError: ``exp_dir`` holds an experiment of other settings.

@@ -443,12 +443,17 @@ def _half_width(p: float, seed_var: float, image_var: float, n_seeds: int) -> fl
     return math.sqrt(t * t * seed_var + z * z * image_var)
 
 
-def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> Interval:
+def seed_image_interval(
+    diffs: Sequence[float], replicate_diffs: FloatArray, *, bounds: tuple[float, float] | None = None
+) -> Interval:
     """The 95 % interval of a paired difference over seeds and test images.
 
     Args:
         diffs: ``[S]`` per paired seed, ``metric(a) - metric(b)`` on all test images.
         replicate_diffs: ``[B, S]`` the same differences on ``B`` image resamples shared by the seeds.
+        bounds: the values the difference can take (two scores in [0, 1]: ``(-1, 1)``); the
+            interval is clipped to them, which keeps its coverage (the true difference lies inside)
+            and its estimate. None: not clipped.
 
     The estimate is the mean of ``diffs``. Its uncertainty has two parts:
 
@@ -465,8 +470,9 @@ def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> 
     first, held only 87 % at 2 seeds when the seeds dominate: its degrees of freedom grow exactly
     when the seed variance is underestimated.) ``p`` is the level at which the interval's edge
     reaches 0, so ``p < 0.05`` exactly when the 95 % interval excludes 0. With one seed there is no
-    seed part: the interval covers the test images only. The interval is symmetric: it always
-    contains its estimate. Its coverage at 2 to 10 seeds is checked by simulation in the tests.
+    seed part: the interval covers the test images only. The interval is symmetric (up to the
+    clipping to ``bounds``): it always contains its estimate. Its coverage at 2 to 10 seeds is
+    checked by simulation in the tests.
 
     Example (one seed: the test images alone; three seeds that agree; three that do not):
         >>> reps = np.array([[0.01], [0.03], [0.05], [0.03]])
@@ -479,6 +485,12 @@ def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> 
         >>> r = seed_image_interval([0.03, 0.06, 0.0], np.repeat(reps, 3, axis=1))
         >>> round(r.ci95[0], 3), round(r.ci95[1], 3), round(r.p, 2)
         (-0.051, 0.111, 0.29)
+
+    Two seeds that disagree widely (t with 1 degree of freedom is 12.7), clipped to what a
+    difference of two scores in [0, 1] can be:
+        >>> r = seed_image_interval([0.6, -0.1], np.repeat(reps, 2, axis=1), bounds=(-1.0, 1.0))
+        >>> round(r.diff, 2), r.ci95
+        (0.25, (-1.0, 1.0))
     """
     from scipy import optimize, stats
 
@@ -516,7 +528,10 @@ def seed_image_interval(diffs: Sequence[float], replicate_diffs: FloatArray) -> 
         p = p_normal if edge(lo_log) <= 0 else p_t
     else:
         p = float(10.0 ** optimize.brentq(edge, lo_log, hi_log, xtol=1e-6))
-    return Interval(diff, (diff - h, diff + h), p, seed_var, image_var, n_seeds, covers)
+    lo, hi = diff - h, diff + h
+    if bounds is not None:
+        lo, hi = max(lo, bounds[0]), min(hi, bounds[1])
+    return Interval(diff, (lo, hi), p, seed_var, image_var, n_seeds, covers)
 
 
 def paired_interval(
@@ -559,7 +574,7 @@ def paired_interval(
         return cache[key]
 
     reps = np.stack([values(x) - values(y) for x, y in zip(a, b, strict=True)], axis=1)  # [samples, seeds]
-    return seed_image_interval(diffs, reps), reps
+    return seed_image_interval(diffs, reps, bounds=(-1.0, 1.0)), reps  # both metrics lie in [0, 1]
 
 
 def paired_t(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
