@@ -6,7 +6,10 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -243,8 +246,29 @@ def _without_timing(doc: dict) -> dict:
     return doc
 
 
+#: the test below runs its body in a process of its own: once, in the 2-core CI machine's full-suite pytest
+#: process (after OpenVINO, Lightning training and in-process twin renders), pick-eval's pybullet pictures
+#: died in a segmentation fault; it did not recur with test_picking.py alone or after test_openvino.py.
+#: `rgbdman pick-eval` is always a process of its own, so users are not exposed; the test keeps to what it
+#: checks, and a crash in the child still fails it (with the child's output).
+_PICK_EVAL_CHILD = """
+import sys
+from pathlib import Path
+from test_picking import _check_pick_eval_on_a_tiny_twin
+_check_pick_eval_on_a_tiny_twin(Path(sys.argv[1]))
+print("ok")
+"""
+
+
 @pytest.mark.slow
 def test_pick_eval_on_a_tiny_twin_is_repeatable_and_writes_its_files(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    child = subprocess.run([sys.executable, "-c", _PICK_EVAL_CHILD, str(tmp_path)], env=env,
+                           capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert child.returncode == 0 and child.stdout.strip().endswith("ok"), (child.returncode, child.stderr[-3000:])
+
+
+def _check_pick_eval_on_a_tiny_twin(tmp_path: Path) -> None:
     cap = _tiny_twin(tmp_path)
     a = pick_eval(cap, tmp_path / "a", oracle=True, scenes=1, seed=1, progress=False, pictures=2)
     pick_eval(cap, tmp_path / "b", oracle=True, scenes=1, seed=1, progress=False, pictures=0)
