@@ -246,26 +246,30 @@ def _without_timing(doc: dict) -> dict:
     return doc
 
 
-#: the test below runs its body in a process of its own: once, in the 2-core CI machine's full-suite pytest
-#: process (after OpenVINO, Lightning training and in-process twin renders), pick-eval's pybullet pictures
-#: died in a segmentation fault; it did not recur with test_picking.py alone or after test_openvino.py.
-#: `rgbdman pick-eval` is always a process of its own, so users are not exposed; the test keeps to what it
-#: checks, and a crash in the child still fails it (with the child's output).
-_PICK_EVAL_CHILD = """
+#: the two pick-eval tests run their bodies in a process of their own: twice, in the 2-core CI machine's
+#: full-suite pytest process (after OpenVINO, Lightning training and in-process twin renders), the
+#: checkpoint test died in a segmentation fault; it did not recur with test_picking.py alone or after
+#: test_openvino.py. `rgbdman pick-eval` is always a process of its own, so users are not exposed; the tests
+#: keep to what they check, and a crash in the child still fails them (with the child's output).
+_CHILD = """
 import sys
 from pathlib import Path
-from test_picking import _check_pick_eval_on_a_tiny_twin
-_check_pick_eval_on_a_tiny_twin(Path(sys.argv[1]))
+import test_picking
+getattr(test_picking, sys.argv[1])(*map(Path, sys.argv[2:]))
 print("ok")
 """
 
 
-@pytest.mark.slow
-def test_pick_eval_on_a_tiny_twin_is_repeatable_and_writes_its_files(tmp_path: Path) -> None:
+def _run_in_child(check: str, *paths: Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
-    child = subprocess.run([sys.executable, "-c", _PICK_EVAL_CHILD, str(tmp_path)], env=env,
+    child = subprocess.run([sys.executable, "-c", _CHILD, check, *map(str, paths)], env=env,
                            capture_output=True, text=True, timeout=900)  # fmt: skip
     assert child.returncode == 0 and child.stdout.strip().endswith("ok"), (child.returncode, child.stderr[-3000:])
+
+
+@pytest.mark.slow
+def test_pick_eval_on_a_tiny_twin_is_repeatable_and_writes_its_files(tmp_path: Path) -> None:
+    _run_in_child("_check_pick_eval_on_a_tiny_twin", tmp_path)
 
 
 def _check_pick_eval_on_a_tiny_twin(tmp_path: Path) -> None:
@@ -300,6 +304,13 @@ def _check_pick_eval_on_a_tiny_twin(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_pick_eval_with_a_checkpoint_picks_what_the_detector_found(twin_model) -> None:
+    _run_in_child("_check_pick_eval_with_a_checkpoint", twin_model.capture, twin_model.dataset, twin_model.run)
+
+
+def _check_pick_eval_with_a_checkpoint(capture: Path, dataset: Path, run: Path) -> None:
+    from twin_model import TwinModel
+
+    twin_model = TwinModel(capture, dataset, run)
     out = twin_model.run.parent / "pick"
     r = pick_eval(twin_model.capture, out, checkpoint=twin_model.checkpoint, dataset=twin_model.dataset,
                   split="train", scenes=1, progress=False, pictures=0)  # fmt: skip
