@@ -67,7 +67,7 @@ DEMO_NOTE = (
 
 QUICK = DemoConfig(
     scenes=12, split=(8, 2, 2), calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2,
-    modalities=("rgb", "depth", "rgbd"),
+    modalities=("rgb", "depth", "rgbd"), parallel=1,
 )  # fmt: skip
 
 
