@@ -105,7 +105,8 @@ def test_parallel_cpu_runs_share_the_cores_and_a_failed_run_is_named(tmp_path: P
 
     def fake_run(cmd, check, env):
         run = Path(cmd[cmd.index("--out") + 1])
-        envs[run.name] = (env["OMP_NUM_THREADS"], cmd[cmd.index("--accelerator") + 1])
+        (accelerator,) = [a.removeprefix("--accelerator=") for a in cmd if a.startswith("--accelerator=")]
+        envs[run.name] = (env["OMP_NUM_THREADS"], accelerator)
         if run.name == "rgbd_s1":
             return subprocess.CompletedProcess(cmd, 1)
         run.mkdir(parents=True, exist_ok=True)

@@ -252,7 +252,7 @@ def _run_in_processes(
     Every run is tried; a failed one is said and the others go on; then :class:`RunsFailedError`
     names the failed runs (the finished ones are recorded, so a re-run tries only those again).
     """
-    from rgbdman.cluster import RunsFailedError
+    from rgbdman.cluster import RunsFailedError, train_command
 
     free: queue.Queue[dict[str, str]] = queue.Queue()
     for slot in slots:
@@ -266,11 +266,8 @@ def _run_in_processes(
         try:
             config_file = exp / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
             write_config_yaml(run_config(PRESETS[preset].replace(**overrides), m, s), config_file)
-            cmd = [sys.executable, "-m", "rgbdman.cli", "train", str(dataset_dir), "--preset", preset]
-            cmd += ["--config", str(config_file), "--out", str(run), "--quiet", "--devices", "1"]
-            cmd += ["--accelerator", accelerator]
-            if (run / "last.ckpt").exists():
-                cmd.append("--resume")
+            resume = (run / "last.ckpt").exists()
+            cmd = train_command(dataset_dir, run, config_file, preset, accelerator=accelerator, resume=resume)
             if progress:
                 pinned = ", ".join(f"{k}={v}" for k, v in slot.items())
                 print(f"start {m} seed {s} -> {run} ({pinned})", file=sys.stderr)
