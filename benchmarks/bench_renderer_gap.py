@@ -29,10 +29,12 @@ encoding and normalisation are the same for both of its test sets.
 Render time: a parts file of 10 meshes (made here with trimesh, one of 39 200 faces), one of each
 a scene, seconds per scene for each renderer (``--time-scenes``).
 
-Full size (hours on the 2-core machine; run it alone)::
+The size measured in docs/benchmarks.md (about an hour on the 2-core machine; run it alone)::
 
-    .venv/bin/python benchmarks/bench_renderer_gap.py --out bench_gap --train-scenes 200 --test-scenes 100 \\
-        --seeds 3 --epochs 6
+    .venv/bin/python benchmarks/bench_renderer_gap.py --out bench_gap --train-scenes 80 --test-scenes 50 \\
+        --seeds 3 --epochs 5 --few-shot 10,30 --few-shot-modalities rgbd --parallel 2
+
+Larger (``--train-scenes 200 --test-scenes 100 --epochs 6``) takes about three times as long.
 
 A toy run (minutes: it only shows that every step runs)::
 
@@ -61,7 +63,6 @@ from rgbdman.experiments import run_experiment
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.results import run_dir_of
 from rgbdman.stats import ground_truth_from_coco, match_run, paired_interval
-from rgbdman.training import train
 from rgbdman.twin.synth import synthesize
 
 MODALITIES = ("rgb", "depth", "rgbd")
@@ -81,6 +82,16 @@ def _synth(out: Path, scenes: int, seed: int, renderer: str, randomize: bool, pa
         calibration_pairs=0,
         progress=False,
     )
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -178,8 +189,72 @@ def analyse(root: Path, seeds: list[int], samples: int) -> dict[str, Any]:
     return out
 
 
-def few_shot(root: Path, real: Path, tests: dict[str, Path], n: int, seeds: list[int], epochs: int) -> Path:
-    """N "real" (Mitsuba) labelled training scenes, trained from the twin's detector and from scratch."""
+def _train_runs(dataset: Path, runs: dict[Path, Any], parallel: int) -> None:
+    """Train each ``run dir -> TrainConfig`` not finished yet as its own ``rgbdman train`` process, ``parallel``
+    at a time with ``cores // parallel`` threads each (what ``rgbdman experiment --parallel`` does)."""
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+    from queue import Queue
+
+    from rgbdman.cluster import train_command
+    from rgbdman.config import write_config_yaml
+    from rgbdman.experiments import available_cores, cpu_slots
+
+    free: Queue[dict[str, str]] = Queue()
+    for slot in cpu_slots(parallel, available_cores()):
+        free.put(slot)
+
+    def one(item: tuple[Path, Any]) -> None:
+        run, config = item
+        if (run / "test_metrics.json").exists():
+            return
+        config_file = run.parent / f"{run.name}.yaml"
+        config_file.parent.mkdir(parents=True, exist_ok=True)
+        write_config_yaml(config, config_file)
+        resume = (run / "last.ckpt").exists()
+        cmd = train_command(dataset, run, config_file, "cpu", accelerator="cpu", resume=resume)
+        slot = free.get()
+        try:
+            done = subprocess.run(cmd, check=False, env={**os.environ, **slot})
+        finally:
+            free.put(slot)
+        if done.returncode != 0:
+            print(f"{run}: rgbdman train exited with {done.returncode}", file=sys.stderr)
+
+    with ThreadPoolExecutor(max_workers=parallel) as pool:
+        list(pool.map(one, runs.items()))
+    missing = [str(r) for r in runs if not (r / "test_metrics.json").exists()]
+    if missing:
+        raise SystemExit(f"runs failed (re-run to retry them): {missing}")
+
+
+def few_shot_epochs(n: int, steps: int, batch_size: int) -> int:
+    """Epochs that make about ``steps`` SGD steps on the ``n - max(1, round(0.15 n))`` training images of N.
+
+    >>> few_shot_epochs(10, 100, 4), few_shot_epochs(30, 100, 4)
+    (50, 15)
+    """
+    n_train = n - max(1, round(0.15 * n))
+    return -(-steps // -(-n_train // batch_size))
+
+
+def few_shot(
+    root: Path,
+    real: Path,
+    tests: dict[str, Path],
+    n: int,
+    seeds: list[int],
+    *,
+    modalities: list[str],
+    steps: int,
+    parallel: int,
+) -> Path:
+    """N "real" (Mitsuba) labelled training scenes, trained from the twin's detector and from scratch.
+
+    Both arms make the same ``steps`` SGD steps (the epochs that give them on N's training images; no early
+    stop, the best validation epoch kept): the cpu preset's 6 epochs are 12 steps on 8 images.
+    """
     subset = root / "captures" / f"real_{n}"
     if not (subset / "annotations.json").exists():
         coco = read_json(real / "annotations.json")
@@ -193,29 +268,28 @@ def few_shot(root: Path, real: Path, tests: dict[str, Path], n: int, seeds: list
         atomic_write_json(subset / "annotations.json", coco)
     folder = root / f"few_shot_{n}"
     dataset = build(folder, {"train": subset, **{f"test_{t}": c for t, c in tests.items()}})
-    for m in MODALITIES:
+    runs: dict[Path, Any] = {}
+    epochs = few_shot_epochs(n, steps, PRESETS["cpu"].batch_size)
+    for m in modalities:
         for s in seeds:
-            config = PRESETS["cpu"].replace(modality=m, seed=s, max_epochs=epochs, num_workers=0)
+            config = PRESETS["cpu"].replace(modality=m, seed=s, max_epochs=epochs, patience=epochs, num_workers=0)
             twin = run_dir_of(root / "tiny_dr" / "exp", m, s) / "best.ckpt"
-            train(
-                dataset,
-                folder / "from_twin" / f"{m}_s{s}",
-                config.replace(init_from=str(twin.resolve())),
-                progress=False,
-                accelerator="cpu",
-            )
-            train(dataset, folder / "real_only" / f"{m}_s{s}", config, progress=False, accelerator="cpu")
+            runs[folder / "from_twin" / f"{m}_s{s}"] = config.replace(init_from=str(twin.resolve()))
+            runs[folder / "real_only" / f"{m}_s{s}"] = config
+    _train_runs(dataset, runs, parallel)
     return dataset
 
 
-def analyse_few_shot(root: Path, shots: list[int], seeds: list[int], samples: int) -> dict[str, Any]:
+def analyse_few_shot(
+    root: Path, shots: list[int], modalities: list[str], seeds: list[int], samples: int
+) -> dict[str, Any]:
     """On the Mitsuba test scenes: twin + N against real only, and against the twin alone, per modality."""
     from rgbdman.stats import map_50
 
     out: dict[str, Any] = {}
     for n in shots:
         folder = root / f"few_shot_{n}"
-        for m in MODALITIES:
+        for m in modalities:
             ft = [test_tables(folder / "dataset", folder / "from_twin" / f"{m}_s{s}")["mitsuba"] for s in seeds]
             real = [test_tables(folder / "dataset", folder / "real_only" / f"{m}_s{s}")["mitsuba"] for s in seeds]
             twin = [
@@ -293,9 +367,23 @@ def render_times(root: Path, scenes: int, renderers: list[str]) -> dict[str, Any
     return out
 
 
+def add_holm(result: dict[str, Any]) -> None:
+    """Holm-adjust the p of every interval of the result together (the report's rule: "cannot tell" unless the
+    adjusted p < 0.05), in place: each interval gains ``holm_p`` and ``verdict``."""
+    from rgbdman.stats import holm
+
+    intervals = [v for k in ("gap", "dr_effect") for v in result["analysis"][k].values()]
+    intervals += [v[c] for v in result["few_shot"].values() for c in v if c.startswith("twin_plus_n_minus")]
+    for v, adjusted in zip(intervals, holm([v["p"] for v in intervals]), strict=True):
+        v["holm_p"] = adjusted
+        decided = adjusted is not None and adjusted < 0.05 and v["n_seeds"] >= 2
+        v["verdict"] = ("higher" if v["diff"] > 0 else "lower") if decided else "cannot tell"
+
+
 def markdown(result: dict[str, Any]) -> str:
     def ci(v: dict[str, Any]) -> str:
-        return f"{v['diff']:+.3f} ({v['ci95'][0]:+.3f} to {v['ci95'][1]:+.3f})"
+        holm_p = "-" if v.get("holm_p") is None else f"{v['holm_p']:.2g}"
+        return f"{v['diff']:+.3f} ({v['ci95'][0]:+.3f} to {v['ci95'][1]:+.3f}), Holm p {holm_p}: {v['verdict']}"
 
     seeds = result["settings"]["seeds"]
     lines = [
@@ -341,15 +429,19 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--parts", type=Path, default=None, help="a parts file (default: the paper's nine parts)")
     ap.add_argument("--few-shot", default="10,30", help="N of the few-shot runs (Mitsuba 'real' training scenes)")
+    ap.add_argument("--few-shot-modalities", default="rgb,depth,rgbd", help="modalities of the few-shot runs")
+    ap.add_argument("--few-shot-steps", type=int, default=100, help="SGD steps of each few-shot run")
     ap.add_argument("--time-scenes", type=int, default=10)
     ap.add_argument("--samples", type=int, default=10_000, help="bootstrap resamples of the test scenes")
+    ap.add_argument("--parallel", type=int, default=2, help="training runs at once (cores // N threads each)")
     ap.add_argument("--toy", action="store_true", help="a few scenes, one epoch, one seed: does every step run?")
     args = ap.parse_args()
     if args.toy:
         args.train_scenes, args.test_scenes, args.seeds, args.epochs = 8, 4, 1, 1
-        args.time_scenes, args.samples, args.few_shot = 2, 200, "3"
+        args.time_scenes, args.samples, args.few_shot, args.few_shot_steps = 2, 200, "3", 2
     root = args.out
     seeds = list(range(args.seeds))
+    t_start = time.perf_counter()
     tests = {t: _synth(root / "captures" / f"test_{t}", args.test_scenes, 1, t, False, args.parts) for t in TESTS}
     for name, (renderer, randomize) in TRAINING.items():
         train = _synth(root / "captures" / f"train_{name}", args.train_scenes, 0, renderer, randomize, args.parts)
@@ -362,22 +454,27 @@ def main() -> None:
             seeds=seeds,
             preset="cpu",
             overrides=overrides,
-            progress=False,
+            progress=True,
             accelerator="cpu",
+            parallel=args.parallel,
         )
     shots = [int(n) for n in args.few_shot.split(",") if n]
+    few_modalities = [m for m in args.few_shot_modalities.split(",") if m]
     for n in shots:
-        few_shot(root, root / "captures" / "train_mitsuba", tests, n, seeds, args.epochs)
-    import torch
-
+        few_shot(
+            root, root / "captures" / "train_mitsuba", tests, n, seeds,
+            modalities=few_modalities, steps=args.few_shot_steps, parallel=args.parallel,
+        )  # fmt: skip
     result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"{torch.get_num_threads()} torch threads",
+        "machine": f"{_cpu_name()}, {os.cpu_count()} cores; {args.parallel} training runs at once, "
+        f"{max(1, (os.cpu_count() or 1) // args.parallel)} torch thread(s) each",
+        "seconds_training_and_rendering": time.perf_counter() - t_start,
         "settings": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "seeds": seeds},
         "analysis": analyse(root, seeds, args.samples),
-        "few_shot": analyse_few_shot(root, shots, seeds, args.samples),
+        "few_shot": analyse_few_shot(root, shots, few_modalities, seeds, args.samples),
         "render_time": render_times(root, args.time_scenes, ["tiny", "mitsuba"]),
     }
+    add_holm(result)
     atomic_write_json(root / "renderer_gap.json", result)
     (root / "renderer_gap.md").write_text(markdown(result))
     print(markdown(result))
