@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import time
 from pathlib import Path
@@ -57,9 +56,10 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from bench_depth_fill import _cpu_name  # sibling script: one home for the CPU's name in the benchmarks
 
 from rgbdman.config import PRESETS
-from rgbdman.experiments import run_experiment
+from rgbdman.experiments import available_cores, cpu_slots, run_experiment
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.results import run_dir_of
 from rgbdman.stats import ground_truth_from_coco, match_run, paired_interval
@@ -82,16 +82,6 @@ def _synth(out: Path, scenes: int, seed: int, renderer: str, randomize: bool, pa
         calibration_pairs=0,
         progress=False,
     )
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -199,7 +189,6 @@ def _train_runs(dataset: Path, runs: dict[Path, Any], parallel: int) -> None:
 
     from rgbdman.cluster import train_command
     from rgbdman.config import write_config_yaml
-    from rgbdman.experiments import available_cores, cpu_slots
 
     free: Queue[dict[str, str]] = Queue()
     for slot in cpu_slots(parallel, available_cores()):
@@ -467,7 +456,7 @@ def main() -> None:
         )  # fmt: skip
     result = {
         "machine": f"{_cpu_name()}, {os.cpu_count()} cores; {args.parallel} training runs at once, "
-        f"{max(1, (os.cpu_count() or 1) // args.parallel)} torch thread(s) each",
+        f"{cpu_slots(args.parallel, available_cores())[0]['OMP_NUM_THREADS']} torch thread(s) each",
         "seconds_training_and_rendering": time.perf_counter() - t_start,
         "settings": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "seeds": seeds},
         "analysis": analyse(root, seeds, args.samples),
