@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import tempfile
 import time
@@ -26,22 +25,13 @@ import cv2
 import numpy as np
 
 from rgbdman.capture import load_calibration, read_cloud
+from rgbdman.costs import cpu_name
 from rgbdman.depth_encoding import metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
 from rgbdman.files import read_json, read_rgb
 from rgbdman.projection import depth_map_from_points
 from rgbdman.twin.render import make_renderer
 from rgbdman.twin.synth import default_rig, sample_scene, synthesize
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def main() -> None:
@@ -86,7 +76,7 @@ def main() -> None:
                         r[f"mae_{tag}"].append(float(np.abs(err[m]).mean()))
                         r[f"rmse_{tag}"].append(float(np.sqrt((err[m] ** 2).mean())))
 
-    print(f"machine: {_cpu_name()}, {len(rows['none']['ms'])} twin scenes, one thread")
+    print(f"machine: {cpu_name()}, {len(rows['none']['ms'])} twin scenes, one thread")
     print("| fill | ms / frame (median) | pixels covered | parts MAE / RMSE (mm) | background MAE / RMSE (mm) |")
     print("| --- | --- | --- | --- | --- |")
     summary = {}

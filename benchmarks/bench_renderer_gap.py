@@ -56,9 +56,9 @@ from typing import Any
 
 import numpy as np
 import trimesh
-from bench_depth_fill import _cpu_name  # sibling script: one home for the CPU's name in the benchmarks
 
 from rgbdman.config import PRESETS
+from rgbdman.costs import cpu_name
 from rgbdman.experiments import available_cores, cpu_slots, run_experiment
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.results import run_dir_of
@@ -455,7 +455,7 @@ def main() -> None:
             modalities=few_modalities, steps=args.few_shot_steps, parallel=args.parallel,
         )  # fmt: skip
     result = {
-        "machine": f"{_cpu_name()}, {os.cpu_count()} cores; {args.parallel} training runs at once, "
+        "machine": f"{cpu_name()}, {os.cpu_count()} cores; {args.parallel} training runs at once, "
         f"{cpu_slots(args.parallel, available_cores())[0]['OMP_NUM_THREADS']} torch thread(s) each",
         "seconds_training_and_rendering": time.perf_counter() - t_start,
         "settings": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "seeds": seeds},

@@ -465,9 +465,9 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def machine() -> dict[str, Any]:
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), "unknown")  # fmt: skip
-    return {"cpu": model, "cores": os.cpu_count(), "loadavg_start": os.getloadavg()}
+    from rgbdman.costs import cpu_name
+
+    return {"cpu": cpu_name(), "cores": os.cpu_count(), "loadavg_start": os.getloadavg()}
 
 
 def versions() -> dict[str, str]:

@@ -43,6 +43,21 @@ def _split_ids(dataset: Path, split: str) -> set[int]:
     return {im["id"] for im in read_json(dataset / manifest["splits"][split]["annotations"])["images"]}
 
 
+def _quantised_inputs(xml: Path) -> set[str]:
+    """The names of the operations an IR's activation quantisers (FakeQuantize of a non-constant) feed."""
+    import openvino as ov
+
+    fed: set[str] = set()
+    for op in ov.Core().read_model(str(xml)).get_ops():
+        if (
+            op.get_type_name() == "FakeQuantize"
+            and op.input(0).get_source_output().get_node().get_type_name() != "Constant"
+        ):
+            nodes = [t.get_node() for t in op.output(0).get_target_inputs()]
+            fed |= {n.get_friendly_name() for n in nodes if n.get_type_name() != "ShapeOf"}  # a shape: no values
+    return fed
+
+
 def test_int8_openvino_export_writes_the_model_and_its_accuracy(tiny_run: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "m_int8.xml"
     rc = main(["export", str(tiny_run / "best.ckpt"), str(out), "--int8", "--calibration-images", "3",
@@ -64,6 +79,12 @@ def test_int8_openvino_export_writes_the_model_and_its_accuracy(tiny_run: Path, 
     diff = report["difference"]["map_50"]
     assert diff["covers"] == "test images only" and diff["ci95"][0] <= diff["diff"] <= diff["ci95"][1]
     assert diff["diff"] == pytest.approx(report["int8"]["map_50"] - report["fp32"]["map_50"], abs=1e-5)
+    # only the network's layers are quantised: no 8-bit quantiser on the box arithmetic around them (anchor and box
+    # decoding, RoI level mapping, the output boxes), which cost the real model 0.16 mAP@0.5 (docs/benchmarks.md)
+    fed = _quantised_inputs(out)
+    network = ("/backbone/", "/rpn/head/", "/roi_heads/box_head/", "/roi_heads/box_predictor/")
+    assert any("/backbone/" in name for name in fed) and any("/box_head/" in name for name in fed), fed
+    assert all(any(part in name for part in network) for name in fed), [n for n in fed if "/backbone/" not in n]
     # the int8 IR carries the checkpoint's metadata and runs through the one loader
     _, meta = load_backend(out)
     assert meta.modality == "rgbd" and meta.image_size_px == (64, 48)

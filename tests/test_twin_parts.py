@@ -239,7 +239,7 @@ def test_bin_and_table_scenes_with_randomisation_record_what_they_drew(tmp_path:
 
 
 @pytest.mark.slow
-def test_the_readme_example_own_parts_to_detections(tmp_path: Path) -> None:
+def test_the_readme_example_own_parts_to_detections(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """README, "Your own parts and rig": two meshes made here, then synth --parts --rig, build-dataset,
     train, detect (tiny sizes: the commands and files, not the accuracy)."""
     parts = _parts_file(tmp_path / "cell")
@@ -247,6 +247,8 @@ def test_the_readme_example_own_parts_to_detections(tmp_path: Path) -> None:
     twin, dataset, run = tmp_path / "twin", tmp_path / "dataset", tmp_path / "run"
     assert main(["synth", str(twin), "--parts", str(parts), "--rig", str(cal), "--scene", "table", "--scenes", "6",
                  "--calibration-pairs", "0", "--randomize", "--quiet"]) == 0  # fmt: skip
+    said = capsys.readouterr().out
+    assert "no checkerboard pairs" in said and not (twin / "calibration").exists(), said  # names no unwritten folder
     assert main(["build-dataset", str(twin), str(dataset), "--split", "4,1,1", "--quiet"]) == 0
     assert main(["train", str(dataset), "--modality", "rgbd", "--preset", "cpu_scratch", "--max-epochs", "1",
                  "--min-size", "120", "--max-size", "160", "--batch-size", "2", "--workers", "0", "--out", str(run),

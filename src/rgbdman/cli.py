@@ -86,7 +86,8 @@ def _synth(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         **_synth_cell_options(args),
     )
-    print(f"capture: {out} ({args.scenes} scenes; checkerboard pairs in {out / 'calibration'})")
+    pairs = f"checkerboard pairs in {out / 'calibration'}" if args.calibration_pairs else "no checkerboard pairs"
+    print(f"capture: {out} ({args.scenes} scenes; {pairs})")
     if args.rig is not None:
         print(
             f"  calibration: {out / 'calibration.json'} (your rig's, as given: the capture is ready for build-dataset)"

@@ -20,6 +20,7 @@ Latency measured here is a figure of the machine the report ran on; the ratios a
 
 from __future__ import annotations
 
+import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -46,6 +47,25 @@ class VariantCost:
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (``summary.json``'s ``costs``)."""
         return asdict(self)
+
+
+def cpu_name() -> str:
+    """The CPU's model name, as timings name their machine: ``/proc/cpuinfo``'s first "model name" line on Linux.
+
+    Elsewhere (or when that file cannot be read) :func:`platform.processor`, else :func:`platform.machine`.
+
+    Example:
+        >>> isinstance(cpu_name(), str) and cpu_name() != ""
+        True
+    """
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
 
 
 def _lowest_seed_runs(records: Sequence[RunRecord]) -> dict[str, Path]:

@@ -7,7 +7,8 @@ What it does (:func:`export_int8`):
 2. calibrates the quantisation on ``calibration_images`` images of the dataset's **train** split
    (evenly spaced over it; never a test image): OpenVINO with NNCF's post-training quantisation
    (``nncf.quantize``, the performance preset: symmetric int8 weights per channel, int8
-   activations), ONNX with ONNX Runtime's static quantisation (QDQ, int8 weights per channel, uint8
+   activations; the network's layers only, the box arithmetic around them float32:
+   :data:`FLOAT_OUTSIDE_NETWORK`), ONNX with ONNX Runtime's static quantisation (QDQ, int8 weights per channel, uint8
    activations, min-max calibration) of the convolutions and matrix products;
 3. scores the float32 and the int8 model on every test image with rgbdman's evaluator
    (:func:`rgbdman.stats.match_run`, :func:`~rgbdman.stats.map_50`, Mean Precision at the run's
@@ -55,6 +56,13 @@ DEFAULT_CALIBRATION_IMAGES = 64
 #: the largest loss of test mAP@0.5 (fp32 - int8) accepted by default
 DEFAULT_MAX_MAP_DROP = 0.01
 SUFFIX = {"onnx": ".onnx", "openvino": ".xml"}
+#: the operations NNCF leaves in float32 (an ``nncf.IgnoredScope`` pattern on the exported graph's names): all but
+#: the network's layers (the backbone with its FPN, the RPN head, the box head and predictor). The arithmetic
+#: around them, the resize and normalisation, anchor and box decoding, the RoI-to-level mapping and the
+#: output boxes, are pixel coordinates and areas: NNCF's performance preset would put 8-bit quantisers on them
+#: too (a step of ~2.5 px over a 640 px image), which cost the cpu preset's model 0.16 test mAP@0.5 on the
+#: fixed twin where quantising the layers alone costs about 0.01 (docs/benchmarks.md, "Peer").
+FLOAT_OUTSIDE_NETWORK = r"^(?!.*/(backbone|rpn/head|roi_heads/box_head|roi_heads/box_predictor)/).*$"
 
 
 @dataclass(frozen=True)
@@ -102,7 +110,10 @@ def calibration_inputs(dataset_dir: PathLike, modality: str, n: int) -> tuple[li
 
 
 def quantize_openvino(fp32: Path, calibration: Sequence[NDArray[np.float32]], out: Path) -> str:
-    """NNCF's post-training int8 quantisation of an OpenVINO IR (``fp32`` -> ``out``, rt_info kept); its name."""
+    """NNCF's post-training int8 quantisation of an OpenVINO IR (``fp32`` -> ``out``, rt_info kept); its name.
+
+    The network's layers only: :data:`FLOAT_OUTSIDE_NETWORK` stays float32.
+    """
     import logging
 
     import nncf
@@ -119,9 +130,13 @@ def quantize_openvino(fp32: Path, calibration: Sequence[NDArray[np.float32]], ou
             nncf.Dataset(list(calibration)),
             preset=nncf.QuantizationPreset.PERFORMANCE,
             subset_size=len(calibration),
+            ignored_scope=nncf.IgnoredScope(patterns=[FLOAT_OUTSIDE_NETWORK], validate=False),
         )
     ov.save_model(quantized, str(out), compress_to_fp16=False)
-    return f"NNCF {nncf.__version__} post-training quantisation, performance preset (OpenVINO {ov.__version__})"
+    return (
+        f"NNCF {nncf.__version__} post-training quantisation, performance preset, the network's layers only "
+        f"(OpenVINO {ov.__version__})"
+    )
 
 
 def quantize_onnx(fp32: Path, calibration: Sequence[NDArray[np.float32]], out: Path) -> str:

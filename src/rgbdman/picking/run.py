@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.costs import cpu_name
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json, read_json, read_rgb, write_png
 from rgbdman.picking.evaluate import (
@@ -201,21 +202,10 @@ def _picture(cell: Cell, attempt: PickAttempt, command: Any, out: Path, budget: 
     budget["taken"].append((name, attempt))
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _machine() -> dict[str, Any]:
     """Where the timings were taken: CPU, cores, Python, and the load average when the run ended."""
     return {
-        "cpu": _cpu_name(),
+        "cpu": cpu_name(),
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),
         "platform": platform.platform(),
