@@ -347,7 +347,16 @@ def our_latency_ms(run_dir: Path, dataset: Path, modality: str, threads: int, n:
 
 
 def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dict[str, Any]]:
-    """YOLO detections (file stem, xyxy px, class k) as a COCO results list on the dataset's test split."""
+    """YOLO detections (file stem, xyxy px, class k) as a COCO results list on the dataset's test split.
+
+    An inverted box (x2 < x1 or y2 < y1; YOLO26n's end-to-end head gives a rare one at a score near 0, e.g.
+    -0.4 px wide at 0.003) is left out: our evaluator refuses a results file with a negative box size.
+    How many were left out is ``dropped_inverted`` in the JSON (``inverted_boxes``).
+
+    Example:
+        >>> inverted_boxes([{"xyxy": [5.0, 1.0, 4.6, 9.0]}, {"xyxy": [1.0, 1.0, 2.0, 2.0]}])
+        1
+    """
     from rgbdman.dataset import DatasetManifest
     from rgbdman.files import read_json
     from rgbdman.loader import label_map
@@ -359,6 +368,8 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
     out = []
     for d in detections:
         x1, y1, x2, y2 = d["xyxy"]
+        if x2 < x1 or y2 < y1:
+            continue
         out.append(
             {
                 "image_id": image_id[d["stem"]],
@@ -368,6 +379,11 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
             }
         )
     return out
+
+
+def inverted_boxes(detections: list[dict[str, Any]]) -> int:
+    """How many YOLO detections have x2 < x1 or y2 < y1 (:func:`to_coco_results` leaves them out)."""
+    return sum(1 for d in detections if d["xyxy"][2] < d["xyxy"][0] or d["xyxy"][3] < d["xyxy"][1])
 
 
 def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, imgsz: int) -> dict[str, Any]:
@@ -398,7 +414,9 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         w.update(_yolo_latency_now(a, w, imgsz))
         atomic_write_json(result, w)
     preds = a.work / f"yolo_{tag}_test_predictions.json"
-    preds.write_text(json.dumps(to_coco_results(w.pop("detections"), a.dataset)))
+    detections = w.pop("detections")
+    dropped = inverted_boxes(detections)
+    preds.write_text(json.dumps(to_coco_results(detections, a.dataset)))
     metrics = a.work / f"yolo_{tag}_test_metrics.json"
     _cli(
         "evaluate-predictions",
@@ -420,6 +438,7 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         "map_50": m["map_50"],
         "mean_precision": m["mean_precision"],
         "map_50_95": m["map_50_95"],
+        "dropped_inverted": dropped,
         "metrics": str(metrics),
         "predictions": str(preds),
     }

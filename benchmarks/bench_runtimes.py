@@ -3,7 +3,7 @@
     nice -n 15 .venv/bin/python benchmarks/bench_runtimes.py DATASET --checkpoint RUN/best.ckpt \\
         --yolo-weights YOLO_RUN/weights/best.pt --work OUT [--peer-python /work/peer-venv/bin/python] \\
         [--threads 1,2,all] [--images 20] [--warmup 3] [--repeats 3] [--e2e-frames 20] \\
-        [--calibration-images 64] [--imgsz PX] [--yolo-int8] [--no-yolo]
+        [--calibration-images 64] [--proposals N] [--imgsz PX] [--yolo-int8] [--no-yolo]
 
 Models, all on DATASET's test split:
 
@@ -226,6 +226,7 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=3, help="passes over the timed images")
     p.add_argument("--e2e-frames", type=int, default=20, help="capture frames for the end-to-end timing")
     p.add_argument("--calibration-images", type=int, default=64, help="our int8 export's train images")
+    p.add_argument("--proposals", type=int, help="our RPN proposals per image (default: the checkpoint's)")
     p.add_argument("--imgsz", type=int, help="YOLO's input size (default: our max_size, rounded up to 32)")
     p.add_argument("--yolo-int8", action="store_true", help="also YOLO26n OpenVINO int8 (nncf in the peer venv)")
     p.add_argument("--capture", type=Path, help="the capture of the dataset (default: dataset.json's)")
@@ -248,7 +249,8 @@ def our_exports(a: argparse.Namespace) -> tuple[dict[str, Path], dict[str, Any]]
 
     folder = a.work / "ours"
     source = {"checkpoint": str(a.checkpoint.resolve()), "mtime_ns": a.checkpoint.stat().st_mtime_ns,
-              "dataset": str(a.dataset.resolve()), "calibration_images": a.calibration_images}  # fmt: skip
+              "dataset": str(a.dataset.resolve()), "calibration_images": a.calibration_images,
+              "proposals": a.proposals}  # fmt: skip
     if (folder / "source.json").is_file() and json.loads((folder / "source.json").read_text()) != source:
         shutil.rmtree(folder)  # exports of another checkpoint or dataset
     folder.mkdir(parents=True, exist_ok=True)
@@ -258,11 +260,12 @@ def our_exports(a: argparse.Namespace) -> tuple[dict[str, Path], dict[str, Any]]
     for runtime in ("onnx", "openvino"):
         if not files[runtime].is_file():
             print(f"export: {runtime}", flush=True)
-            export_checkpoint(a.checkpoint, files[runtime], runtime=runtime, dataset_dir=a.dataset)
+            export_checkpoint(a.checkpoint, files[runtime], runtime=runtime, dataset_dir=a.dataset,
+                              proposals=a.proposals)  # fmt: skip
     if not files["openvino int8"].is_file():
         print("export: openvino int8", flush=True)
         export_int8(a.checkpoint, files["openvino int8"], dataset_dir=a.dataset,
-                    calibration_images=a.calibration_images, max_map_drop=1.0)  # fmt: skip
+                    calibration_images=a.calibration_images, max_map_drop=1.0, proposals=a.proposals)  # fmt: skip
     return files, json.loads(report_path(files["openvino int8"]).read_text())
 
 
@@ -290,14 +293,20 @@ def timed_images(dataset: Path, modality: str, n: int) -> tuple[list[Any], list[
     return [ds[i][0].numpy() for i in picks], [Path(ds.images[i]["file_name"]).stem for i in picks]
 
 
-def our_backends(files: dict[str, Path], threads: int) -> dict[str, Any]:
+def ckpt_proposals(name: str, proposals: int | None) -> int | None:
+    """``--proposals`` for the checkpoint (PyTorch); None for the exports, whose graphs were written with it."""
+    return proposals if name == "pytorch" else None
+
+
+def our_backends(files: dict[str, Path], threads: int, proposals: int | None = None) -> dict[str, Any]:
     """Our detectors on ``threads`` threads (PyTorch: the process's; the others a session per count)."""
     import torch
 
     from rgbdman.deploy.predictor import load_backend
 
     torch.set_num_threads(threads)
-    return {name: load_backend(path, threads=threads)[0] for name, path in files.items()}
+    return {name: load_backend(path, threads=threads, proposals=ckpt_proposals(name, proposals))[0]
+            for name, path in files.items()}  # fmt: skip
 
 
 def interleaved_latency(
@@ -336,7 +345,8 @@ def end_to_end(files: dict[str, Path], frames: list[Any], cal: Path, threads: in
     from rgbdman.files import read_rgb
 
     torch.set_num_threads(threads)
-    predictors = {n: Predictor.load(p, calibration=cal, threads=threads) for n, p in files.items()}
+    predictors = {n: Predictor.load(p, calibration=cal, threads=threads, proposals=ckpt_proposals(n, a.proposals))
+                  for n, p in files.items()}  # fmt: skip
     seconds: dict[str, list[float]] = {n: [] for n in predictors}
     names = list(predictors)
     for i, frame in enumerate(frames):
@@ -367,14 +377,20 @@ def capture_frames(dataset: Path, stems: list[str], capture: Path | None) -> tup
 
 
 def accuracy(
-    files: dict[str, Path], yolo_dets: dict[str, list[Any]], dataset: Path, modality: str, score_threshold: float
+    files: dict[str, Path],
+    yolo_dets: dict[str, list[Any]],
+    dataset: Path,
+    modality: str,
+    score_threshold: float,
+    proposals: int | None = None,
 ) -> dict[str, Any]:
     """Every model's MatchTable on the test split: ours through our detectors, YOLO's from its detections."""
     from rgbdman.deploy.predictor import load_backend
     from rgbdman.deploy.quantize import score_backends
     from rgbdman.stats import match_run, read_ground_truth
 
-    scores = score_backends({n: load_backend(p) for n, p in files.items()}, dataset, modality,
+    scores = score_backends({n: load_backend(p, proposals=ckpt_proposals(n, proposals)) for n, p in files.items()},
+                            dataset, modality,
                             score_threshold=score_threshold)  # fmt: skip
     tables = {f"rgbdman {n}": s.table for n, s in scores.items()}
     gt = read_ground_truth(dataset, "test")
@@ -487,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
 
     a.work.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {"machine": machine(), "versions": versions()}
-    cfg = load_detector(a.checkpoint).config
+    cfg = load_detector(a.checkpoint, proposals=a.proposals).config
     imgsz = a.imgsz or 32 * math.ceil(int(cfg.max_size) / 32)
     files, int8_report = our_exports(a)
     images, stems = timed_images(a.dataset, cfg.modality, a.warmup + a.images)
@@ -505,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if worker is not None:
             worker.close()
-    tables = accuracy(files, yolo_dets, a.dataset, cfg.modality, float(cfg.score_threshold))
+    tables = accuracy(files, yolo_dets, a.dataset, cfg.modality, float(cfg.score_threshold), a.proposals)
     reference = "YOLO26n openvino" if "YOLO26n openvino" in tables else None
     report["accuracy"] = accuracy_rows(tables, reference)
     report["reference"] = reference
@@ -530,7 +546,7 @@ def run_timings(
     out: dict[str, Any] = {"latency_ms": {}, "latency_s": {}, "end_to_end_ms": {}, "detect_fps": {}}
     for threads in thread_counts(a.threads):
         print(f"timing at {threads} threads", flush=True)
-        ours = our_backends(files, threads)
+        ours = our_backends(files, threads, a.proposals)
         if worker is not None:
             out.setdefault("yolo_threads", {})[threads] = worker.call("threads", n=threads)
         samples = interleaved_latency({f"rgbdman {n}": b for n, b in ours.items()}, worker, yolo_names, images, a)

@@ -137,3 +137,26 @@ def test_export_to_openvino_then_detect_and_serve_load_the_xml(tiny_run: Path, t
     parser, _ = _parser()
     args = parser.parse_args(["serve", "--model", str(out), "--calibration", str(capture / "calibration.json")])
     assert _load_predictor(args).runtime == "openvino"
+
+
+def test_export_proposals_sets_the_box_heads_rows_and_is_checked(tiny_run: Path, tmp_path: Path, capsys) -> None:
+    """--proposals N: the box head runs on N proposals an image (PyTorch, the graph the export traces from)."""
+    import torch
+
+    from rgbdman.checkpoint import load_detector
+
+    def box_head_rows(proposals: int | None) -> int:
+        model = load_detector(tiny_run / "best.ckpt", proposals=proposals).model
+        rows: list[int] = []
+        model.roi_heads.box_head.register_forward_hook(lambda _m, inp, _o: rows.append(int(inp[0].shape[0])))
+        with torch.inference_mode():
+            model([torch.rand(4, 48, 64, generator=torch.Generator().manual_seed(0))])
+        return rows[0]
+
+    assert box_head_rows(None) > 3 and box_head_rows(3) == 3  # the checkpoint's many, then the 3 asked for
+    out = tmp_path / "m3.onnx"
+    assert main(["export", str(tiny_run / "best.ckpt"), str(out), "--proposals", "3"]) == 0
+    assert "ONNX Runtime matches PyTorch" in capsys.readouterr().out  # the graph's 3 proposals give PyTorch's boxes
+    assert main(["export", str(tiny_run / "best.ckpt"), str(tmp_path / "m0.onnx"), "--proposals", "0"]) == 2
+    assert "proposals must be a whole number >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "m0.onnx").exists()

@@ -238,16 +238,25 @@ def read_checkpoint_settings(path: PathLike) -> tuple[dict[str, Any], dict[str, 
     return ckpt, hp
 
 
-def load_detector(path: PathLike, *, depth_range_m: tuple[float, float] | None = None) -> Detector:
+def load_detector(
+    path: PathLike, *, depth_range_m: tuple[float, float] | None = None, proposals: int | None = None
+) -> Detector:
     """The detector of a checkpoint (read by :func:`read_checkpoint`: safe and verified), in eval mode.
 
     The model is built from the checkpoint's settings (``hyper_parameters``) and its weights
-    loaded strictly; a damaged or foreign file is a clear error naming it.
+    loaded strictly; a damaged or foreign file is a clear error naming it. ``proposals``: the RPN
+    proposals per image at inference (``rpn_post_nms_top_n_test``) instead of the checkpoint's, an
+    inference setting that needs no training (the box head runs once per proposal: fewer is faster);
+    ``detector.config`` says the number used.
     """
     p = Path(path)
+    if proposals is not None and (isinstance(proposals, bool) or not isinstance(proposals, int) or proposals < 1):
+        raise ConfigError(f"proposals must be a whole number >= 1, got {proposals!r}")
     ckpt, hp = read_checkpoint_settings(p)
     try:
         config = TrainConfig(**hp["config"])
+        if proposals is not None:
+            config = config.replace(rpn_post_nms_top_n_test=proposals)
         model = model_from_config(
             config, int(hp["num_classes"]), image_mean=hp["image_mean"], image_std=hp["image_std"]
         )

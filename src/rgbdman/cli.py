@@ -498,8 +498,9 @@ def _export(args: argparse.Namespace) -> int:
     if any(v is not None for v in int8_flags.values()):
         raise ConfigError("--calibration-images and --max-map-drop go with --int8")
     report = export_checkpoint(
-        args.checkpoint, args.out, runtime=runtime, image_size_px=args.size, dataset_dir=args.dataset
-    )
+        args.checkpoint, args.out, runtime=runtime, image_size_px=args.size, dataset_dir=args.dataset,
+        proposals=args.proposals,
+    )  # fmt: skip
     name = RUNTIME_NAMES[runtime]
     print(
         f"{args.out}: {name} matches PyTorch on {report.samples} inputs from {report.sample_source} "
@@ -516,8 +517,9 @@ def _export_int8(args: argparse.Namespace, runtime: str, options: dict[str, Any]
     from rgbdman.deploy.quantize import export_int8, report_path
 
     r = export_int8(
-        args.checkpoint, args.out, runtime=runtime, dataset_dir=args.dataset, image_size_px=args.size, **options
-    )
+        args.checkpoint, args.out, runtime=runtime, dataset_dir=args.dataset, image_size_px=args.size,
+        proposals=args.proposals, **options,
+    )  # fmt: skip
     a, b, d = r["fp32"], r["int8"], r["difference"]["map_50"]
     print(
         f"{args.out}: int8 ({r['quantizer']}; calibrated on {r['calibration']['images']} train images): test "
@@ -897,6 +899,13 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     )
     p.add_argument("--format", choices=["onnx", "openvino"], help="default: from OUT's suffix (.onnx, .xml)")
     p.add_argument("--size", type=_size, help="input WIDTHxHEIGHT, for checkpoints that do not record it")
+    p.add_argument(
+        "--proposals",
+        type=int,
+        metavar="N",
+        help="RPN proposals per image in the exported graph (default: the checkpoint's rpn_post_nms_top_n_test; "
+        "the box head runs once per proposal, so fewer is faster: docs/deployment.md)",
+    )
     p.add_argument(
         "--dataset",
         type=Path,

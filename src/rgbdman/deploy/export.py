@@ -173,6 +173,7 @@ def export_checkpoint(
     depth_range_m: tuple[float, float] | None = None,
     dataset_dir: PathLike | None = None,
     score_floor: float = 0.05,
+    proposals: int | None = None,
 ) -> ParityReport:
     """Export ``checkpoint`` to ``out_path`` for ``runtime`` and compare it with PyTorch on ``samples``.
 
@@ -189,12 +190,14 @@ def export_checkpoint(
         depth_range_m: for checkpoints that do not record it (see ``Predictor.from_checkpoint``).
         dataset_dir: the fused dataset to take the samples from.
         score_floor: matched detections below this score are not counted in the report.
+        proposals: RPN proposals per image in the exported graph (default: the checkpoint's
+            ``rpn_post_nms_top_n_test``; see :func:`rgbdman.checkpoint.load_detector`).
 
     Raises:
         DataError: the checkpoint cannot be read, or the runtime differs from PyTorch
             (see the module docstring; the file is not kept).
     """
-    detector = load_detector(checkpoint, depth_range_m=depth_range_m)
+    detector = load_detector(checkpoint, depth_range_m=depth_range_m, proposals=proposals)
     meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     source = "given"
     if samples is None:

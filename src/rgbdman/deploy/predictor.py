@@ -179,6 +179,7 @@ class Predictor:
         threads: int | None = None,
         runtime: str | None = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
+        proposals: int | None = None,
     ) -> Predictor:
         """A Predictor on a model file: a ``.ckpt`` (PyTorch), ``.onnx`` (ONNX Runtime) or ``.xml`` (OpenVINO).
 
@@ -188,7 +189,9 @@ class Predictor:
         default; PyTorch uses the process's ``torch.set_num_threads``); ``providers``: ONNX Runtime's
         execution providers. ``depth_range_m`` is only
         needed for checkpoints written before it was stored in them (``dataset.json``'s
-        ``depth.d_min_m, d_max_m``); exported files always carry it.
+        ``depth.d_min_m, d_max_m``); exported files always carry it. ``proposals``: a checkpoint's RPN
+        proposals per image instead of its own (an exported graph has its own, ``rgbdman export
+        --proposals``).
 
         Raises:
             DataError: naming the file: an unknown suffix, a file that is not a model of that
@@ -196,8 +199,9 @@ class Predictor:
         """
         kind = runtime or runtime_of(path)
         backend, meta = load_backend(
-            path, runtime=kind, device=device, threads=threads, depth_range_m=depth_range_m, providers=providers
-        )
+            path, runtime=kind, device=device, threads=threads, depth_range_m=depth_range_m, providers=providers,
+            proposals=proposals,
+        )  # fmt: skip
         return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path, runtime=kind)
 
     @classmethod
@@ -566,19 +570,24 @@ def load_backend(
     threads: int | None = None,
     depth_range_m: tuple[float, float] | None = None,
     providers: Sequence[str] = ("CPUExecutionProvider",),
+    proposals: int | None = None,
 ) -> tuple[Backend, PredictorMetadata]:
     """The detector and metadata of a model file: the one place that switches on the runtime.
 
     ``runtime`` defaults to :func:`runtime_of` the file's suffix. "pytorch": a checkpoint of ``rgbdman
     train`` on ``device`` (``depth_range_m`` for checkpoints that do not record it); "onnx": ONNX Runtime
     with ``providers`` and ``threads`` intra-op threads; "openvino": OpenVINO on ``device`` (upper-cased:
-    "CPU", "GPU") with ``threads`` inference threads. None threads: the runtime's default.
+    "CPU", "GPU") with ``threads`` inference threads. None threads: the runtime's default. ``proposals``: a
+    checkpoint's RPN proposals per image instead of its own (:func:`rgbdman.checkpoint.load_detector`); an
+    exported graph's are fixed when it is written (``rgbdman export --proposals``), so giving them is an error.
     """
     kind = runtime or runtime_of(path)
+    if proposals is not None and kind != "pytorch":
+        raise ConfigError(f"{path}: an exported graph's proposals are fixed at export (rgbdman export --proposals)")
     if kind == "pytorch":
         from rgbdman.checkpoint import load_detector
 
-        detector = load_detector(path, depth_range_m=depth_range_m)
+        detector = load_detector(path, depth_range_m=depth_range_m, proposals=proposals)
         return torch_backend(detector.model, device=device), detector.metadata
     if kind == "onnx":
         backend, props = onnx_backend(path, providers=providers, threads=threads)

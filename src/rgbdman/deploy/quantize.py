@@ -21,7 +21,7 @@ What it does (:func:`export_int8`):
 
 The report (``rgbdman.int8/1``)::
 
-    {"format", "model", "runtime", "quantizer", "threads", "cpu_count", "accepted", "max_map_drop",
+    {"format", "model", "runtime", "quantizer", "threads", "cpu_count", "accepted", "max_map_drop", "proposals",
      "dataset", "calibration": {"split": "train", "images", "image_ids"},
      "test": {"split": "test", "images", "score_threshold"},
      "fp32": {"map_50", "mean_precision", "ms_per_image"}, "int8": {...},
@@ -231,6 +231,7 @@ def export_int8(
     image_size_px: tuple[int, int] | None = None,
     depth_range_m: tuple[float, float] | None = None,
     threads: int | None = None,
+    proposals: int | None = None,
 ) -> dict[str, Any]:
     """Export ``checkpoint`` as an int8 model at ``out_path`` if it keeps its test mAP@0.5 (the module docstring).
 
@@ -240,6 +241,8 @@ def export_int8(
         calibration_images: train images the quantisation is calibrated on (all of them when fewer).
         max_map_drop: the largest fp32 - int8 test mAP@0.5 accepted.
         threads: the runtime's threads while scoring (None: its default).
+        proposals: RPN proposals per image in both graphs (default: the checkpoint's; the report's
+            ``proposals``).
 
     Returns:
         the report written to :func:`report_path` (the module docstring).
@@ -260,7 +263,7 @@ def export_int8(
         raise ConfigError(
             "--int8 needs the dataset (its train images calibrate, its test split scores): give --dataset"
         )
-    detector = load_detector(checkpoint, depth_range_m=depth_range_m)
+    detector = load_detector(checkpoint, depth_range_m=depth_range_m, proposals=proposals)
     modality = detector.config.modality
     meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     work = out.with_name(f".{out.name}.int8.tmp")
@@ -276,7 +279,8 @@ def export_int8(
                     (("fp32", fp32), ("int8", int8))}  # fmt: skip
         scores = score_backends(backends, dataset, modality, score_threshold=float(detector.config.score_threshold))
         report = int8_report(scores, parity, out=out, runtime=runtime, quantizer=quantizer, threads=threads,
-                             dataset=dataset, calibration_ids=ids, max_map_drop=max_map_drop)  # fmt: skip
+                             dataset=dataset, calibration_ids=ids, max_map_drop=max_map_drop,
+                             proposals=detector.config.rpn_post_nms_top_n_test)  # fmt: skip
         if not report["accepted"]:
             raise DataError(out, refusal_line(report))
         atomic_write_json(report_path(out), report)
@@ -288,7 +292,7 @@ def export_int8(
 
 def int8_report(
     scores: dict[str, ModelScore], parity: ParityReport, *, out: Path, runtime: str, quantizer: str,
-    threads: int | None, dataset: Path, calibration_ids: list[int], max_map_drop: float,
+    threads: int | None, dataset: Path, calibration_ids: list[int], max_map_drop: float, proposals: int | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The report of :func:`export_int8` (the module docstring's fields), ``accepted`` decided by ``max_map_drop``."""
     from rgbdman.stats import paired_interval
@@ -309,6 +313,7 @@ def int8_report(
         "cpu_count": os.cpu_count(),
         "accepted": bool(a["map_50"] - b["map_50"] <= max_map_drop),
         "max_map_drop": max_map_drop,
+        "proposals": proposals,
         "dataset": str(dataset.resolve()),
         "calibration": {"split": "train", "images": len(calibration_ids), "image_ids": calibration_ids},
         "test": {"split": "test", "images": fp32.table.n_images, "score_threshold": fp32.table.score_threshold},
