@@ -145,7 +145,8 @@ def background_plane(
     if not ok.any():
         return None
     normals = normals[ok] / norms[ok, None]
-    inliers = np.abs(((p[None] - a[ok, None]) @ normals[:, :, None])[..., 0]) < inlier_m  # (candidates, N)
+    # every point to every candidate plane, n . p - n . a: one (candidates, N) product, no (candidates, N, 3) array
+    inliers = np.abs(normals @ p.T - np.einsum("ij,ij->i", normals, a[ok])[:, None]) < inlier_m
     best = inliers[int(np.argmax(inliers.sum(axis=1)))]  # the first of the best, as drawn
     if best.sum() < 3:
         return None

@@ -415,7 +415,7 @@ class Predictor:
 
     def model_input(self, rgb: NDArray[np.uint8] | None, depth_m: NDArray[np.float32] | None) -> NDArray[np.float32]:
         """The ``(C, H, W)`` float32 0..1 tensor the detector sees (channels as in ``MODALITY_CHANNELS``)."""
-        parts = []
+        parts: list[NDArray[np.uint8]] = []  # each (k, H, W) uint8, scaled to 0..1 into one array at the end
         if uses_rgb(self.modality):
             if rgb is None:
                 raise InputError("rgb", f"a {self.modality} model needs the rgb image")
@@ -429,15 +429,21 @@ class Predictor:
                     f"the rgb image is {img.shape[1]}x{img.shape[0]} but the calibration's camera is "
                     f"{cam.width_px}x{cam.height_px}",
                 )
-            parts.append(img.transpose(2, 0, 1).astype(np.float32) / np.float32(255.0))
+            parts.append(img.transpose(2, 0, 1))
         if uses_depth(self.modality):
             if depth_m is None:
                 raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
             assert self.depth_range_m is not None
             encoding = DepthEncoding.from_range_m(self.depth_range_m[0], self.depth_range_m[1], self.depth_fill)
             d8 = encoding.encode_m(depth_m, rgb=rgb)  # the one encoding build-dataset used
-            parts.append(d8[None].astype(np.float32) / np.float32(255.0))
-        return np.ascontiguousarray(np.concatenate(parts, axis=0))
+            parts.append(d8[None])
+        shape = (sum(len(q) for q in parts), *parts[0].shape[1:])
+        out = np.empty(shape, np.float32)
+        first = 0
+        for q in parts:  # uint8 / 255 in float32, as astype(float32) / 255 gives, written in place
+            np.divide(q, np.float32(255.0), out=out[first : first + len(q)], dtype=np.float32)
+            first += len(q)
+        return out
 
     # ---------------------------------------------------------------- predict
     def predict(
