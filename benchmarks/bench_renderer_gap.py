@@ -57,9 +57,10 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from rgbdman.cluster import RunsFailedError
 from rgbdman.config import PRESETS
 from rgbdman.costs import cpu_name
-from rgbdman.experiments import available_cores, cpu_slots, run_experiment
+from rgbdman.experiments import TrainJob, available_cores, cpu_slots, run_experiment, train_in_processes
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.results import run_dir_of
 from rgbdman.stats import ground_truth_from_coco, match_run, paired_interval
@@ -181,41 +182,14 @@ def analyse(root: Path, seeds: list[int], samples: int) -> dict[str, Any]:
 
 def _train_runs(dataset: Path, runs: dict[Path, Any], parallel: int) -> None:
     """Train each ``run dir -> TrainConfig`` not finished yet as its own ``rgbdman train`` process, ``parallel``
-    at a time with ``cores // parallel`` threads each (what ``rgbdman experiment --parallel`` does)."""
-    import subprocess
-    import sys
-    from concurrent.futures import ThreadPoolExecutor
-    from queue import Queue
-
-    from rgbdman.cluster import train_command
-    from rgbdman.config import write_config_yaml
-
-    free: Queue[dict[str, str]] = Queue()
-    for slot in cpu_slots(parallel, available_cores()):
-        free.put(slot)
-
-    def one(item: tuple[Path, Any]) -> None:
-        run, config = item
-        if (run / "test_metrics.json").exists():
-            return
-        config_file = run.parent / f"{run.name}.yaml"
-        config_file.parent.mkdir(parents=True, exist_ok=True)
-        write_config_yaml(config, config_file)
-        resume = (run / "last.ckpt").exists()
-        cmd = train_command(dataset, run, config_file, "cpu", accelerator="cpu", resume=resume)
-        slot = free.get()
-        try:
-            done = subprocess.run(cmd, check=False, env={**os.environ, **slot})
-        finally:
-            free.put(slot)
-        if done.returncode != 0:
-            print(f"{run}: rgbdman train exited with {done.returncode}", file=sys.stderr)
-
-    with ThreadPoolExecutor(max_workers=parallel) as pool:
-        list(pool.map(one, runs.items()))
-    missing = [str(r) for r in runs if not (r / "test_metrics.json").exists()]
-    if missing:
-        raise SystemExit(f"runs failed (re-run to retry them): {missing}")
+    at a time with ``cores // parallel`` threads each (``rgbdman experiment --parallel``'s
+    :func:`rgbdman.experiments.train_in_processes`)."""
+    jobs = [TrainJob(run, config, run.parent / f"{run.name}.yaml", "cpu") for run, config in runs.items()
+            if not (run / "test_metrics.json").exists()]  # fmt: skip
+    try:
+        train_in_processes(dataset, jobs, cpu_slots(parallel, available_cores()), accelerator="cpu")
+    except RunsFailedError as e:
+        raise SystemExit(f"runs failed (re-run to retry them): {e}") from None
 
 
 def few_shot_epochs(n: int, steps: int, batch_size: int) -> int:

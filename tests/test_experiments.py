@@ -131,3 +131,35 @@ def test_parallel_refuses_nonsense() -> None:
         experiments_module.run_experiment("ds", "exp", parallel=0)
     with pytest.raises(ConfigError, match="--parallel"):
         experiments_module.run_experiment("ds", "exp", parallel=2, ray="local")
+
+
+def test_train_in_processes_runs_each_jobs_own_settings(tmp_path: Path, monkeypatch) -> None:
+    """Jobs with settings of their own (few-shot runs differ in init_from and epochs): each process reads back its
+    job's config and writes its run; a finished run reaches on_done once; a failed one is named."""
+    from rgbdman.cluster import RunsFailedError
+    from rgbdman.config import PRESETS, read_config_file
+
+    seen: dict[str, object] = {}
+
+    def fake_run(cmd, check, env):
+        run = Path(cmd[cmd.index("--out") + 1])
+        seen[run.name] = read_config_file(cmd[cmd.index("--config") + 1], base=PRESETS["cpu"])
+        if run.name == "bad":
+            return subprocess.CompletedProcess(cmd, 4)
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "test_metrics.json").write_text(json.dumps({"map_50": 0.25}))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(experiments_module.subprocess, "run", fake_run)
+    a = PRESETS["cpu"].replace(modality="rgbd", max_epochs=15, init_from=str(tmp_path / "twin.ckpt"))
+    b = PRESETS["cpu"].replace(modality="rgb", max_epochs=50)
+    jobs = [experiments_module.TrainJob(tmp_path / name, cfg, tmp_path / "cfg" / f"{name}.yaml", "cpu")
+            for name, cfg in (("n10", a), ("n30", b), ("bad", b))]  # fmt: skip
+    done: list[tuple[str, float]] = []
+    with pytest.raises(RunsFailedError, match="bad"):
+        experiments_module.train_in_processes(
+            tmp_path / "ds", jobs, [{"OMP_NUM_THREADS": "1"}] * 2, accelerator="cpu",
+            on_done=lambda job, m: done.append((job.run_dir.name, m["map_50"])),
+        )  # fmt: skip
+    assert seen == {"n10": a, "n30": b, "bad": b}
+    assert sorted(done) == [("n10", 0.25), ("n30", 0.25)]

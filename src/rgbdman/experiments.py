@@ -27,8 +27,9 @@ import os
 import queue
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -236,6 +237,72 @@ def cpu_slots(parallel: int, cores: int) -> list[dict[str, str]]:
     return [{"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads} for _ in range(parallel)]
 
 
+@dataclass(frozen=True)
+class TrainJob:
+    """One ``rgbdman train`` process of :func:`train_in_processes`.
+
+    ``run_dir``: the run's folder (``--out``); ``config``: its settings, written to ``config_file``
+    (YAML) for the process to read back; ``preset``: the preset named on its command line.
+    """
+
+    run_dir: Path
+    config: TrainConfig
+    config_file: Path
+    preset: str
+
+
+def train_in_processes(
+    dataset_dir: PathLike,
+    jobs: Sequence[TrainJob],
+    slots: Sequence[dict[str, str]],
+    *,
+    accelerator: str = "auto",
+    progress: bool = False,
+    on_done: Callable[[TrainJob, dict[str, Any]], None] | None = None,
+) -> None:
+    """Each job as its own ``rgbdman train`` process, one per slot at a time (a slot: the env vars that pin it).
+
+    A slot is what pins a process to a GPU (``CUDA_VISIBLE_DEVICES``) or to threads (:func:`cpu_slots`).
+    Each command is :func:`rgbdman.cluster.train_command`; a run with a ``last.ckpt`` resumes.
+    ``on_done(job, test_metrics)`` is called (from the job's thread) for each finished run. Every job
+    is tried; a failed one is said and the others go on; then :class:`~rgbdman.cluster.RunsFailedError`
+    names the failed runs.
+    """
+    from rgbdman.cluster import RunsFailedError, train_command
+
+    free: queue.Queue[dict[str, str]] = queue.Queue()
+    for slot in slots:
+        free.put(slot)
+    failures: dict[str, str] = {}
+
+    def one(job: TrainJob) -> None:
+        slot = free.get()
+        try:
+            write_config_yaml(job.config, job.config_file)  # the worker reads its settings, not rebuilt flags
+            resume = (job.run_dir / "last.ckpt").exists()
+            cmd = train_command(dataset_dir, job.run_dir, job.config_file, job.preset, accelerator=accelerator,
+                                resume=resume)  # fmt: skip
+            if progress:
+                pinned = ", ".join(f"{k}={v}" for k, v in slot.items())
+                print(f"start {job.run_dir.name} -> {job.run_dir} ({pinned})", file=sys.stderr)
+            done = subprocess.run(cmd, check=False, env={**os.environ, **slot})
+            if done.returncode != 0:
+                failures[job.run_dir.name] = f"rgbdman train exited with {done.returncode} (its messages are above)"
+                return
+            metrics = read_json(job.run_dir / "test_metrics.json")
+            if on_done is not None:
+                on_done(job, metrics)
+            if progress:
+                print(f"done  {job.run_dir.name}: test mAP@0.5 {metrics['map_50']:.3f}", file=sys.stderr)
+        finally:
+            free.put(slot)
+
+    with ThreadPoolExecutor(max_workers=len(slots)) as pool:
+        list(pool.map(one, jobs))
+    if failures:
+        raise RunsFailedError(failures, 1)
+
+
 def _run_in_processes(
     dataset_dir: PathLike,
     exp: Path,
@@ -247,42 +314,17 @@ def _run_in_processes(
     accelerator: str = "auto",
     progress: bool = False,
 ) -> None:
-    """One ``rgbdman train`` process per slot at a time (a slot: the env vars that pin it to a GPU or to threads).
-
-    Every run is tried; a failed one is said and the others go on; then :class:`RunsFailedError`
-    names the failed runs (the finished ones are recorded, so a re-run tries only those again).
-    """
-    from rgbdman.cluster import RunsFailedError, train_command
-
-    free: queue.Queue[dict[str, str]] = queue.Queue()
-    for slot in slots:
-        free.put(slot)
-    failures: dict[str, str] = {}
-
-    def job(item: tuple[str, int]) -> None:
-        m, s = item
-        slot = free.get()
+    """The experiment's runs ``todo`` (variant, seed) through :func:`train_in_processes`, each recorded when done."""
+    keys: dict[Path, tuple[str, int]] = {}
+    jobs = []
+    for m, s in todo:
         run = run_dir_of(exp, m, s)
-        try:
-            config_file = exp / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
-            write_config_yaml(run_config(PRESETS[preset].replace(**overrides), m, s), config_file)
-            resume = (run / "last.ckpt").exists()
-            cmd = train_command(dataset_dir, run, config_file, preset, accelerator=accelerator, resume=resume)
-            if progress:
-                pinned = ", ".join(f"{k}={v}" for k, v in slot.items())
-                print(f"start {m} seed {s} -> {run} ({pinned})", file=sys.stderr)
-            done = subprocess.run(cmd, check=False, env={**os.environ, **slot})
-            if done.returncode != 0:
-                failures[run.name] = f"rgbdman train exited with {done.returncode} (its messages are above)"
-                return
-            metrics = read_json(run / "test_metrics.json")
-            append_result(exp, RunRecord.from_metrics(m, s, run, metrics))
-            if progress:
-                print(f"done  {m} seed {s}: test mAP@0.5 {metrics['map_50']:.3f}", file=sys.stderr)
-        finally:
-            free.put(slot)
+        keys[run] = (m, s)
+        config = run_config(PRESETS[preset].replace(**overrides), m, s)
+        jobs.append(TrainJob(run, config, exp / "configs" / f"{m}_s{s}.yaml", preset))
 
-    with ThreadPoolExecutor(max_workers=len(slots)) as pool:
-        list(pool.map(job, todo))
-    if failures:
-        raise RunsFailedError(failures, 1)
+    def record(job: TrainJob, metrics: dict[str, Any]) -> None:
+        m, s = keys[job.run_dir]
+        append_result(exp, RunRecord.from_metrics(m, s, job.run_dir, metrics))
+
+    train_in_processes(dataset_dir, jobs, slots, accelerator=accelerator, progress=progress, on_done=record)
