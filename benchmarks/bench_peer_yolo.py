@@ -349,13 +349,9 @@ def our_latency_ms(run_dir: Path, dataset: Path, modality: str, threads: int, n:
 def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dict[str, Any]]:
     """YOLO detections (file stem, xyxy px, class k) as a COCO results list on the dataset's test split.
 
-    An inverted box (x2 < x1 or y2 < y1; YOLO26n's end-to-end head gives a rare one at a score near 0, e.g.
-    -0.4 px wide at 0.003) is left out: our evaluator refuses a results file with a negative box size.
-    How many were left out is ``dropped_inverted`` in the JSON (``inverted_boxes``).
-
-    Example:
-        >>> inverted_boxes([{"xyxy": [5.0, 1.0, 4.6, 9.0]}, {"xyxy": [1.0, 1.0, 2.0, 2.0]}])
-        1
+    An inverted box (:func:`is_inverted`; YOLO26n's end-to-end head gives a rare one at a score near 0,
+    e.g. -0.4 px wide at 0.003) is left out: our evaluator refuses a results file with a negative box size.
+    How many were left out is ``dropped_inverted`` in the JSON.
     """
     from rgbdman.dataset import DatasetManifest
     from rgbdman.files import read_json
@@ -367,9 +363,9 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
     category_of_label = {label: cat for cat, label in label_map(manifest).items()}
     out = []
     for d in detections:
-        x1, y1, x2, y2 = d["xyxy"]
-        if x2 < x1 or y2 < y1:
+        if is_inverted(d["xyxy"]):
             continue
+        x1, y1, x2, y2 = d["xyxy"]
         out.append(
             {
                 "image_id": image_id[d["stem"]],
@@ -381,9 +377,15 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
     return out
 
 
-def inverted_boxes(detections: list[dict[str, Any]]) -> int:
-    """How many YOLO detections have x2 < x1 or y2 < y1 (:func:`to_coco_results` leaves them out)."""
-    return sum(1 for d in detections if d["xyxy"][2] < d["xyxy"][0] or d["xyxy"][3] < d["xyxy"][1])
+def is_inverted(xyxy: list[float]) -> bool:
+    """Whether an ``(x1, y1, x2, y2)`` box has x2 < x1 or y2 < y1 (:func:`to_coco_results` leaves it out).
+
+    Example:
+        >>> is_inverted([5.0, 1.0, 4.6, 9.0]), is_inverted([1.0, 1.0, 2.0, 2.0]), is_inverted([1.0, 1.0, 1.0, 1.0])
+        (True, False, False)
+    """
+    x1, y1, x2, y2 = xyxy
+    return x2 < x1 or y2 < y1
 
 
 def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, imgsz: int) -> dict[str, Any]:
@@ -415,7 +417,7 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         atomic_write_json(result, w)
     preds = a.work / f"yolo_{tag}_test_predictions.json"
     detections = w.pop("detections")
-    dropped = inverted_boxes(detections)
+    dropped = sum(is_inverted(d["xyxy"]) for d in detections)
     preds.write_text(json.dumps(to_coco_results(detections, a.dataset)))
     metrics = a.work / f"yolo_{tag}_test_metrics.json"
     _cli(
