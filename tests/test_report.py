@@ -11,7 +11,7 @@ from rgbdman.dataset import BuildStats, DatasetManifest, DepthInfo, ImageSize, S
 from rgbdman.errors import DataError
 from rgbdman.report import comparison_sentence, summarize, write_report
 from rgbdman.results import read_results
-from rgbdman.stats import holm, read_summary
+from rgbdman.stats import METHOD, holm, read_summary
 
 # three seeds of each modality, written by hand
 RESULTS = {
@@ -64,8 +64,8 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert s["improvement_pct"]["rgbd_vs_depth"]["mean_precision"] == pytest.approx(100 * (0.48 - 0.30) / 0.30)
     path = write_report(exp)
     text = path.read_text()
-    assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 |" in text
-    assert "| RGB | 3 | 0.420 ± 0.020 | 0.420 ± 0.020 |" in text
+    assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 | - |" in text  # no mean recall in these records
+    assert "| RGB | 3 | 0.420 ± 0.020 | 0.420 ± 0.020 | - |" in text
     assert "RGB-D vs RGB: mAP@0.5 +14.3 %, Mean Precision +14.3 %" in text
     assert "RGB-D vs Depth: mAP@0.5 +77.8 %, Mean Precision +60.0 %" in text
     assert "| hex_nut | 0.320 | 0.170 | 0.380 |" in text
@@ -79,13 +79,16 @@ def test_table_numbers_are_the_hand_computed_ones(tmp_path: Path) -> None:
     assert c["ci95"] == pytest.approx([0.0352, 0.0848], abs=1e-4)
     assert "seed-level paired t-test" in c["method"] and "no test_predictions.json" in c["method"]
     assert len(summary["comparisons"]) == 6 and summary["variants"]["rgb"]["runs"][1] == {
-        "seed": 1, "map_50": 0.44, "mean_precision": 0.40}  # fmt: skip
-    assert "| RGB-D - RGB | mAP@0.5 | +0.060 | [+0.035, +0.085] | 0.00913 |" in text
-    holm_p = next(x["p_holm"] for x in summary["comparisons"] if x is c or x == c)
+        "seed": 1, "map_50": 0.44, "mean_precision": 0.40, "mean_recall": None}  # fmt: skip
+    # the paper's question is the primary: tested alone, its 95 % interval, said first
+    assert summary["primary"] == c and c["role"] == "primary" and c["p_holm"] is None and c["ci"] == c["ci95"]
+    assert "| RGB-D - RGB | mAP@0.5 | primary | +0.060 | [+0.035, +0.085] (95 %) | decided | 0.00913 | - |" in text
     assert (
         "- Over 3 seeds (seed level only: the runs have no test_predictions.json), RGB-D scores 0.060 higher "
-        f"mAP@0.5 than RGB (95 % CI +0.035 to +0.085, Holm p {holm_p:.2g}): depth helps." in text
+        "mAP@0.5 than RGB (primary comparison, 95 % CI +0.035 to +0.085, p 0.0091): depth helps." in text
     )
+    assert text.index("(primary comparison") < text.index("(secondary, ")
+    assert f"Method: {METHOD}." in text
     assert "Welch" not in text
     with Image.open(exp / "results_chart.png") as im:
         assert im.size == (800, 480)
@@ -106,9 +109,9 @@ def test_report_shows_the_pick_success_of_the_runs_that_have_one(tmp_path: Path)
         (pick / "pick_results.json").write_text(json.dumps({"format": "rgbdman.pick_results", "success_rate": rate}))
     text = write_report(exp, latency_images=0).read_text()
     assert "| paper mAP@0.5 / MP | pick success (twin, runs) |" in text
-    assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 | 0.480 / 0.474 | 85.0 % (2) |" in text
-    assert "| RGB | 3 | 0.420 ± 0.020 | 0.420 ± 0.020 | 0.425 / 0.424 | 50.0 % (1) |" in text
-    assert "| Depth | 3 | 0.270 ± 0.020 | 0.300 ± 0.020 | 0.269 / 0.301 | - |" in text
+    assert "| RGB-D | 3 | 0.480 ± 0.010 | 0.480 ± 0.020 | - | 0.480 / 0.474 | 85.0 % (2) |" in text
+    assert "| RGB | 3 | 0.420 ± 0.020 | 0.420 ± 0.020 | - | 0.425 / 0.424 | 50.0 % (1) |" in text
+    assert "| Depth | 3 | 0.270 ± 0.020 | 0.300 ± 0.020 | - | 0.269 / 0.301 | - |" in text
     assert read_summary(exp)["pick_success"]["rgbd"] == {"mean": pytest.approx(0.85), "runs": 2}
 
 
@@ -192,28 +195,42 @@ def test_report_compares_runs_image_by_image_from_their_predictions(tmp_path: Pa
     assert c["n_images"] == 60 and c["n_seeds"] == 3 and "bootstrap" in c["method"]
     assert c["covers"] == "seeds and test images"
     assert 0.3 < c["diff"] < 0.9 and 0 < c["ci95"][0] < c["diff"] < c["ci95"][1]
-    assert c["p"] < 0.01 and c["p_holm"] < 0.05
-    for comparison in summary["comparisons"]:  # every interval holds its estimate
+    assert c["p"] < 0.01 and c["role"] == "primary" and c["verdict"] == "decided" and c["p_holm"] is None
+    for comparison in summary["comparisons"]:  # every interval holds its estimate; the verdict's excludes 0 iff decided
         assert comparison["ci95"][0] <= comparison["diff"] <= comparison["ci95"][1]
+        assert comparison["ci"][0] <= comparison["diff"] <= comparison["ci"][1]
+        assert (comparison["ci"][0] > 0 or comparison["ci"][1] < 0) == (comparison["verdict"] == "decided")
     same = by[("depth", "rgb", "mean_precision")]
     assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and same["p"] == 1.0 and same["p_holm"] == 1.0
-    assert [x["p_holm"] for x in summary["comparisons"]] == pytest.approx(
-        holm([x["p"] for x in summary["comparisons"]])
-    )
-    assert "- On these 60 test images and 3 seeds, RGB-D scores " in text and "than RGB (95 % CI +0." in text
+    secondary = [x for x in summary["comparisons"] if x["role"] == "secondary"]
+    assert len(secondary) == 5 and [x["p_holm"] for x in secondary] == pytest.approx(holm([x["p"] for x in secondary]))
+    # a secondary's interval is wider than its 95 % one (a level of 1 - 0.05 / (m - rank), m = 5)
+    colour = by[("rgbd", "depth", "map_50")]
+    assert colour["ci_level"] > 0.95 and colour["ci"][0] < colour["ci95"][0] and colour["ci"][1] > colour["ci95"][1]
+    assert "- On these 60 test images and 3 seeds, RGB-D scores " in text
+    assert "than RGB (primary comparison, 95 % CI +0." in text
     assert "): depth helps. With 3 seeds the spread between training runs is known only roughly" in text
     assert "): colour helps." in text
-    assert "Depth scores the same Mean Precision as RGB (95 % CI +0.000 to +0.000, Holm p 1): cannot tell" in text
+    assert (
+        "Depth scores the same Mean Precision as RGB (secondary, 97.5 % CI +0.000 to +0.000 at its Holm step, "
+        "Holm p 1): cannot tell" in text
+    )
+    # mean recall beside Mean Precision: RGB-D finds every box, the others about half
+    assert summary["variants"]["rgbd"]["mean_recall"]["mean"] == 1.0
+    assert 0.3 < summary["variants"]["rgb"]["mean_recall"]["mean"] < 0.7
     assert summary == json.loads((exp / "summary.json").read_text())
     again = write_report(exp, bootstrap_samples=200)
     assert again.read_text() == text, "a fixed rng seed: the same report"
-    sentence = comparison_sentence({**c, "diff": -0.02, "ci95": [-0.05, -0.01], "p_holm": 0.01})
-    assert "RGB-D scores 0.020 lower mAP@0.5 than RGB (95 % CI -0.050 to -0.010, Holm p 0.01): adding depth hurts." in (
-        sentence
+    sentence = comparison_sentence({**c, "diff": -0.02, "ci": [-0.05, -0.01], "p": 0.01})
+    assert (
+        "RGB-D scores 0.020 lower mAP@0.5 than RGB (primary comparison, 95 % CI -0.050 to -0.010, p 0.01): "
+        "adding depth hurts." in sentence
     )
-    # an interval above 0 whose Holm-corrected p is not below 0.05 decides nothing
-    sentence = comparison_sentence({**c, "diff": 0.055, "ci95": [0.002, 0.118], "p": 0.044, "p_holm": 0.31})
-    assert "cannot tell (Holm p 0.31" in sentence and "helps" not in sentence
+    # a secondary: the interval at its Holm step's level, which holds 0 when Holm does not decide
+    holm_step = {"ci_level": 1 - 0.05 / 6, "p": 0.044, "p_holm": 0.31, "verdict": "cannot tell"}
+    sentence = comparison_sentence({**c, "role": "secondary", "diff": 0.055, "ci": [-0.004, 0.114], **holm_step})
+    assert "(secondary, 99.2 % CI -0.004 to +0.114 at its Holm step, Holm p 0.31): cannot tell" in sentence
+    assert "helps" not in sentence
     # 10 seeds: no caveat about few seeds; 1 seed: no verdict at all
     assert "known only roughly" not in comparison_sentence({**c, "n_seeds": 10})
     one = comparison_sentence({**c, "n_seeds": 1, "covers": "test images only"})
@@ -254,7 +271,8 @@ def test_compare_pairs_two_experiments_on_the_same_test_images(tmp_path: Path, c
     assert (c["a"], c["b"], c["metric"], c["seeds"]) == ("filled", "raw", "map_50", [0, 1, 2]), "paired seeds only"
     assert "bootstrap" in c["method"] and c["n_images"] == 20 and 0 < c["ci95"][0] <= c["diff"] <= c["ci95"][1]
     text = capsys.readouterr().out
-    assert "filled scores 0.5" in text and "than raw (95 % CI +0." in text and "): filled is better." in text
+    assert "filled scores 0.5" in text and "than raw (primary comparison, 95 % CI +0." in text
+    assert "): filled is better." in text and result["primary"] == c
 
     other, coco2 = _dataset(tmp_path / "other", 20)
     coco2["annotations"][0]["bbox"] = [1.0, 1.0, 5.0, 5.0]  # one label differs
@@ -291,4 +309,29 @@ def test_report_lists_the_fusion_variants(tmp_path: Path) -> None:
     assert text.count("(not in the paper)") == 2
     pairs = {(c["a"], c["b"]) for c in read_summary(exp)["comparisons"]}
     assert {("rgbd_mid", "rgb"), ("rgbd", "rgbd_mid"), ("rgbd_late", "rgb"), ("rgbd", "rgbd_late")} <= pairs
-    assert "early fusion beats" in text or "cannot tell (Holm p" in text
+    assert "early fusion beats" in text or "at its Holm step, Holm p" in text
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _flat(relative: str) -> str:
+    """A document's text with its line breaks and runs of spaces as single spaces (Markdown wraps lines)."""
+    return " ".join((ROOT / relative).read_text().split())
+
+
+def test_the_experiments_page_quotes_the_reports_method_line_and_its_defaults() -> None:
+    from rgbdman.stats import DEFAULT_SAMPLES
+
+    text = _flat("docs/experiments.md")
+    assert METHOD in text
+    assert f"bootstrap_samples={DEFAULT_SAMPLES:_}" in text and "bootstrap_samples=1000," not in text
+    for doc in ("docs/experiments.md", "docs/results.md"):
+        assert "paired bootstrap CIs" not in _flat(doc), doc
+
+
+def test_the_readme_quotes_the_reports_method_line() -> None:
+    """``rgbdman report`` prints ``method: <METHOD>``; the README's status table names the same method."""
+    text = _flat("README.md")
+    assert METHOD in text, "README.md must quote rgbdman.stats.METHOD (what `rgbdman report` prints)"
+    assert "paired bootstrap CIs over seeds" not in text

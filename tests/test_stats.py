@@ -20,6 +20,7 @@ from rgbdman.stats import (
     map_50,
     match_run,
     mean_precision,
+    mean_recall,
     paired_interval,
     paired_t,
     replicate_values,
@@ -101,6 +102,7 @@ def test_fast_map_matches_torchmetrics_on_a_bootstrap_sample(seed: int) -> None:
     assert 0.05 < full["map_50"] < 0.95, "a non-trivial case"
     assert map_50(table) == pytest.approx(full["map_50"], abs=1e-6)
     assert mean_precision(table) == pytest.approx(full["mean_precision"], abs=1e-12)
+    assert mean_recall(table) == pytest.approx(full["mean_recall"], abs=1e-12)
     rng = np.random.default_rng(10 + seed)
     order = sorted(rng.integers(0, len(gt.image_ids), len(gt.image_ids)).tolist())  # with repeats
     assert len(set(order)) < len(order)
@@ -108,6 +110,7 @@ def test_fast_map_matches_torchmetrics_on_a_bootstrap_sample(seed: int) -> None:
     sample = detection_metrics(*_torch_lists(gt, preds, order), class_names=names)
     assert map_50(table, w) == pytest.approx(sample["map_50"], abs=1e-6)
     assert mean_precision(table, w) == pytest.approx(sample["mean_precision"], abs=1e-12)
+    assert mean_recall(table, w) == pytest.approx(sample["mean_recall"], abs=1e-12)
     assert abs(map_50(table, w) - full["map_50"]) > 1e-3, "the resample is another sample"
 
 
@@ -197,10 +200,10 @@ def test_an_interval_wider_than_the_metric_allows_is_clipped_to_it() -> None:
     assert iv.ci95 == (-1.0, 1.0) and iv.diff == 0.0
 
 
-def test_mean_precision_leaves_undefined_classes_out_in_every_resample() -> None:
-    # class 1 has one right detection >= 0.5, in image 0 only; class 2 has a right one in every image.
-    # Every defined precision is 1, so Mean Precision is 1 in every resample, also in those without image 0
-    # (counting class 1 as 0 there gave 0.5 in about a third of them: an interval below its own estimate).
+def test_mean_precision_counts_a_silent_class_as_zero_in_the_estimate_and_every_resample() -> None:
+    # class 1 has ground truth in every image and one right detection >= 0.5, in image 0 only; class 2 has a
+    # right one in every image. Class 1's precision is 1 where image 0 is drawn and 0 (ground truth, no
+    # detection >= 0.5) where it is not: the same rule as the estimate, so the resamples are 1 or 0.5
     images = [{"id": i} for i in range(20)]
     anns = [{"image_id": i, "category_id": 2, "bbox": [0, 0, 10, 10]} for i in range(20)]
     anns += [{"image_id": i, "category_id": 1, "bbox": [50, 50, 10, 10]} for i in range(20)]
@@ -208,9 +211,46 @@ def test_mean_precision_leaves_undefined_classes_out_in_every_resample() -> None
     preds += [{"image_id": 0, "category_id": 1, "bbox": [50, 50, 10, 10], "score": 0.9}]
     preds += [{"image_id": i, "category_id": 1, "bbox": [50, 50, 10, 10], "score": 0.2} for i in range(1, 20)]
     table = match_run(ground_truth_from_coco({"images": images, "annotations": anns}), preds)
-    assert mean_precision(table) == 1.0
-    values = replicate_values(table, draw_image_weights(20, 500, 0), "mean_precision")
-    assert (values == 1.0).all()
+    assert mean_precision(table) == 1.0 and mean_recall(table) == pytest.approx((1 + 1 / 20) / 2)
+    weights = draw_image_weights(20, 500, 0)
+    values = replicate_values(table, weights, "mean_precision")
+    assert np.array_equal(values, np.where(weights[:, 0] > 0, 1.0, 0.5))
+    assert 0.2 < (values == 0.5).mean() < 0.5  # (19/20)^20 = 0.36 of the resamples lack image 0
+    # a class with no ground truth in a resample is left out there (class 3: one image's box, found)
+    anns.append({"image_id": 5, "category_id": 3, "bbox": [80, 80, 10, 10]})
+    preds.append({"image_id": 5, "category_id": 3, "bbox": [80, 80, 10, 10], "score": 0.9})
+    table = match_run(ground_truth_from_coco({"images": images, "annotations": anns}), preds)
+    values = replicate_values(table, weights, "mean_precision")
+    with_3 = weights[:, 5] > 0
+    expected = np.where(weights[:, 0] > 0, 1.0, np.where(with_3, 2 / 3, 0.5))
+    assert np.allclose(values, expected)
+    # and the interval of a difference holds its estimate: this run against one that found class 1 nowhere
+    silent = match_run(ground_truth_from_coco({"images": images, "annotations": anns}), preds[:20] + preds[-1:])
+    iv, _ = paired_interval([table, table], [silent, silent], metric="mean_precision", samples=300, rng_seed=0)
+    assert iv.diff == pytest.approx(1 - 2 / 3) and iv.ci95[0] <= iv.diff <= iv.ci95[1]
+
+
+def _nine_classes(n_images: int = 10) -> GroundTruth:
+    return GroundTruth(list(range(n_images)), [[(c, [40.0 * c, 0.0, 30.0, 30.0]) for c in range(1, 10)]
+                                               for _ in range(n_images)])  # fmt: skip
+
+
+def test_one_class_of_nine_always_right_scores_below_nine_classes_at_90_percent() -> None:
+    gt = _nine_classes()
+    silent = match_run(gt, [{"image_id": i, "category_id": 1, "bbox": [40.0, 0.0, 30.0, 30.0], "score": 0.9}
+                            for i in range(10)])  # fmt: skip
+    busy = match_run(gt, [{"image_id": i, "category_id": c, "bbox": [40.0 * c, 300.0 if i == 0 else 0.0, 30.0, 30.0],
+                           "score": 0.9} for i in range(10) for c in range(1, 10)])  # fmt: skip
+    assert mean_precision(silent) == pytest.approx(1 / 9) and mean_recall(silent) == pytest.approx(1 / 9)
+    assert mean_precision(busy) == pytest.approx(0.9) and mean_recall(busy) == pytest.approx(0.9)
+    assert map_50(silent) < map_50(busy)
+    nothing = match_run(gt, [])
+    assert (mean_precision(nothing), mean_recall(nothing), map_50(nothing)) == (0.0, 0.0, 0.0)
+    # in every resample too
+    w = draw_image_weights(10, 50, 1)
+    assert (replicate_values(silent, w, "mean_precision") == pytest.approx(1 / 9)) and (
+        replicate_values(nothing, w, "mean_precision") == 0
+    ).all()
 
 
 def test_matching_is_cocos_between_equally_overlapping_boxes() -> None:
@@ -285,4 +325,10 @@ def test_runs_without_predictions_fall_back_to_seeds_and_say_so(tmp_path) -> Non
     assert "seed-level paired t-test" in c.method and "no test_predictions.json" in c.method
     t = paired_t([0.47, 0.49, 0.48], [0.40, 0.44, 0.42])
     assert c.p == pytest.approx(t["p"]) and c.ci95 == pytest.approx((t["ci95_low"], t["ci95_high"]))
-    assert [x.p_holm for x in cs] == pytest.approx(holm([x.p for x in cs]))
+    # RGB-D - RGB mAP@0.5 is the primary (tested alone: its 95 % interval and p); Holm over the other five
+    assert c.role == "primary" and c.p_holm is None and c.ci == c.ci95 and c.verdict == "decided"
+    secondary = [x for x in cs if x is not c]
+    assert [x.p_holm for x in secondary] == pytest.approx(holm([x.p for x in secondary]))
+    assert all(x.role == "secondary" for x in secondary)
+    for x in secondary:  # the interval beside a secondary is the one of its verdict
+        assert x.ci is not None and (x.ci[0] > 0 or x.ci[1] < 0) == (x.verdict == "decided")

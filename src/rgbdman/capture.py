@@ -28,7 +28,14 @@ from numpy.typing import NDArray
 
 from rgbdman.cloud_formats import READERS
 from rgbdman.errors import ConfigError, DataError, RgbdmanError
-from rgbdman.files import PathLike, atomic_write_json, check_regular_file, image_header, read_json
+from rgbdman.files import (
+    PathLike,
+    atomic_write_json,
+    check_regular_file,
+    image_header,
+    read_json,
+    read_png_unchanged,
+)
 from rgbdman.projection import CAMERA_MODELS, Camera, check_rigid
 
 CLOUD_SUFFIXES = tuple(READERS)
@@ -87,14 +94,28 @@ class Calibration:
         if "T_cam_from_depth" not in obj:
             raise DataError(source, "missing field 'T_cam_from_depth' (4x4, metres, depth sensor -> camera)")
         try:
+            width, height = _as_int(cam["width"], "camera.width"), _as_int(cam["height"], "camera.height")
+            if not (
+                MIN_IMAGE_SIDE_PX <= width <= MAX_IMAGE_SIDE_PX and MIN_IMAGE_SIDE_PX <= height <= MAX_IMAGE_SIDE_PX
+            ):
+                raise ConfigError(
+                    f"camera.width x camera.height is {width}x{height}; each side must be "
+                    f"{MIN_IMAGE_SIDE_PX}..{MAX_IMAGE_SIDE_PX} pixels"
+                )
             camera = Camera(
                 model=cam["model"],
-                width_px=_as_int(cam["width"], "camera.width"),
-                height_px=_as_int(cam["height"], "camera.height"),
-                K_px=np.asarray(cam["K"], dtype=np.float64),
-                dist=np.asarray(cam.get("dist", []), dtype=np.float64),
+                width_px=width,
+                height_px=height,
+                K_px=_number_array(cam["K"], "camera.K", (3, 3)),
+                dist=_number_array(cam.get("dist", []), "camera.dist", None),
             )
-            T = check_rigid(np.asarray(obj["T_cam_from_depth"], dtype=np.float64), name="T_cam_from_depth")
+            check_camera_bounds(camera)
+            T = check_rigid(_number_array(obj["T_cam_from_depth"], "T_cam_from_depth", (4, 4)), name="T_cam_from_depth")
+            if float(np.linalg.norm(T[:3, 3])) > MAX_DEPTH_OFFSET_M:
+                raise ConfigError(
+                    f"T_cam_from_depth puts the depth sensor {np.linalg.norm(T[:3, 3]):.3g} m from the camera; "
+                    f"at most {MAX_DEPTH_OFFSET_M:g} m (its translation is in metres)"
+                )
         except (RgbdmanError, ValueError, TypeError) as e:
             raise DataError(source, str(e)) from None
         scale = obj.get("depth_scale_m")
@@ -107,9 +128,61 @@ class Calibration:
         return cls(camera, T, None if scale is None else float(scale), extra)
 
 
+#: a ``calibration.json`` larger than this is refused from its size before it is read (a real one is ~1 KB)
+MAX_CALIBRATION_BYTES = 1 << 20
+#: the bounds of a camera (:func:`check_camera_bounds`, :meth:`Calibration.from_json`)
+MIN_IMAGE_SIDE_PX, MAX_IMAGE_SIDE_PX = 16, 16384
+FOCAL_RANGE_OF_WIDTH = (0.05, 20.0)  # fx and fy, as multiples of the image width
+PRINCIPAL_POINT_MARGIN = 1.0  # cx within -margin * width .. (1 + margin) * width (cy: height)
+MAX_DISTORTION = 100.0  # |each distortion coefficient|
+MAX_DEPTH_OFFSET_M = 20.0  # |translation of T_cam_from_depth|
+
+
+def check_camera_bounds(camera: Camera) -> None:
+    """Refuse a camera no real lens has: image sides :data:`MIN_IMAGE_SIDE_PX`..:data:`MAX_IMAGE_SIDE_PX`,
+    fx and fy within :data:`FOCAL_RANGE_OF_WIDTH` times the width, the principal point within
+    :data:`PRINCIPAL_POINT_MARGIN` image sizes of the image, skew below fx, and every distortion
+    coefficient within +-:data:`MAX_DISTORTION`.
+
+    Raises:
+        ConfigError: naming the field (``camera.K``, ``camera.dist``) and its bound.
+    """
+    w, h = camera.size
+    if not (MIN_IMAGE_SIDE_PX <= w <= MAX_IMAGE_SIDE_PX and MIN_IMAGE_SIDE_PX <= h <= MAX_IMAGE_SIDE_PX):
+        raise ConfigError(f"camera size {w}x{h}: each side must be {MIN_IMAGE_SIDE_PX}..{MAX_IMAGE_SIDE_PX} pixels")
+    K = camera.K_px
+    lo, hi = FOCAL_RANGE_OF_WIDTH
+    for name, f in (("fx (camera.K[0][0])", K[0, 0]), ("fy (camera.K[1][1])", K[1, 1])):
+        if not lo * w <= f <= hi * w:
+            raise ConfigError(
+                f"{name} is {f:.6g} px; it must be {lo:g}..{hi:g} times the width ({lo * w:g}..{hi * w:g})"
+            )
+    m = PRINCIPAL_POINT_MARGIN
+    for name, c, side in (("cx (camera.K[0][2])", K[0, 2], w), ("cy (camera.K[1][2])", K[1, 2], h)):
+        if not -m * side <= c <= (1 + m) * side:
+            raise ConfigError(
+                f"{name} is {c:.6g} px, far outside the {w}x{h} image ({-m * side:g}..{(1 + m) * side:g})"
+            )
+    if abs(K[0, 1]) > K[0, 0]:
+        raise ConfigError(f"the skew camera.K[0][1] is {K[0, 1]:.6g}, larger than fx")
+    big = np.abs(camera.dist) > MAX_DISTORTION
+    if big.any():
+        i = int(np.argmax(big))
+        raise ConfigError(
+            f"camera.dist[{i}] is {camera.dist[i]:.6g}; distortion coefficients must be within +-{MAX_DISTORTION:g}"
+        )
+
+
+def load_calibration_json(path: PathLike) -> Any:
+    """The parsed JSON of a ``calibration.json``, its size checked (at most :data:`MAX_CALIBRATION_BYTES`,
+    from ``stat``) before it is read; not yet checked (:meth:`Calibration.from_json` does that)."""
+    return read_json(path, max_bytes=MAX_CALIBRATION_BYTES)
+
+
 def load_calibration(path: PathLike) -> Calibration:
-    """Read and check ``calibration.json``."""
-    return Calibration.from_json(read_json(path), source=path)
+    """Read and check ``calibration.json`` (at most :data:`MAX_CALIBRATION_BYTES`; bounds as
+    :func:`check_camera_bounds`, the depth sensor within :data:`MAX_DEPTH_OFFSET_M` of the camera)."""
+    return Calibration.from_json(load_calibration_json(path), source=path)
 
 
 def save_calibration(calibration: Calibration, path: PathLike) -> None:
@@ -295,7 +368,7 @@ def load_capture(root: PathLike) -> Capture:
         if cloud is None and depth_path is None:
             missing.append(f"cloud or depth for {stem!r} (clouds/{stem}.{{pcd,ply,bin,npy}} or depth/{stem}.png)")
             continue
-        w, h = _check_camera_image(image_path)
+        w, h = check_camera_image(image_path)
         if (w, h) != (img["width"], img["height"]):
             raise DataError(image_path, f"is {w}x{h} but {ann_path.name} says {img['width']}x{img['height']}")
         if (w, h) != cam.size:
@@ -309,6 +382,21 @@ def load_capture(root: PathLike) -> Capture:
     if not frames:
         raise DataError(ann_path, "lists no images")
     return Capture(root, calibration, tuple(frames), coco, tuple(object_categories(coco)))
+
+
+def read_aligned_depth(path: PathLike, calibration: Calibration) -> NDArray[np.float32]:
+    """An aligned ``depth/<stem>.png`` as ``(H, W)`` float32 metres in the camera's pixel grid, 0 = no return.
+
+    Raises:
+        DataError: naming the file: not a single-channel uint16 PNG of the camera's size, or a
+            calibration without ``depth_scale_m``.
+    """
+    if calibration.depth_scale_m is None:
+        raise DataError(path, "aligned depth needs 'depth_scale_m' (metres per unit) in calibration.json")
+    raw = read_png_unchanged(path, expected_size=calibration.camera.size)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DataError(path, f"aligned depth must be a single-channel uint16 PNG, got {raw.dtype} {raw.shape}")
+    return (raw.astype(np.float64) * calibration.depth_scale_m).astype(np.float32)
 
 
 def _resolve_image(root: Path, file_name: str, ann_path: Path, image_id: Any) -> Path | None:
@@ -327,8 +415,12 @@ def _resolve_image(root: Path, file_name: str, ann_path: Path, image_id: Any) ->
     return None
 
 
-def _check_camera_image(path: Path) -> tuple[int, int]:
-    """``(width, height)`` of an 8-bit colour PNG/JPEG, from its header (no pixel is decoded)."""
+def check_camera_image(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of an 8-bit colour PNG/JPEG, from its header (no pixel is decoded).
+
+    A FIFO, device or other special file is refused unopened (:func:`rgbdman.files.check_regular_file`).
+    """
+    check_regular_file(path)
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 18)  # JPEG EXIF blocks can push the frame header past 64 KiB
@@ -426,6 +518,32 @@ def _short(value: Any, limit: int = 80) -> str:
     """``repr`` cut to ``limit`` characters: error messages never echo a whole hostile input."""
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _number_array(value: Any, name: str, shape: tuple[int, int] | None) -> NDArray[np.float64]:
+    """``value`` as float64: a list of ``shape`` (rows of numbers), or with None a flat list of numbers."""
+    if shape is None:
+        ok = isinstance(value, list) and all(_is_number(v) for v in value)
+        if not ok:
+            raise ConfigError(f"{name} must be a flat list of numbers, got {_short(value)}")
+    else:
+        ok = (
+            isinstance(value, list)
+            and len(value) == shape[0]
+            and all(isinstance(r, list) and len(r) == shape[1] and all(_is_number(v) for v in r) for r in value)
+        )
+        if not ok:
+            raise ConfigError(
+                f"{name} must be {shape[0]}x{shape[1]} ({shape[0]} rows of {shape[1]} numbers), got {_short(value)}"
+            )
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite, got {_short(value)}")
+    return arr
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _as_int(value: Any, name: str) -> int:

@@ -34,6 +34,8 @@ import torch
 from torch import nn
 
 from rgbdman.config import TrainConfig
+from rgbdman.dataset import MANIFEST_NAME, DatasetManifest, check_depth_encoding
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.metadata import PredictorMetadata
@@ -189,6 +191,63 @@ def checkpoint_metadata(
             "from the dataset's dataset.json",
         )
     return PredictorMetadata.from_dict(meta, source=source)
+
+
+def model_depth_encoding(hyper_parameters: Mapping[str, Any], *, source: PathLike) -> DepthEncoding | None:
+    """The depth encoding a checkpoint's model was trained in (its dataset's); None for an rgb model (no depth).
+
+    Raises:
+        DataError: naming ``source``: a depth or rgbd checkpoint without a depth range, or an unusable value.
+    """
+    meta = checkpoint_metadata({"hyper_parameters": hyper_parameters}, source=source)
+    return None if meta.modality == "rgb" else meta.depth_encoding
+
+
+def depth_encoding_from(path: PathLike) -> tuple[DepthEncoding, Path]:
+    """The depth encoding of a model or a dataset (``build-dataset --depth-encoding-from PATH``) and its file.
+
+    ``path`` is a checkpoint (``.ckpt``), a run folder (its ``best.ckpt``), a dataset folder or its
+    ``dataset.json``. Returns the encoding (range and fill) and the file it was read from.
+
+    Raises:
+        DataError: naming the file: none of these, unreadable, or an rgb model (it has no depth encoding).
+    """
+    p = Path(path)
+    if p.is_dir():
+        if (p / MANIFEST_NAME).is_file():
+            p = p / MANIFEST_NAME
+        elif (p / "best.ckpt").is_file():
+            p = p / "best.ckpt"
+        else:
+            raise DataError(p, f"holds neither {MANIFEST_NAME} (a dataset) nor best.ckpt (a run)")
+    if p.name == MANIFEST_NAME:
+        return DatasetManifest.load(p.parent).depth_encoding, p
+    _, hp = read_checkpoint_settings(p)
+    encoding = model_depth_encoding(hp, source=p)
+    if encoding is None:
+        raise DataError(p, "is an rgb model: it has no depth encoding; name a depth or rgbd run, or its dataset")
+    return encoding, p
+
+
+def check_checkpoint_encoding(
+    path: PathLike, dataset_dir: PathLike, *, what: str, hyper_parameters: Mapping[str, Any] | None = None
+) -> None:
+    """Refuse a dataset whose depth encoding is not the one the checkpoint's model was trained in.
+
+    An rgb model has none: nothing to check. ``hyper_parameters``: the checkpoint's, when already
+    read (else it is read, safely and verified). ``what`` names who asks in the message.
+
+    Raises:
+        DataError: naming the dataset's ``dataset.json``, both ranges (metres) and the command
+            that rebuilds the dataset in the model's encoding
+            (:func:`rgbdman.dataset.check_depth_encoding`); or an unreadable checkpoint.
+    """
+    p = Path(path)
+    hp = read_checkpoint_settings(p)[1] if hyper_parameters is None else hyper_parameters
+    encoding = model_depth_encoding(hp, source=p)
+    if encoding is not None:
+        manifest = DatasetManifest.load(dataset_dir)
+        check_depth_encoding(encoding, manifest, model_source=p, dataset_dir=dataset_dir, what=what)
 
 
 @dataclass

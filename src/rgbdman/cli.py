@@ -34,10 +34,10 @@ def _build_dataset(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"rgbdman build-dataset: error: {e}", file=sys.stderr)
         return 2
+    encoding = _depth_encoding_flags(args)
     path = Path(args.out) / MANIFEST_NAME
     manifest = DatasetManifest.from_dict(
-        build_dataset(args.capture, args.out, split=spec, depth_fill=args.depth_fill, progress=not args.quiet),
-        source=path,
+        build_dataset(args.capture, args.out, split=spec, progress=not args.quiet, **encoding), source=path
     )
     splits = ", ".join(f"{k} {v.images}" for k, v in manifest.splits.items())
     depth, stats, record = manifest.depth, manifest.stats, manifest.split
@@ -50,10 +50,15 @@ def _build_dataset(args: argparse.Namespace) -> int:
     print(f"  images: {splits} ({how}); classes: {len(manifest.classes)}")
     for line in record.warnings:
         print(f"warning: {line}", file=sys.stderr)
+    fixed = depth.range_from not in (None, "min_max")
     print(
-        f"  depth range: {depth.d_min_m:.3f} .. {depth.d_max_m:.3f} m; "
-        f"valid depth pixels: {100 * stats.depth_valid_fraction:.1f} %"
+        f"  depth range: {depth.d_min_m:.3f} .. {depth.d_max_m:.3f} m"
+        + (f" (fixed, from {depth.encoding_from or '--depth-range-m'})" if fixed else "")
+        + f"; valid depth pixels: {100 * stats.depth_valid_fraction:.1f} %"
     )
+    if fixed and depth.measured_range_m is not None:
+        lo, hi = depth.measured_range_m
+        print(f"  measured depth: {lo:.3f} .. {hi:.3f} m; pixels clipped to the range: {stats.depth_clipped_px}")
     print(
         f"  boxes clipped: {stats.boxes_clipped}, "
         f"dropped: {stats.boxes_dropped}; "
@@ -62,7 +67,43 @@ def _build_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
+def _depth_encoding_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """``build_dataset``'s depth keywords from ``--depth-fill``, ``--depth-range-m`` and ``--depth-encoding-from``."""
+    fill = {"depth_fill": args.depth_fill or "none"}
+    if args.depth_range_m is not None:
+        return {**fill, "depth_range_m": args.depth_range_m}
+    if args.depth_encoding_from is None:
+        return fill
+    from rgbdman.checkpoint import depth_encoding_from
+
+    encoding, source = depth_encoding_from(args.depth_encoding_from)
+    method = "none" if encoding.fill is None else str(encoding.fill["method"])
+    if args.depth_fill is not None and args.depth_fill != method:
+        raise ConfigError(
+            f"--depth-fill {args.depth_fill}: {source} fills the depth channel with {method!r}; "
+            "drop --depth-fill (the encoding comes whole, fill included)"
+        )
+    params = None if encoding.fill is None else encoding.fill.get("params")
+    return {
+        "depth_fill": method,
+        "depth_fill_params": params,
+        "depth_range_m": encoding.range_m,
+        "depth_range_from": source,
+    }
+
+
+def _depth_range_flag(text: str) -> tuple[float, float]:
+    """``MIN,MAX`` metres for ``--depth-range-m`` (checked when the build starts: one line naming the flag)."""
+    lo, _, hi = text.partition(",")
+    try:
+        return float(lo), float(hi)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX in metres, e.g. 0.3,3.5, got {text!r}") from None
+
+
 def _synth(args: argparse.Namespace) -> int:
+    import warnings
+
     from rgbdman.twin.synth import format_report, synth_report, synthesize
 
     if args.report:
@@ -75,20 +116,26 @@ def _synth(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    out = synthesize(
-        args.out,
-        scenes=args.scenes,
-        seed=args.seed,
-        renderer=args.renderer,
-        size=args.size,
-        calibration_pairs=args.calibration_pairs,
-        workers=args.workers,
-        progress=not args.quiet,
-        **_synth_cell_options(args),
-    )
+    with warnings.catch_warnings(record=True) as caught:  # each warning as one line, not Python's two
+        warnings.simplefilter("always", UserWarning)
+        try:
+            out = synthesize(
+                args.out,
+                scenes=args.scenes,
+                seed=args.seed,
+                renderer=args.renderer,
+                size=args.size,
+                calibration_pairs=args.calibration_pairs,
+                workers=args.workers,
+                progress=not args.quiet,
+                **_synth_cell_options(args),
+            )
+        finally:
+            for w in caught:
+                print(f"warning: {w.message}", file=sys.stderr)
     pairs = f"checkerboard pairs in {out / 'calibration'}" if args.calibration_pairs else "no checkerboard pairs"
     print(f"capture: {out} ({args.scenes} scenes; {pairs})")
-    if args.rig is not None:
+    if args.rig is not None or args.backgrounds is not None:
         print(
             f"  calibration: {out / 'calibration.json'} (your rig's, as given: the capture is ready for build-dataset)"
         )
@@ -110,6 +157,10 @@ def _synth_cell_options(args: argparse.Namespace) -> dict[str, Any]:
         "textures": args.textures,
         "randomize": args.randomize,
         "distractors": args.distractors,
+        "views_from": args.views_from,
+        "sensor_from": args.sensor_from,
+        "aligned": args.aligned or None,
+        "backgrounds": args.backgrounds,
     }
 
 
@@ -203,6 +254,41 @@ def _add_synth_cell_flags(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="at most N unlabelled primitive distractors a scene (default 4 with --randomize, else 0)",
     )
+    _add_synth_real_flags(p)
+
+
+def _add_synth_real_flags(p: argparse.ArgumentParser) -> None:
+    """synth's flags that take what the twin needs from the user's real frames (docs/twin.md)."""
+    p.add_argument(
+        "--views-from",
+        type=Path,
+        default=None,
+        metavar="CAPTURE",
+        help="measure the camera's views (working distance, view angle, roll) from the support plane in this "
+        "real capture's depth (calibration.json, images/, depth/ or clouds/); recorded in truth/",
+    )
+    p.add_argument(
+        "--sensor-from",
+        type=Path,
+        default=None,
+        metavar="CAPTURE",
+        help="fit the depth sensor model (holes at borders, dark and shiny surfaces; noise against distance) "
+        "to this real capture's depth",
+    )
+    p.add_argument(
+        "--aligned",
+        action="store_true",
+        help="depth in the colour camera's frame (depth/<stem>.png), whatever the --depth-sensor preset says",
+    )
+    p.add_argument(
+        "--backgrounds",
+        type=Path,
+        default=None,
+        metavar="CAPTURE",
+        help="render the parts into real RGB-D frames of your cell (a capture of the real rig, empty or "
+        "cluttered): real image behind, parts resting on the table plane fitted from its depth, occlusion "
+        "and depth merged per pixel; the capture's calibration is the camera (docs/twin.md)",
+    )
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -257,6 +343,11 @@ def _train(args: argparse.Namespace) -> int:
         config = config.replace(init_weights=str(Path(config.init_weights).resolve()))
     if config.init_from:
         config = config.replace(init_from=str(Path(config.init_from).resolve()))
+    if config.also:
+        from rgbdman.config import parse_also
+
+        also_path, share = parse_also(config.also)
+        config = config.replace(also=f"{Path(also_path).resolve()}:{share!r}")
     try:
         metrics = train(
             args.dataset,
@@ -293,8 +384,9 @@ def _train(args: argparse.Namespace) -> int:
 def _print_split_metrics(split: str, m: dict[str, Any]) -> None:
     """The one-line summary of a split's metrics (``*_metrics.json``) that evaluate and evaluate-predictions print."""
     print(
-        f"{split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f} "
-        f"(score >= {m['score_threshold']}), mAP@[.5:.95] {m['map_50_95']:.3f} over {m['images']} images"
+        f"{split}: mAP@0.5 {m['map_50']:.3f}, Mean Precision {m['mean_precision']:.3f}, mean recall "
+        f"{m.get('mean_recall', float('nan')):.3f} (score >= {m['score_threshold']}), mAP@[.5:.95] "
+        f"{m['map_50_95']:.3f} over {m['images']} images"
     )
 
 
@@ -302,7 +394,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from rgbdman.evaluation import evaluate_run, evaluation_outputs
 
     where = {"split": args.split, "dataset_dir": args.dataset, "checkpoint": args.checkpoint, "out": args.out}
-    m = evaluate_run(args.run, **where)
+    m = evaluate_run(args.run, **where)  # refuses a dataset of another depth encoding than the model's
     _print_split_metrics(args.split, m)
     for name, ap in m["ap_50_per_class"].items():
         print(f"  {name:<22} AP@0.5 {ap:.3f}   precision {m['precision_per_class'].get(name, 0.0):.3f}")
@@ -317,6 +409,10 @@ def _experiment(args: argparse.Namespace) -> int:
     from rgbdman.experiments import run_experiment
     from rgbdman.report import write_report
 
+    if args.primary is not None:  # a typo is said before hours of training, not after
+        from rgbdman.stats import PAIRS, resolve_primary
+
+        resolve_primary(args.primary, PAIRS)
     base = PRESETS[args.preset]
     wanted = config_from_args(args, base=base, exclude=("modality", "seed")).to_dict()
     overrides = {k: v for k, v in wanted.items() if v != base.to_dict()[k] and k not in ("modality", "seed")}
@@ -339,14 +435,16 @@ def _experiment(args: argparse.Namespace) -> int:
         print(f"rgbdman experiment: {e}; re-run the same command to try them again", file=sys.stderr)
         return 1
     print(f"results: {Path(args.out) / 'results.jsonl'} ({len(records)} runs)")
-    print(f"report: {write_report(args.out)}")
+    print(f"report: {write_report(args.out, primary=args.primary)}")
     return 0
 
 
 def _report(args: argparse.Namespace) -> int:
     from rgbdman.report import write_report
+    from rgbdman.stats import METHOD
 
-    print(f"report: {write_report(args.exp, latency_images=args.latency_images)}")
+    print(f"report: {write_report(args.exp, latency_images=args.latency_images, primary=args.primary)}")
+    print(f"method: {METHOD}")
     return 0
 
 
@@ -362,7 +460,7 @@ def _compare(args: argparse.Namespace) -> int:
         print(f"rgbdman compare: error: {e}", file=sys.stderr)
         return 2
     pairs = list(zip(specs[::2], specs[1::2], strict=True))
-    result = compare_experiments(pairs, samples=args.samples, split=args.split)
+    result = compare_experiments(pairs, samples=args.samples, split=args.split, primary=args.primary)
     for label, v in result["variants"].items():
         m = v["map_50"]
         print(f"{label}: {v['n']} runs (seeds {v['seeds']}), mAP@0.5 {m['mean']:.3f} +- {m['std']:.3f}")
@@ -535,7 +633,12 @@ def _serve(args: argparse.Namespace) -> int:
     from rgbdman.deploy.service import load_token, serve
 
     token = load_token(args.token_file)  # before the model loads: a bad token file stops at once
-    limits = ServerLimits(args.header_timeout_s, args.keep_alive_timeout_s, args.max_connections)
+    limits = ServerLimits(
+        header_timeout_s=args.header_timeout_s,
+        keep_alive_timeout_s=args.keep_alive_timeout_s,
+        max_connections=args.max_connections,
+        max_connections_per_client=args.max_connections_per_client,
+    )
     predictor = _load_predictor(args)
     serve(
         predictor,
@@ -620,6 +723,27 @@ def _add_training_flags(p: argparse.ArgumentParser) -> None:
     add_config_flags(p, exclude=("modality", "seed"))
 
 
+def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
+    """build-dataset's ``--depth-range-m`` and ``--depth-encoding-from`` (one or the other)."""
+    encoding = p.add_mutually_exclusive_group()
+    encoding.add_argument(
+        "--depth-range-m",
+        type=_depth_range_flag,
+        default=None,
+        metavar="MIN,MAX",
+        help="fix the 8-bit depth encoding's range, metres (0 <= MIN < MAX <= 20), instead of this dataset's own "
+        "min-max: depth outside is clipped to 0 or 255 (0 stays 'no return'; depth_mm/ keeps every value)",
+    )
+    encoding.add_argument(
+        "--depth-encoding-from",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="take the depth encoding (range and fill) of a model (a .ckpt or a run folder) or of another "
+        "dataset (its folder or dataset.json): a twin's, so that twin and real depth read alike",
+    )
+
+
 def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     """The commands synth, calibrate and build-dataset: from the sensors' files to the fused dataset."""
     p = sub.add_parser(
@@ -658,10 +782,11 @@ def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument(
         "--depth-fill",
         choices=["none", "ipbasic", "guided"],
-        default="none",
+        default=None,
         help="fill the holes of the 8-bit depth channel: none (the paper's sparse projection, default), "
         "ipbasic (Ku et al. 2018) or guided (normalised convolution + RGB-guided filter); depth_mm/ stays raw",
     )
+    _add_depth_encoding_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["build-dataset"] = _build_dataset
 
@@ -804,6 +929,11 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
         help="N runs at once on this machine's CPUs, each a process with cores/N torch threads",
     )
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--primary", default=None, metavar="A-B:METRIC",
+        help="the comparison named before the data, tested alone at 5 %%; the others get Holm among themselves "
+        "(METRIC map_50 or mean_precision; default rgbd-rgb:map_50, or the first pair present)",
+    )  # fmt: skip
     handlers["experiment"] = _experiment
 
 
@@ -818,18 +948,29 @@ def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
         metavar="N",
         help="test images the cost table times each variant on (default 3; 0: no timing)",
     )
+    p.add_argument(
+        "--primary", default=None, metavar="A-B:METRIC",
+        help="the comparison named before the data, tested alone at 5 %%; the others get Holm among themselves "
+        "(METRIC map_50 or mean_precision; default rgbd-rgb:map_50, or the first pair present)",
+    )  # fmt: skip
     handlers["report"] = _report
 
     p = sub.add_parser(
         "compare",
         help="paired comparison of variants of different experiments (a lever: pretrained, filled depth, ...)",
         description="A - B for each pair of variants, each [LABEL=]EXP_DIR:MODALITY, paired by seed and test "
-        "image (the experiments' datasets must hold the same test images and labels); Holm over all pairs.",
+        "image (the experiments' datasets must hold the same test images and labels); the primary comparison "
+        "(--primary) alone at 5 %, Holm over the others.",
     )
     p.add_argument("variants", nargs="+", metavar="VARIANT", help="A B [A B ...], e.g. pretrained=exp_pre:rgbd")
     p.add_argument("--split", default="test", choices=["val", "test"])
     p.add_argument("--samples", type=int, default=10_000, help="image resamples of the interval (default 10000)")
     p.add_argument("--out", type=Path, default=None, help="JSON file for the comparisons")
+    p.add_argument(
+        "--primary", default=None, metavar="A-B:METRIC",
+        help="the comparison named before the data, tested alone at 5 %%; the others get Holm among themselves "
+        "(METRIC map_50 or mean_precision; default the first pair given, map_50)",
+    )  # fmt: skip
     handlers["compare"] = _compare
 
     p = sub.add_parser("demo", help="the whole pipeline on the digital twin: synth, calibrate, build, train, report")
@@ -923,11 +1064,29 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     )
     p.add_argument("--max-map-drop", type=float, help="with --int8: the largest fp32 - int8 test mAP@0.5 (0.01)")
     handlers["export"] = _export
+    _add_serve_command(sub, handlers)
 
-    p = sub.add_parser("serve", help="HTTP service: POST /detect (image + cloud or depth), GET /health")
+    p = sub.add_parser("capture", help="grab image/cloud pairs from the sensors into a capture folder")
+    _add_capture_args(p)
+    handlers["capture"] = _capture
+
+
+def _add_serve_command(sub: Any, handlers: dict[str, Handler]) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="HTTP service: POST /detect (image + cloud or depth), GET /health",
+        description="HTTP service: POST /detect (image + cloud or depth), GET /health. It listens on 127.0.0.1 "
+        "(this machine only) unless --host says otherwise: --host 0.0.0.0 (every interface) or the cell's LAN "
+        "address lets other machines in; then give --token-file. See docs/deployment.md.",
+    )
     _add_model_flags(p)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 or a LAN address to let other "
+        "machines in, with --token-file)",
+    )
+    p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000)")
     p.add_argument("--max-request-mb", type=float, default=64.0, help="larger requests get 413 (default 64)")
     p.add_argument(
         "--token-file",
@@ -936,11 +1095,25 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     )
     p.add_argument("--header-timeout-s", type=float, default=10.0, help="a request head must arrive within (10)")
     p.add_argument("--keep-alive-timeout-s", type=float, default=5.0, help="idle kept-alive connections close (5)")
-    p.add_argument("--max-connections", type=int, default=64, help="connections served at once; beyond, 503 (64)")
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        default=64,
+        help="connections open and requests served at once; a new connection closes the oldest one waiting for a "
+        "request head, a request beyond gets 503 (64)",
+    )
+    p.add_argument(
+        "--max-connections-per-client",
+        type=int,
+        metavar="N",
+        help="the same limits for one remote address (default: a quarter of --max-connections; behind a proxy on "
+        "this machine every client is 127.0.0.1: set it to --max-connections)",
+    )
     p.add_argument("--decode-budget-s", type=float, default=10.0, help="decoding + projection per request; 503 (10)")
     handlers["serve"] = _serve
 
-    p = sub.add_parser("capture", help="grab image/cloud pairs from the sensors into a capture folder")
+
+def _add_capture_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", type=Path)
     p.add_argument("--camera", choices=["basler", "file"], required=True)
     p.add_argument("--depth", choices=["realsense", "file"], required=True)
@@ -951,7 +1124,6 @@ def _add_deploy_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--trigger", choices=["count", "key"], default="count", help="count: every --interval s")
     p.add_argument("--count", type=int, help="pairs to grab (default: until stopped)")
     p.add_argument("--interval", type=float, default=1.0, help="seconds between pairs with --trigger count")
-    handlers["capture"] = _capture
 
 
 def _add_view_command(sub: Any, handlers: dict[str, Handler]) -> None:

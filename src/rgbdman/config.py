@@ -98,6 +98,13 @@ class TrainConfig:
         "tensor whose name and shape match is copied, classes are matched by name (a new box predictor when "
         "the class lists differ)",
     )
+    also: str | None = _f(
+        None,
+        "train on a second dataset too, DATASET[:WEIGHT] (e.g. the twin's while fine-tuning on real frames, "
+        "so that its classes are not forgotten): WEIGHT (default 0.5, 0 < WEIGHT < 1) of every batch's images "
+        "come from it, the rest from the main dataset, whose train split makes the epoch; classes are matched "
+        "by name (the union); validation and test use the main dataset only (docs/training.md)",
+    )
     pretrained: bool = _f(
         False,
         "start the backbone from ImageNet weights shipped in a wheel, nothing downloaded "
@@ -135,6 +142,8 @@ class TrainConfig:
             raise ConfigError(
                 f"fusion mid needs modality rgbd and a ResNet backbone, got {self.modality} and {self.backbone}"
             )
+        if self.also is not None:
+            parse_also(self.also)
         if self.max_time_s is not None and not self.max_time_s > 0:
             raise ConfigError(f"max_time_s must be > 0 (or unset), got {self.max_time_s}")
         if not self.lr > 0 or not 0 <= self.score_threshold <= 1 or self.anchor_sizes == ():
@@ -151,6 +160,39 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON/YAML-ready values (tuples as lists)."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+#: the share of each batch drawn from ``also``'s dataset when its WEIGHT is not given
+ALSO_DEFAULT_WEIGHT = 0.5
+
+
+def parse_also(text: str) -> tuple[str, float]:
+    """``DATASET[:WEIGHT]`` (``TrainConfig.also``) as the dataset's path and the share of each batch it gives.
+
+    The text after the last ``:`` is the weight when it is a number (a path may hold colons).
+
+    Raises:
+        ConfigError: an empty path, or a weight not strictly between 0 and 1.
+
+    Example:
+        >>> parse_also("twin_ds:0.25"), parse_also("twin_ds")
+        (('twin_ds', 0.25), ('twin_ds', 0.5))
+    """
+    path, sep, tail = str(text).rpartition(":")
+    try:
+        weight = float(tail) if sep else ALSO_DEFAULT_WEIGHT
+    except ValueError:
+        path, weight = str(text), ALSO_DEFAULT_WEIGHT
+    if not sep:
+        path = str(text)
+    if not path:
+        raise ConfigError(f"also: expected DATASET[:WEIGHT], got {_short(text)}")
+    if not 0.0 < weight < 1.0:
+        raise ConfigError(
+            f"also {_short(text)}: WEIGHT is the share of each batch from {path}, strictly between 0 and 1 "
+            f"(e.g. {path}:0.5), got {weight:g}"
+        )
+    return path, weight
 
 
 _AT_LEAST_ONE = (

@@ -6,6 +6,8 @@ the calibration) or from its aligned depth PNG, then the paper's encoding::
     D_norm = (D - D_min) / (D_max - D_min)        D_min, D_max over the valid
     D8     = round(255 * D_norm), 0 where no return    pixels of the whole dataset
 
+(or a range the user fixes, ``depth_range_m``, e.g. a twin's or a model's, so that one distance
+reads as one number in both; depth outside it is clipped to 0 or 255),
 stacked with RGB as a 4-channel RGBA PNG. Written to ``OUT``::
 
     OUT/dataset.json                 manifest (written last: its presence means "complete")
@@ -43,7 +45,7 @@ from tqdm import tqdm
 
 from rgbdman import __version__
 from rgbdman.capture import Capture, Frame, load_capture, read_cloud
-from rgbdman.depth_encoding import DEPTH_MM_SCALE_M, DepthEncoding, metres_to_depth_mm
+from rgbdman.depth_encoding import DEPTH_MM_SCALE_M, DepthEncoding, check_depth_range_m, metres_to_depth_mm
 from rgbdman.depth_fill import fill_params
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import (
@@ -89,7 +91,9 @@ class BuildStats:
     """What a build dropped, clipped or found (``dataset.json``'s ``stats``).
 
     ``depth_valid_fraction``: pixels with measured depth; ``depth_channel_fraction``: pixels with
-    depth in the ``D`` channel after the fill (None in datasets built before the fill existed).
+    depth in the ``D`` channel after the fill (None in datasets built before the fill existed);
+    ``depth_clipped_px``: pixels with depth outside the encoding's range (a fixed one), clipped to
+    0 or 255 (None in datasets built before the range could be fixed).
     """
 
     points_read: int
@@ -97,6 +101,7 @@ class BuildStats:
     depth_valid_fraction: float
     depth_channel_fraction: float | None = field(default=None, metadata=_ADDED_IN_V1)
     depth_out_of_range_px: int
+    depth_clipped_px: int | None = field(default=None, metadata=_ADDED_IN_V1)
     boxes_clipped: int
     boxes_dropped: int
     extra: dict[str, Any] = field(default_factory=dict)
@@ -109,6 +114,7 @@ class BuildStats:
             depth_valid_fraction=r.number("depth_valid_fraction"),
             depth_channel_fraction=r.number("depth_channel_fraction", optional=True),
             depth_out_of_range_px=r.integer("depth_out_of_range_px"),
+            depth_clipped_px=r.integer("depth_clipped_px", optional=True),
             boxes_clipped=r.integer("boxes_clipped"),
             boxes_dropped=r.integer("boxes_dropped"),
             extra=r.extra(),
@@ -134,7 +140,12 @@ class DepthInfo:
 
     ``d_min_m``, ``d_max_m``: metres; ``depth_mm_scale_m``: metres per unit of ``depth_mm/``
     (0.001); ``fill``: ``{"method", "params"}`` of the hole fill of the ``D`` channel (None in
-    datasets built before the fill existed).
+    datasets built before the fill existed). ``range_from``: where ``d_min_m``, ``d_max_m`` came
+    from, :data:`RANGE_FROM_DATA` (this dataset's smallest and largest valid depth),
+    :data:`RANGE_FROM_USER` (``--depth-range-m``) or :data:`RANGE_FROM_FILE` (``--depth-encoding-from``:
+    the checkpoint or ``dataset.json`` named in ``encoding_from``); ``measured_range_m``: this
+    dataset's own smallest and largest valid depth, metres. These three are None in datasets built
+    before the range could be fixed (whose range is the measured one).
     """
 
     encoding: str
@@ -142,6 +153,9 @@ class DepthInfo:
     d_max_m: float
     depth_mm_scale_m: float
     fill: dict[str, Any] | None = field(default=None, metadata=_ADDED_IN_V1)
+    range_from: str | None = field(default=None, metadata=_ADDED_IN_V1)
+    encoding_from: str | None = field(default=None, metadata=_ADDED_IN_V1)
+    measured_range_m: tuple[float, ...] | None = field(default=None, metadata=_ADDED_IN_V1)
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -152,8 +166,19 @@ class DepthInfo:
             d_max_m=r.number("d_max_m"),
             depth_mm_scale_m=r.number("depth_mm_scale_m"),
             fill=r.mapping("fill", optional=True),
+            range_from=r.string("range_from", optional=True),
+            encoding_from=r.string("encoding_from", optional=True),
+            measured_range_m=r.items("measured_range_m", _is_num, "a list of two numbers", optional=True),
             extra=r.extra(),
         )
+
+
+#: ``dataset.json``'s ``depth.range_from``: the range is the dataset's own valid depth (min-max, the default)
+RANGE_FROM_DATA = "min_max"
+#: ... fixed by the user (``build-dataset --depth-range-m MIN,MAX``)
+RANGE_FROM_USER = "depth_range_m"
+#: ... taken from a checkpoint or another dataset (``--depth-encoding-from``, the file in ``depth.encoding_from``)
+RANGE_FROM_FILE = "encoding_from"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -314,6 +339,11 @@ class DatasetManifest:
         atomic_write_json(path, self.to_dict())
         return path
 
+    @property
+    def depth_encoding(self) -> DepthEncoding:
+        """How this dataset's ``D`` channel was made from ``depth_mm/``: its range and fill, one object."""
+        return DepthEncoding.from_range_m(self.depth.d_min_m, self.depth.d_max_m, self.depth.fill)
+
     def normalization(self, modality: str) -> tuple[list[float], list[float]]:
         """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1), over the train split."""
         check_modality(modality)
@@ -437,6 +467,32 @@ def normalization(manifest: DatasetManifest | Mapping[str, Any], modality: str) 
     return manifest.normalization(modality)
 
 
+def check_depth_encoding(
+    model: DepthEncoding, manifest: DatasetManifest, *, model_source: PathLike, dataset_dir: PathLike, what: str
+) -> None:
+    """Refuse a dataset whose depth encoding is not ``model``'s (the depth of a model or of another dataset).
+
+    A model sees a distance as the number its training images had: on a dataset of another range
+    (or fill) the same distance reads as another number, silently. ``what`` says who asks (e.g.
+    ``"train --init-from"``); ``model_source`` (a checkpoint or a ``dataset.json``) is what the
+    dataset is to be rebuilt from. RGB-only models have no depth encoding: do not call this for them.
+
+    Raises:
+        DataError: naming the dataset's ``dataset.json``, both encodings in metres and the
+            ``build-dataset --depth-encoding-from`` command that makes them one.
+    """
+    own = manifest.depth_encoding
+    if own == model:
+        return
+    raise DataError(
+        Path(dataset_dir) / MANIFEST_NAME,
+        f"{what}: its depth encoding ({own.describe()}) is not that of {model_source} ({model.describe()}); "
+        "the same distance would read as another number: rebuild this dataset in that encoding with "
+        f"`rgbdman build-dataset {manifest.capture} NEW_DATASET --depth-encoding-from {model_source}` "
+        "(and the same split flags), then use NEW_DATASET",
+    )
+
+
 def load_manifest(out_dir: PathLike) -> dict[str, Any]:
     """Read and check ``OUT/dataset.json``; its JSON as a dict (``DatasetManifest.load(out_dir).to_dict()``).
 
@@ -454,6 +510,8 @@ def build_dataset(
     split: SplitSpec | None = None,
     depth_fill: str = "none",
     depth_fill_params: dict[str, Any] | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+    depth_range_from: PathLike | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Build the fused dataset of a capture into ``out_dir``; return its manifest.
@@ -470,17 +528,26 @@ def build_dataset(
             (:mod:`rgbdman.depth_fill`): fills the holes of the 8-bit depth channel; ``depth_mm/``
             keeps the measured depth as it is.
         depth_fill_params: the fill's settings (its defaults when None).
+        depth_range_m: ``(d_min_m, d_max_m)``, metres: the encoding's range, fixed (checked by
+            :func:`~rgbdman.depth_encoding.check_depth_range_m`); depth outside it is clipped to 0
+            or 255 (0 stays "no return"; ``depth_mm/`` keeps every value). None: this dataset's
+            own smallest and largest valid depth (the paper's min-max).
+        depth_range_from: the checkpoint or ``dataset.json`` ``depth_range_m`` was taken from
+            (recorded as ``depth.encoding_from``); None: the user's own range.
         progress: show progress bars on stderr.
 
     Raises:
         DataError: bad input (naming the file) or an ``out_dir`` that holds another build.
+        ConfigError: a ``depth_range_m`` that is not finite, ``0 <= min < max <= 20`` m.
     """
+    fixed_mm, range_from = _fixed_range(depth_range_m, depth_range_from)
     capture = load_capture(capture_dir)
     out = Path(out_dir)
     spec = split if split is not None else SplitSpec(sizes=tuple(split_fractions), seed=seed)  # type: ignore[arg-type]
     splits, split_record = _plan_split(capture, spec)
     fill = {"method": depth_fill, "params": fill_params(depth_fill, depth_fill_params)}
-    settings = _settings_fingerprint(capture, spec, split_record, fill)
+    fixed = None if fixed_mm is None else {"range_mm": list(fixed_mm), "from": range_from}
+    settings = _settings_fingerprint(capture, spec, split_record, fill, fixed)
     digests = {
         f.stem: _frame_digests(f) for f in tqdm(capture.frames, desc="checksums", unit="img", disable=not progress)
     }
@@ -495,7 +562,8 @@ def build_dataset(
         _depth_pass(capture, frame, stage, build, digests[frame.stem]["depth"])
         for frame in tqdm(capture.frames, desc="depth maps", unit="img", disable=not progress)
     ]
-    d_min_mm, d_max_mm = _depth_range_mm(capture, frame_stats)
+    measured_mm = _depth_range_mm(capture, frame_stats)
+    d_min_mm, d_max_mm = measured_mm if fixed_mm is None else fixed_mm
     channel_sums = {
         frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem], fill)
         for frame in tqdm(capture.frames, desc="RGB-D images", unit="img", disable=not progress)
@@ -514,13 +582,7 @@ def build_dataset(
         modality_channels={k: tuple(v) for k, v in MODALITY_CHANNELS.items()},
         rgbd_dir="rgbd",
         depth_mm_dir="depth_mm",
-        depth=DepthInfo(
-            encoding="D8 = round(255 * (D - d_min) / (d_max - d_min)); 0 where no return",
-            d_min_m=d_min_mm * DEPTH_MM_SCALE_M,
-            d_max_m=d_max_mm * DEPTH_MM_SCALE_M,
-            depth_mm_scale_m=DEPTH_MM_SCALE_M,
-            fill=fill,
-        ),
+        depth=_depth_info((d_min_mm, d_max_mm), measured_mm, fill, fixed=fixed_mm is not None, range_from=range_from),
         mean=tuple(mean),
         std=tuple(std),
         normalization_split="train",
@@ -539,6 +601,42 @@ def build_dataset(
     )
     _finish(out, stage, manifest)
     return manifest.to_dict()
+
+
+def _fixed_range(
+    depth_range_m: tuple[float, float] | None, depth_range_from: PathLike | None
+) -> tuple[tuple[float, float] | None, str | None]:
+    """A fixed encoding range, checked, in whole millimetres (None: min-max), and its source file's absolute path."""
+    range_from = str(Path(depth_range_from).resolve()) if depth_range_from is not None else None
+    if depth_range_m is None:
+        return None, range_from
+    lo_m, hi_m = check_depth_range_m(*depth_range_m)
+    return (float(round(lo_m * 1000.0)), float(round(hi_m * 1000.0))), range_from
+
+
+def _depth_info(
+    range_mm: tuple[float, float],
+    measured_mm: tuple[float, float],
+    fill: dict[str, Any],
+    *,
+    fixed: bool,
+    range_from: str | None,
+) -> DepthInfo:
+    """The manifest's ``depth``: the encoding's range (metres, whole millimetres), where it came from, the fill."""
+
+    def metres(mm: float) -> float:
+        return round(mm * DEPTH_MM_SCALE_M, 3)
+
+    return DepthInfo(
+        encoding="D8 = round(255 * (D - d_min) / (d_max - d_min)); 0 where no return",
+        d_min_m=metres(range_mm[0]),
+        d_max_m=metres(range_mm[1]),
+        depth_mm_scale_m=DEPTH_MM_SCALE_M,
+        fill=fill,
+        range_from=RANGE_FROM_DATA if not fixed else RANGE_FROM_FILE if range_from else RANGE_FROM_USER,
+        encoding_from=range_from if fixed else None,
+        measured_range_m=(metres(measured_mm[0]), metres(measured_mm[1])),
+    )
 
 
 def _plan_split(capture: Capture, spec: SplitSpec) -> tuple[dict[str, list[str]], dict[str, Any]]:
@@ -578,6 +676,7 @@ def _build_stats(
         depth_channel_fraction=float(sum(channel_sums[f.stem]["d8_px"] for f in capture.frames))
         / (n_px * len(capture.frames)),
         depth_out_of_range_px=int(sum(s["out_of_range_px"] for s in frame_stats)),
+        depth_clipped_px=int(sum(channel_sums[f.stem].get("clipped_px", 0) for f in capture.frames)),
         boxes_clipped=box_report["clipped"],
         boxes_dropped=box_report["dropped"],
     )
@@ -611,12 +710,24 @@ def _split_checks(capture: Capture, splits: dict[str, list[str]]) -> dict[str, A
     }
 
 
-def _settings_fingerprint(capture: Capture, spec: SplitSpec, split_record: dict[str, Any], fill: dict[str, Any]) -> str:
-    """What a build is of, apart from the pixel and point files: calibration, labels, split, folder."""
+def _settings_fingerprint(
+    capture: Capture,
+    spec: SplitSpec,
+    split_record: dict[str, Any],
+    fill: dict[str, Any],
+    fixed_range: dict[str, Any] | None = None,
+) -> str:
+    """What a build is of, apart from the pixel and point files: calibration, labels, split, folder, encoding.
+
+    ``fixed_range`` (a fixed depth range and its source) enters only when given, so datasets built with
+    their own min-max range keep the fingerprints they had before the range could be fixed.
+    """
     h = hashlib.sha256()
     h.update(json.dumps(capture.calibration.to_json(), sort_keys=True).encode())
     h.update(json.dumps(capture.coco, sort_keys=True).encode())
     split_json = {**spec.to_json(), "file": split_record.get("sha256"), "v": FORMAT_VERSION, "fill": fill}
+    if fixed_range is not None:
+        split_json["depth_range"] = fixed_range
     h.update(json.dumps(split_json, sort_keys=True).encode())
     h.update(str(capture.root.resolve()).encode())
     return h.hexdigest()[:16]
@@ -754,6 +865,7 @@ def _rgbd_pass(
     encoding = DepthEncoding(round(d_min_mm), round(d_max_mm), fill)
     depth_mm = encoding.fill_mm(depth_mm, rgb=rgb)
     d8 = encoding.encode_filled_mm(depth_mm)
+    clipped = (depth_mm > 0) & ((depth_mm < encoding.d_min_mm) | (depth_mm > encoding.d_max_mm))
     rgbd = np.dstack([rgb, d8])
     write_png(rgbd_path, rgbd, compression=1)
     x = rgbd.reshape(-1, 4).astype(np.float64) / 255.0
@@ -762,6 +874,7 @@ def _rgbd_pass(
         "sum": x.sum(axis=0).tolist(),
         "sumsq": (x * x).sum(axis=0).tolist(),
         "d8_px": int(np.count_nonzero(depth_mm)),
+        "clipped_px": int(np.count_nonzero(clipped)),
         "made_from": made_from,
     }
     atomic_write_json(sums_path, sums)

@@ -53,8 +53,8 @@ class DemoConfig:
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
 TWIN_EFFECT = (
-    "+0.042 mAP@0.5 (95 % CI +0.002 to +0.082, Holm p 0.17: cannot tell; 10 seeds of 226 training images, "
-    "200 test images)"
+    "+0.042 mAP@0.5 (95 % CI +0.002 to +0.082, p 0.042 as that experiment's primary comparison: depth helps, "
+    "by between +0.002 and +0.082; 10 seeds of 226 training images, 200 test images)"
 )
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
@@ -132,6 +132,7 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     stage(5, f"report: {exp / 'report.md'}")
     recipe = dataclasses.replace(config, modalities=DemoConfig.modalities, parallel=DemoConfig.parallel)
     default = recipe == DemoConfig()  # the note's recipe (which variants, and how many at once, aside)
+    # the report's primary comparison is the paper's question, RGB-D - RGB mAP@0.5 (rgbdman.stats.DEFAULT_PRIMARY)
     path = write_report(exp, notes=[DEMO_NOTE.format(effect=TWIN_EFFECT)] if default else ())
     print(f"done in {time.perf_counter() - t0:.0f} s; report: {path}", flush=True)
     return path

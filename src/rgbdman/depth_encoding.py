@@ -4,7 +4,11 @@ A frame's depth (metres, camera-aligned, 0 = no return) becomes the model's 8-bi
 in three steps, always the same: metres to uint16 millimetres (``depth_mm/``'s unit), the
 dataset's hole fill (:mod:`rgbdman.depth_fill`; none by default), and the paper's min-max
 encoding over the whole dataset's depth range, ``round(255 (D - D_min) / (D_max - D_min))``, 0
-where there is no depth. ``build-dataset`` stores the encoding in ``dataset.json``
+where there is no depth. The range is the dataset's own (its smallest and largest valid depth) unless
+the user fixes it (``build-dataset --depth-range-m MIN,MAX``, :func:`check_depth_range_m`) or takes it
+from a model or another dataset (``--depth-encoding-from``): depth outside a fixed range is clipped
+to 0 or 255, so one distance reads as one number in a twin and a real dataset (docs/data-format.md).
+``build-dataset`` stores the encoding in ``dataset.json``
 (``depth.d_min_m``, ``depth.d_max_m``, ``depth.fill``) and every checkpoint and export carries
 it (:class:`rgbdman.metadata.PredictorMetadata`); inference encodes with the same object, so
 a frame gives the bytes its training images had (tested).
@@ -18,6 +22,7 @@ Example:
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,11 +31,42 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.depth_fill import fill_depth
-from rgbdman.errors import InputError
+from rgbdman.errors import ConfigError, InputError
 
 #: metres per unit of ``depth_mm/`` and of the encoding's millimetres
 DEPTH_MM_SCALE_M = 0.001
 _UINT16_MAX = 65535
+#: the farthest end of a depth range a user may fix (metres): beyond any RGB-D sensor rgbdman reads
+MAX_DEPTH_RANGE_M = 20.0
+
+
+def check_depth_range_m(d_min_m: float, d_max_m: float) -> tuple[float, float]:
+    """A user's fixed depth range ``(d_min_m, d_max_m)``, metres, checked: finite, ``0 <= min < max <= 20``.
+
+    Raises:
+        ConfigError: naming ``--depth-range-m`` and what to change.
+
+    Example:
+        >>> check_depth_range_m(0.3, 3.5)
+        (0.3, 3.5)
+        >>> check_depth_range_m(2.0, 1.0)
+        Traceback (most recent call last):
+        ...
+        rgbdman.errors.ConfigError: --depth-range-m 2,1: MIN must be below MAX (metres, e.g. 0.3,3.5)
+    """
+    lo, hi = float(d_min_m), float(d_max_m)
+    given = f"--depth-range-m {lo:g},{hi:g}"
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ConfigError(f"{given}: MIN and MAX must be finite numbers of metres, e.g. 0.3,3.5")
+    if lo < 0:
+        raise ConfigError(f"{given}: MIN must be >= 0 m (0 is the sensor's 'no return')")
+    if lo >= hi:
+        raise ConfigError(f"{given}: MIN must be below MAX (metres, e.g. 0.3,3.5)")
+    if hi > MAX_DEPTH_RANGE_M:
+        raise ConfigError(f"{given}: MAX must be at most {MAX_DEPTH_RANGE_M:g} m (the range is in metres, not mm)")
+    if round(hi * 1000.0) - round(lo * 1000.0) < 1:
+        raise ConfigError(f"{given}: the range must span at least 1 mm")
+    return lo, hi
 
 
 def encode_depth(depth_mm: NDArray[np.uint16], *, d_min_mm: float, d_max_mm: float) -> NDArray[np.uint8]:
@@ -90,6 +126,21 @@ class DepthEncoding:
     def from_range_m(cls, d_min_m: float, d_max_m: float, fill: Mapping[str, Any] | None = None) -> DepthEncoding:
         """The encoding of ``dataset.json``'s ``d_min_m``, ``d_max_m`` (metres) and ``fill``."""
         return cls(round(float(d_min_m) * 1000.0), round(float(d_max_m) * 1000.0), fill)
+
+    @property
+    def range_m(self) -> tuple[float, float]:
+        """``(d_min_m, d_max_m)``, metres (``dataset.json``'s ``depth.d_min_m``, ``depth.d_max_m``)."""
+        return round(self.d_min_mm * DEPTH_MM_SCALE_M, 3), round(self.d_max_mm * DEPTH_MM_SCALE_M, 3)
+
+    def describe(self) -> str:
+        """The encoding in words, for messages: ``"0.683-2.044 m"`` (and ``", fill ipbasic"`` with a fill).
+
+        Example:
+            >>> DepthEncoding.from_range_m(0.683, 2.044, {"method": "ipbasic", "params": {}}).describe()
+            '0.683-2.044 m, fill ipbasic'
+        """
+        lo, hi = self.range_m
+        return f"{lo:.3f}-{hi:.3f} m" + (f", fill {self.fill['method']}" if self.fill is not None else "")
 
     @property
     def guided(self) -> bool:

@@ -5,14 +5,19 @@
   classes that have ground truth; computed by torchmetrics'
   ``MeanAveragePrecision`` (faster-coco-eval back end, cross-checked against
   pycocotools in the tests).
-* **Mean Precision** (the paper's second number): for each class, the
+* **Mean Precision** (the paper's second number): for each class with ground truth, the
   precision ``TP / (TP + FP)`` of the detections with score >= ``score_threshold``
   (0.5 by default), a detection being a true positive when it matches a
   not-yet-matched ground-truth box of its class with IoU >= 0.5 (COCO's greedy
   matching, highest score first, :mod:`rgbdman.matching`); averaged over the
-  classes that have at least one such detection. A class without one has no
-  precision (0 / 0): it is left out of the mean, as COCO leaves out its -1, and
-  the bootstrap of ``rgbdman.stats`` does the same in every resample.
+  classes that have ground truth. A class with ground truth and no detection >= the
+  threshold counts as precision 0 (a model cannot win by staying silent on it); a
+  class without ground truth is left out (COCO's -1). The rule is
+  :func:`rgbdman.matching.class_means`, and the bootstrap of ``rgbdman.stats`` uses it in
+  every resample.
+* **Mean recall**, beside it: per class with ground truth, the share of its boxes found by
+  a detection >= ``score_threshold`` at the same IoU, averaged over the same classes: what
+  a high Mean Precision cost.
 
 Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
 "scores": [N], "labels": [N]}`` and targets ``{"boxes": [M, 4], "labels": [M]}``.
@@ -21,6 +26,7 @@ Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,42 +35,55 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from rgbdman.checkpoint import load_detector
+from rgbdman.checkpoint import check_checkpoint_encoding, load_detector
 from rgbdman.dataset import DatasetManifest
 from rgbdman.errors import DataError
 from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.loader import FusedDetectionDataset, class_names, collate, label_map
-from rgbdman.matching import greedy_match, iou_xyxy
+from rgbdman.matching import class_means, greedy_match, iou_xyxy
 from rgbdman.results import read_metrics_csv
 
 Detections = dict[str, torch.Tensor]
 
 
-def mean_precision(
+@dataclass(frozen=True)
+class PrecisionRecall:
+    """Mean Precision and mean recall of a split, with their per-class values (label -> value).
+
+    The per-class dicts hold every class with ground truth (:func:`rgbdman.matching.class_means`).
+    """
+
+    mean_precision: float
+    mean_recall: float
+    precision_per_class: dict[int, float]
+    recall_per_class: dict[int, float]
+
+
+def precision_recall(
     preds: Sequence[Detections],
     targets: Sequence[Detections],
     *,
     score_threshold: float = 0.5,
     iou_threshold: float = 0.5,
-) -> tuple[float, dict[int, float]]:
-    """Mean over classes of precision at ``iou_threshold`` for detections scoring >= ``score_threshold``.
+) -> PrecisionRecall:
+    """Mean Precision and mean recall at ``iou_threshold`` of the detections scoring >= ``score_threshold``.
 
     Matching is COCO's (:func:`rgbdman.matching.greedy_match`): per image and class, detections
     in descending score order (stable), each taking the unmatched ground-truth box of highest IoU
-    (the later one on a tie). A class without any detection >= the threshold has no precision and
-    is left out of the mean (as COCO leaves out its -1); with no such class at all the mean is 0.
+    (the later one on a tie). The class means are :func:`rgbdman.matching.class_means`: every class
+    with ground truth counts, a class without a detection >= the threshold with precision 0.
 
-    Returns the mean and the per-class precision (label -> value) of the classes that have one.
-
-    Example:
-        >>> gt = [{"boxes": torch.tensor([[0.0, 0, 10, 10]]), "labels": torch.tensor([1])}]
+    Example (one box found, one false positive; a second class with a box and no detection):
+        >>> gt = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [40.0, 40, 50, 50]]), "labels": torch.tensor([1, 2])}]
         >>> det = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [20.0, 20, 30, 30]]),
         ...         "scores": torch.tensor([0.9, 0.8]), "labels": torch.tensor([1, 1])}]
-        >>> mean_precision(det, gt)
-        (0.5, {1: 0.5})
+        >>> r = precision_recall(det, gt)
+        >>> r.mean_precision, r.mean_recall, r.precision_per_class
+        (0.25, 0.5, {1: 0.5, 2: 0.0})
     """
     tp: dict[int, int] = {}
     n: dict[int, int] = {}
+    n_gt: dict[int, int] = {}
     for p, t in zip(preds, targets, strict=True):
         scores = p["scores"].detach().cpu().numpy().astype(np.float64)
         keep = scores >= score_threshold
@@ -73,14 +92,23 @@ def mean_precision(
         scores = scores[keep]
         gt_boxes = t["boxes"].detach().cpu().numpy().astype(np.float64).reshape(-1, 4)
         gt_labels = t["labels"].detach().cpu().numpy()
+        for c in gt_labels.tolist():
+            n_gt[int(c)] = n_gt.get(int(c), 0) + 1
         for c in sorted({int(v) for v in labels}):
             sel = labels == c
             order = np.argsort(-scores[sel], kind="mergesort")
             hits = greedy_match(iou_xyxy(boxes[sel][order], gt_boxes[gt_labels == c]), iou_threshold=iou_threshold)
             tp[c] = tp.get(c, 0) + int(hits.sum())
             n[c] = n.get(c, 0) + len(hits)
-    per_class = {c: tp[c] / n[c] for c in sorted(n)}
-    return (sum(per_class.values()) / len(per_class) if per_class else 0.0), per_class
+    classes = sorted(n_gt)
+    counts = [[d.get(c, 0) for c in classes] for d in (n, tp, n_gt)]
+    mp, mr = class_means(*counts) if classes else (np.zeros(1), np.zeros(1))
+    return PrecisionRecall(
+        mean_precision=float(mp[0]),
+        mean_recall=float(mr[0]),
+        precision_per_class={c: tp.get(c, 0) / n[c] if n.get(c) else 0.0 for c in classes},
+        recall_per_class={c: tp.get(c, 0) / n_gt[c] for c in classes},
+    )
 
 
 def detection_metrics(
@@ -92,10 +120,10 @@ def detection_metrics(
 ) -> dict[str, Any]:
     """All metrics of a split, as written to ``*_metrics.json``.
 
-    Keys: ``map_50``, ``map_50_95``, ``mean_precision``, ``ap_50_per_class`` and
-    ``precision_per_class`` (by class name; classes without ground truth are absent
-    from the AP table, classes without a detection >= the threshold from the precision
-    table), ``score_threshold``, ``images``.
+    Keys: ``map_50``, ``map_50_95``, ``mean_precision``, ``mean_recall`` (both at
+    ``score_threshold`` and IoU 0.5, :func:`precision_recall`), ``ap_50_per_class``,
+    ``precision_per_class`` and ``recall_per_class`` (by class name; classes without ground
+    truth are absent from all three), ``score_threshold``, ``images``.
     """
     from torchmetrics.detection import MeanAveragePrecision
 
@@ -111,16 +139,18 @@ def detection_metrics(
     coco = MeanAveragePrecision(backend="faster_coco_eval", sync_on_compute=False)
     coco.update(p, t)
     rcoco = coco.compute()
-    mp, per_class_p = mean_precision(p, t, score_threshold=score_threshold)
+    pr = precision_recall(p, t, score_threshold=score_threshold)
     classes = r50["classes"].reshape(-1).tolist()
     ap = r50["map_per_class"].reshape(-1).tolist()
     name = {i + 1: n for i, n in enumerate(class_names)}
     return {
         "map_50": _clean(float(r50["map"])),
         "map_50_95": _clean(float(rcoco["map"])),
-        "mean_precision": mp,
+        "mean_precision": pr.mean_precision,
+        "mean_recall": pr.mean_recall,
         "ap_50_per_class": {name.get(int(c), str(c)): _clean(a) for c, a in zip(classes, ap, strict=True) if a >= 0},
-        "precision_per_class": {name.get(c, str(c)): v for c, v in per_class_p.items()},
+        "precision_per_class": {name.get(c, str(c)): v for c, v in pr.precision_per_class.items()},
+        "recall_per_class": {name.get(c, str(c)): v for c, v in pr.recall_per_class.items()},
         "score_threshold": score_threshold,
         "images": len(p),
     }
@@ -134,11 +164,26 @@ def _clean(v: float) -> float:
 # ---------------------------------------------------------------- scoring a run
 
 
-def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any], source: PathLike) -> None:
-    """The checkpoint's classes must be the dataset's."""
+def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any], source: PathLike) -> list[str] | None:
+    """The model's classes against the dataset's, matched by name: None when they are the same list; the
+    model's (label order) when every dataset class is among them in another order or beside classes the
+    dataset lacks (a twin's model on real frames, ``train --also``); the dataset's labels are then the
+    model's (``FusedDetectionDataset(..., classes=)``).
+
+    Raises:
+        DataError: naming ``source``: a dataset class the model does not have.
+    """
     names = class_names(manifest)
-    if module.classes != names:
-        raise DataError(source, f"the checkpoint's classes {module.classes} differ from the dataset's {names}")
+    if module.classes == names:
+        return None
+    missing = [n for n in names if n not in module.classes]
+    if missing:
+        raise DataError(
+            source,
+            f"the dataset's classes {missing} are not among the checkpoint's {module.classes} (classes are matched"
+            " by name; train a model with them, e.g. train --also a dataset that has them)",
+        )
+    return list(module.classes)
 
 
 @torch.no_grad()
@@ -165,18 +210,29 @@ def xyxy_to_coco(box: Sequence[float]) -> list[float]:
 
 
 def coco_results(
-    preds: Sequence[Any], targets: Sequence[Any], manifest: DatasetManifest | Mapping[str, Any]
+    preds: Sequence[Any],
+    targets: Sequence[Any],
+    manifest: DatasetManifest | Mapping[str, Any],
+    classes: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
 
     ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
     dataset's COCO category id of the model's label; every detection, no threshold.
+    ``classes``: the model's class names when they are not the dataset's list (:func:`check_compatible`):
+    labels are matched by name, and a label of a class the dataset lacks (no category id) is left out.
     """
-    category_of = {label: cat for cat, label in label_map(manifest).items()}
+    if classes is None:
+        category_of = {label: cat for cat, label in label_map(manifest).items()}
+    else:
+        by_name = {name: cat for cat, name in zip(sorted(label_map(manifest)), class_names(manifest), strict=True)}
+        category_of = {i + 1: by_name[n] for i, n in enumerate(classes) if n in by_name}
     out: list[dict[str, Any]] = []
     for p, t in zip(preds, targets, strict=True):
         image_id = int(t["image_id"])
         for box, label, score in zip(p["boxes"].tolist(), p["labels"].tolist(), p["scores"].tolist(), strict=True):
+            if int(label) not in category_of:
+                continue
             out.append(
                 {
                     "image_id": image_id,
@@ -255,8 +311,14 @@ def evaluate_run(
         run, split=split, checkpoint=ckpt_path, dataset_dir=dataset_dir, out=out
     )
     detector = load_detector(ckpt_path)
-    check_compatible(detector, manifest, ckpt_path)
-    ds = FusedDetectionDataset(ds_dir, split, detector.config.modality)
+    classes = check_compatible(detector, manifest, ckpt_path)
+    check_checkpoint_encoding(
+        ckpt_path,
+        ds_dir,
+        what="evaluate --dataset" if dataset_dir else "evaluate",
+        hyper_parameters=detector.hyper_parameters,
+    )
+    ds = FusedDetectionDataset(ds_dir, split, detector.config.modality, classes=classes)
     preds, targets = predict(detector.model, ds)
     metrics = detection_metrics(
         preds, targets, class_names=detector.classes, score_threshold=detector.config.score_threshold
@@ -273,7 +335,7 @@ def evaluate_run(
             "predictions": predictions_path.name,
         }
     )
-    atomic_write_json(predictions_path, coco_results(preds, targets, manifest))
+    atomic_write_json(predictions_path, coco_results(preds, targets, manifest, classes))
     atomic_write_json(metrics_path, metrics)
     return metrics
 

@@ -9,6 +9,7 @@ and out of this module are RGB(A) order, never OpenCV's BGR(A).
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -125,6 +126,44 @@ def read_regular_bytes(path: str | os.PathLike[str], *, max_bytes: int | None = 
     if max_bytes is not None and len(data) > max_bytes:  # it grew while read
         raise DataError(path, f"is over the limit of {max_bytes} bytes")
     return data
+
+
+def sha256_regular_file(path: str | os.PathLike[str], *, max_bytes: int, chunk_bytes: int = 1 << 20) -> tuple[str, int]:
+    """The SHA-256 (hex) and size in bytes of a regular file (see :func:`check_regular_file`), read in chunks.
+
+    The size is taken from the open descriptor before a byte is read, so a file over ``max_bytes``
+    (a sparse 3 GiB file) is refused at once; at most ``chunk_bytes`` are held in memory.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.NamedTemporaryFile() as f:
+        ...     _ = f.write(b"abc"); f.flush()
+        ...     sha256_regular_file(f.name, max_bytes=10)[0][:12]
+        'ba7816bf8f01'
+
+    Raises:
+        DataError: naming ``path``: missing, not a regular file, over ``max_bytes`` (or grew past it while read).
+    """
+    path = Path(path)
+    fd = _open_regular(path)
+    digest = hashlib.sha256()
+    read = 0
+    try:
+        size = os.fstat(fd).st_size
+        if size > max_bytes:
+            raise DataError(path, f"is {size} bytes, over the limit of {max_bytes}")
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            while chunk := f.read(min(chunk_bytes, max_bytes + 1 - read)):
+                read += len(chunk)
+                if read > max_bytes:  # it grew while read
+                    raise DataError(path, f"is over the limit of {max_bytes} bytes")
+                digest.update(chunk)
+    except OSError as e:
+        raise DataError(path, f"cannot read ({e.strerror})") from None
+    finally:
+        os.close(fd)
+    return digest.hexdigest(), read
 
 
 def _open_regular(path: Path) -> int:

@@ -9,7 +9,13 @@ Data contract (torchvision's detection models):
   COCO's ``[x, y, w, h]`` becomes ``[x, y, x + w, y + h]`` in one place,
   :func:`coco_to_xyxy`. Images without boxes are kept (``boxes`` is ``[0, 4]``).
 
-Labels: the manifest's classes sorted by COCO id get 1..K (:func:`label_map`).
+Labels: the manifest's classes sorted by COCO id get 1..K (:func:`label_map`), or, given the model's
+class names (``classes=``), each class the label of its name there (two datasets trained together,
+:func:`union_classes`).
+
+Two datasets in one run (``train REAL --also TWIN:WEIGHT``): :class:`MixedEpochSampler` draws each
+batch's images from both, a fixed share from each (:func:`also_counts`), over
+:class:`TwoDatasets`; an epoch is one pass over the first (main) dataset.
 
 Augmentation (training only, every modality) is *paired*: its random numbers
 are a pure function of ``(seed, epoch, COCO image id)`` (:func:`draw_augmentation`),
@@ -36,13 +42,16 @@ A plain ``dataset[i]`` uses :meth:`FusedDetectionDataset.set_epoch`'s value.
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch.utils.data import Dataset, Sampler
 from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
@@ -91,6 +100,18 @@ def label_map(manifest: DatasetManifest | Mapping[str, Any]) -> dict[int, int]:
 def class_names(manifest: DatasetManifest | Mapping[str, Any]) -> list[str]:
     """Names of labels 1..K, in order."""
     return [str(c["name"]) for c in _classes_by_id(manifest)]
+
+
+def union_classes(main: Sequence[str], also: Sequence[str]) -> list[str]:
+    """The class names of a model trained on two datasets: ``main``'s in its order, then ``also``'s others.
+
+    So the main dataset's labels 1..K stay the model's (its validation and test read as alone).
+
+    Example:
+        >>> union_classes(["gear", "nut"], ["nut", "bolt", "gear"])
+        ['gear', 'nut', 'bolt']
+    """
+    return [*main, *(c for c in also if c not in main)]
 
 
 def _rng(*key: int | str) -> np.random.Generator:
@@ -216,12 +237,23 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         modality: "rgb", "depth" or "rgbd".
         augment: apply the paired training augmentation (module docstring).
         seed: the run's seed; with the epoch and the image id it fixes every augmentation draw.
+        classes: the model's class names in label order (label 1 = ``classes[0]``); each of the
+            dataset's classes gets the label of its name there. None: the dataset's own (:func:`label_map`).
 
     Indexing: ``dataset[i]`` (the epoch of :meth:`set_epoch`, 0 at first) or
     ``dataset[(epoch, i)]`` (as :class:`EpochSampler` yields, for DataLoader workers).
     """
 
-    def __init__(self, root: PathLike, split: str, modality: str, *, augment: bool = False, seed: int = 0) -> None:
+    def __init__(
+        self,
+        root: PathLike,
+        split: str,
+        modality: str,
+        *,
+        augment: bool = False,
+        seed: int = 0,
+        classes: Sequence[str] | None = None,
+    ) -> None:
         check_modality(modality)
         self.root = Path(root)
         self.manifest = DatasetManifest.load(self.root)
@@ -231,7 +263,7 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         self.channels = MODALITY_CHANNELS[modality]
         ann_path = self.root / self.manifest.splits[split].annotations
         coco = read_json(ann_path)
-        labels = label_map(self.manifest)
+        labels = label_map(self.manifest) if classes is None else _labels_by_name(self.manifest, classes, self.root)
         self.images = sorted(coco["images"], key=lambda im: im["id"])
         self.boxes: dict[int, list[tuple[list[float], int]]] = {im["id"]: [] for im in self.images}
         for a in coco["annotations"]:
@@ -281,6 +313,136 @@ class FusedDetectionDataset(Dataset[tuple[torch.Tensor, Target]]):
         parts = [x.float() / 255.0 for x in (rgb, depth) if x is not None]
         target = {"boxes": boxes.float().reshape(-1, 4), "labels": labels, "image_id": int(info["id"])}
         return torch.cat(parts, dim=0), target
+
+
+def _labels_by_name(manifest: DatasetManifest, classes: Sequence[str], root: Path) -> dict[int, int]:
+    """COCO category id -> the label of its name in ``classes`` (1-based)."""
+    names = class_names(manifest)
+    if len(set(names)) != len(names) or any(n not in classes for n in names):
+        missing = [n for n in names if n not in classes] or sorted({n for n in names if names.count(n) > 1})
+        raise DataError(
+            root / "dataset.json",
+            f"its classes {missing} cannot be matched by name to the model's {list(classes)} (absent or repeated)",
+        )
+    return {int(c["id"]): list(classes).index(str(c["name"])) + 1 for c in _classes_by_id(manifest)}
+
+
+class TwoDatasets(Dataset[tuple[torch.Tensor, Target]]):
+    """The train splits of two datasets as one: index ``i < len(main)`` is ``main[i]``, else ``also[i - len(main)]``.
+
+    Indexed by ``(epoch, i)`` as :class:`MixedEpochSampler` yields. Both must give labels of one class
+    list (``FusedDetectionDataset(..., classes=union_classes(...))``).
+    """
+
+    def __init__(self, main: FusedDetectionDataset, also: FusedDetectionDataset) -> None:
+        self.main, self.also = main, also
+
+    def __len__(self) -> int:
+        return len(self.main) + len(self.also)
+
+    def is_also(self, i: int) -> bool:
+        """Whether index ``i`` is an image of the second dataset."""
+        return int(i) >= len(self.main)
+
+    def __getitem__(self, index: tuple[int, int]) -> tuple[torch.Tensor, Target]:
+        epoch, i = int(index[0]), int(index[1])
+        if self.is_also(i):
+            return self.also[(epoch, i - len(self.main))]
+        return self.main[(epoch, i)]
+
+
+def also_counts(n_main: int, *, batch_size: int, also_share: float) -> list[int]:
+    """How many images of the second dataset each batch of an epoch holds (``train --also DATASET:WEIGHT``).
+
+    Batch ``k`` (from 0) holds ``floor((k + 1) w B) - floor(k w B)`` images of the second dataset, ``w``
+    being ``also_share`` (as a decimal fraction: 0.3 is 3/10) and ``B`` the batch size, and ``B`` minus that
+    of the main dataset; so every batch holds ``floor(w B)`` or ``ceil(w B)`` of them, and any ``n`` batches
+    together within one of ``n w B``. The epoch ends with the batch that uses the last of the ``n_main``
+    main images (once each); that batch holds only the main images left, plus its count of the second's.
+
+    Example:
+        >>> also_counts(6, batch_size=4, also_share=0.5)  # 2 + 2 a batch: 3 batches
+        [2, 2, 2]
+        >>> also_counts(5, batch_size=4, also_share=0.3)  # 1.2 a batch (1, 1, 1, 1, 2, ...): 3 + 1, then 2 + 1
+        [1, 1]
+    """
+    share = Fraction(str(also_share)) * int(batch_size)
+    counts: list[int] = []
+    left, k = int(n_main), 0
+    while left > 0:
+        t = math.floor(share * (k + 1)) - math.floor(share * k)
+        left -= int(batch_size) - t
+        counts.append(t)
+        k += 1
+    return counts
+
+
+class MixedEpochSampler(Sampler[tuple[int, int]]):
+    """``(epoch, index)`` pairs over :class:`TwoDatasets`, batch by batch, each batch a fixed share from each.
+
+    Meant for a DataLoader of ``batch_size`` (consecutive ``batch_size`` pairs are one batch; only the
+    epoch's last batch is smaller). Each batch: its main images first, then its images of the second
+    dataset (:func:`also_counts`). The main dataset's images come in the order :class:`EpochSampler`
+    gives them (once each an epoch); the second's from a stream of permutations, each image once before
+    any repeats, carried on from epoch to epoch. Everything is a pure function of ``(seed, epoch)``.
+
+    Example:
+        >>> s = MixedEpochSampler(4, 10, batch_size=2, also_share=0.5, seed=0)
+        >>> [sum(i >= 4 for _, i in list(s)[k : k + 2]) for k in range(0, 8, 2)]
+        [1, 1, 1, 1]
+    """
+
+    def __init__(
+        self,
+        n_main: int,
+        n_also: int,
+        *,
+        batch_size: int,
+        also_share: float,
+        seed: int = 0,
+        epoch_fn: Callable[[], int] | None = None,
+    ) -> None:
+        if n_main < 1 or n_also < 1:
+            raise ConfigError(f"both train splits need images, got {n_main} and {n_also}")
+        self.n_main, self.n_also, self.batch_size = int(n_main), int(n_also), int(batch_size)
+        self.seed, self.epoch_fn = int(seed), epoch_fn
+        self.counts = also_counts(self.n_main, batch_size=self.batch_size, also_share=also_share)
+        self.also_per_epoch = sum(self.counts)
+        self._next_epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self._next_epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n_main + self.also_per_epoch
+
+    def also_stream(self, start: int, n: int) -> list[int]:
+        """Positions ``start .. start + n - 1`` of the second dataset's stream: permutation ``g // n_also`` of the
+        seed at ``g % n_also``, so each of its images comes once before any comes again."""
+        perms: dict[int, NDArray[np.int64]] = {}
+        out = []
+        for g in range(int(start), int(start) + int(n)):
+            cycle, pos = divmod(g, self.n_also)
+            if cycle not in perms:
+                perms[cycle] = _rng("also-order", self.seed, cycle).permutation(self.n_also)
+            out.append(int(perms[cycle][pos]))
+        return out
+
+    def batches(self, epoch: int) -> list[list[int]]:
+        """The epoch's batches as lists of indices into :class:`TwoDatasets` (main first, then the second's)."""
+        main = _rng("order", self.seed, epoch).permutation(self.n_main)
+        also = iter(self.also_stream(epoch * self.also_per_epoch, self.also_per_epoch))
+        out, m = [], 0
+        for t in self.counts:
+            take = min(self.batch_size - t, self.n_main - m)
+            out.append([int(i) for i in main[m : m + take]] + [self.n_main + next(also) for _ in range(t)])
+            m += take
+        return out
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = int(self.epoch_fn()) if self.epoch_fn is not None else self._next_epoch
+        self._next_epoch = epoch + 1
+        return iter([(epoch, i) for batch in self.batches(epoch) for i in batch])
 
 
 class EpochSampler(Sampler[tuple[int, int]]):

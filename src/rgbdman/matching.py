@@ -1,7 +1,8 @@
 """Boxes against boxes: IoU and COCO's greedy matching of detections to ground truth (numpy).
 
-The one home of both rules: evaluation's Mean Precision, the bootstrap of
-``rgbdman.stats``, late fusion and the picking evaluation use these.
+The one home of these rules: evaluation's Mean Precision and mean recall, the bootstrap of
+``rgbdman.stats``, late fusion and the picking evaluation use these (:func:`class_means`: which
+classes count in Mean Precision and mean recall, and how).
 
 Boxes are ``[N, 4]`` float arrays in pixels, ``[x1, y1, x2, y2]`` (``xyxy``,
 torchvision's convention) or ``[x, y, w, h]`` (``xywh``, COCO's). IoU is COCO's:
@@ -96,3 +97,35 @@ def greedy_match(ious: ArrayLike, *, iou_threshold: float = IOU_THRESHOLD) -> ND
             if not n_free:
                 break
     return tp
+
+
+def class_means(n_det: ArrayLike, n_tp: ArrayLike, n_gt: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Mean Precision and mean recall ``[rows]`` from per-class counts ``[rows, classes]``.
+
+    ``n_det``: detections scoring >= the threshold; ``n_tp``: those that are true positives;
+    ``n_gt``: ground-truth boxes (counts may be weighted: an image drawn twice counts twice).
+    A class with ground truth counts in both means: precision ``n_tp / n_det``, or **0** when it has
+    no detection >= the threshold (a model that stays silent on a class has not been precise on
+    it); recall ``n_tp / n_gt``. A class without ground truth is left out of both (its
+    detections are all false, but there is nothing to find: COCO's -1). With no class with ground
+    truth both are 0. The one rule of :func:`rgbdman.evaluation.precision_recall` and of every
+    bootstrap resample of :mod:`rgbdman.stats`.
+
+    Example (class 1 found twice of two, one of them wrong; class 2 missed; class 3 no ground truth):
+        >>> mp, mr = class_means([[2, 0, 5]], [[1, 0, 0]], [[2, 3, 0]])
+        >>> mp.tolist(), mr.tolist()
+        ([0.25], [0.25])
+    """
+    det = np.atleast_2d(np.asarray(n_det, dtype=np.float64))
+    tp = np.atleast_2d(np.asarray(n_tp, dtype=np.float64))
+    gt = np.atleast_2d(np.asarray(n_gt, dtype=np.float64))
+    if not det.shape == tp.shape == gt.shape:
+        raise InputError(None, f"class counts must have one shape, got {det.shape}, {tp.shape}, {gt.shape}")
+    counted = gt > 0
+    precision = np.divide(tp, det, out=np.zeros_like(tp), where=counted & (det > 0))
+    recall = np.divide(tp, gt, out=np.zeros_like(tp), where=counted)
+    k = counted.sum(axis=1)
+    zeros = np.zeros(len(det))
+    mp = np.divide(np.where(counted, precision, 0.0).sum(axis=1), k, out=zeros.copy(), where=k > 0)
+    mr = np.divide(np.where(counted, recall, 0.0).sum(axis=1), k, out=zeros, where=k > 0)
+    return mp, mr

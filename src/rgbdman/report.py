@@ -16,13 +16,16 @@ Reads only result files (``results.jsonl``, each run's ``metrics.csv``,
 Statistics: mean and sample standard deviation (n - 1) over seeds; the relative
 improvements as the paper states them, ``100 * (a - b) / b``; and, what the paper
 did not have, every variant against RGB (and RGB-D against Depth) paired by seed,
-with a 95 % confidence interval and p value over seeds and test images (the seeds'
-t-interval and an image bootstrap in quadrature, ``rgbdman.stats``), Holm-corrected
-over the report's comparisons, a paired t-test over seeds beside it, and one plain
-sentence each, whose verdict is the Holm-corrected one. Runs without
-``test_predictions.json`` get the seed-level paired t-test only, and the report
-says so. (Welch's unpaired t-test of earlier reports is gone: the runs of one
-seed are paired, and it ignored that.)
+with an interval and p value over seeds and test images (the seeds' t-interval and
+an image bootstrap in quadrature, ``rgbdman.stats``). One comparison is primary,
+named before the data (``--primary``, by default RGB-D - RGB mAP@0.5), and tested alone
+at 5 %; the others are secondary, Holm-corrected among themselves, each printed with the
+interval at the level of its Holm step, so that an interval that excludes 0 is a decision
+and one that holds 0 is "cannot tell" (``stats.METHOD``). A paired t-test over seeds beside
+it, and one plain sentence each. Mean Precision counts every class with ground truth (0
+for a class without a detection >= the threshold), with mean recall beside it. Runs
+without ``test_predictions.json`` get the seed-level paired t-test only, and the report
+says so.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from rgbdman.costs import VariantCost, experiment_costs
 from rgbdman.errors import DataError
 from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json
 from rgbdman.results import RunRecord, read_results
-from rgbdman.stats import DEFAULT_SAMPLES, describe_variants, summarize_experiment
+from rgbdman.stats import DEFAULT_SAMPLES, METHOD, describe_variants, summarize_experiment
 from rgbdman.variants import ORDER, PAIRINGS, VARIANTS
 
 LABEL = {n: v.label for n, v in VARIANTS.items()}
@@ -67,7 +70,7 @@ def summarize(records: Sequence[RunRecord]) -> dict[str, Any]:
     return out
 
 
-METRIC_NAME = {"map_50": "mAP@0.5", "mean_precision": "Mean Precision"}
+METRIC_NAME = {"map_50": "mAP@0.5", "mean_precision": "Mean Precision", "mean_recall": "mean recall"}
 #: what a difference a - b above (below) 0 means (rgbdman.variants.PAIRINGS)
 MEANING = {(p.a, p.b): (p.helps, p.hurts) for p in PAIRINGS}
 
@@ -76,23 +79,34 @@ MEANING = {(p.a, p.b): (p.helps, p.hurts) for p in PAIRINGS}
 FEW_SEEDS = 5
 
 
+def _level(c: dict[str, Any]) -> str:
+    """``95 %``, ``99.2 %``: the confidence of the interval that matches the comparison's verdict."""
+    level = c.get("ci_level")
+    return f"{100 * (0.95 if level is None else float(level)):.3g} %"
+
+
 def comparison_sentence(c: dict[str, Any]) -> str:
     """One plain sentence saying what a comparison of ``summary.json`` means.
 
-    The verdict comes from the Holm-adjusted p value of the report's family of comparisons
-    ("cannot tell" whenever it is >= 0.05), never from one interval alone; one seed gives no
-    verdict (its interval covers the test images only); fewer than ``FEW_SEEDS`` seeds are said
-    to know the training randomness only roughly.
+    The verdict is the comparison's own (``rgbdman.stats.with_verdicts``): the primary tested alone
+    at 5 %, a secondary by Holm over the secondaries; the interval quoted is the one that matches
+    it (the primary's 95 %, a secondary's at its Holm step), so an interval that excludes 0 goes with
+    a decision and one that holds 0 with "cannot tell". One seed gives no verdict (its interval
+    covers the test images only); fewer than ``FEW_SEEDS`` seeds are said to know the training
+    randomness only roughly.
 
     Example:
         >>> c = {"a": "rgbd", "b": "rgb", "metric": "map_50", "diff": 0.031, "ci95": [0.012, 0.05],
-        ...      "p": 0.002, "p_holm": 0.004, "n_seeds": 10, "n_images": 200}
-        >>> for part in comparison_sentence(c).split(" (95 % CI "):
+        ...      "ci": [0.012, 0.05], "ci_level": 0.95, "role": "primary", "verdict": "decided",
+        ...      "p": 0.002, "p_holm": None, "n_seeds": 10, "n_images": 200}
+        >>> for part in comparison_sentence(c).split(" (primary"):
         ...     print(part)
         On these 200 test images and 10 seeds, RGB-D scores 0.031 higher mAP@0.5 than RGB
-        +0.012 to +0.050, Holm p 0.004): depth helps.
-        >>> print(comparison_sentence({**c, "p": 0.03, "p_holm": 0.2}).split(": ")[-1].split("; ")[0])
-        cannot tell (Holm p 0.2 over the report's comparisons)
+         comparison, 95 % CI +0.012 to +0.050, p 0.002): depth helps.
+        >>> s = {**c, "role": "secondary", "ci": [-0.004, 0.066], "ci_level": 0.99166, "p": 0.03, "p_holm": 0.2,
+        ...      "verdict": "cannot tell"}
+        >>> print(comparison_sentence(s).split(" than RGB ")[1].split("; ")[0])
+        (secondary, 99.2 % CI -0.004 to +0.066 at its Holm step, Holm p 0.2): cannot tell
         >>> print(comparison_sentence({**c, "n_seeds": 1, "covers": "test images only"}).split(": ")[-1])
         one seed says nothing about training randomness, so no verdict on RGB-D against RGB.
     """
@@ -109,26 +123,36 @@ def comparison_sentence(c: dict[str, Any]) -> str:
         where = f"Over {seeds} (seed level only: {why})"
     how = "the same" if diff == 0 else f"{abs(diff):.3f} {'higher' if diff > 0 else 'lower'}"
     what = f"{where}, {a} scores {how} {metric} {'as' if diff == 0 else 'than'} {b}"
-    ci = c.get("ci95")
+    primary = c.get("role") == "primary"
     if n_seeds < 2 or c.get("covers") == "test images only":
-        interval = f" (95 % CI {float(ci[0]):+.3f} to {float(ci[1]):+.3f}, test images only)" if ci else ""
+        ci95 = c.get("ci95")
+        interval = f" (95 % CI {float(ci95[0]):+.3f} to {float(ci95[1]):+.3f}, test images only)" if ci95 else ""
         return f"{what}{interval}: one seed says nothing about training randomness, so no verdict on {a} against {b}."
+    ci = c.get("ci", c.get("ci95"))
     if ci is None:
         return (
             f"{what}; the {seeds} differ by exactly the same amount, so there is no spread to build an interval "
             "from: cannot tell."
         )
-    p_holm = c.get("p_holm", c.get("p"))
     helps, hurts = MEANING.get((c["a"], c["b"]), (f"{a} is better", f"{b} is better"))
     lo, hi = float(ci[0]), float(ci[1])
-    if p_holm is not None and p_holm < 0.05:
-        verdict = helps if diff > 0 else hurts
+    if primary:
+        test = f"primary comparison, {_level(c)} CI {lo:+.3f} to {hi:+.3f}, p {_fmt(c.get('p'), '.2g')}"
     else:
-        verdict = (
-            f"cannot tell (Holm p {_fmt(p_holm, '.2g')} over the report's comparisons); a difference much "
-            f"smaller than the interval's half-width ({(hi - lo) / 2:.3f}) is beyond what this experiment can decide"
+        holm_p = _fmt(c.get("p_holm"), ".2g")
+        test = f"secondary, {_level(c)} CI {lo:+.3f} to {hi:+.3f} at its Holm step, Holm p {holm_p}"
+    verdict = c.get("verdict")
+    if verdict is None:  # a summary written before verdicts were stored
+        p_holm = c.get("p_holm", c.get("p"))
+        verdict = "decided" if p_holm is not None and p_holm < 0.05 else "cannot tell"
+    if verdict == "decided":
+        said = helps if diff > 0 else hurts
+    else:
+        said = (
+            f"cannot tell; a difference much smaller than the interval's half-width ({(hi - lo) / 2:.3f}) is beyond "
+            "what this experiment can decide"
         )
-    text = f"{what} (95 % CI {lo:+.3f} to {hi:+.3f}, Holm p {_fmt(p_holm, '.2g')}): {verdict}."
+    text = f"{what} ({test}): {said}."
     if n_seeds < FEW_SEEDS:
         text += (
             f" With {seeds} the spread between training runs is known only roughly, so the interval is wide; "
@@ -331,10 +355,13 @@ def write_report(
     bootstrap_seed: int = 0,
     latency_images: int = 3,
     notes: Sequence[str] = (),
+    primary: str | None = None,
 ) -> Path:
     """Write ``summary.json``, ``report.md`` and the figures of an experiment; return the report's path.
 
     ``notes``: paragraphs printed under the title (the demo says there what its size can decide).
+    ``primary``: the comparison asked first, ``A-B:METRIC`` (None: RGB-D - RGB mAP@0.5, or the first
+    pair present; ``rgbdman.stats.resolve_primary``).
 
     ``bootstrap_samples`` image resamples of the paired interval, drawn from ``bootstrap_seed``
     (the same files give the same report). The cost table times each variant on
@@ -344,9 +371,10 @@ def write_report(
     records = read_results(exp)
     if not records:
         raise DataError(exp / "results.jsonl", "no finished runs to report")
-    s = summarize(records)
+    summary = summarize_experiment(records, samples=bootstrap_samples, rng_seed=bootstrap_seed, primary=primary)
+    # the table's Mean Precision and recall are the summary's: recomputed from the detections where runs have them
+    s = {"per_modality": summary["variants"], "improvement_pct": summary["improvement_pct"]}
     per = s["per_modality"]
-    summary = summarize_experiment(records, samples=bootstrap_samples, rng_seed=bootstrap_seed)
     costs = experiment_costs(records, latency_images=latency_images)
     summary["costs"] = {v: c.to_dict() for v, c in costs.items()}
     picks = pick_success(records)
@@ -396,13 +424,15 @@ def write_report(
         "",
         "![training curves](training_curves.png)",
         "",
-        "| run | best epoch | test mAP@0.5 | test Mean Precision |",
-        "| --- | --- | --- | --- |",
+        "| run | best epoch | test mAP@0.5 | test Mean Precision | test mean recall |",
+        "| --- | --- | --- | --- | --- |",
     ]
+    scored = {(m, run["seed"]): run for m, v in per.items() for run in v["runs"]}
     for r in sorted(records, key=lambda r: (ORDER.index(r.variant), r.seed)):
+        run = scored[r.key]
         lines.append(
             f"| {r.variant} seed {r.seed} | {'-' if r.best_epoch is None else r.best_epoch} | {r.map_50:.3f} | "
-            f"{r.mean_precision:.3f} |"
+            f"{run['mean_precision']:.3f} | {_fmt(run['mean_recall'])} |"
         )
     lines += ["", *_provenance(records)]
     path = exp / "report.md"
@@ -437,19 +467,29 @@ def _results_lines(per: dict[str, Any], picks: dict[str, dict[str, Any]] | None 
     lines = [
         "## Results (test split)",
         "",
-        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | paper mAP@0.5 / MP |" + pick_head[0],
-        "| --- | --- | --- | --- | --- |" + pick_head[1],
+        "| modality | runs | mAP@0.5 (mean ± std) | Mean Precision (mean ± std) | mean recall (mean ± std) "
+        "| paper mAP@0.5 / MP |" + pick_head[0],
+        "| --- | --- | --- | --- | --- | --- |" + pick_head[1],
     ]
     for m in ORDER:
         if m in per:
             p = per[m]
             pick = picks.get(m)
+            recall = p.get("mean_recall")
             lines.append(
                 f"| {LABEL[m]} | {p['n']} | {p['map_50']['mean']:.3f} ± {p['map_50']['std']:.3f} | "
                 f"{p['mean_precision']['mean']:.3f} ± {p['mean_precision']['std']:.3f} | "
+                + (f"{recall['mean']:.3f} ± {recall['std']:.3f} | " if recall else "- | ")
                 + (f"{PAPER[m][0]:.3f} / {PAPER[m][1]:.3f} |" if m in PAPER else "(not in the paper) |")
                 + ((f" {100 * pick['mean']:.1f} % ({pick['runs']}) |" if pick else " - |") if picks else "")
             )
+    lines += [
+        "",
+        "Mean Precision: per class with ground truth, the precision of the detections scoring >= the run's "
+        "threshold (IoU 0.5); a class without such a detection counts 0, so a model cannot score by staying "
+        "silent. Mean recall: the share of each class's boxes those detections found, over the same classes. "
+        "Both are recomputed from each run's test_predictions.json where it has one.",
+    ]
     if picks:
         lines += [
             "",
@@ -461,11 +501,11 @@ def _results_lines(per: dict[str, Any], picks: dict[str, dict[str, Any]] | None 
 
 
 def _vs_rgb(comparisons: Sequence[dict[str, Any]], variant: str, metric: str) -> str:
-    """``+0.023 [-0.001, +0.049]``: the paired difference to rgb and its 95 % CI, or "-"."""
+    """``+0.023 [-0.001, +0.049] (99.2 %)``: the paired difference to rgb and the interval of its verdict, or "-"."""
     for c in comparisons:
         if c["a"] == variant and c["b"] == "rgb" and c["metric"] == metric:
-            ci = c["ci95"]
-            return f"{c['diff']:+.3f}" + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
+            ci = c.get("ci")
+            return f"{c['diff']:+.3f}" + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}] ({_level(c)})" if ci else "")
     return "-"
 
 
@@ -480,7 +520,7 @@ def _cost_lines(
         "## Cost and accuracy",
         "",
         "| variant | parameters (M) | ms / image | vs RGB | training s / epoch | mAP@0.5 | Mean Precision "
-        "| mAP@0.5 - RGB [95 % CI] | MP - RGB [95 % CI] |",
+        "| mAP@0.5 - RGB [CI of its verdict] | MP - RGB [CI of its verdict] |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for m in ORDER:
@@ -539,37 +579,50 @@ def cost_scatter(summary: dict[str, Any], costs: dict[str, VariantCost], path: P
 
 
 def _comparison_lines(summary: dict[str, Any]) -> list[str]:
-    """The comparisons table of ``summary.json`` and one sentence each."""
-    cs = summary["comparisons"]
+    """The comparisons table of ``summary.json`` and one sentence each, the primary first."""
+    cs = sorted(summary["comparisons"], key=lambda c: c.get("role") != "primary")
     if not cs:
         return []
     lines = [
         "",
         "### Paired comparisons (a - b, the same seeds)",
         "",
-        "| a - b | metric | difference | 95 % CI | p | Holm p | paired t p | seeds | test images | method |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| a - b | metric | role | difference | CI of its verdict (level) | verdict | p | Holm p | paired t p "
+        "| seeds | test images | method |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for c in cs:
-        ci = c["ci95"]
+        ci = c.get("ci")
         t = c.get("t_test") or {}
         boot = c["n_images"] is not None
         lines.append(
-            f"| {LABEL[c['a']]} - {LABEL[c['b']]} | {METRIC_NAME[c['metric']]} | {c['diff']:+.3f} | "
-            + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "-")
-            + f" | {_fmt(c['p'], '.3g')} | {_fmt(c['p_holm'], '.3g')} | {_fmt(t.get('p'), '.3g')} | {c['n_seeds']} | "
-            f"{c['n_images'] if boot else '-'} | {_method_label(c)} |"
+            f"| {LABEL.get(c['a'], c['a'])} - {LABEL.get(c['b'], c['b'])} | {METRIC_NAME[c['metric']]} | "
+            f"{c.get('role', '-')} | {c['diff']:+.3f} | "
+            + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}] ({_level(c)})" if ci else "-")
+            + f" | {c.get('verdict', '-')} | {_fmt(c['p'], '.3g')} | {_fmt(c['p_holm'], '.3g')} | "
+            f"{_fmt(t.get('p'), '.3g')} | {c['n_seeds']} | {c['n_images'] if boot else '-'} | {_method_label(c)} |"
         )
     lines.append("")
     lines += [f"- {comparison_sentence(c)}" for c in cs]
     methods = sorted({c["method"] for c in cs})
+    n_secondary = sum(1 for c in cs if c.get("role") != "primary" and c.get("p_holm") is not None)
+    primary = next((c for c in cs if c.get("role") == "primary"), None)
+    named = (
+        f"The primary comparison, named before the data (`--primary`), is {LABEL.get(primary['a'], primary['a'])} - "
+        f"{LABEL.get(primary['b'], primary['b'])} {METRIC_NAME[primary['metric']]}, tested alone at 5 % with its "
+        "95 % CI. "
+        if primary
+        else ""
+    )
     lines += [
         "",
-        "Method: " + "; ".join(methods) + ". The 95 % CI adds the seeds' spread (t quantile, seeds - 1 degrees "
-        "of freedom) and the test images' (bootstrap, normal quantile) in quadrature; it covers both, or the "
-        "test images only with one seed. p is two-sided and agrees with the CI; the verdicts use Holm p, "
-        f"corrected for the {len(cs)} comparisons of this report; the paired t-test over seeds (>= 3 seeds) is "
-        "shown beside it. Details in `summary.json` and docs/experiments.md.",
+        f"Method: {METHOD}. " + named + f"The {n_secondary} secondary comparisons are Holm-corrected among "
+        "themselves; each one's interval is the one at its Holm step's level (1 - 0.05 / (m - rank), or the "
+        "level of the step where Holm stopped), so in this table an interval that excludes 0 is decided and "
+        "one that holds 0 cannot tell. The interval adds the seeds' spread (t quantile, seeds - 1 degrees of "
+        "freedom) and the test images' (bootstrap, normal quantile) in quadrature; it covers both, or the test "
+        "images only with one seed (no verdict). Intervals: " + "; ".join(methods) + ". The paired t-test over "
+        "seeds (>= 3 seeds) is shown beside it. Details in `summary.json` and docs/experiments.md.",
     ]
     return lines
 

@@ -3,7 +3,10 @@
 One JSON line per finished run (``docs/experiments.md``)::
 
     {"modality": "rgbd", "seed": 0, "map_50": 0.49, "mean_precision": 0.69, "map_50_95": 0.19,
-     "ap_50_per_class": {"hex_nut": 0.52, ...}, "best_epoch": 2, "run_dir": "exp/runs/rgbd_s0"}
+     "ap_50_per_class": {"hex_nut": 0.52, ...}, "best_epoch": 2, "run_dir": "exp/runs/rgbd_s0",
+     "mean_recall": 0.41}
+
+(``mean_recall`` is absent from records written before it.)
 
 ``modality`` holds the run's variant name (``rgbd_mid``, ``rgbd_late`` too: :mod:`rgbdman.variants`);
 the key keeps its name so that every experiment written before stays readable as it is. The file is
@@ -46,6 +49,8 @@ class RunRecord:
         ap_50_per_class: AP@0.5 by class name.
         best_epoch: the epoch of the checkpoint that was tested (None: nothing trained).
         run_dir: the run's folder, as written (relative to where the experiment ran, or absolute).
+        mean_recall: the share of ground-truth boxes found at Mean Precision's score and IoU
+            thresholds, the mean over classes (None in records that lack it).
     """
 
     variant: str
@@ -56,6 +61,7 @@ class RunRecord:
     ap_50_per_class: Mapping[str, float] = field(default_factory=dict)
     best_epoch: int | None = None
     run_dir: str = ""
+    mean_recall: float | None = None
 
     @property
     def key(self) -> tuple[str, int]:
@@ -73,6 +79,7 @@ class RunRecord:
             dict(metrics.get("ap_50_per_class") or {}),
             metrics.get("best_epoch"),
             str(run),
+            None if metrics.get("mean_recall") is None else float(metrics["mean_recall"]),
         )
 
     @classmethod
@@ -94,12 +101,13 @@ class RunRecord:
                 {str(k): float(v) for k, v in (obj.get("ap_50_per_class") or {}).items()},
                 None if obj.get("best_epoch") is None else int(obj["best_epoch"]),
                 str(obj.get("run_dir", "")),
+                None if obj.get("mean_recall") is None else float(obj["mean_recall"]),
             )
         except (TypeError, ValueError, AttributeError):
             raise DataError(source, f"{where} has a field of the wrong type") from None
 
     def to_json(self) -> dict[str, Any]:
-        """The line's object, keys in the order the file has always had."""
+        """The line's object, keys in the order the file has always had (``mean_recall`` last, it came later)."""
         return {
             "modality": self.variant,
             "seed": self.seed,
@@ -109,6 +117,7 @@ class RunRecord:
             "ap_50_per_class": dict(self.ap_50_per_class),
             "best_epoch": self.best_epoch,
             "run_dir": self.run_dir,
+            "mean_recall": self.mean_recall,
         }
 
 

@@ -57,17 +57,27 @@ from torchvision.models.detection import FasterRCNN
 from rgbdman import __version__
 from rgbdman.checkpoint import (
     CHECKPOINT_RECORD,
+    check_checkpoint_encoding,
     checkpoint_record,
     one_line,
     read_checkpoint,
     read_checkpoint_settings,
 )
-from rgbdman.config import TrainConfig, write_config_yaml
-from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
+from rgbdman.config import TrainConfig, parse_also, write_config_yaml
+from rgbdman.dataset import MANIFEST_NAME, DatasetManifest, check_depth_encoding
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.evaluation import detection_metrics, evaluate_run
 from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, remove_stale_temporaries
-from rgbdman.loader import EpochSampler, FusedDetectionDataset, class_names, collate
+from rgbdman.loader import (
+    EpochSampler,
+    FusedDetectionDataset,
+    MixedEpochSampler,
+    TwoDatasets,
+    also_counts,
+    class_names,
+    collate,
+    union_classes,
+)
 from rgbdman.modality import CHANNELS, check_modality
 from rgbdman.model import load_init_weights, model_from_config
 from rgbdman.results import append_metrics_row, read_metrics_csv
@@ -511,11 +521,17 @@ def train(
     manifest = _check_dataset(ds_dir, config.modality)
     mean, std = manifest.normalization(config.modality)
     names = class_names(manifest)
+    also = _check_also(config, manifest, ds_dir)
+    if also is not None:
+        names = union_classes(names, class_names(also[1]))
+    if config.init_from and config.modality != "rgb":
+        check_checkpoint_encoding(config.init_from, ds_dir, what="train --init-from")
     cfg_path = run / "config.json"
     record = {
         "config": json.loads(json.dumps(dataclasses.asdict(config))),  # as read back (tuples -> lists)
         "dataset": str(ds_dir.resolve()),
         "dataset_fingerprint": manifest.fingerprint,
+        **({} if also is None else {"also_dataset": str(also[0].resolve()), "also_fingerprint": also[1].fingerprint}),
         "classes": names,
         "image_mean": mean,
         "image_std": std,
@@ -527,7 +543,11 @@ def train(
         old = read_json(cfg_path)
         # a setting added since the run was made reads as its default (what the run did without it)
         old_config = {**json.loads(json.dumps(dataclasses.asdict(TrainConfig()))), **(old.get("config") or {})}
-        if old_config != record["config"] or old.get("dataset_fingerprint") != record["dataset_fingerprint"]:
+        if (
+            old_config != record["config"]
+            or old.get("dataset_fingerprint") != record["dataset_fingerprint"]
+            or old.get("also_fingerprint") != record.get("also_fingerprint")
+        ):
             raise DataError(run, "holds a run with other settings or another dataset; use another --out")
         if not resume and (run / "test_metrics.json").exists():
             return dict(json.loads((run / "test_metrics.json").read_text()))
@@ -537,6 +557,8 @@ def train(
     if _local_rank() == 0:
         remove_stale_temporaries(run)  # what a kill -9 left half-written (.last.ckpt.*.tmp, ...)
         write_config_yaml(config, run / "config.yaml")  # `rgbdman train --config RUN/config.yaml` takes it back
+    if also is not None and _local_rank() == 0:
+        _print_also(config, also, names, manifest)
     stopper = _LastCheckpoint(last)
     stopper.install()
     try:
@@ -571,13 +593,16 @@ def _train(
     module = _new_module(config, manifest, record)
     module.metrics_csv = run / "metrics.csv"
     # the sampler reads the epoch from the trainer (made below) when the DataLoader starts an epoch
-    train_ds, train_dl, val_dl = _data_loaders(
+    images_an_epoch, train_dl, val_dl = _data_loaders(
         ds_dir,
         config,
         lambda: trainer.fit_loop.epoch_progress.current.processed,  # type: ignore[attr-defined]
+        classes=record["classes"],
     )
     trainer = _new_trainer(config, run, accelerator, devices, [stopper, *callbacks], progress)
-    steps = steps_per_epoch(len(train_ds), config, trainer.world_size)
+    if config.also and trainer.world_size > 1:
+        raise ConfigError("train --also runs on one device (its batches hold a fixed share of each dataset)")
+    steps = steps_per_epoch(images_an_epoch, config, trainer.world_size)
     module.warmup_steps = effective_warmup_steps(config, steps)
     record = {
         **record,
@@ -600,7 +625,47 @@ def _train(
     stopper.stop_if_asked()  # a signal while Lightning tore down: last.ckpt is the end of training
     if trainer.global_rank != 0:
         return {}
-    return evaluate_run(run, split="test", dataset_dir=ds_dir)
+    return evaluate_run(run, split="test", dataset_dir=ds_dir)  # classes matched by name (train --also)
+
+
+def _check_also(config: TrainConfig, manifest: DatasetManifest, ds_dir: Path) -> tuple[Path, DatasetManifest] | None:
+    """``config.also``'s dataset folder and manifest (None without one), checked against the main dataset.
+
+    For a model that sees depth, the main dataset must be in the second's depth encoding (one distance,
+    one number): else a DataError saying how to rebuild it.
+    """
+    if config.also is None:
+        return None
+    path, _ = parse_also(config.also)
+    also_dir = Path(path)
+    if also_dir.resolve() == ds_dir.resolve():
+        raise ConfigError(f"--also {path}: that is the dataset being trained on; name another one (e.g. the twin's)")
+    also = _check_dataset(also_dir, config.modality)
+    if config.modality != "rgb":
+        check_depth_encoding(
+            also.depth_encoding,
+            manifest,
+            model_source=also_dir / MANIFEST_NAME,
+            dataset_dir=ds_dir,
+            what="train --also",
+        )
+    return also_dir, also
+
+
+def _print_also(
+    config: TrainConfig, also: tuple[Path, DatasetManifest], classes: list[str], manifest: DatasetManifest
+) -> None:
+    """Say in one line what ``--also`` adds: the dataset, its share of a batch, the classes only it has."""
+    _, share = parse_also(config.also or "")
+    counts = also_counts(max(manifest.splits["train"].images, 1), batch_size=config.batch_size, also_share=share)
+    per_batch = sorted(set(counts))
+    extra = classes[len(class_names(manifest)) :]
+    print(
+        f"also {also[0]}: {also[1].splits['train'].images} train images, {share:g} of each batch "
+        f"({' or '.join(map(str, per_batch))} of {config.batch_size}); classes: {len(classes)}"
+        + (f" (only in it: {', '.join(extra)})" if extra else "")
+        + ("" if config.modality == "rgb" else f"; depth encoding {manifest.depth_encoding.describe()} (checked)")
+    )
 
 
 def _new_module(config: TrainConfig, manifest: DatasetManifest, record: dict[str, Any]) -> DetectorModule:
@@ -701,25 +766,40 @@ def _predictor_rows(mine: torch.Tensor, theirs: torch.Tensor, rows: Sequence[int
 
 
 def _data_loaders(
-    ds_dir: Path, config: TrainConfig, epoch_fn: Callable[[], int]
-) -> tuple[FusedDetectionDataset, DataLoader[Any], DataLoader[Any]]:
-    """The augmented train split (its dataset and loader) and the val split's loader.
+    ds_dir: Path, config: TrainConfig, epoch_fn: Callable[[], int], *, classes: Sequence[str] | None = None
+) -> tuple[int, DataLoader[Any], DataLoader[Any]]:
+    """The images an epoch trains on, the augmented train split's loader and the val split's loader.
 
     ``(epoch, index)`` pairs carry the epoch (``epoch_fn()``, read when an epoch's iterator is
     made) into worker processes: the same seed gives every modality the same batches and
-    augmentation (docs/experiments.md).
+    augmentation (docs/experiments.md). With ``config.also``, the train split is both datasets'
+    (:class:`~rgbdman.loader.TwoDatasets`, batches of :class:`~rgbdman.loader.MixedEpochSampler`);
+    ``classes``: the model's class names (labels by name; None: the dataset's own).
     """
-    train_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True, seed=config.seed)
-    val_ds = FusedDetectionDataset(ds_dir, "val", config.modality)
+    main_ds = FusedDetectionDataset(ds_dir, "train", config.modality, augment=True, seed=config.seed, classes=classes)
+    val_ds = FusedDetectionDataset(ds_dir, "val", config.modality, classes=classes)
     loader_kw: dict[str, Any] = {
         "collate_fn": collate,
         "num_workers": config.num_workers,
         "persistent_workers": config.num_workers > 0,
     }
-    sampler = EpochSampler(len(train_ds), seed=config.seed, epoch_fn=epoch_fn)
+    train_ds: FusedDetectionDataset | TwoDatasets = main_ds
+    sampler: EpochSampler | MixedEpochSampler = EpochSampler(len(main_ds), seed=config.seed, epoch_fn=epoch_fn)
+    if config.also is not None:
+        path, share = parse_also(config.also)
+        also_ds = FusedDetectionDataset(path, "train", config.modality, augment=True, seed=config.seed, classes=classes)
+        train_ds = TwoDatasets(main_ds, also_ds)
+        sampler = MixedEpochSampler(
+            len(main_ds),
+            len(also_ds),
+            batch_size=config.batch_size,
+            also_share=share,
+            seed=config.seed,
+            epoch_fn=epoch_fn,
+        )
     train_dl = DataLoader(train_ds, batch_size=config.batch_size, sampler=sampler, drop_last=False, **loader_kw)
     val_dl = DataLoader(val_ds, batch_size=config.batch_size, **loader_kw)
-    return train_ds, train_dl, val_dl
+    return len(sampler), train_dl, val_dl
 
 
 def _new_trainer(

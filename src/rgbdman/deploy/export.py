@@ -25,7 +25,10 @@ torchvision tests its detection models with. Its resize is traced with the
 resized size PyTorch computes for the graph's (fixed) input size: the traced
 graph would otherwise compute it in float32 at run time, and ONNX Runtime then
 gets one pixel less (125 x 200 at ``min_size`` 100: 99 x 159 instead of 100 x 160),
-which shifts every feature.
+which shifts every feature. Its per-class NMS (the RPN's and the ROI head's) is traced
+without the ``If`` torchvision puts around the empty case (:func:`nms_without_branches`):
+OpenVINO ran that ``If``'s empty branch as one index, and the IR returned one row of
+uninitialised memory on frames where nothing was detected.
 
 The parity check (:func:`export_model`) compares what is well defined whatever
 the weights, on the same inputs:
@@ -58,6 +61,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torchvision
 from numpy.typing import NDArray
 
 from rgbdman.checkpoint import Detector, load_detector
@@ -372,7 +376,7 @@ def _trace(
     """Export the parity graph (detections + internals) traced on ``image`` to ``path``; the loaded ONNX model."""
     import onnx
 
-    with torch.no_grad(), fixed_resize(model, image), warnings.catch_warnings():
+    with torch.no_grad(), fixed_resize(model, image), nms_without_branches(), warnings.catch_warnings():
         # the tracer's notes on torchvision's detection code (constants, advanced indexing):
         # the parity check is what tells whether the graph is right
         warnings.simplefilter("ignore")
@@ -544,6 +548,43 @@ def fixed_resize(model: torch.nn.Module, image: NDArray[np.float32]) -> Iterator
         yield
     finally:
         transform.fixed_size = before
+
+
+def _batched_nms_padded(
+    boxes: torch.Tensor, scores: torch.Tensor, idxs: torch.Tensor, iou_threshold: float
+) -> torch.Tensor:
+    """torchvision's per-class NMS by the coordinate trick, with no branch on an empty ``boxes`` (see below).
+
+    ``boxes`` ``(N, 4)`` x1, y1, x2, y2 pixels (>= 0: clipped to the image), ``scores`` ``(N,)``, ``idxs`` ``(N,)``
+    the classes; returns the kept indices ``(M,)`` int64, highest score first, as
+    ``torchvision.ops.boxes._batched_nms_coordinate_trick`` does. The largest coordinate is taken over the
+    boxes and a 0, so that it is defined (0) when there are none, and NMS of no boxes keeps none.
+    """
+    max_coordinate = torch.cat([boxes.reshape(-1), boxes.new_zeros(1)]).max()
+    offsets = idxs.to(boxes) * (max_coordinate + 1)
+    return torchvision.ops.nms(boxes + offsets[:, None], scores, iou_threshold)
+
+
+@contextlib.contextmanager
+def nms_without_branches() -> Iterator[None]:
+    """Within: torchvision's ``batched_nms`` traces to a graph without an ``If`` for the empty case.
+
+    torchvision scripts its coordinate-trick NMS when traced (``_script_if_tracing``), so the ONNX graph
+    gets an ``If`` whose empty branch is a constant int64 tensor of shape ``(0,)``. OpenVINO (2026.5) gives
+    that ``If`` the shape ``(1,)`` (value 0) when the branch is taken: when no box passes the ROI head's
+    score threshold, the final ``Gather`` then reads row 0 of an empty tensor and the IR returned one
+    detection of uninitialised memory (class 0, a score of 1e29, box 0, 0, 0, 0). The traced
+    :func:`_batched_nms_padded` has no ``If``: an empty input flows through ``NonMaxSuppression``,
+    which keeps no box.
+    """
+    box_ops = torchvision.ops.boxes
+    name = "_batched_nms_coordinate_trick"
+    before = getattr(box_ops, name)
+    setattr(box_ops, name, _batched_nms_padded)
+    try:
+        yield
+    finally:
+        setattr(box_ops, name, before)
 
 
 class SingleImage(torch.nn.Module):

@@ -16,6 +16,9 @@ Data contract (numpy in, numpy/dataclasses out):
   calibration's ``depth_scale_m``.
 * returns ``list[Detection]``, highest score first. Boxes are ``x1, y1, x2, y2``
   in pixels with COCO's pixel-edge convention (pixel ``c`` covers ``[c, c + 1)``).
+  Whatever the runtime, each is valid (:func:`valid_detections`): ``class_id`` in 1..K, a
+  finite score in [0, 1], a finite box with ``x2 >= x1``, ``y2 >= y1``, clipped to the image;
+  the backend's other rows are dropped and counted (``Predictor.dropped_invalid``).
 
 3D position: the median, per axis, of the camera-frame points of the part's
 visible surface inside the box. The background inside the box (the table, the
@@ -44,7 +47,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,7 +63,7 @@ from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.positions import NAN3, Point3, part_position, to_robot_frame
 from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
-from rgbdman.files import PathLike
+from rgbdman.files import PathLike, check_regular_file, read_regular_bytes
 from rgbdman.metadata import METADATA_KEYS, OPTIONAL_METADATA_KEYS, PredictorMetadata, as_metadata
 from rgbdman.modality import check_modality, uses_depth, uses_rgb
 from rgbdman.projection import check_rigid, depth_map_from_points, pixel_rays
@@ -70,6 +75,13 @@ Backend = Callable[[NDArray[np.float32]], tuple[NDArray[np.floating], NDArray[np
 RUNTIME_OF_SUFFIX = {".ckpt": "pytorch", ".onnx": "onnx", ".xml": "openvino"}
 #: The runtimes' names in messages.
 RUNTIME_NAMES = {"pytorch": "PyTorch", "onnx": "ONNX Runtime", "openvino": "OpenVINO"}
+#: The largest ``.onnx`` read (protobuf's own limit; ``rgbdman export`` keeps the weights inside the file).
+MAX_ONNX_BYTES = 2 << 30
+#: The largest OpenVINO ``.xml`` read (the graph; the weights are in the ``.bin``): the exports are ~1 MB.
+MAX_IR_XML_BYTES = 64 << 20
+#: The most elements of a tensor whose shape an ONNX file fixes in its constants (ConstantOfShape, Expand,
+#: Tile, Resize, Range, random fills): 2^28, 1 GiB of float32; a detector's largest tensor is ~2^24.
+MAX_CONSTANT_SHAPE_ELEMENTS = 1 << 28
 
 
 @dataclass(frozen=True)
@@ -140,6 +152,10 @@ class Predictor:
             :mod:`rgbdman.depth_fill`), applied as build-dataset applied it; None = none.
         runtime: what runs the detector ("pytorch", "onnx", "openvino", "late fusion of ...";
             None: a backend given by the caller).
+        dropped_invalid: how many of the backend's rows were not a valid detection and were dropped
+            (:func:`valid_detections`: a label outside 1..K, a score that is not finite or outside 0..1,
+            a box that is not finite, inverted or outside the image); the first such row of a Predictor
+            is also a ``RuntimeWarning`` naming the runtime.
     """
 
     backend: Backend
@@ -152,7 +168,9 @@ class Predictor:
     min_depth_px: int = 5
     depth_fill: dict[str, Any] | None = None
     runtime: str | None = None
+    dropped_invalid: int = field(default=0, init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _warned_invalid: bool = field(default=False, init=False, repr=False)
     _rays: NDArray[np.float32] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -505,23 +523,40 @@ class Predictor:
         return self.detect_input(self.model_input(rgb, depth_m), depth_m)
 
     def detect_input(self, image: NDArray[np.float32], depth_m: NDArray[np.float32] | None) -> list[Detection]:
-        """The detector on a prepared ``(C, H, W)`` input (:meth:`prepare`), then the 3D positions from ``depth_m``."""
+        """The detector on a prepared ``(C, H, W)`` input (:meth:`prepare`), then the 3D positions from ``depth_m``.
+
+        Every row the backend returns passes :func:`valid_detections` (the one check of every runtime's
+        output): a row that is not a valid detection is dropped and counted in :attr:`dropped_invalid`.
+        """
+        height, width = int(image.shape[-2]), int(image.shape[-1])
         with self._lock:
-            boxes, labels, scores = self.backend(image)
-        order = np.argsort(-np.asarray(scores), kind="stable")
+            raw = self.backend(image)
+            checked = valid_detections(*raw, classes=len(self.classes), size_px=(width, height))
+            self.dropped_invalid += checked.dropped
+            warn = checked.dropped > 0 and not self._warned_invalid
+            self._warned_invalid = self._warned_invalid or warn
+        if warn:
+            name = RUNTIME_NAMES.get(self.runtime or "", self.runtime or "the backend")
+            warnings.warn(
+                f"{name} returned {checked.dropped} invalid detection(s), dropped (first: {checked.first_invalid}); "
+                "later ones are counted in Predictor.dropped_invalid",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        order = np.argsort(-checked.scores, kind="stable")
         out = []
         for i in order:
-            score = float(scores[i])
+            score = float(checked.scores[i])
             if score < self.score_threshold:
                 continue
-            box = tuple(float(v) for v in boxes[i])
-            label = int(labels[i])
+            box = tuple(float(v) for v in checked.boxes_px[i])
+            label = int(checked.labels[i])
             pos, n, note = self._position(depth_m, box)
             robot = None if self.T_robot_from_cam is None else to_robot_frame(self.T_robot_from_cam, pos)
             out.append(
                 Detection(
                     class_id=label,
-                    class_name=self.classes[label - 1] if 1 <= label <= len(self.classes) else f"label_{label}",
+                    class_name=self.classes[label - 1],
                     score=score,
                     box_px=box,  # type: ignore[arg-type]
                     position_cam_m=pos,
@@ -542,6 +577,139 @@ class Predictor:
         if self.calibration is None:
             raise InputError(None, "this Predictor has no calibration: a cloud or depth cannot be used")
         return self.calibration
+
+
+@dataclass(frozen=True)
+class CheckedDetections:
+    """A backend's rows that are valid detections (:func:`valid_detections`), and what was dropped.
+
+    Attributes:
+        boxes_px: ``(N, 4)`` float64 ``x1, y1, x2, y2`` pixels, finite, ``x2 >= x1``, ``y2 >= y1``, within the image.
+        labels: ``(N,)`` int64, 1..K.
+        scores: ``(N,)`` float64, finite, 0..1.
+        dropped: rows of the backend's output that were not valid detections.
+        first_invalid: the first dropped row and why, in words ("" when none was dropped).
+    """
+
+    boxes_px: NDArray[np.float64]
+    labels: NDArray[np.int64]
+    scores: NDArray[np.float64]
+    dropped: int = 0
+    first_invalid: str = ""
+
+
+def valid_detections(
+    boxes: Any, labels: Any, scores: Any, *, classes: int, size_px: tuple[int, int]
+) -> CheckedDetections:
+    """The rows of a backend's ``(boxes (N, 4), labels (N,), scores (N,))`` that are valid detections.
+
+    Valid: a label that is an integer in ``1..classes``; a finite score within ``[0, 1]``; a finite box
+    ``x1, y1, x2, y2`` (pixels) with ``x2 >= x1`` and ``y2 >= y1`` that touches the image ``[0, W] x [0, H]``
+    (``size_px`` = ``(W, H)``), which it is then clipped to. Any other row is dropped and counted: runtimes
+    differ at their edges (an OpenVINO graph once returned a row of uninitialised memory for "no detection",
+    label 0 and a score of 1e29), and what leaves the Predictor is what a robot acts on. Arrays of other
+    shapes, or of different lengths, keep only the rows all three have, when they have that shape.
+
+    Example:
+        >>> c = valid_detections([[0, 0, 5, 5], [0, 0, 0, 0], [2, 2, 99, 9]], [1, 0, 2], [0.9, 3e29, 0.5],
+        ...                      classes=2, size_px=(10, 8))
+        >>> c.labels.tolist(), c.scores.tolist(), c.boxes_px.tolist(), c.dropped
+        ([1, 2], [0.9, 0.5], [[0.0, 0.0, 5.0, 5.0], [2.0, 2.0, 10.0, 8.0]], 1)
+        >>> c.first_invalid
+        'row 1 (label 0, score 3e+29, box [0, 0, 0, 0]): label not in 1..2, score not in [0, 1]'
+    """
+    width, height = size_px
+    b, lab, sc = (_float_array(a) for a in (boxes, labels, scores))
+    rows = max(_rows(a) for a in (b, lab, sc))
+    shaped = (b is not None and b.ndim == 2 and b.shape[1] == 4) and all(
+        a is not None and a.ndim == 1 for a in (lab, sc)
+    )
+    if not shaped or b is None or lab is None or sc is None:
+        shapes = ", ".join("?" if a is None else str(tuple(a.shape)) for a in (b, lab, sc))
+        return CheckedDetections(
+            np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0), rows,
+            f"boxes, labels, scores of shapes {shapes}, not (N, 4), (N,), (N,)" if rows else "",
+        )  # fmt: skip
+    lengths = (len(b), len(lab), len(sc))
+    n = min(lengths)
+    b, lab, sc = b[:n], lab[:n], sc[:n]
+    with np.errstate(invalid="ignore"):
+        label_ok: NDArray[np.bool_] = np.isfinite(lab) & (lab == np.round(lab)) & (lab >= 1) & (lab <= classes)
+        score_ok: NDArray[np.bool_] = np.isfinite(sc) & (sc >= 0) & (sc <= 1)
+        finite: NDArray[np.bool_] = np.all(np.isfinite(b), axis=1)
+        ordered: NDArray[np.bool_] = (b[:, 2] >= b[:, 0]) & (b[:, 3] >= b[:, 1])
+        inside: NDArray[np.bool_] = (b[:, 0] <= width) & (b[:, 2] >= 0) & (b[:, 1] <= height) & (b[:, 3] >= 0)
+    box_ok = finite & ordered & inside
+    ok = label_ok & score_ok & box_ok
+    first = ""
+    bad = np.flatnonzero(~ok)
+    if len(bad):
+        i = int(bad[0])
+        why = [
+            text
+            for good, text in (
+                (label_ok[i], f"label not in 1..{classes}"),
+                (score_ok[i], "score not in [0, 1]"),
+                (finite[i], "box not finite"),
+                (ordered[i] or not finite[i], "box inverted (x2 < x1 or y2 < y1)"),
+                (inside[i] or not (finite[i] and ordered[i]), f"box outside the {width}x{height} image"),
+            )
+            if not good
+        ]
+        box = ", ".join(f"{v:.4g}" for v in b[i])
+        first = f"row {i} (label {lab[i]:.4g}, score {sc[i]:.4g}, box [{box}]): {', '.join(why)}"
+    elif rows > n:
+        first = f"row {n}: boxes, labels and scores of different lengths {lengths}"
+    kept = b[ok].copy()
+    np.clip(kept[:, 0::2], 0.0, float(width), out=kept[:, 0::2])
+    np.clip(kept[:, 1::2], 0.0, float(height), out=kept[:, 1::2])
+    return CheckedDetections(kept, lab[ok].astype(np.int64), sc[ok], rows - int(ok.sum()), first)
+
+
+def _float_array(a: Any) -> NDArray[np.float64] | None:
+    """``a`` as a float64 array, or None when it is not numbers."""
+    try:
+        arr = np.asarray(a)
+        if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.number)):
+            return None
+        return arr.astype(np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def _rows(a: NDArray[Any] | None) -> int:
+    return 0 if a is None or a.ndim == 0 else int(a.shape[0])
+
+
+def runtime_message(error: BaseException, limit: int = 200) -> str:
+    """A runtime's exception in one line of at most ``limit`` characters: its message, without source locations.
+
+    OpenVINO's and ONNX Runtime's messages span lines and begin with where in their C++ sources the check
+    failed; what is left is what went wrong.
+
+    Example:
+        >>> runtime_message(RuntimeError("Exception from src/inference/src/cpp/core.cpp:84:\\n"
+        ...     "Check 'is_valid_weights_range(size, offset)' failed at src/xml_deserialize_util.cpp:900:\\n"
+        ...     "Incorrect weights in bin file!\\n\\n"))
+        'Incorrect weights in bin file!'
+        >>> runtime_message(RuntimeError("[ONNXRuntimeError] : 1 : FAIL : Non-zero status code returned while "
+        ...     "running ConstantOfShape node. Name:'' Status Message: /ort/bfc_arena.cc:360 void* f(size_t) "
+        ...     "Failed to allocate memory for requested buffer of size 4398046511104\\n"))
+        'ConstantOfShape node: Failed to allocate memory for requested buffer of size 4398046511104'
+    """
+    lines = [" ".join(line.split()) for line in str(error).splitlines()]
+    kept = [line for line in lines if line and not _SOURCE_LINE.match(line)]
+    text = " ".join(kept) or " ".join(lines).strip() or type(error).__name__
+    text = re.sub(r"^\[ONNXRuntimeError\] : \d+ : \w+ : (Non-zero status code returned while running )?", "", text)
+    text = re.sub(r"\. Name:'[^']*' Status Message: ", ": ", text)
+    text = re.sub(r"\S+\.(?:cc|cpp|h|hpp):\d+:? (?:(?:\S+ )?\S+\([^()]*\) )?", "", text).strip()
+    if len(text) > limit:
+        text = text[: limit - 3].rsplit(" ", 1)[0] + "..."
+    return text
+
+
+#: a line of a runtime's message that only says where in its sources it failed
+_SOURCE_LINE = re.compile(r"^(Exception from \S+:\d+:?|Check '.*' failed at \S+:\d+:?)$")
 
 
 def runtime_of(path: PathLike) -> str:
@@ -664,29 +832,120 @@ def onnx_backend(
 ) -> tuple[Backend, dict[str, Any]]:
     """An ONNX Runtime session on an ``rgbdman export`` file, and the file's metadata.
 
-    ``threads``: the session's intra-op threads (None: ONNX Runtime's default, one per core).
+    ``threads``: the session's intra-op threads (None: ONNX Runtime's default, one per core). Before
+    ONNX Runtime sees the file, :func:`check_onnx_file` bounds what its constants ask for; a failure of
+    the runtime at load or at inference (an allocation it cannot make, a node it cannot run) is a
+    one-line DataError naming the file (:func:`runtime_message`), and ONNX Runtime's own log is kept to
+    fatal messages (what it would print is in that line).
     """
     import onnxruntime as ort
 
     p = Path(path)
-    if not p.is_file():
-        raise DataError(p, "ONNX model not found")
+    check_onnx_file(p)
     options = ort.SessionOptions()
+    options.log_severity_level = 4
     if threads is not None:
         options.intra_op_num_threads = int(threads)
         options.inter_op_num_threads = 1
     try:
         session = ort.InferenceSession(str(p), options, providers=list(providers))
     except Exception as e:  # onnxruntime raises its own exception types
-        raise DataError(p, f"not a readable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
+        raise DataError(p, f"not a readable ONNX model ({type(e).__name__}: {runtime_message(e)})") from None
     meta = metadata_from_strings(session.get_modelmeta().custom_metadata_map, source=p)
     name = session.get_inputs()[0].name
+    if len(session.get_outputs()) != 3:
+        raise DataError(p, f"has {len(session.get_outputs())} outputs; an rgbdman export has boxes, labels, scores")
 
     def backend(image: NDArray[np.float32]) -> Any:
-        boxes, labels, scores = session.run(None, {name: np.ascontiguousarray(image, dtype=np.float32)})
+        try:
+            boxes, labels, scores = session.run(None, {name: np.ascontiguousarray(image, dtype=np.float32)})
+        except Exception as e:  # the model's failure (onnxruntime's own types): say which model
+            raise DataError(p, f"ONNX Runtime failed on this model ({runtime_message(e)})") from None
         return boxes, labels, scores
 
     return backend, meta
+
+
+def check_onnx_file(path: PathLike) -> None:
+    """Refuse an ``.onnx`` ONNX Runtime should not be given: too large, external weights, or huge constant shapes.
+
+    Checked without running it: a regular file of at most :data:`MAX_ONNX_BYTES` (from ``stat``); its
+    weights inside the file (``rgbdman export`` writes no external data, which could name any file);
+    no initialiser, ``Constant`` or node whose shape the file fixes (ConstantOfShape's shape, Expand's,
+    Tile's repeats, Resize's sizes, Range's bounds, the random fills' ``shape``) of more than
+    :data:`MAX_CONSTANT_SHAPE_ELEMENTS` elements, in the graph and its sub-graphs. Shapes computed at run
+    time are the runtime's to refuse (:func:`onnx_backend` turns that into one line).
+
+    Raises:
+        DataError: naming the file and the node.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    p = Path(path)
+    size = check_regular_file(p)
+    if size > MAX_ONNX_BYTES:
+        raise DataError(p, f"is {size} bytes, over the limit of {MAX_ONNX_BYTES} for an ONNX model")
+    try:
+        model = onnx.load(str(p), load_external_data=False)
+    except Exception as e:  # protobuf's DecodeError and onnx's own
+        raise DataError(p, f"not a readable ONNX model ({type(e).__name__}: {runtime_message(e)})") from None
+
+    def too_many(what: str, dims: Iterable[int]) -> None:
+        n = math.prod(int(d) for d in dims)
+        if n > MAX_CONSTANT_SHAPE_ELEMENTS:
+            raise DataError(
+                p, f"{what} asks for a tensor of {n} elements, over the limit of {MAX_CONSTANT_SHAPE_ELEMENTS}: "
+                "not a detector rgbdman exports; export the model again",
+            )  # fmt: skip
+
+    def small_values(tensor: Any) -> list[float] | None:
+        if math.prod(tensor.dims) > 64:  # shapes and bounds are short vectors; leave the weights alone
+            return None
+        try:
+            return [float(v) for v in numpy_helper.to_array(tensor).reshape(-1)]
+        except Exception:  # a damaged tensor: ONNX Runtime's to refuse
+            return None
+
+    def check_tensor(tensor: Any, what: str) -> None:
+        if tensor.data_location == onnx.TensorProto.EXTERNAL:
+            raise DataError(p, f"{what} keeps its data outside the file; rgbdman export writes it inside")
+        too_many(what, tensor.dims)
+
+    def check_graph(graph: Any) -> None:
+        constants: dict[str, list[float] | None] = {}
+        for init in graph.initializer:
+            check_tensor(init, f"its initializer {init.name!r}")
+            constants[init.name] = small_values(init)
+        for node in graph.node:
+            what = f"its {node.op_type} node {node.name or '(unnamed)'!r}"
+            for attr in node.attribute:
+                if attr.type == onnx.AttributeProto.TENSOR:
+                    check_tensor(attr.t, what)
+                elif attr.type == onnx.AttributeProto.GRAPH:
+                    check_graph(attr.g)
+                elif attr.type == onnx.AttributeProto.GRAPHS:
+                    for g in attr.graphs:
+                        check_graph(g)
+                elif attr.name == "shape" and attr.type == onnx.AttributeProto.INTS:
+                    too_many(what, attr.ints)
+            if node.op_type == "Constant":
+                values = [a for a in node.attribute if a.name == "value" and a.type == onnx.AttributeProto.TENSOR]
+                if values and node.output:
+                    constants[node.output[0]] = small_values(values[0].t)
+            shape_input = {"ConstantOfShape": 0, "Expand": 1, "Tile": 1}.get(node.op_type)
+            if node.op_type == "Resize" and len(node.input) > 3:
+                shape_input = 3
+            if shape_input is not None and len(node.input) > shape_input:
+                dims = constants.get(node.input[shape_input])
+                if dims is not None and all(d >= 0 and d == int(d) for d in dims):
+                    too_many(what, (int(d) for d in dims))
+            if node.op_type == "Range" and len(node.input) == 3:
+                start, limit, delta = (constants.get(i) for i in node.input)
+                if start and limit and delta and delta[0] and math.isfinite((limit[0] - start[0]) / delta[0]):
+                    too_many(what, [max(0, math.ceil((limit[0] - start[0]) / delta[0]))])
+
+    check_graph(model.graph)
 
 
 def openvino_backend(
@@ -703,10 +962,7 @@ def openvino_backend(
     import openvino as ov
 
     p = Path(path)
-    if not p.is_file():
-        raise DataError(p, "OpenVINO model not found")
-    if not p.with_suffix(".bin").is_file():
-        raise DataError(p, f"its weights {p.with_suffix('.bin').name} are not beside it (an IR is a .xml and a .bin)")
+    check_openvino_files(p)
     core = ov.Core()
     config: dict[str, Any] = {"INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY"}
     if threads is not None:
@@ -716,7 +972,7 @@ def openvino_backend(
         compiled = core.compile_model(model, device, config)
         outputs = [compiled.output(name) for name in ("boxes", "labels", "scores")]
     except Exception as e:  # OpenVINO raises RuntimeError and its own types
-        raise DataError(p, f"not a readable OpenVINO model ({type(e).__name__}: {str(e)[:200]})") from None
+        raise DataError(p, f"not a readable OpenVINO model ({type(e).__name__}: {runtime_message(e)})") from None
     props = {
         f"rgbdman.{k}": str(model.get_rt_info(["rgbdman", k]).astype(str))
         for k in (*METADATA_KEYS, *OPTIONAL_METADATA_KEYS)
@@ -726,7 +982,53 @@ def openvino_backend(
     request = compiled.create_infer_request()
 
     def backend(image: NDArray[np.float32]) -> Any:
-        result = request.infer([np.ascontiguousarray(image, dtype=np.float32)])  # copies the outputs
+        try:
+            result = request.infer([np.ascontiguousarray(image, dtype=np.float32)])  # copies the outputs
+        except Exception as e:  # the model's failure (OpenVINO's own types): say which model
+            raise DataError(p, f"OpenVINO failed on this model ({runtime_message(e)})") from None
         return result[outputs[0]], result[outputs[1]], result[outputs[2]]
 
     return backend, meta
+
+
+def check_openvino_files(path: PathLike) -> None:
+    """Refuse an OpenVINO IR whose ``.bin`` does not hold what its ``.xml`` asks, before OpenVINO reads them.
+
+    Both are regular files (a FIFO is not opened for reading); the ``.xml`` at most :data:`MAX_IR_XML_BYTES`
+    (from ``stat``) and an XML document; every ``Const`` layer's ``offset`` and ``size`` are integers >= 0
+    whose bytes lie inside the ``.bin`` (a truncated copy, or another model's weights, fail here in one line
+    rather than in OpenVINO's multi-line message).
+
+    Raises:
+        DataError: naming the ``.xml`` (or the missing ``.bin``) and the layer.
+    """
+    import xml.etree.ElementTree as ET
+
+    p = Path(path)
+    weights = p.with_suffix(".bin")
+    if not p.exists():
+        raise DataError(p, "OpenVINO model not found")
+    if not weights.exists():
+        raise DataError(p, f"its weights {weights.name} are not beside it (an IR is a .xml and a .bin)")
+    text = read_regular_bytes(p, max_bytes=MAX_IR_XML_BYTES)
+    weight_bytes = check_regular_file(weights)
+    try:
+        root = ET.fromstring(text)  # expat: no external entities, and entity expansion is bounded
+    except ET.ParseError as e:
+        raise DataError(p, f"not a readable OpenVINO model (not XML: {e})") from None
+    for layer in root.iter("layer"):
+        if layer.get("type") != "Const":
+            continue
+        data = layer.find("data")
+        name = layer.get("name") or layer.get("id") or "?"
+        if data is None or data.get("offset") is None or data.get("size") is None:
+            continue  # a constant written in the XML itself: OpenVINO checks it
+        try:
+            offset, size = int(data.get("offset", "")), int(data.get("size", ""))
+        except ValueError:
+            raise DataError(p, f"its Const layer {name!r} has offset/size that are not integers") from None
+        if offset < 0 or size < 0 or offset + size > weight_bytes:
+            raise DataError(
+                p, f"its Const layer {name!r} needs bytes {offset}..{offset + size} of {weights.name}, which has "
+                f"{weight_bytes}: the .bin is truncated or another model's; copy or export it again",
+            )  # fmt: skip

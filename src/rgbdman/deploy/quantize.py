@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.deploy.export import ParityReport, dataset_samples, export_metadata, export_model, move_model, run_dataset
-from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend
+from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend, valid_detections
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json
 from rgbdman.metadata import PredictorMetadata
@@ -205,9 +205,12 @@ def score_backends(
                 raise DataError(dataset_dir, f"its images are {x.shape[2]}x{x.shape[1]}, the model takes "
                                              f"{meta.image_size_px}: not the dataset it was trained on")  # fmt: skip
             t = time.perf_counter()
-            boxes, labels, scores = backend(x)
+            raw = backend(x)
             seconds[name].append(time.perf_counter() - t)
-            preds[name].append({"boxes": np.asarray(boxes), "labels": np.asarray(labels), "scores": np.asarray(scores)})
+            # scored as the Predictor would return them: invalid rows dropped (valid_detections)
+            dets = valid_detections(*raw, classes=len(meta.classes), size_px=(x.shape[2], x.shape[1]))
+            preds[name].append({"boxes": dets.boxes_px.astype(np.float32), "labels": dets.labels,
+                                "scores": dets.scores.astype(np.float32)})  # fmt: skip
         targets.append(target)
     if not targets:
         raise DataError(dataset_dir, "its test split is empty: nothing to score the models on")

@@ -13,14 +13,16 @@ Endpoints (interactive OpenAPI docs at ``/docs``, the schema at ``/openapi.json`
 Every error is ``{"detail": "<field>: <what is wrong>"}`` (a string of at most
 :data:`MAX_DETAIL_CHARS` characters that never echoes the input): 400 for a body
 that is not a readable multipart form, 401 without the bearer token (when the
-app has one), 413 for a request over ``max_request_bytes`` (counted as the body
+app has one), 429 after too many requests without it from one address
+(:class:`TokenBackoff`), 413 for a request over ``max_request_bytes`` (counted as the body
 streams in, so a chunked upload is cut off at the limit), 415 for a file of the
 wrong type, 422 for a file that cannot be parsed, an image or depth map whose
 header declares another size than the calibration's camera (checked before any
 pixel is decoded: a decompression bomb costs nothing), a missing, unknown or
 repeated field, or a missing input the model needs. The model loads once, when
-the app is created; requests run in FastAPI's thread pool and share it (one
-inference at a time). The threat model is in docs/deployment.md.
+the app is created; ``/detect`` requests run in FastAPI's thread pool and share
+it (one inference at a time); ``/health`` runs on the event loop, never queued
+behind them. The threat model is in docs/deployment.md.
 """
 
 from __future__ import annotations
@@ -28,11 +30,14 @@ from __future__ import annotations
 import hmac
 import io
 import ipaddress
+import math
 import os
 import sys
 import tempfile
 import time
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -85,6 +90,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         (413, "the request is over the size limit"),
         (415, "a file of the wrong type"),
         (422, "a field missing, unknown or repeated, a file that cannot be parsed, or the wrong image size"),
+        (429, "too many requests without the right token from this address; wait Retry-After seconds"),
+        (503, "too many requests in flight (Retry-After), or decoding took over the service's budget"),
     ]
 }
 
@@ -96,6 +103,7 @@ def create_app(
     max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
     token: str | None = None,
     decode_budget_s: float = DEFAULT_DECODE_BUDGET_S,
+    token_backoff: TokenBackoff | None = None,
 ) -> FastAPI:
     """The FastAPI app serving ``predictor`` (see the module's docstring for the API).
 
@@ -108,6 +116,8 @@ def create_app(
             ASCII characters without spaces.
         decode_budget_s: the most seconds a request may spend decoding its files and projecting
             its cloud; over it, 503 (every stage is bounded by the size limits, so this is a backstop).
+        token_backoff: with a token, when an address that keeps sending requests without it gets
+            429 instead of 401 (default: :class:`TokenBackoff`'s defaults).
 
     Raises:
         DataError: a token that is too short or not printable ASCII.
@@ -132,7 +142,7 @@ def create_app(
     security = [Depends(HTTPBearer(auto_error=False, description="the service's token"))] if token else []
 
     @app.get("/health")
-    def health() -> dict[str, Any]:
+    async def health() -> dict[str, Any]:  # on the event loop: never queued behind /detect in the thread pool
         return {
             "status": "ok",
             "model": model_name,
@@ -176,7 +186,7 @@ def create_app(
     # the last added is the outermost: the token is checked before a byte of the body is read
     app.add_middleware(RequestSizeLimit, max_bytes=max_request_bytes)
     if token is not None:
-        app.add_middleware(BearerToken, token=token)
+        app.add_middleware(BearerToken, token=token, backoff=token_backoff or TokenBackoff())
     app.add_middleware(FramingCheck)
     return app
 
@@ -271,17 +281,89 @@ class FramingCheck:
         await self.app(scope, receive, send)
 
 
+@dataclass(frozen=True)
+class TokenBackoff:
+    """When an address that keeps sending requests without the right token gets 429 instead of 401.
+
+    The first ``allowed_failures`` refused requests of an address (missing or wrong token) are
+    answered 401; each one after that is answered 429 with ``Retry-After``, and the wait it
+    sets doubles from ``first_delay_s`` up to ``max_delay_s``; a request without the token
+    during the wait is answered 429 and counts too. An address is forgotten when it has sent no
+    refused request for ``forget_after_s`` and its wait is over; at most ``max_addresses`` are
+    tracked (the longest quiet are forgotten first). A request **with** the right token is always
+    served, whatever its address's count: another client behind the same address (a NAT, a
+    proxy on this machine, everything on 127.0.0.1) cannot lock the cell's controller out. So
+    this is not what protects the token against guessing (its length is: 16 printable
+    characters or more); it tells a misconfigured client to stop, cheaply, and the log's flood
+    filter (:class:`rgbdman.deploy.server.LogFloodFilter`) keeps the refusals from filling the disk.
+    """
+
+    allowed_failures: int = 30
+    first_delay_s: float = 1.0
+    max_delay_s: float = 60.0
+    forget_after_s: float = 60.0
+    max_addresses: int = 4096
+
+    def __post_init__(self) -> None:
+        if not (
+            self.allowed_failures >= 0
+            and 0 < self.first_delay_s <= self.max_delay_s
+            and self.forget_after_s > 0
+            and self.max_addresses >= 1
+        ):
+            raise ConfigError(
+                "token back-off: allowed_failures must be >= 0, 0 < first_delay_s <= max_delay_s, forget_after_s > 0 "
+                f"and max_addresses >= 1, got {self}"
+            )
+
+
+@dataclass
+class _Failures:
+    count: int
+    last_s: float
+    until_s: float = -math.inf
+
+
+class TokenFailures:
+    """The refused requests of each address under a :class:`TokenBackoff` (times: monotonic seconds)."""
+
+    def __init__(self, policy: TokenBackoff) -> None:
+        self.policy = policy
+        self._by_address: OrderedDict[str, _Failures] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._by_address)
+
+    def refused(self, address: str, now_s: float) -> float:
+        """Count a request of ``address`` refused at ``now_s``; return the seconds it must wait (0: answer 401)."""
+        p = self.policy
+        rec = self._by_address.pop(address, None)
+        if rec is None or (now_s - rec.last_s > p.forget_after_s and now_s >= rec.until_s):
+            rec = _Failures(0, now_s)
+        rec.count += 1
+        rec.last_s = now_s
+        beyond = rec.count - p.allowed_failures
+        if beyond > 0:
+            rec.until_s = now_s + min(p.max_delay_s, p.first_delay_s * 2.0 ** min(beyond - 1, 64))
+        self._by_address[address] = rec  # the most recent last
+        while len(self._by_address) > p.max_addresses:
+            self._by_address.popitem(last=False)
+        return max(0.0, rec.until_s - now_s)
+
+
 class BearerToken:
     """Refuse every request but those to :data:`OPEN_PATHS` without ``Authorization: Bearer <token>`` (401).
 
     The comparison is :func:`hmac.compare_digest` (constant time). The answer
     carries ``WWW-Authenticate: Bearer`` (RFC 6750) and ``Connection: close``, and
-    nothing of the body is read.
+    nothing of the body is read. An address that keeps sending requests without the
+    token gets 429 with ``Retry-After`` instead (:class:`TokenBackoff`).
     """
 
-    def __init__(self, app: ASGIApp, token: str) -> None:
+    def __init__(self, app: ASGIApp, token: str, backoff: TokenBackoff | None = None) -> None:
         self.app = app
         self._expected = token.encode("ascii")
+        self.failures = TokenFailures(backoff or TokenBackoff())
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] not in ("http", "websocket") or scope["path"] in OPEN_PATHS:
@@ -293,6 +375,15 @@ class BearerToken:
             return
         if scope["type"] == "websocket":  # no websocket endpoint exists; refuse before the handshake
             await send({"type": "websocket.close", "code": 1008})
+            return
+        client = scope.get("client")
+        wait_s = self.failures.refused(str(client[0]) if client else "", time.monotonic())
+        if wait_s > 0:
+            retry = max(1, math.ceil(wait_s))
+            detail = (
+                f"authorization: too many requests without the right token from this address; retry after {retry} s"
+            )
+            await _error_response(429, detail, {"Retry-After": str(retry), "Connection": "close"})(scope, receive, send)
             return
         if given is None:
             detail, challenge = "authorization: a bearer token is required", 'Bearer realm="rgbdman"'

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -44,6 +45,15 @@ class DepthSensorModel:
             (``sigma_m + sigma_rel * z``).
         sigma_m, sigma_rel: the time-of-flight noise, metres and a fraction of z.
         occlusion: the second imager or projector (``baseline_m`` to the right) casts shadows.
+        border_px, border_dropout: pixels within ``border_px`` of a depth border (:func:`border_band`)
+            lose ``border_dropout`` of their returns (what real sensors lose at object borders).
+        dark_luma: with the image (``rgb``), a pixel darker than this (luma, 0..255) is dark and loses
+            ``dark_dropout`` (instead of a surface below ``dark_albedo``); 0: dark by albedo.
+        bright_luma, bright_dropout: with the image, a pixel at least this bright (near-saturated: a
+            shiny or white surface) loses ``bright_dropout``.
+        dropout: every other pixel's loss.
+        hole_blob_px: the holes come in blobs: a Gaussian random field of this correlation length
+            (pixels) thresholded at each class's loss; 0: pixels drop independently.
     """
 
     baseline_m: float = 0.050
@@ -59,6 +69,18 @@ class DepthSensorModel:
     sigma_m: float = 0.0
     sigma_rel: float = 0.0
     occlusion: bool = True
+    border_px: int = 0
+    border_dropout: float = 0.0
+    dark_luma: float = 0.0
+    bright_luma: float = 256.0
+    bright_dropout: float = 0.0
+    dropout: float = 0.0
+    hole_blob_px: float = 0.0
+
+    @property
+    def holes_by_class(self) -> bool:
+        """Whether the holes are drawn per class of pixel (border, dark, bright, other; see :func:`sense_depth`)."""
+        return self.border_dropout > 0 or self.bright_dropout > 0 or self.dropout > 0 or self.hole_blob_px > 0
 
     def sigma_z_m(self, z_m: NDArray[np.floating] | float, fx_px: float) -> NDArray[np.floating]:
         """Depth noise RMS, metres, at depth ``z_m``.
@@ -146,6 +168,7 @@ def sense(
     background_albedo: float,
     rng: np.random.Generator,
     model: DepthSensorModel | None = None,
+    rgb: NDArray[np.uint8] | None = None,
 ) -> NDArray[np.float32]:
     """Simulate one depth frame; return the ``(N, 3)`` float32 cloud in the sensor's frame, metres.
 
@@ -157,9 +180,19 @@ def sense(
         background_albedo: reflectance of instance 0.
         rng: the random source (seeded by the caller: same seed, same cloud).
         model: noise parameters.
+        rgb: ``(H, W, 3)`` uint8 image in the same pixel grid (an aligned sensor's), for the model's
+            ``dark_luma`` and ``bright_luma``; None: dark by albedo, no bright loss.
     """
     noisy = sense_depth(
-        z_m, instance, camera, metal=metal, albedo=albedo, background_albedo=background_albedo, rng=rng, model=model
+        z_m,
+        instance,
+        camera,
+        metal=metal,
+        albedo=albedo,
+        background_albedo=background_albedo,
+        rng=rng,
+        model=model,
+        rgb=rgb,
     )
     points, _ = points_from_depth_map(noisy, camera)
     return points
@@ -175,16 +208,24 @@ def sense_depth(
     background_albedo: float,
     rng: np.random.Generator,
     model: DepthSensorModel | None = None,
+    rgb: NDArray[np.uint8] | None = None,
 ) -> NDArray[np.float32]:
     """What :func:`sense` measures as a ``(H, W)`` float32 depth map (z, metres, 0 = no return) in
-    ``camera``'s pixel grid: an aligned sensor's ``depth/<stem>.png``. Arguments as :func:`sense`."""
+    ``camera``'s pixel grid: an aligned sensor's ``depth/<stem>.png``. Arguments as :func:`sense`.
+
+    With a model whose holes are drawn by class (:attr:`DepthSensorModel.holes_by_class`, what
+    ``--sensor-from`` fits), each pixel is in one class, the first that fits: within ``border_px`` of a
+    depth border, dark, bright, or other; it loses its class's share of returns, in blobs of
+    ``hole_blob_px``. The albedo rule for dark surfaces is then that class's.
+    """
     model = model or DepthSensorModel()
     z = z_m.astype(np.float32).copy()
     valid = z > 0
     fx = float(camera.K_px[0, 0])
     if model.occlusion:
         valid &= ~_stereo_occlusion(z, fx * model.baseline_m)
-    valid &= ~_edge_band(z, model.edge_step_m, model.edge_px)
+    if model.edge_px > 0:
+        valid &= ~_edge_band(z, model.edge_step_m, model.edge_px)
 
     ids = np.unique(instance)
     is_metal = np.zeros(int(ids.max()) + 1 if ids.size else 1, dtype=bool)
@@ -200,11 +241,97 @@ def sense_depth(
         p_drop = model.metal_dropout + (model.metal_grazing_dropout - model.metal_dropout) * grazing
         valid &= ~(metal_px & (rng.random(z.shape) < p_drop))
     dark = alb[instance] < model.dark_albedo
-    valid &= ~(dark & (rng.random(z.shape) < model.dark_dropout))
+    if model.holes_by_class:
+        if rgb is not None and model.dark_luma > 0:
+            dark = luma(rgb) < model.dark_luma
+        valid &= ~_class_holes(z, dark, rgb, model, rng)
+    else:
+        valid &= ~(dark & (rng.random(z.shape) < model.dark_dropout))
 
     noisy = z + rng.normal(size=z.shape).astype(np.float32) * model.sigma_z_m(z, fx).astype(np.float32)
     noisy[~valid] = 0.0
     return noisy
+
+
+def luma(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """``(H, W)`` float32 luma (0..255, ITU-R 601 weights) of an ``(H, W, 3)`` RGB image."""
+    return (rgb[..., 0] * np.float32(0.299) + rgb[..., 1] * np.float32(0.587) + rgb[..., 2] * np.float32(0.114)).astype(
+        np.float32
+    )
+
+
+#: a depth border: neighbouring depths (holes filled, 5x5 median) differ by more than this share of the nearer
+BORDER_STEP_REL = 0.03
+
+
+def border_band(z_m: NDArray[np.floating], width_px: int) -> NDArray[np.bool_]:
+    """``(H, W)`` pixels within ``width_px`` of a depth border (a step of :data:`BORDER_STEP_REL` of z).
+
+    Holes (z <= 0 or not finite) are filled with the nearest valid depth and the map smoothed by a
+    5 x 5 median first, so sensor noise and the holes' own outlines are no borders, and a hole between
+    a near and a far surface lies on the border between them. The same test marks the borders of a real
+    frame (:func:`rgbdman.twin.real_frames.hole_statistics`) and the twin's (:func:`sense_depth`).
+    """
+    from scipy import ndimage
+
+    z = np.asarray(z_m, dtype=np.float32)
+    hole = ~(np.isfinite(z) & (z > 0))
+    if hole.all():
+        return np.zeros(z.shape, dtype=bool)
+    if hole.any():
+        nearest = ndimage.distance_transform_edt(hole, return_distances=False, return_indices=True)
+        z = np.asarray(z[tuple(nearest)], dtype=np.float32)
+    z = np.asarray(cv2.medianBlur(np.ascontiguousarray(z, dtype=np.float32), 5), dtype=np.float32)
+    edge = np.zeros(z.shape, dtype=bool)
+    step_x = np.abs(np.diff(z, axis=1)) > BORDER_STEP_REL * np.minimum(z[:, 1:], z[:, :-1])
+    step_y = np.abs(np.diff(z, axis=0)) > BORDER_STEP_REL * np.minimum(z[1:, :], z[:-1, :])
+    edge[:, 1:] |= step_x
+    edge[:, :-1] |= step_x
+    edge[1:, :] |= step_y
+    edge[:-1, :] |= step_y
+    if width_px > 1:
+        k = 2 * (width_px - 1) + 1
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    return edge
+
+
+def pixel_classes(
+    z_m: NDArray[np.floating], dark: NDArray[np.bool_], bright: NDArray[np.bool_], border_px: int
+) -> NDArray[np.uint8]:
+    """``(H, W)`` class of each pixel, the first that fits: 0 border (:func:`border_band`), 1 dark,
+    2 bright, 3 other."""
+    classes = np.full(np.shape(z_m), 3, dtype=np.uint8)
+    classes[bright] = 2
+    classes[dark] = 1
+    if border_px > 0:
+        classes[border_band(z_m, border_px)] = 0
+    return classes
+
+
+def _class_holes(
+    z: NDArray[np.float32],
+    dark: NDArray[np.bool_],
+    rgb: NDArray[np.uint8] | None,
+    model: DepthSensorModel,
+    rng: np.random.Generator,
+) -> NDArray[np.bool_]:
+    """The pixels that lose their return, per class (see :func:`sense_depth`)."""
+    bright = luma(rgb) >= model.bright_luma if rgb is not None else np.zeros(z.shape, dtype=bool)
+    classes = pixel_classes(z, dark, bright, model.border_px)
+    loss = np.array([model.border_dropout, model.dark_dropout, model.bright_dropout, model.dropout], np.float32)
+    return _uniform_field(z.shape, model.hole_blob_px, rng) < loss[classes]
+
+
+def _uniform_field(shape: tuple[int, ...], blob_px: float, rng: np.random.Generator) -> NDArray[np.float32]:
+    """Uniform(0, 1) values per pixel, correlated over ``blob_px`` pixels (a Gaussian field through its CDF)."""
+    if blob_px <= 0:
+        return rng.random(shape, dtype=np.float32)
+    from scipy import ndimage
+    from scipy.special import ndtr
+
+    field = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), blob_px, mode="reflect")
+    field /= max(float(field.std()), 1e-12)
+    return ndtr(field).astype(np.float32)
 
 
 def _stereo_occlusion(z: NDArray[np.float32], f_times_b: float) -> NDArray[np.bool_]:

@@ -10,8 +10,9 @@ beside this module (:func:`builtin_parts`): procedural shapes with the paper's d
         unit: mm                               # m, cm, mm, inch; or scale: metres per file unit
         material: {color: [0.8, 0.1, 0.1]}     # or a preset (steel, black_plastic, ...), {texture: img.png}, ...
         count: [1, 2]                          # per scene, drawn uniformly
-        rest: stable                           # stable | upright | in_hole | dropped
+        rest: stable                           # stable | upright | mixed | in_hole | dropped
     distractors: [...]                         # the same fields; rendered, never labelled
+    missing_textures: error                    # or warn: a texture map an OBJ names may be absent
 
 Each mesh is in metres in the part's own frame: the file's axes, origin at the centre of the
 bounding box (for the built-in parts z along the height as it stands upright: a gear's axis,
@@ -29,9 +30,10 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -42,17 +44,30 @@ from numpy.typing import NDArray
 from shapely.geometry import Point, Polygon
 
 from rgbdman.errors import ConfigError, DataError
-from rgbdman.files import PathLike
-from rgbdman.twin.meshes import UNITS_M, read_mesh, read_texture, simplify, stable_rotations, triplanar_uv
+from rgbdman.files import PathLike, sha256_regular_file
+from rgbdman.twin.meshes import (
+    MAX_MESH_FILE_BYTES,
+    MAX_TEXTURE_FILE_BYTES,
+    MISSING_TEXTURES,
+    UNITS_M,
+    Appearance,
+    read_mesh,
+    read_texture,
+    render_texture,
+    simplify,
+    stable_rotations,
+    triplanar_uv,
+)
 from rgbdman.twin.rig import rot_xyz
 
 INCH_M = 0.0254
 #: the parts file of the default twin (the nine parts of the paper's task board)
 BUILTIN_PARTS_FILE = Path(__file__).with_name("nist_taskboard.yaml")
 MAX_PARTS_FILE_BYTES = 1024 * 1024
-#: how a part rests: on a stable pose of its mesh, standing as modelled (z up), upright in a free hole
-#: of the board (else on a stable pose), or dropped (a random orientation, settled by physics)
-REST_KINDS = ("stable", "upright", "in_hole", "dropped")
+#: how a part rests: on a stable pose of its mesh, standing as modelled (z up), upright with a chance of
+#: ``upright_fraction`` else on a stable pose (mixed), upright in a free hole of the board (else on a
+#: stable pose), or dropped (a random orientation, settled by physics)
+REST_KINDS = ("stable", "upright", "mixed", "in_hole", "dropped")
 MAX_PARTS, MAX_COUNT = 100, 50
 
 
@@ -109,13 +124,16 @@ class PartSpec:
         material: its surface.
         mesh: what is rendered, metres, in the part's own frame (centred on its bounding box).
         rest: one of :data:`REST_KINDS`.
-        rest_rotations: ``(k, 3, 3)`` orientations it may lie in on a surface (before a random yaw).
+        rest_rotations: ``(k, 3, 3)`` orientations it may lie in on a surface (before a random yaw);
+            ``mixed``: the identity (upright) first, then the stable poses.
         rest_weights: ``(k,)`` how likely each is; None: equally likely.
         count: ``(min, max)`` per scene (a parts file without ``per_scene``).
         hole_fraction: ``in_hole``: the chance it stands in a free hole of the board.
         sink_fraction: ``in_hole``: the share of its height below the board's top face.
         source: the mesh file or the shape it was made from.
-        texture: ``(H, W, 3)`` uint8 image mapped with ``uv`` (``(V, 2)`` per mesh vertex), or None.
+        texture: ``(H, W, 3)`` uint8 image mapped with ``uv`` (``(V, 2)`` per mesh vertex, ``v`` up), or None:
+            the material's texture (a triplanar decal) or the mesh file's own (its UVs, or its vertex
+            colours baked into cells).
         simplified_m: how far simplification moved its vertices at most (0: as read).
     """
 
@@ -252,8 +270,9 @@ _PART_KEYS = (
     "poses_deg",
     "hole_fraction",
     "sink_fraction",
+    "upright_fraction",
 )
-_TOP_KEYS = ("parts", "distractors", "per_scene")
+_TOP_KEYS = ("parts", "distractors", "per_scene", "missing_textures")
 _MATERIAL_KEYS = ("preset", "color", "texture", "metal", "specular")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
 
@@ -274,6 +293,7 @@ class _Reader:
         self.path = path
         self.folder = path.parent.resolve()
         self.digest = hashlib.sha256()
+        self.missing_textures = "error"
 
     def error(self, field: str, problem: str) -> DataError:
         return DataError(self.path, f"{field}: {problem}" if field else problem)
@@ -294,16 +314,29 @@ class _Reader:
             raise self.error(field, f"must be a number within {lo:g}..{hi:g}, got {_short(value)}")
         return float(value)
 
-    def file(self, value: Any, field: str) -> Path:
-        """A file named relative to the parts file, which must stay inside its folder."""
+    def file(self, value: Any, field: str, max_bytes: int) -> Path:
+        """A file named relative to the parts file, which must stay inside its folder, digested.
+
+        An existing file must be a regular file of at most ``max_bytes`` (from ``stat``, before a
+        byte is read: a FIFO, a device or a sparse giant is refused at once); its digest is streamed.
+        A missing one is left to its reader, which says so.
+        """
         if not isinstance(value, str) or not value.strip():
             raise self.error(field, f"must be a file name relative to the parts file, got {_short(value)}")
         p = Path(value)
         target = (self.folder / p).resolve()
         if p.is_absolute() or not target.is_relative_to(self.folder):
             raise self.error(field, f"{value}: is outside the parts file's folder ({self.folder}); copy it there")
-        if target.is_file():
-            self.digest.update(value.encode() + hashlib.sha256(target.read_bytes()).digest())
+        if os.path.lexists(target):
+            try:
+                digest, _ = sha256_regular_file(target, max_bytes=max_bytes)
+            except DataError as e:
+                problem = e.problem
+                if "over the limit" in problem and problem.split()[1].isdigit():
+                    size = int(problem.split()[1])
+                    problem = f"{size / 2**20:.0f} MiB is over the {max_bytes // 2**20} MiB such a file may have"
+                raise self.error(field, f"{value}: {problem}") from None
+            self.digest.update(value.encode() + bytes.fromhex(digest))
         return target
 
 
@@ -329,6 +362,11 @@ def load_parts(path: PathLike) -> PartSet:
     reader = _Reader(p)
     reader.digest.update(data)
     top = reader.keys(obj, _TOP_KEYS, "")
+    reader.missing_textures = top.get("missing_textures", "error")
+    if reader.missing_textures not in MISSING_TEXTURES:
+        raise reader.error(
+            "missing_textures", f"must be one of {list(MISSING_TEXTURES)}, got {_short(reader.missing_textures)}"
+        )
     per_scene = None if top.get("per_scene") is None else _count(reader, top["per_scene"], "per_scene")
     groups = {}
     for key in ("parts", "distractors"):
@@ -370,23 +408,40 @@ def _part(reader: _Reader, obj: Any, field: str, dealt: bool) -> PartSpec:
     scale_m = _scale(reader, e, field)
     if ("mesh" in e) == ("shape" in e):
         raise reader.error(field, "give either mesh (a file) or shape (a procedural one), not both or neither")
+    appearance = Appearance()
     if "mesh" in e:
-        mesh_path = reader.file(e["mesh"], f"{field}.mesh")
-        mesh = read_mesh(mesh_path, scale_m=scale_m, source=reader.path, field=f"{field}.mesh")
+        mesh_path = reader.file(e["mesh"], f"{field}.mesh", MAX_MESH_FILE_BYTES)
+        mesh, appearance = read_mesh(
+            mesh_path,
+            scale_m=scale_m,
+            source=reader.path,
+            field=f"{field}.mesh",
+            root=reader.folder,
+            # a material with its own colour or texture is the part's look: a missing map of the mesh is moot
+            missing_textures="ignore" if _gives_surface(e.get("material")) else reader.missing_textures,
+        )
+        for side_file, digest in appearance.files:  # the .mtl and maps are part of what the twin was made from
+            reader.digest.update(side_file.encode() + bytes.fromhex(digest))
         source = str(e["mesh"])
     else:
         mesh, source = _shape(reader, e["shape"], scale_m, f"{field}.shape")
-    mesh, simplified_m = simplify(mesh)
+    mesh, simplified_m = simplify(mesh)  # a textured mesh keeps its UVs (clustered with them)
     rest = e.get("rest", "stable")
     if rest not in REST_KINDS:
         raise reader.error(f"{field}.rest", f"must be one of {list(REST_KINDS)}, got {_short(rest)}")
     rotations, weights = _rest_rotations(reader, e, mesh, rest, f"{field}.poses_deg")
+    if "upright_fraction" in e and rest != "mixed":
+        raise reader.error(f"{field}.upright_fraction", f"is read only with rest: mixed (this part's rest is {rest})")
     if dealt and "count" in e:
         raise reader.error(f"{field}.count", "a file with per_scene deals its parts; drop count (or per_scene)")
-    material, texture = _material(reader, e.get("material", "grey_plastic"), f"{field}.material")
+    material, texture, surface_given = _material(reader, e.get("material", "grey_plastic"), f"{field}.material")
     uv = None
     if texture is not None:
         mesh, uv = triplanar_uv(mesh)
+    elif not surface_given:
+        mesh, material, texture, uv = _own_look(mesh, material, appearance)
+    if getattr(mesh.visual, "kind", None) is not None:  # geometry only: the look travels as texture + uv
+        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     return PartSpec(
         name,
         material,
@@ -402,6 +457,11 @@ def _part(reader: _Reader, obj: Any, field: str, dealt: bool) -> PartSpec:
         uv=uv,
         simplified_m=simplified_m,
     )
+
+
+def _gives_surface(material: Any) -> bool:
+    """Does a part's ``material`` entry give the part's colour or texture (so the mesh file's look is not used)?"""
+    return isinstance(material, Mapping) and ("color" in material or "texture" in material)
 
 
 def _scale(reader: _Reader, e: Mapping[str, Any], field: str) -> float:
@@ -444,8 +504,13 @@ def _shape(reader: _Reader, obj: Any, scale_m: float, field: str) -> tuple[trime
 def _rest_rotations(
     reader: _Reader, e: Mapping[str, Any], mesh: trimesh.Trimesh, rest: str, field: str
 ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-    """``poses_deg`` (x, y, z Euler angles, degrees) as given, else as the rest kind implies."""
+    """``poses_deg`` (x, y, z Euler angles, degrees) as given, else as the rest kind implies
+    (``mixed``: upright, then the given poses or the stable ones)."""
     poses = e.get("poses_deg")
+    if rest == "mixed":
+        upright = reader.number(e.get("upright_fraction", 0.5), f"{field.rsplit('.', 1)[0]}.upright_fraction", 0, 1)
+        others = _rest_rotations(reader, e, mesh, "stable", field)
+        return mixed_rest(others, upright)
     if poses is not None:
         if (
             not isinstance(poses, list)
@@ -462,8 +527,59 @@ def _rest_rotations(
     return stable_rotations(mesh)
 
 
-def _material(reader: _Reader, obj: Any, field: str) -> tuple[Material, NDArray[np.uint8] | None]:
-    """A preset name or ``{preset, color, texture, metal, specular}``; a texture sets the mean colour."""
+def mixed_rest(
+    stable: tuple[NDArray[np.float64], NDArray[np.float64] | None], upright_fraction: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``rest: mixed``: upright (the identity, the mesh's +z up) with probability ``upright_fraction``,
+    else one of the ``stable`` rotations ``(k, 3, 3)`` with its own weight ``(k,)`` (None: equally likely).
+
+    Example:
+        >>> R, w = mixed_rest((np.stack([np.eye(3), np.eye(3)[::-1]]), np.array([0.75, 0.25])), 0.2)
+        >>> len(R), w.round(3).tolist()
+        (3, [0.2, 0.6, 0.2])
+    """
+    rotations, weights = stable
+    p = np.full(len(rotations), 1.0 / len(rotations)) if weights is None else np.asarray(weights, np.float64)
+    w = np.concatenate([[upright_fraction], (1.0 - upright_fraction) * p / p.sum()])
+    return np.concatenate([np.eye(3)[None], rotations]), w / w.sum()
+
+
+def _own_look(
+    mesh: trimesh.Trimesh, material: Material, appearance: Appearance
+) -> tuple[trimesh.Trimesh, Material, NDArray[np.uint8] | None, NDArray[np.float64] | None]:
+    """The mesh file's own look where the material gives no texture or colour (its metal and shine stay).
+
+    A texture map or vertex colours become a ``(512, 512, 3)`` texture and UVs (:func:`render_texture`),
+    whose mean over the surface (by face area) is the colour the depth sensor sees; one colour
+    (``Kd``, ``baseColorFactor``) replaces the preset's.
+    """
+    baked = render_texture(mesh, appearance)
+    if baked is not None:
+        mesh, texture, uv = baked
+        return mesh, replace(material, rgb=_surface_mean(mesh, texture, uv)), texture, uv
+    if appearance.rgb is not None:
+        return mesh, replace(material, rgb=appearance.rgb), None, None
+    return mesh, material, None, None
+
+
+def _surface_mean(
+    mesh: trimesh.Trimesh, texture: NDArray[np.uint8], uv: NDArray[np.float64]
+) -> tuple[float, float, float]:
+    """The texture's colour 0..1 at each face's centre (in UV), averaged by face area."""
+    h, w = texture.shape[:2]
+    centre = uv[np.asarray(mesh.faces)].mean(axis=1)
+    cols = np.clip((centre[:, 0] * w).astype(np.int64), 0, w - 1)
+    rows = np.clip(((1.0 - centre[:, 1]) * h).astype(np.int64), 0, h - 1)
+    area = np.asarray(mesh.area_faces, dtype=np.float64)
+    mean = (texture[rows, cols].astype(np.float64) * area[:, None]).sum(0) / max(float(area.sum()), 1e-30) / 255
+    return (float(mean[0]), float(mean[1]), float(mean[2]))
+
+
+def _material(reader: _Reader, obj: Any, field: str) -> tuple[Material, NDArray[np.uint8] | None, bool]:
+    """A preset name or ``{preset, color, texture, metal, specular}``; a texture sets the mean colour.
+
+    The flag: whether a ``color`` or ``texture`` was given (else the mesh file's own look is used).
+    """
     if isinstance(obj, str):
         obj = {"preset": obj}
     m = reader.keys(obj, _MATERIAL_KEYS, field)
@@ -480,7 +596,9 @@ def _material(reader: _Reader, obj: Any, field: str) -> tuple[Material, NDArray[
     texture = None
     if "texture" in m:
         texture = read_texture(
-            reader.file(m["texture"], f"{field}.texture"), source=reader.path, field=f"{field}.texture"
+            reader.file(m["texture"], f"{field}.texture", MAX_TEXTURE_FILE_BYTES),
+            source=reader.path,
+            field=f"{field}.texture",
         )
         rgb = tuple(float(c) for c in texture.reshape(-1, 3).mean(0) / 255)  # type: ignore[assignment]
     if "color" in m:
@@ -492,7 +610,7 @@ def _material(reader: _Reader, obj: Any, field: str) -> tuple[Material, NDArray[
     if not isinstance(metal, bool):
         raise reader.error(f"{field}.metal", f"must be true or false, got {_short(metal)}")
     specular = reader.number(m.get("specular", base.specular), f"{field}.specular", 0, 1)
-    return Material(rgb, metal, specular), texture
+    return Material(rgb, metal, specular), texture, "texture" in m or "color" in m
 
 
 @cache

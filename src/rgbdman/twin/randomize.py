@@ -25,10 +25,11 @@ import cv2
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from rgbdman.errors import DataError
-from rgbdman.files import PathLike
-from rgbdman.twin.meshes import read_texture, stable_rotations
+from rgbdman.files import PathLike, read_regular_bytes
+from rgbdman.twin.meshes import MAX_TEXTURE_FILE_BYTES, stable_rotations, texture_from_bytes
 from rgbdman.twin.parts import Material, PartSpec
 from rgbdman.twin.render import Light
 
@@ -111,30 +112,45 @@ class TexturePool:
 @cache
 def _pool_image(path: str, digest: str) -> NDArray[np.uint8]:
     p = Path(path)
-    if hashlib.sha256(p.read_bytes()).hexdigest() != digest:
+    data = _pool_bytes(p, p.parent)
+    if hashlib.sha256(data).hexdigest() != digest:
         raise DataError(p, "changed while the twin was being made; run synth again")
-    return read_texture(p, source=p.parent, field="--textures")
+    return texture_from_bytes(data, name=p.name, source=p.parent, field="--textures")
 
 
-def load_texture_pool(folder: PathLike) -> TexturePool:
+def _pool_bytes(path: Path, root: Path) -> bytes:
+    """The bytes of one ``--textures`` file: a regular file (a FIFO or a device refused unopened) of at most
+    :data:`~rgbdman.twin.meshes.MAX_TEXTURE_FILE_BYTES`, its size taken from ``stat`` before reading."""
+    try:
+        return read_regular_bytes(path, max_bytes=MAX_TEXTURE_FILE_BYTES)
+    except DataError as e:
+        raise DataError(root, f"--textures: {path.name}: {e.problem}") from None
+
+
+def load_texture_pool(folder: PathLike, *, progress: bool | None = None) -> TexturePool:
     """Every PNG/JPEG of ``folder`` (not its subfolders), each read and checked now.
 
+    Every entry named like an image is checked, whatever it is: a FIFO, a link to a device or a
+    broken link is refused (naming it), never skipped. ``progress``: a progress bar while checking
+    (None: only on a terminal).
+
     Raises:
-        DataError: naming the folder or the file: no images, more than :data:`MAX_TEXTURE_FILES`,
-            or an image that is unreadable, too large, grey or 16-bit.
+        DataError: naming the folder and the file: no images, more than :data:`MAX_TEXTURE_FILES`,
+            or an image that is not a regular file, unreadable, too large, grey or 16-bit.
     """
     root = Path(folder)
     if not root.is_dir():
         raise DataError(root, "--textures must be a folder of PNG or JPEG images")
-    files = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in TEXTURE_SUFFIXES)
+    files = sorted(p for p in root.iterdir() if p.suffix.lower() in TEXTURE_SUFFIXES and not p.is_dir())
     if not files:
         raise DataError(root, f"holds no images ({', '.join(TEXTURE_SUFFIXES)}) for --textures")
     if len(files) > MAX_TEXTURE_FILES:
         raise DataError(root, f"holds {len(files)} images; --textures takes at most {MAX_TEXTURE_FILES}")
     digests = []
-    for p in files:
-        read_texture(p, source=root, field="--textures")  # refuses what cannot be used, before anything is written
-        digests.append(hashlib.sha256(p.read_bytes()).hexdigest())
+    for p in tqdm(files, desc="checking --textures", unit="image", disable=None if progress is None else not progress):
+        data = _pool_bytes(p, root)
+        texture_from_bytes(data, name=p.name, source=root, field="--textures")  # refuses what cannot be used
+        digests.append(hashlib.sha256(data).hexdigest())
     return TexturePool(str(root.resolve()), tuple(str(p.resolve()) for p in files), tuple(digests))
 
 

@@ -47,7 +47,8 @@ class SceneObject:
 
     ``instance_id`` > 0 marks a labelled part; 0 is background (table, board).
     ``texture_key`` names a ``(H, W, 3)`` uint8 image of :attr:`Scene.textures`, mapped onto a box's
-    faces, or onto a mesh with ``uv`` (``(V, 2)`` texture coordinates in 0..1, one per vertex).
+    faces, or onto a mesh with ``uv`` (``(V, 2)`` texture coordinates in 0..1, one per vertex, OBJ's
+    convention: ``(0, 0)`` is the image's bottom-left corner, ``v`` up); both renderers agree on it.
     """
 
     mesh: trimesh.Trimesh
@@ -404,7 +405,9 @@ class MitsubaRenderer:
             world = tm.Trimesh(mesh.vertices @ T[:3, :3].T + T[:3, 3], mesh.faces, process=False)
             bsdf = self._bsdf(obj, scene)
             if obj.uv is not None and obj.texture_key is not None:
-                world.visual = tm.visual.TextureVisuals(uv=obj.uv)
+                # uv has v up (OBJ's and TinyRenderer's convention); Mitsuba's bitmap puts v = 0 on the
+                # image's top row and its PLY loader does not flip, so v is flipped here
+                world.visual = tm.visual.TextureVisuals(uv=np.column_stack([obj.uv[:, 0], 1.0 - obj.uv[:, 1]]))
                 bsdf = self._textured_bsdf(obj, scene)
             world.export(path)
             desc[name] = {"type": "ply", "filename": str(path), "bsdf": bsdf}

@@ -18,6 +18,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,10 +27,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rgbdman.errors import ConfigError
+from rgbdman.capture import Calibration, load_calibration, load_calibration_json
+from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, read_json
-from rgbdman.projection import Camera
+from rgbdman.projection import Camera, project_points
 from rgbdman.twin.depth_sensor import SENSORS, DepthSensorModel
+from rgbdman.twin.real_frames import MeasuredViews, fit_sensor_model, measure_depth, measure_views
 
 #: camera image size (width, height) in pixels of each ``--size``
 SIZES = {"cpu": (640, 400), "full": (1920, 1200)}
@@ -50,6 +53,10 @@ class Rig:
         calibration: the user's ``calibration.json`` object (``--rig``), written back as the truth.
         working_distance_m, view_angle_deg: ``(min, max)`` of the camera's distance to the workspace
             centre and its angle from straight down, drawn per scene; None: the nominal pose.
+        views: the views measured in a real capture (``--views-from``): each scene's camera pose is
+            drawn from them (:func:`sample_camera_pose`); None: from the ranges.
+        measured: what was measured from real frames (``views``, ``depth``, the fitted ``sensor``),
+            JSON-ready, for ``synth_settings.json`` and ``truth/rig.json``; None: nothing measured.
     """
 
     camera: Camera
@@ -62,6 +69,8 @@ class Rig:
     calibration: dict[str, Any] | None = None
     working_distance_m: tuple[float, float] | None = None
     view_angle_deg: tuple[float, float] | None = None
+    views: MeasuredViews | None = None
+    measured: dict[str, Any] | None = None
 
     @property
     def T_world_from_depth(self) -> NDArray[np.float64]:
@@ -135,6 +144,9 @@ def make_rig(
     depth_hfov_deg: float | None = None,
     working_distance_m: tuple[float, float] | None = None,
     view_angle_deg: tuple[float, float] | None = None,
+    views_from: PathLike | None = None,
+    sensor_from: PathLike | None = None,
+    aligned: bool | None = None,
 ) -> Rig:
     """The rig of a twin: :func:`default_rig` or a user's, with a depth sensor and pose ranges.
 
@@ -146,53 +158,135 @@ def make_rig(
         depth_size_px: ``(width, height)`` of the depth image (the preset's field of view kept).
         depth_hfov_deg: its horizontal field of view, degrees.
         working_distance_m, view_angle_deg: ranges the camera pose is drawn from per scene.
+        views_from: a real capture (:func:`~rgbdman.twin.real_frames.real_frames`) whose frames' views
+            of their support plane the camera poses are drawn from (instead of the ranges).
+        sensor_from: a real capture with aligned depth: the depth sensor's holes and noise are fitted
+            to its frames (:func:`~rgbdman.twin.real_frames.fit_sensor_model`), from ``sensor``'s model.
+        aligned: depth in the colour camera's frame and pixel grid (``depth/<stem>.png``) with any
+            preset; None: as the preset says (only ``aligned`` is).
 
     Raises:
-        DataError: a calibration file that cannot be read or is not valid.
-        ConfigError: an unknown sensor or a range out of bounds.
+        DataError: a calibration file or capture that cannot be read or is not valid, or a camera
+            whose projection puts the working area outside its image.
+        ConfigError: an unknown sensor, a range out of bounds, options that do not go together.
     """
-    from rgbdman.capture import Calibration
-
     if sensor not in SENSORS:
         raise ConfigError(f"unknown depth sensor {sensor!r}; choose one of {list(SENSORS)}")
+    _check_ranges(working_distance_m, view_angle_deg, views_from)
+    base = default_rig(size)
+    preset = SENSORS[sensor]
+    if aligned is False and preset.aligned:
+        raise ConfigError(f"the depth sensor {sensor!r} is aligned by definition; choose d435 for an unaligned one")
+    is_aligned = preset.aligned if aligned is None else aligned
+    camera, T_cam_from_depth, cal_json = base.camera, base.T_cam_from_depth, None
+    if calibration is not None:
+        cal_json = load_calibration_json(calibration)  # size-checked, read once: this dict is written back
+        cal = Calibration.from_json(cal_json, source=calibration)
+        camera, T_cam_from_depth = cal.camera, cal.T_cam_from_depth
+    if is_aligned:
+        if depth_size_px is not None or depth_hfov_deg is not None:
+            raise ConfigError("an aligned depth sensor has the colour camera's image: drop --depth-size/--depth-hfov")
+        depth_camera, T_cam_from_depth = camera, np.eye(4)
+    else:
+        assert preset.size_px is not None and preset.f_px is not None
+        depth_camera = _depth_camera(preset.size_px, preset.f_px, depth_size_px, depth_hfov_deg)
+    model, measured = preset.model, {}
+    views = None
+    if views_from is not None:
+        views = measure_views(views_from)
+        measured["views"] = views.record()
+        working_distance_m = (float(views.distance_m.min()), float(views.distance_m.max()))
+        view_angle_deg = (float(views.view_angle_deg.min()), float(views.view_angle_deg.max()))
+    if sensor_from is not None:
+        depth = measure_depth(sensor_from)
+        model = fit_sensor_model(depth, model, fx_px=float(depth_camera.K_px[0, 0]))
+        measured["depth"] = depth.record()
+        measured["sensor"] = {"from": depth.source, "preset": sensor, "model": dataclasses.asdict(model)}
+    check_working_area(camera, working_distance_m, view_angle_deg, source=calibration or "the default camera")
+    return Rig(
+        camera,
+        depth_camera,
+        base.T_world_from_cam,
+        T_cam_from_depth,
+        model,
+        sensor,
+        is_aligned,
+        cal_json,
+        working_distance_m,
+        view_angle_deg,
+        views,
+        measured or None,
+    )
+
+
+def _check_ranges(
+    working_distance_m: tuple[float, float] | None,
+    view_angle_deg: tuple[float, float] | None,
+    views_from: PathLike | None,
+) -> None:
     for name, rng, lo, hi in (
         ("working distance (m)", working_distance_m, 0.1, 5.0),
         ("view angle (deg)", view_angle_deg, 0.0, 70.0),
     ):
         if rng is not None and not lo <= rng[0] <= rng[1] <= hi:
             raise ConfigError(f"the {name} range must be min,max within {lo:g}..{hi:g}, got {rng}")
-    base = default_rig(size)
-    preset = SENSORS[sensor]
-    camera, T_cam_from_depth, cal_json = base.camera, base.T_cam_from_depth, None
-    if calibration is not None:
-        cal_json = read_json(calibration)
-        cal = Calibration.from_json(cal_json, source=calibration)
-        camera, T_cam_from_depth = cal.camera, cal.T_cam_from_depth
-    if preset.aligned:
-        if depth_size_px is not None or depth_hfov_deg is not None:
-            raise ConfigError("an aligned depth sensor has the colour camera's image: drop --depth-size/--depth-hfov")
-        depth_camera, T_cam_from_depth = camera, np.eye(4)
-    else:
-        depth_camera = _depth_camera(preset.size_px, preset.f_px, depth_size_px, depth_hfov_deg)
-    return Rig(
-        camera,
-        depth_camera,
-        base.T_world_from_cam,
-        T_cam_from_depth,
-        preset.model,
-        sensor,
-        preset.aligned,
-        cal_json,
-        working_distance_m,
-        view_angle_deg,
-    )
+    if views_from is not None and (working_distance_m is not None or view_angle_deg is not None):
+        raise ConfigError(
+            "--views-from measures the working distance and view angle: drop --working-distance-m/--view-angle-deg"
+        )
+
+
+def workspace_half_m(camera: Camera, distance_m: float) -> tuple[float, float]:
+    """Half the size (x, y) of the twin's workspace, metres: 40 % of what the camera sees at ``distance_m``
+    (at most 0.6 x 0.45 m), the area the scenes' parts and props are placed in."""
+    fx, fy = float(camera.K_px[0, 0]), float(camera.K_px[1, 1])
+    return min(0.4 * distance_m * camera.width_px / fx, 0.6), min(0.4 * distance_m * camera.height_px / fy, 0.45)
+
+
+def check_working_area(
+    camera: Camera,
+    working_distance_m: tuple[float, float] | None,
+    view_angle_deg: tuple[float, float] | None,
+    *,
+    source: PathLike,
+) -> None:
+    """Refuse a camera whose projection (its K and distortion) puts the twin's working area outside its image.
+
+    The workspace (:func:`workspace_half_m` at the mean working distance, on the table, seen from the
+    mean view angle; the nominal pose without ranges), sampled on a 9 x 9 grid, must project into the
+    image: its centre and at least half of the grid.
+
+    Raises:
+        DataError: naming ``source`` and the camera fields to check.
+    """
+    nominal_d = float(np.linalg.norm(np.subtract(NOMINAL_EYE_M, NOMINAL_TARGET_M)))
+    distance = float(np.mean(working_distance_m)) if working_distance_m else nominal_d
+    T_world_from_cam = _look_at(np.array(NOMINAL_EYE_M), np.array(NOMINAL_TARGET_M))
+    if working_distance_m or view_angle_deg:
+        angle = float(np.mean(view_angle_deg)) if view_angle_deg else 15.8
+        T_world_from_cam = look_from(distance, angle, -90.0)
+    hx, hy = workspace_half_m(camera, distance)
+    gx, gy = np.meshgrid(np.linspace(-hx, hx, 9), np.linspace(-hy, hy, 9))
+    world = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1) + np.asarray(NOMINAL_TARGET_M)
+    T = np.linalg.inv(T_world_from_cam)
+    points_cam = world @ T[:3, :3].T + T[:3, 3]
+    uv, _, ok = project_points(camera, points_cam)
+    w, h = camera.size
+    inside = ok & np.all(np.isfinite(uv), axis=1)
+    inside &= (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+    if not inside[gx.size // 2] or inside.mean() < 0.5:
+        raise DataError(
+            source,
+            f"the camera's projection puts the working area ({2 * hx:.2f} x {2 * hy:.2f} m at {distance:.2f} m) "
+            f"outside its {w}x{h} image ({int(inside.sum())} of {inside.size} points inside): "
+            "check camera.K and camera.dist",
+        )
 
 
 def _depth_camera(
-    size_px: tuple[int, int] | None, f_px: float | None, new_size: tuple[int, int] | None, hfov_deg: float | None
+    size_px: tuple[int, int], f_px: float, new_size: tuple[int, int] | None, hfov_deg: float | None
 ) -> Camera:
     """A pinhole depth image of the preset's size and focal length, resized (same field of view) or re-fielded."""
-    assert size_px is not None and f_px is not None
     w, h = new_size or size_px
     if not (16 <= w <= 4096 and 16 <= h <= 4096):
         raise ConfigError(f"the depth image must be 16..4096 pixels a side, got {w}x{h}")
@@ -236,10 +330,14 @@ def sample_camera_pose(
 ) -> tuple[NDArray[np.float64], dict[str, float | list[float]] | None]:
     """A scene's ``T_world_from_cam`` and what was drawn (None: the rig's nominal pose, nothing drawn).
 
-    Within the rig's ranges when it has them: distance and angle from straight down uniform in their
+    With measured views (``rig.views``): one measured frame's distance, view angle and roll, drawn
+    uniformly, each jittered a little (distance +-3 %, angle and roll +-2 deg), any azimuth.
+    Else within the rig's ranges when it has them: distance and angle from straight down uniform in their
     ranges, any azimuth. ``jitter`` (domain randomisation) adds a roll of +-5 deg, a target moved
     +-2 cm, and, without ranges, varies the nominal pose (distance +-8 %, angle +-5 deg, azimuth +-15 deg).
     """
+    if rig.views is not None:
+        return _measured_pose(rig.views, rng, jitter=jitter)
     ranged = rig.working_distance_m is not None or rig.view_angle_deg is not None
     if not ranged and not jitter:
         return rig.T_world_from_cam, None
@@ -267,10 +365,32 @@ def sample_camera_pose(
     return look_from(float(distance), float(tilt), float(azimuth), target, float(roll)), record
 
 
+def _measured_pose(
+    views: MeasuredViews, rng: np.random.Generator, *, jitter: bool
+) -> tuple[NDArray[np.float64], dict[str, float | list[float]]]:
+    """A camera pose near one of the measured views (see :func:`sample_camera_pose`)."""
+    k = int(rng.integers(len(views.stems)))
+    distance = float(views.distance_m[k]) * rng.uniform(0.97, 1.03)
+    tilt = float(np.clip(views.view_angle_deg[k] + rng.uniform(-2.0, 2.0), 0.0, 89.0))
+    roll = float(views.roll_deg[k]) + rng.uniform(-2.0, 2.0)
+    azimuth = rng.uniform(-180.0, 180.0)
+    shift = np.zeros(2)
+    if jitter:
+        roll, shift = roll + rng.uniform(-5.0, 5.0), rng.uniform(-0.02, 0.02, size=2)
+    target = np.array(NOMINAL_TARGET_M) + np.r_[shift, 0.0]
+    record: dict[str, float | list[float]] = {
+        "measured_frame": float(k),
+        "distance_m": distance,
+        "view_angle_deg": tilt,
+        "azimuth_deg": float(azimuth),
+        "roll_deg": float(roll),
+        "target_m": target.tolist(),
+    }
+    return look_from(distance, tilt, float(azimuth), target, float(roll)), record
+
+
 def rig_from_truth(folder: PathLike) -> Rig:
     """The rig of a twin capture, rebuilt from its ``truth/`` (calibration.json, rig.json, synth_settings.json)."""
-    from rgbdman.capture import load_calibration
-
     truth = Path(folder) / "truth"
     settings = read_json(truth / "synth_settings.json")
     if "rig" not in settings:
@@ -281,15 +401,21 @@ def rig_from_truth(folder: PathLike) -> Rig:
     depth_camera = Camera("pinhole", int(d["width"]), int(d["height"]), np.asarray(d["K"], dtype=np.float64))
     name = settings["rig"]["sensor"]
     preset = SENSORS[name]
+    model, aligned = preset.model, preset.aligned
+    written = rig_json.get("depth_sensor")
+    if isinstance(written, dict):  # a sensor aligned by choice, or fitted to real frames (--sensor-from)
+        aligned = bool(written.get("aligned", aligned))
+        known = {f.name for f in dataclasses.fields(DepthSensorModel)}
+        model = DepthSensorModel(**{k: v for k, v in written.get("model", {}).items() if k in known})
     T_cam_from_depth = cal.T_cam_from_depth
-    if preset.aligned:  # depth in the camera's frame, whatever the file's T_cam_from_depth says
+    if aligned:  # depth in the camera's frame, whatever the file's T_cam_from_depth says
         depth_camera, T_cam_from_depth = cal.camera, np.eye(4)
     return Rig(
         cal.camera,
         depth_camera,
         np.asarray(rig_json["T_world_from_cam"], dtype=np.float64),
         T_cam_from_depth,
-        preset.model,
+        model,
         name,
-        preset.aligned,
+        aligned,
     )

@@ -34,6 +34,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import warnings
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -44,15 +46,39 @@ import cv2
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from rgbdman.capture import Calibration, save_calibration
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import Camera, pixel_rays, project_points, transform_points
+from rgbdman.twin.backgrounds import (
+    Backgrounds,
+    composite,
+    depth_mm,
+    draw_frame,
+    frame_and_plane,
+    free_spot_on_plane,
+    load_backgrounds,
+    merged_depth,
+    plane_depth_m,
+    plane_record,
+    sensing_input,
+)
 from rgbdman.twin.checkerboard import write_calibration_pairs
 from rgbdman.twin.depth_sensor import sense, sense_depth
-from rgbdman.twin.parts import BOARD, PART_NAMES, TABLE, Material, PartSet, PartSpec, builtin_parts, load_parts
+from rgbdman.twin.parts import (
+    BOARD,
+    BUILTIN_PARTS_FILE,
+    PART_NAMES,
+    TABLE,
+    Material,
+    PartSet,
+    PartSpec,
+    builtin_parts,
+    load_parts,
+)
 from rgbdman.twin.physics import StaticBox, random_rotation, settle
 from rgbdman.twin.randomize import (
     TexturePool,
@@ -65,8 +91,18 @@ from rgbdman.twin.randomize import (
     stream,
     wide_light,
 )
+from rgbdman.twin.real_frames import RealFrame, SupportPlane
 from rgbdman.twin.render import Light, RenderOutput, Scene, SceneObject, check_renderer, make_renderer
-from rgbdman.twin.rig import Rig, default_rig, make_rig, pose, rig_from_truth, rot_z, sample_camera_pose
+from rgbdman.twin.rig import (
+    Rig,
+    default_rig,
+    make_rig,
+    pose,
+    rig_from_truth,
+    rot_z,
+    sample_camera_pose,
+    workspace_half_m,
+)
 
 BOARD_DIMS_M = (0.32, 0.24, 0.012)
 HOLES_BOARD_XY_M = ((-0.10, 0.07), (-0.03, 0.07), (0.04, 0.07), (0.11, 0.07), (-0.10, -0.07), (0.11, -0.07))
@@ -95,6 +131,8 @@ class TwinOptions:
         distractors: the most primitive distractors a scene (drawn 0..n).
         textures: the user's background images (``--textures``).
         workspace_half_m: half the size of the area parts are put on in a ``table`` scene, metres.
+        backgrounds: real RGB-D frames the parts are rendered into (``--backgrounds``,
+            :mod:`rgbdman.twin.backgrounds`); the scene is then the real one.
     """
 
     parts: PartSet = field(default_factory=builtin_parts)
@@ -103,6 +141,7 @@ class TwinOptions:
     distractors: int = 0
     textures: TexturePool | None = None
     workspace_half_m: tuple[float, float] = (0.16, 0.12)
+    backgrounds: Backgrounds | None = None
 
     @property
     def is_default(self) -> bool:
@@ -113,6 +152,7 @@ class TwinOptions:
             and not self.randomize
             and not self.distractors
             and self.textures is None
+            and self.backgrounds is None
         )
 
 
@@ -406,6 +446,8 @@ def _place_parts(
         half_height = -verts[:, 2].min()
         radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
         on_board = rng.random() < 0.5 if support.kind == "board" else True
+        if on_board and support.kind == "board" and radius > min(support.half_xy_m):
+            on_board = False  # larger than the board: on the table beside it
         spot = _free_spot(
             rng,
             on_board,
@@ -416,7 +458,7 @@ def _place_parts(
             top_z=support.top_z_m,
         )
         if spot is None:
-            continue  # no room: leave this part out
+            continue  # no room: leave this part out (truth/scenes/<stem>.json's not_placed counts it)
         xy, z = spot
         footprints.append((float(xy[0]), float(xy[1]), radius))
         where = "on_board" if on_board and support.kind == "board" else "on_table"
@@ -511,6 +553,8 @@ def _free_spot(
     ``half_xy`` and ``top_z``: the area "on the board" (a table scene's workspace: at ``top_z`` 0)."""
     bx, by, _ = BOARD_DIMS_M
     hx, hy = half_xy
+    if on_board and (radius > hx or radius > hy):
+        return None  # larger than the area in this orientation (no draw: the default twin's parts always fit)
     for _attempt in range(60):
         if on_board:
             local = np.array([rng.uniform(-hx + radius, hx - radius), rng.uniform(-hy + radius, hy - radius), 0])
@@ -638,6 +682,9 @@ def _make_scene(
     if truth_path.exists():
         return
     options = options or TwinOptions()
+    if options.backgrounds is not None:
+        _make_background_scene(out, index, seed, classes, rig, renderer, options, options.backgrounds)
+        return
     scene, placed, meta = sample_scene(index, seed, classes, options)
     T_world_from_cam, camera_record = sample_camera_pose(rig, stream(seed, index, "camera"), jitter=options.randomize)
     r = _renderer(renderer)
@@ -673,11 +720,231 @@ def _make_scene(
         "points": points,
         **meta,
     }
+    if not options.is_default:  # the default twin's truth keeps its keys (its classes less its objects say it)
+        # drawn but found no room (the part is too large for the free area, or it was crowded out)
+        truth["not_placed"] = not_placed(classes, placed)
     if camera_record is not None:
         truth["camera"] = {**camera_record, "T_world_from_cam": T_world_from_cam.tolist()}
     if effects is not None:
         truth["randomization"]["image"] = effects
     atomic_write_json(truth_path, truth)
+
+
+def _background_distractors(
+    d_rng: np.random.Generator,
+    options: TwinOptions,
+    plane: SupportPlane,
+    camera: Camera,
+    footprints: list[tuple[float, float, float]],
+    frame: RealFrame,
+    occupied: cKDTree,
+) -> tuple[list[PlacedPart], list[dict[str, Any]]]:
+    """A background scene's distractors (primitives and the parts file's), placed on the frame's plane,
+    and what truth records of each (where it went, or ``left_out``)."""
+    specs, distractor_record = distractor_primitives(options.distractors, d_rng)
+    extra = [d for d in options.parts.distractors for _ in range(int(d_rng.integers(d.count[0], d.count[1] + 1)))]
+    specs += extra
+    distractor_record += [{"kind": "mesh", "name": d.name, "source": d.source} for d in extra]
+    distractors = _place_on_plane(
+        d_rng,
+        [(spec, DISTRACTOR_INSTANCE + k) for k, spec in enumerate(specs)],
+        plane,
+        camera,
+        footprints,
+        frame.depth_m,
+        occupied,
+    )
+    by_instance = {d.instance_id: d for d in distractors}
+    for k, entry in enumerate(distractor_record):
+        d = by_instance.get(DISTRACTOR_INSTANCE + k)
+        entry |= {
+            "instance_id": DISTRACTOR_INSTANCE + k,
+            "placement": d.placement if d else "left_out",
+            "T_world_from_obj": d.T_world_from_obj.tolist() if d else None,
+        }
+    return distractors, distractor_record
+
+
+def _make_background_scene(
+    out: Path,
+    index: int,
+    seed: int,
+    classes: list[str],
+    rig: Rig,
+    renderer: str,
+    options: TwinOptions,
+    backgrounds: Backgrounds,
+) -> None:
+    """Scene ``index`` made on a real frame (:mod:`rgbdman.twin.backgrounds`): the parts on its support plane,
+    rendered alone with the capture's camera, merged into its RGB and depth per pixel.
+
+    Streams: the frame ``[seed, index, 50]``; poses, spots and the light ``[seed, index]``; the depth
+    sensor and image noise ``[seed, index, 1]``; with ``randomize`` light and colours as the procedural
+    scenes, the distractors ``[seed, index, 32]``."""
+    stem = f"scene_{index:04d}"
+    frame_stem = draw_frame(backgrounds, seed, index)
+    frame, plane, occupied = frame_and_plane(backgrounds, frame_stem)
+    camera = rig.camera
+    rng = np.random.default_rng([seed, index])
+    footprints: list[tuple[float, float, float]] = []
+    placed = _place_on_plane(
+        rng,
+        [(options.parts.spec(n), 1 + k) for k, n in enumerate(classes)],
+        plane,
+        camera,
+        footprints,
+        frame.depth_m,
+        occupied,
+    )
+    light = _sample_light(rng)
+    record: dict[str, Any] = {}
+    if options.randomize:
+        light = wide_light(stream(seed, index, "light"))
+        colours = stream(seed, index, "colours")
+        placed = [
+            dataclasses.replace(p, spec=dataclasses.replace(p.spec, material=jitter_material(p.spec.material, colours)))
+            for p in placed
+        ]
+        record["part_colours"] = {
+            str(p.instance_id): {"rgb": list(p.spec.material.rgb), "specular": p.spec.material.specular} for p in placed
+        }
+    distractors, distractor_record = _background_distractors(
+        stream(seed, index, "distractors"), options, plane, camera, footprints, frame, occupied
+    )
+    shot = render_into_frame(
+        frame, plane, placed, distractors, rig, _renderer(renderer), light, np.random.default_rng([seed, index, 1])
+    )
+    write_png(out / "images" / f"{stem}.png", shot.rgb, compression=4)
+    write_png(out / "truth" / "masks" / f"{stem}.png", shot.instance.astype(np.uint8), compression=6)
+    write_png(out / "truth" / "depth_masks" / f"{stem}.png", shot.instance.astype(np.uint8), compression=6)
+    depth = depth_mm(shot.depth_m)
+    write_png(out / "depth" / f"{stem}.png", depth, compression=6)
+    textures = shot.textures
+    labels = shot.labels
+    truth = {
+        "stem": stem,
+        "classes": classes,
+        "objects": [
+            {
+                "instance_id": p.instance_id,
+                "category": p.spec.name,
+                "placement": p.placement,
+                "T_world_from_obj": p.T_world_from_obj.tolist(),
+            }
+            for p in placed
+        ],
+        "labels": labels,
+        "not_placed": not_placed(classes, placed),
+        "points": int(np.count_nonzero(depth)),
+        "background": {"capture": backgrounds.folder.name, "frame": frame_stem},
+        "support_plane": plane_record(plane),
+        "camera": {"T_world_from_cam": np.linalg.inv(plane.T_cam_from_plane).tolist()},
+        "light": light.__dict__,
+        "textures": {key: texture_digest(image) for key, image in textures.items()},
+        "randomization": record,
+        "distractors": distractor_record,
+    }
+    atomic_write_json(out / "truth" / "scenes" / f"{stem}.json", truth)
+
+
+@dataclass(frozen=True)
+class FrameShot:
+    """Parts rendered into a real frame (:func:`render_into_frame`), in the camera's pixel grid.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` uint8, the real image with the visible part pixels over it.
+        depth_m: ``(H, W)`` float32 metres, 0 = no return: the real depth, and the sensed part depth where
+            a part is visible.
+        instance: ``(H, W)`` int32, visible instance ids (parts 1..n, distractors 200..), else 0.
+        z_render_m: ``(H, W)`` float32, the parts' rendered z (0 where none is drawn, hidden or not).
+        labels: COCO boxes of the visible pixels (:func:`labels_from_render`).
+        textures: the parts' textures by key.
+    """
+
+    rgb: NDArray[np.uint8]
+    depth_m: NDArray[np.float32]
+    instance: NDArray[np.int32]
+    z_render_m: NDArray[np.float32]
+    labels: list[dict[str, Any]]
+    textures: dict[str, NDArray[np.uint8]]
+
+
+def render_into_frame(
+    frame: RealFrame,
+    plane: SupportPlane,
+    placed: Sequence[PlacedPart],
+    distractors: Sequence[PlacedPart],
+    rig: Rig,
+    renderer: Any,
+    light: Light,
+    rng: np.random.Generator,
+) -> FrameShot:
+    """Render ``placed`` (labelled) and ``distractors`` (poses in the plane's frame, z up) alone with the
+    rig's camera from the frame's own pose, and merge them into the real frame per pixel
+    (:func:`rgbdman.twin.backgrounds.composite`): hidden behind nearer real depth in RGB, depth and
+    mask alike; the visible part pixels get the image noise (sigma 2) and the depth sensor model
+    (``rig.sensor`` over the real surroundings, :func:`~rgbdman.twin.depth_sensor.sense_depth`), both
+    drawn from ``rng``."""
+    everything = [*placed, *distractors]
+    textures = {_texture_key(p.spec): p.spec.texture for p in everything if p.spec.texture is not None}
+    scene = Scene(tuple(_scene_object(p) for p in everything), light, textures)
+    camera = rig.camera
+    T_cam_from_world = np.asarray(plane.T_cam_from_plane, np.float64)  # the world: the plane's frame
+    view = renderer.render(scene, camera, T_cam_from_world)
+    part_rgb = np.clip(view.rgb.astype(np.float32) + rng.normal(0, 2.0, view.rgb.shape), 0, 255).astype(np.uint8)
+    merged = composite(frame, view, support=plane.inlier_mask, part_rgb=part_rgb)
+    z_true = sensing_input(frame, view, merged, plane_depth_m(plane, camera))
+    sensed = sense_depth(
+        z_true,
+        merged.instance,
+        camera,
+        metal={p.instance_id: p.spec.material.metal for p in everything},
+        albedo={p.instance_id: p.spec.material.albedo for p in everything},
+        background_albedo=BOARD.albedo,
+        rng=rng,
+        model=rig.sensor,
+    )
+    labels = labels_from_render(RenderOutput(merged.rgb, z_true, merged.instance), placed, camera, T_cam_from_world)
+    return FrameShot(merged.rgb, merged_depth(frame, merged, sensed), merged.instance, view.z_m, labels, textures)
+
+
+def _place_on_plane(
+    rng: np.random.Generator,
+    items: Sequence[tuple[PartSpec, int]],
+    plane: SupportPlane,
+    camera: Camera,
+    footprints: list[tuple[float, float, float]],
+    real_depth_m: NDArray[np.float32],
+    occupied: cKDTree,
+) -> list[PlacedPart]:
+    """Each ``(spec, instance_id)`` on one of its rest poses (any yaw) at a free spot of a real frame's plane
+    (:func:`~rgbdman.twin.backgrounds.free_spot_on_plane`, with the frame's ``real_depth_m`` and where real
+    things stand, ``occupied``: partly behind real objects, not inside them); a part with no room is left
+    out. ``footprints`` (plane frame x, y, radius) grows with each part placed. Poses are in the plane's
+    frame (z up)."""
+    out = []
+    for spec, inst in items:
+        R = rot_z(rng.uniform(0, 2 * np.pi)) @ _rest_rotation(rng, spec)
+        verts = spec.mesh.vertices @ R.T
+        half_height = -float(verts[:, 2].min())
+        radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
+        xy = free_spot_on_plane(rng, radius, plane, camera, footprints, real_depth_m=real_depth_m, occupied=occupied)
+        if xy is None:
+            continue
+        footprints.append((float(xy[0]), float(xy[1]), radius))
+        out.append(PlacedPart(spec, inst, pose(R, [xy[0], xy[1], half_height]), "on_table"))
+    return out
+
+
+def not_placed(classes: Sequence[str], placed: Sequence[PlacedPart], first_instance: int = 1) -> list[dict[str, Any]]:
+    """The drawn parts of a scene that :func:`_place_parts` left out: ``instance_id`` (what it would have had)
+    and ``category`` each."""
+    ids = {p.instance_id for p in placed}
+    return [
+        {"instance_id": first_instance + k, "category": name}
+        for k, name in enumerate(classes)
+        if first_instance + k not in ids
+    ]
 
 
 def _sense(
@@ -699,7 +966,14 @@ def _sense(
             albedo[obj.instance_id] = obj.material.albedo
     kwargs = {"metal": metal, "albedo": albedo, "background_albedo": BOARD.albedo, "rng": rng, "model": rig.sensor}
     if rig.aligned:
-        z = sense_depth(depth_view.z_m, depth_view.instance, rig.depth_camera, **kwargs)  # type: ignore[arg-type]
+        # an aligned sensor sees the camera's image: a --sensor-from model's dark and bright holes use it
+        z = sense_depth(
+            depth_view.z_m,
+            depth_view.instance,
+            rig.depth_camera,
+            rgb=depth_view.rgb,
+            **kwargs,  # type: ignore[arg-type]
+        )
         depth_mm = np.where(z > 0, np.clip(np.rint(z * 1000.0), 1, 65535), 0).astype(np.uint16)
         write_png(out / "depth" / f"{stem}.png", depth_mm, compression=6)
         return int(np.count_nonzero(depth_mm))
@@ -741,6 +1015,10 @@ def synthesize(
     textures: PathLike | None = None,
     randomize: bool = False,
     distractors: int | None = None,
+    views_from: PathLike | None = None,
+    sensor_from: PathLike | None = None,
+    aligned: bool | None = None,
+    backgrounds: PathLike | None = None,
 ) -> Path:
     """Write a twin capture (see the module docstring) and return its folder.
 
@@ -753,6 +1031,10 @@ def synthesize(
         scene: ``board``, ``table`` or ``bin`` (:data:`SCENE_KINDS`).
         textures: a folder of background images; randomize: domain randomisation; distractors: the most
             primitive distractors a scene (default 4 with ``randomize``, else 0).
+        views_from, sensor_from, aligned: the rig's views and depth sensor measured from a real capture,
+            and whether depth is in the camera's frame (:func:`~rgbdman.twin.rig.make_rig`).
+        backgrounds: a real capture (RGB-D frames of the user's cell) the parts are rendered into
+            (:mod:`rgbdman.twin.backgrounds`): its calibration is the rig's camera.
 
     Raises:
         ConfigError: bad arguments (no scenes, unknown renderer or size).
@@ -765,29 +1047,103 @@ def synthesize(
     if calibration_pairs < 0:
         raise ConfigError(f"--calibration-pairs must be >= 0, got {calibration_pairs}")
     check_renderer(renderer)
-    custom_rig = (
-        rig is not None
-        or depth_sensor != "d435"
-        or bool(depth_size_px or depth_hfov_deg or working_distance_m or view_angle_deg)
-    )
-    the_rig = default_rig(size)  # the default twin's rig, as it always was
-    if custom_rig:
-        the_rig = make_rig(
-            size,
-            calibration=rig,
-            sensor=depth_sensor,
-            depth_size_px=depth_size_px,
-            depth_hfov_deg=depth_hfov_deg,
-            working_distance_m=working_distance_m,
-            view_angle_deg=view_angle_deg,
+    real = None
+    if backgrounds is not None:
+        real = load_backgrounds(backgrounds)
+        rig, depth_sensor = _background_rig(
+            real,
+            rig=rig,
+            depth_sensor=depth_sensor,
+            aligned=aligned,
+            scene=scene,
+            textures=textures,
+            posed=bool(working_distance_m or view_angle_deg or views_from),
         )
+    given: dict[str, Any] = {"views_from": views_from, "sensor_from": sensor_from, "aligned": aligned}
+    measured = {key: value for key, value in given.items() if value is not None}  # passed on only when given
+    rig_args: dict[str, Any] = {
+        "calibration": rig,
+        "sensor": depth_sensor,
+        "depth_size_px": depth_size_px,
+        "depth_hfov_deg": depth_hfov_deg,
+        "working_distance_m": working_distance_m,
+        "view_angle_deg": view_angle_deg,
+        **measured,
+    }
+    the_rig, custom_rig = _twin_rig(size, rig_args, background=real is not None)
     options = _options(
         the_rig, parts=parts, scene=scene, textures=textures, randomize=randomize, distractors=distractors
     )
+    if real is not None:
+        options = dataclasses.replace(options, backgrounds=real)
+        _warn_labelled_backgrounds(real.folder, options.parts.names)
     out = Path(out_dir)
     # what decides the content of scene i (a re-run may add scenes or pairs, not change these)
     extra = _option_settings(the_rig, options, rig if custom_rig else None, textures, custom_rig=custom_rig)
-    settings = {"seed": seed, "renderer": renderer, "size": size, **extra}
+    if measured:  # the captures' folder names and what was measured in them
+        extra["rig"] |= {k: v if isinstance(v, bool) else Path(v).name for k, v in measured.items()}
+        extra["rig"]["measured"] = the_rig.measured
+    _start_output(out, {"seed": seed, "renderer": renderer, "size": size, **extra})
+    _write_rig_truth(out, the_rig)
+    deck = scene_classes(options.parts, scenes, seed)
+    todo = [i for i in range(scenes) if not (out / "truth" / "scenes" / f"scene_{i:04d}.json").exists()]
+    _run_scenes([(out, i, seed, deck[i]) for i in todo], (the_rig, renderer, options), scenes, workers, progress)
+    _write_annotations(out, scenes, options.parts.names)
+    _check_placements(out, scenes, options)
+    _write_pairs(out, the_rig, calibration_pairs, seed=seed, progress=progress)
+    report = out / "synth_report.json"
+    if not todo and report.exists() and read_json(report).get("scenes") == scenes:
+        return out  # nothing new: the report stands
+    synth_report(out, progress=progress)
+    return out
+
+
+def _warn_labelled_backgrounds(folder: Path, names: Sequence[str]) -> None:
+    """Warn (one line) when the background frames' own ``annotations.json`` has boxes of the parts' classes:
+    in the twin those real parts are unlabelled background, which teaches a detector to miss them."""
+    path = folder / "annotations.json"
+    if not path.is_file():
+        return
+    coco = read_json(path)
+    ids = {c.get("id") for c in coco.get("categories", []) if c.get("name") in set(names)}
+    n = sum(1 for a in coco.get("annotations", []) if a.get("category_id") in ids)
+    if n:
+        warnings.warn(
+            f"{path}: {n} boxes of the parts' own classes in the --backgrounds frames: in the twin those real parts "
+            "are unlabelled background; use frames of the empty cell (or of other things) as backgrounds",
+            stacklevel=3,
+        )
+
+
+def _write_pairs(out: Path, rig: Rig, n_pairs: int, *, seed: int, progress: bool) -> None:
+    """The checkerboard pairs (``out/calibration``), unless the ``n_pairs`` of this seed are there."""
+    pairs_truth = out / "truth" / "calibration_pairs.json"
+    if n_pairs and not (pairs_truth.exists() and len(read_json(pairs_truth)["pairs"]) == n_pairs):
+        write_calibration_pairs(
+            out / "calibration", rig, n_pairs=n_pairs, seed=seed, truth_path=pairs_truth, progress=progress
+        )
+
+
+def _twin_rig(size: str, rig_args: dict[str, Any], *, background: bool) -> tuple[Rig, bool]:
+    """The twin's rig and whether it is a user's (``custom``): the default twin's rig, as it always was,
+    unless one of ``rig_args`` (:func:`~rgbdman.twin.rig.make_rig`'s keywords) differs from its default.
+    A ``background`` twin's depth is millimetres in the camera's frame."""
+    custom = any(value is not None and not (key == "sensor" and value == "d435") for key, value in rig_args.items())
+    if not custom:
+        return default_rig(size), False
+    the_rig = make_rig(size, **rig_args)
+    if background and the_rig.calibration is not None:
+        cal = {**the_rig.calibration, "T_cam_from_depth": np.eye(4).tolist(), "depth_scale_m": 0.001}
+        the_rig = dataclasses.replace(the_rig, calibration=cal)
+    return the_rig, True
+
+
+def _start_output(out: Path, settings: dict[str, Any]) -> None:
+    """Make ``out/truth/scenes`` and write ``truth/synth_settings.json``; a twin of other settings is refused.
+
+    Raises:
+        DataError: ``out`` cannot be written, or holds a twin made with other settings.
+    """
     try:
         (out / "truth" / "scenes").mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -798,27 +1154,48 @@ def synthesize(
     if settings_path.exists() and read_json(settings_path) != settings:
         raise DataError(out, f"holds a twin made with other settings ({read_json(settings_path)}); use another folder")
     atomic_write_json(settings_path, settings)
-    _write_rig_truth(out, the_rig)
-    deck = scene_classes(options.parts, scenes, seed)
-    todo = [i for i in range(scenes) if not (out / "truth" / "scenes" / f"scene_{i:04d}.json").exists()]
-    _run_scenes([(out, i, seed, deck[i]) for i in todo], (the_rig, renderer, options), scenes, workers, progress)
-    _write_annotations(out, scenes, options.parts.names)
-    pairs_truth = out / "truth" / "calibration_pairs.json"
-    pairs_done = pairs_truth.exists() and len(read_json(pairs_truth)["pairs"]) == calibration_pairs
-    if calibration_pairs and not pairs_done:
-        write_calibration_pairs(
-            out / "calibration",
-            the_rig,
-            n_pairs=calibration_pairs,
-            seed=seed,
-            truth_path=pairs_truth,
-            progress=progress,
+
+
+def _check_placements(out: Path, scenes: int, options: TwinOptions) -> None:
+    """Warn (one line) for a part that was drawn but never placed in any scene; refuse a twin of no boxes.
+
+    Raises:
+        DataError: no labelled part in any scene, saying whether the parts found no room or were not seen.
+    """
+    stems = [f"scene_{i:04d}" for i in range(scenes)]
+    drawn, left_out = placement_counts(out, stems)
+    never = [name for name in drawn if drawn[name] and left_out[name] == drawn[name]]
+    where = f"the {options.scene} scene" + (
+        f" ({_mm(2 * options.workspace_half_m[0])} x {_mm(2 * options.workspace_half_m[1])} mm)"
+        if options.scene == "table"
+        else ""
+    )
+    change = "raise --working-distance-m, or "
+    if options.backgrounds is not None:  # the free table pixels of the real frames are what there is
+        where, change = f"the free table area of the --backgrounds frames ({options.backgrounds.folder.name})", ""
+    for name in never:
+        radius = smallest_footprint_radius_m(options.parts.spec(name))
+        warnings.warn(
+            f"{options.parts.source or 'parts'}: part {name!r} (a spot {_mm(2 * radius)} mm across at the least) "
+            f"was drawn {drawn[name]} time(s) and never found room in {where}: {change}"
+            "lower its count (per_scene) or size",
+            stacklevel=3,
         )
-    report = out / "synth_report.json"
-    if not todo and report.exists() and read_json(report).get("scenes") == scenes:
-        return out  # nothing new: the report stands
-    synth_report(out, progress=progress)
-    return out
+    boxes = len(read_json(out / "annotations.json")["annotations"])
+    if boxes == 0:
+        n_drawn, n_out = sum(drawn.values()), sum(left_out.values())
+        why = (
+            "no part was drawn (every count is 0)"
+            if n_drawn == 0
+            else f"{n_out} of {n_drawn} drawn parts found no room in {where}"
+            + (
+                f" and the other {n_drawn - n_out} were hidden or outside the camera's view "
+                f"(fewer than {MIN_VISIBLE_PX} visible pixels)"
+                if n_out < n_drawn
+                else ""
+            )
+        )
+        raise DataError(out, f"the twin has no labelled part in {scenes} scene(s): {why}; see truth/scenes/")
 
 
 def _run_scenes(
@@ -864,10 +1241,79 @@ def _options(
             f"{part_set.source}: up to {most} parts a scene; at most {DISTRACTOR_INSTANCE - 1} (8-bit instance masks)"
         )
     pool = None if textures is None else load_texture_pool(textures)
-    fx, fy = rig.camera.K_px[0, 0], rig.camera.K_px[1, 1]
     distance = float(np.mean(rig.working_distance_m)) if rig.working_distance_m else 0.62
-    half = (min(0.4 * distance * rig.camera.width_px / fx, 0.6), min(0.4 * distance * rig.camera.height_px / fy, 0.45))
+    half = workspace_half_m(rig.camera, distance)
+    check_parts_fit(part_set, scene, half, source=BUILTIN_PARTS_FILE if parts is None else parts, distance_m=distance)
     return TwinOptions(part_set, scene, randomize, n_distractors, pool, half)
+
+
+#: the table around the board where a board scene's parts may lie off it (half sizes, metres: ``_free_spot``)
+TABLE_AREA_HALF_M = (0.30, 0.225)
+
+
+def smallest_footprint_radius_m(spec: PartSpec) -> float:
+    """The radius (metres) of the smallest spot the part can be put on: half the diagonal of its footprint's
+    axis-aligned box (what :func:`_place_parts` keeps clear), the least over its rest poses and yaws
+    (1 degree steps); a ``dropped`` part's is half its bounding box's diagonal (:func:`_drop_start`)."""
+    if spec.rest == "dropped":
+        return 0.5 * float(np.linalg.norm(spec.mesh.extents))
+    yaws = np.deg2rad(np.arange(0.0, 90.0, 1.0))
+    rot = np.stack([np.stack([np.cos(yaws), -np.sin(yaws)], 1), np.stack([np.sin(yaws), np.cos(yaws)], 1)], 1)
+    best = np.inf
+    for R in spec.rest_rotations:
+        xy = (np.asarray(spec.mesh.vertices) @ np.asarray(R).T)[:, :2].astype(np.float32)
+        hull = cv2.convexHull(xy.reshape(-1, 1, 2)).reshape(-1, 2).astype(np.float64)
+        turned = np.einsum("yij,vj->yvi", rot, hull)  # (yaws, hull points, 2)
+        extent = turned.max(axis=1) - turned.min(axis=1)
+        best = min(best, float(0.5 * np.linalg.norm(extent, axis=1).min()))
+    return best
+
+
+def check_parts_fit(
+    part_set: PartSet, scene: str, workspace_half_m: tuple[float, float], *, source: PathLike, distance_m: float
+) -> None:
+    """Refuse, before any scene is made, a part that cannot be put on the scene's free area at all.
+
+    The free area (half sizes, metres): a ``table`` scene's workspace (``workspace_half_m``, which grows
+    with the working distance), a ``board`` scene's table around the board (:data:`TABLE_AREA_HALF_M`),
+    a ``bin``'s floor (its half diagonal: a dropped part may lie across it). A part fits when
+    :func:`smallest_footprint_radius_m` is at most the area's smaller half size. Parts that fit only in
+    some orientations, or crowd each other, are left out scene by scene and counted (``not_placed``).
+
+    Raises:
+        DataError: naming the parts file (``source``), the part, its size and the free area in mm, and
+            what to change.
+    """
+    if scene == "table":
+        half, limit = workspace_half_m, min(workspace_half_m)
+        area = f"the table scene's workspace ({_mm(2 * half[0])} x {_mm(2 * half[1])} mm at {distance_m:.2f} m)"
+        fix = (
+            "raise --working-distance-m (the workspace grows with it, up to 1200 x 900 mm)"
+            if half[0] < 0.6 or half[1] < 0.45
+            else "the workspace is at its largest"
+        )
+    elif scene == "board":
+        half, limit = TABLE_AREA_HALF_M, min(TABLE_AREA_HALF_M)
+        area = f"the board scene's table around the board ({_mm(2 * half[0])} x {_mm(2 * half[1])} mm)"
+        fix = "use --scene table with a --working-distance-m whose view holds it"
+    else:
+        half = (BIN_INNER_M[0] / 2, BIN_INNER_M[1] / 2)
+        limit = float(np.hypot(*half))
+        area = f"the bin ({_mm(2 * half[0])} x {_mm(2 * half[1])} mm inside)"
+        fix = "use --scene table with a --working-distance-m whose view holds it"
+    for spec in part_set.parts:
+        radius = smallest_footprint_radius_m(spec)
+        if radius > limit:
+            ex, ey, ez = (_mm(v) for v in spec.mesh.extents)
+            raise DataError(
+                source,
+                f"part {spec.name!r} ({ex} x {ey} x {ez} mm) needs a spot {_mm(2 * radius)} mm across at the least, "
+                f"more than {area} holds: {fix}, or check the part's unit/scale (its count only crowds the scene)",
+            )
+
+
+def _mm(value_m: float) -> str:
+    return f"{1000 * float(value_m):.0f}"
 
 
 def _option_settings(
@@ -895,6 +1341,12 @@ def _option_settings(
     if options.randomize or options.distractors:
         out["randomize"] = options.randomize
         out["distractors"] = options.distractors
+    if options.backgrounds is not None:
+        out["backgrounds"] = {
+            "folder": options.backgrounds.folder.name,
+            "frames": len(options.backgrounds.stems),
+            "sha256": options.backgrounds.sha256,
+        }
     if options.textures is not None:
         out["textures"] = {
             "folder": Path(str(textures)).name,
@@ -902,6 +1354,58 @@ def _option_settings(
             "sha256": options.textures.sha256,
         }
     return out
+
+
+def _background_rig(
+    real: Backgrounds,
+    *,
+    rig: PathLike | None,
+    depth_sensor: str,
+    aligned: bool | None,
+    scene: str,
+    textures: PathLike | None,
+    posed: bool,
+) -> tuple[Path, str]:
+    """The rig of a twin on real backgrounds: the capture's calibration (its camera is the twin's camera) and
+    an aligned depth sensor (``d435``, the default, becomes ``aligned``); what contradicts it is refused.
+
+    Raises:
+        ConfigError: a ``--rig`` whose camera is not the capture's, a depth sensor that is not aligned,
+            camera pose ranges (the pose is the real frame's), ``--textures`` or ``--scene bin``.
+    """
+    from rgbdman.capture import load_calibration
+    from rgbdman.twin.depth_sensor import SENSORS
+
+    capture_cal = real.folder / "calibration.json"
+    if rig is not None:
+        given, theirs = load_calibration(rig).camera, real.calibration.camera
+        same = (
+            given.model == theirs.model
+            and given.size == theirs.size
+            and np.allclose(given.K_px, theirs.K_px, rtol=1e-6, atol=1e-6)
+            and np.allclose(np.ravel(given.dist), np.ravel(theirs.dist), atol=1e-9)
+        )
+        if not same:
+            raise ConfigError(
+                f"--rig {rig}: its camera is not the one of --backgrounds {capture_cal} (the twin's camera must "
+                "be the camera that took the backgrounds): drop --rig (the capture's calibration is used)"
+            )
+    if posed:
+        raise ConfigError(
+            "--working-distance-m, --view-angle-deg and --views-from do not apply with --backgrounds: "
+            "each scene's camera pose is its real frame's (seen from the support plane)"
+        )
+    if textures is not None:
+        raise ConfigError("--textures draws the procedural table's textures; --backgrounds replaces the table")
+    if scene == "bin":
+        raise ConfigError("--scene bin cannot be used with --backgrounds: the parts rest on the real frames' table")
+    sensor = "aligned" if depth_sensor == "d435" else depth_sensor
+    if sensor in SENSORS and not SENSORS[sensor].aligned and not aligned:
+        raise ConfigError(
+            f"--backgrounds writes depth aligned to the capture's camera: --depth-sensor {depth_sensor} is not "
+            "aligned; use --depth-sensor aligned (or add --aligned)"
+        )
+    return capture_cal, sensor
 
 
 def _json_sha256(obj: Any) -> str:
@@ -915,8 +1419,8 @@ def _write_rig_truth(out: Path, rig: Rig) -> None:
     with a user's calibration also ``OUT/calibration.json``: the capture is then ready for build-dataset."""
     if rig.calibration is not None:
         cal = dict(rig.calibration)
-        if rig.aligned and "depth_scale_m" not in cal:
-            cal["depth_scale_m"] = 0.001  # depth/<stem>.png holds millimetres
+        if rig.aligned:  # depth/<stem>.png holds millimetres, whatever the given file's depth was in
+            cal["depth_scale_m"] = 0.001
         atomic_write_json(out / "truth" / "calibration.json", cal)
         atomic_write_json(out / "calibration.json", cal)
     else:
@@ -937,12 +1441,15 @@ def _write_rig_truth(out: Path, rig: Rig) -> None:
             "height": rig.depth_camera.height_px,
         },
     }
-    if rig.sensor_name != "d435":
+    measured = getattr(rig, "measured", None)
+    if rig.sensor_name != "d435" or rig.aligned or measured:  # rig_from_truth reads the model back from here
         rig_json["depth_sensor"] = {
             "preset": rig.sensor_name,
             "model": dataclasses.asdict(rig.sensor),
             "aligned": rig.aligned,
         }
+    if measured:
+        rig_json["measured"] = measured
     atomic_write_json(out / "truth" / "rig.json", rig_json)
 
 
@@ -1019,10 +1526,12 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
     board_z: list[float] = []
     backgrounds: set[tuple[str, ...]] = set()
     kernel = np.ones((13, 13), np.uint8)
+    drawn, left_out = placement_counts(out, stems)
     for stem in tqdm(stems, desc="report", unit="scene", disable=not progress):
         truth = read_json(out / "truth" / "scenes" / f"{stem}.json")
         textures = truth.get("textures") or {}
-        backgrounds.add(tuple(str(textures.get(k)) for k in ("table", "board")))
+        frame = (truth.get("background") or {}).get("frame")  # a real frame (--backgrounds), or None
+        backgrounds.add((*(str(textures.get(k)) for k in ("table", "board")), str(frame)))
         rgb = read_rgb(out / "images" / f"{stem}.png").astype(np.float64)
         mask = read_png_unchanged(out / "truth" / "masks" / f"{stem}.png")
         dmask = read_png_unchanged(out / "truth" / "depth_masks" / f"{stem}.png")
@@ -1051,6 +1560,8 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
         w, h = np.array(a["w"]), np.array(a["h"])
         per_class[name] = {
             "instances": len(a["w"]),
+            "drawn": drawn.get(name, 0),
+            "not_placed": left_out.get(name, 0),
             "rgb_contrast": float(np.mean(a["contrast"])) if a["contrast"] else None,
             "depth_return_fraction": float(np.mean(a["ret"])) if a["ret"] else None,
             "box_px": {"w": float(w.mean()), "h": float(h.mean()), "sqrt_area": float(np.sqrt(w * h).mean())}
@@ -1063,6 +1574,8 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
         "scenes": len(stems),
         "settings": settings,
         "distinct_backgrounds": len(backgrounds),
+        # parts drawn for a scene that found no room in it (truth/scenes/<stem>.json's not_placed)
+        "parts_not_placed": {"drawn": sum(drawn.values()), "not_placed": sum(left_out.values())},
         "per_class": per_class,
         "depth_rms_board_m": float(np.sqrt(np.mean(err**2))) if err.size else None,
         "depth_bias_board_m": float(np.mean(err)) if err.size else None,
@@ -1071,6 +1584,20 @@ def synth_report(out_dir: str | os.PathLike[str], *, progress: bool = True) -> d
     }
     atomic_write_json(out / "synth_report.json", report)
     return report
+
+
+def placement_counts(out_dir: PathLike, stems: Sequence[str]) -> tuple[Counter[str], Counter[str]]:
+    """How many parts of each class the scenes ``stems`` of a twin drew, and how many of those found no room.
+
+    From ``truth/scenes/<stem>.json``: its ``classes`` (drawn) less its ``objects`` (placed)."""
+    drawn: Counter[str] = Counter()
+    left_out: Counter[str] = Counter()
+    for stem in stems:
+        truth = read_json(Path(out_dir) / "truth" / "scenes" / f"{stem}.json")
+        classes = Counter(truth.get("classes", []))
+        drawn += classes
+        left_out += classes - Counter(o["category"] for o in truth.get("objects", []))
+    return drawn, left_out
 
 
 def _returns(
