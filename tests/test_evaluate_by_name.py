@@ -37,5 +37,5 @@ def test_classes_in_another_order_or_with_more_are_matched_by_name() -> None:
 
 
 def test_a_dataset_class_the_model_lacks_is_refused_naming_it() -> None:
-    with pytest.raises(DataError, match=r"\['gear'\] are not among the checkpoint's"):
+    with pytest.raises(DataError, match=r"\['gear'\] are not among the checkpoint's classes"):
         check_compatible(SimpleNamespace(classes=["nut", "bolt"]), MANIFEST, "m.ckpt")

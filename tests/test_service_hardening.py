@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import logging
+import os
 import select
 import socket
 import threading
@@ -246,14 +247,15 @@ def _measure(port: int, window_s: float) -> tuple[Counter[str], Counter[str], Co
     return kept, fresh, health
 
 
-WINDOW_S = 8.0
+#: the measuring window; the issue's 20 s check: ``RGBDMAN_SLOWLORIS_WINDOW_S=20 pytest -k seventy -s``
+WINDOW_S = float(os.environ.get("RGBDMAN_SLOWLORIS_WINDOW_S", "8"))
 
 
 def test_seventy_idle_sockets_do_not_lock_valid_clients_out() -> None:
     """70 idle / slowloris sockets from 127.0.0.1 (the valid clients' own address), limit 64 (the defaults).
 
     Before (uvicorn's ``limit_concurrency`` counting idle sockets), valid clients got 44 x 200 and
-    12 031 x 503 in 20 s and /health failed 30 of 40 times. Window: 8 s, /detect ratio per client.
+    12 031 x 503 in 20 s and /health failed 30 of 40 times. Window: ``WINDOW_S``, /detect ratio per client.
     """
     limits = ServerLimits()  # 64 connections, 16 per address, the 10 s head deadline
     app = create_app(stub_predictor(inference_s=0.005), model_name="stub", max_request_bytes=1 << 20)
@@ -349,6 +351,7 @@ def test_a_burst_of_wrong_tokens_is_answered_but_logged_in_a_few_lines() -> None
     with serving(app) as (_, port):
         logging.getLogger("uvicorn.access").addHandler(access)  # after make_server's logging setup
         logging.getLogger("rgbdman.serve").addHandler(ours)
+        logging.getLogger("rgbdman.serve").setLevel(logging.WARNING)  # whatever level the root logger was left at
         try:
             t = time.monotonic()
 
@@ -367,6 +370,7 @@ def test_a_burst_of_wrong_tokens_is_answered_but_logged_in_a_few_lines() -> None
             time.sleep(0.1)
     logging.getLogger("uvicorn.access").removeHandler(access)
     logging.getLogger("rgbdman.serve").removeHandler(ours)
+    logging.getLogger("rgbdman.serve").setLevel(logging.NOTSET)
     assert answers == Counter({401: 30, 429: n - 30}), answers
     written = Counter(r.args[4] for r in access.records if isinstance(r.args, tuple) and len(r.args) == 5)
     suppressed = Counter[int]()

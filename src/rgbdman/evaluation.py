@@ -180,7 +180,7 @@ def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any],
     if missing:
         raise DataError(
             source,
-            f"the dataset's classes {missing} are not among the checkpoint's {module.classes} (classes are matched"
+            f"the dataset's classes {missing} are not among the checkpoint's classes {module.classes} (classes are matched"
             " by name; train a model with them, e.g. train --also a dataset that has them)",
         )
     return list(module.classes)

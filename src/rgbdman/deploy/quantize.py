@@ -155,11 +155,17 @@ def quantize_onnx(fp32: Path, calibration: Sequence[NDArray[np.float32]], out: P
             image = next(self.items, None)
             return None if image is None else {"image": image}
 
-    logging.getLogger().setLevel(logging.ERROR)  # ONNX Runtime's quantiser warns through the root logger
-    quantize_static(
-        str(fp32), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv", "MatMul", "Gemm"],
-    )  # fmt: skip
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # ONNX Runtime's quantiser warns through the root logger: for its call only
+    try:
+        quantize_static(
+            str(fp32), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv", "MatMul", "Gemm"],
+        )  # fmt: skip
+    finally:
+        root.setLevel(level)
     props = {p.key: p.value for p in onnx.load(str(fp32), load_external_data=False).metadata_props}
     model = onnx.load(str(out))
     kept = {p.key for p in model.metadata_props}

@@ -456,6 +456,7 @@ def make_server(app: Any, *, host: str, port: int, limits: ServerLimits | None =
         async def serve(self, sockets: Any = None) -> None:
             asyncio.get_running_loop().set_exception_handler(AcceptErrorHandler(bounds))
             flood = LogFloodFilter(bounds.access_log_lines_per_s)
+            log.disabled = False  # a logging.config.fileConfig elsewhere in the process may have disabled it
             loggers = [logging.getLogger(name) for name in ("uvicorn.access", "uvicorn.error")]
             for logger in loggers:
                 logger.addFilter(flood)
