@@ -180,8 +180,8 @@ def check_compatible(module: Any, manifest: DatasetManifest | Mapping[str, Any],
     if missing:
         raise DataError(
             source,
-            f"the dataset's classes {missing} are not among the checkpoint's classes {module.classes} (classes are matched"
-            " by name; train a model with them, e.g. train --also a dataset that has them)",
+            f"the dataset's classes {missing} are not among the checkpoint's classes {module.classes} (classes"
+            " are matched by name; train a model with them, e.g. train --also a dataset that has them)",
         )
     return list(module.classes)
 
