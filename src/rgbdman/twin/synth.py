@@ -707,15 +707,7 @@ def _make_scene(
     truth = {
         "stem": stem,
         "classes": classes,
-        "objects": [
-            {
-                "instance_id": p.instance_id,
-                "category": p.spec.name,
-                "placement": p.placement,
-                "T_world_from_obj": p.T_world_from_obj.tolist(),
-            }
-            for p in placed
-        ],
+        "objects": _object_records(placed),
         "labels": labels,
         "points": points,
         **meta,
@@ -728,6 +720,19 @@ def _make_scene(
     if effects is not None:
         truth["randomization"]["image"] = effects
     atomic_write_json(truth_path, truth)
+
+
+def _object_records(placed: Sequence[PlacedPart]) -> list[dict[str, Any]]:
+    """``truth/scenes/<stem>.json``'s ``objects``: each placed part's instance, class, placement and pose."""
+    return [
+        {
+            "instance_id": p.instance_id,
+            "category": p.spec.name,
+            "placement": p.placement,
+            "T_world_from_obj": p.T_world_from_obj.tolist(),
+        }
+        for p in placed
+    ]
 
 
 def _background_distractors(
@@ -824,15 +829,7 @@ def _make_background_scene(
     truth = {
         "stem": stem,
         "classes": classes,
-        "objects": [
-            {
-                "instance_id": p.instance_id,
-                "category": p.spec.name,
-                "placement": p.placement,
-                "T_world_from_obj": p.T_world_from_obj.tolist(),
-            }
-            for p in placed
-        ],
+        "objects": _object_records(placed),
         "labels": labels,
         "not_placed": not_placed(classes, placed),
         "points": int(np.count_nonzero(depth)),
