@@ -276,17 +276,9 @@ def _randomized(
     )
     record: dict[str, Any] = {"textures": texture_record}
     if options.randomize:
-        light = wide_light(stream(seed, index, "light"))
-        colours = stream(seed, index, "colours")
-        placed = [
-            dataclasses.replace(p, spec=dataclasses.replace(p.spec, material=jitter_material(p.spec.material, colours)))
-            for p in placed
-        ]
+        light, placed, record["part_colours"] = _randomized_look(seed, index, placed)
         objects = [o for o in objects if o.instance_id < 1 or o.instance_id >= DISTRACTOR_INSTANCE]
         objects += [_scene_object(p) for p in placed]
-        record["part_colours"] = {
-            str(p.instance_id): {"rgb": list(p.spec.material.rgb), "specular": p.spec.material.specular} for p in placed
-        }
     distractors, distractor_record = _distractors(stream(seed, index, "distractors"), options, support, placed)
     for d in distractors:
         objects.append(_scene_object(d))
@@ -300,6 +292,23 @@ def _randomized(
         "distractors": distractor_record,
     }
     return Scene(tuple(objects), light, textures), placed, meta
+
+
+def _randomized_look(
+    seed: int, index: int, placed: list[PlacedPart]
+) -> tuple[Light, list[PlacedPart], dict[str, dict[str, Any]]]:
+    """``--randomize``'s light and part colours of scene ``index`` (each from its own stream), and what
+    truth records of the colours."""
+    light = wide_light(stream(seed, index, "light"))
+    colours = stream(seed, index, "colours")
+    placed = [
+        dataclasses.replace(p, spec=dataclasses.replace(p.spec, material=jitter_material(p.spec.material, colours)))
+        for p in placed
+    ]
+    record = {
+        str(p.instance_id): {"rgb": list(p.spec.material.rgb), "specular": p.spec.material.specular} for p in placed
+    }
+    return light, placed, record
 
 
 def _texture_key(spec: PartSpec) -> str:
@@ -804,15 +813,7 @@ def _make_background_scene(
     light = _sample_light(rng)
     record: dict[str, Any] = {}
     if options.randomize:
-        light = wide_light(stream(seed, index, "light"))
-        colours = stream(seed, index, "colours")
-        placed = [
-            dataclasses.replace(p, spec=dataclasses.replace(p.spec, material=jitter_material(p.spec.material, colours)))
-            for p in placed
-        ]
-        record["part_colours"] = {
-            str(p.instance_id): {"rgb": list(p.spec.material.rgb), "specular": p.spec.material.specular} for p in placed
-        }
+        light, placed, record["part_colours"] = _randomized_look(seed, index, placed)
     distractors, distractor_record = _background_distractors(
         stream(seed, index, "distractors"), options, plane, camera, footprints, frame, occupied
     )
