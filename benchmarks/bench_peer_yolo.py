@@ -353,6 +353,7 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
     e.g. -0.4 px wide at 0.003) is left out: our evaluator refuses a results file with a negative box size.
     How many were left out is ``dropped_inverted`` in the JSON.
     """
+    from rgbdman.boxes import xyxy_to_coco
     from rgbdman.dataset import DatasetManifest
     from rgbdman.files import read_json
     from rgbdman.loader import label_map
@@ -365,12 +366,11 @@ def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dic
     for d in detections:
         if is_inverted(d["xyxy"]):
             continue
-        x1, y1, x2, y2 = d["xyxy"]
         out.append(
             {
                 "image_id": image_id[d["stem"]],
                 "category_id": category_of_label[d["cls"] + 1],
-                "bbox": [x1, y1, x2 - x1, y2 - y1],
+                "bbox": xyxy_to_coco(d["xyxy"]),
                 "score": d["score"],
             }
         )
@@ -500,7 +500,8 @@ def paired_differences(
     RUN/test_predictions.json, YOLO's from the COCO results file the script wrote.
     """
     from rgbdman.files import read_json
-    from rgbdman.stats import match_run, paired_interval, read_ground_truth
+    from rgbdman.scoring import match_run, read_ground_truth
+    from rgbdman.stats import paired_interval
 
     gt = read_ground_truth(dataset, "test")
     out = []

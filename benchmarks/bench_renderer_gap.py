@@ -62,11 +62,12 @@ from rgbdman.config import PRESETS
 from rgbdman.costs import cpu_name
 from rgbdman.experiments import TrainJob, available_cores, cpu_slots, run_experiment, train_in_processes
 from rgbdman.files import atomic_write_json, read_json
+from rgbdman.modality import MODALITIES
 from rgbdman.results import run_dir_of
-from rgbdman.stats import ground_truth_from_coco, match_run, paired_interval
+from rgbdman.scoring import ground_truth_from_coco, match_run
+from rgbdman.stats import paired_interval
 from rgbdman.twin.synth import synthesize
 
-MODALITIES = ("rgb", "depth", "rgbd")
 #: training sets: name -> (renderer, randomize)
 TRAINING = {"tiny": ("tiny", False), "mitsuba": ("mitsuba", False), "tiny_dr": ("tiny", True)}
 TESTS = ("tiny", "mitsuba")
@@ -161,7 +162,7 @@ def _interval(a: list[Any], b: list[Any], samples: int) -> dict[str, Any]:
 
 def analyse(root: Path, seeds: list[int], samples: int) -> dict[str, Any]:
     """mAP@0.5 of every training set x test set x modality, the gaps and DR's effect, with paired intervals."""
-    from rgbdman.stats import map_50
+    from rgbdman.scoring import map_50
 
     tables = {
         (name, m): [test_tables(root / name / "dataset", run_dir_of(root / name / "exp", m, s)) for s in seeds]
@@ -247,7 +248,7 @@ def analyse_few_shot(
     root: Path, shots: list[int], modalities: list[str], seeds: list[int], samples: int
 ) -> dict[str, Any]:
     """On the Mitsuba test scenes: twin + N against real only, and against the twin alone, per modality."""
-    from rgbdman.stats import map_50
+    from rgbdman.scoring import map_50
 
     out: dict[str, Any] = {}
     for n in shots:

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from rgbdman.results import RunRecord
-from rgbdman.stats import DEFAULT_SAMPLES, GroundTruth, compare, ground_truth_from_coco, match_run
+from rgbdman.scoring import GroundTruth, ground_truth_from_coco, match_run
+from rgbdman.stats import DEFAULT_SAMPLES, compare
 
 
 def synthetic_split(n_images: int, seed: int = 0) -> dict[str, Any]:
@@ -57,7 +58,7 @@ def synthetic_run(gt: GroundTruth, quality: float, seed: int) -> list[dict[str, 
 
 def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float, int]:
     """(seconds parsing and matching, seconds comparing, comparisons) for rgb / depth / rgbd x ``seeds``."""
-    import rgbdman.stats as stats
+    from rgbdman import scoring, stats
 
     gt = ground_truth_from_coco(synthetic_split(images))
     quality = {"rgb": 0.6, "depth": 0.4, "rgbd": 0.65}
@@ -70,7 +71,7 @@ def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float,
     tables = {key: match_run(gt, json.loads(text)) for key, text in files.items()}
     t_match = time.perf_counter() - t0
     records = [
-        RunRecord(m, s, stats.map_50(t), stats.mean_precision(t), run_dir=f"/nonexistent/{m}_s{s}")
+        RunRecord(m, s, scoring.map_50(t), scoring.mean_precision(t), run_dir=f"/nonexistent/{m}_s{s}")
         for (m, s), t in tables.items()
     ]
     original = stats._tables

@@ -387,7 +387,7 @@ def accuracy(
     """Every model's MatchTable on the test split: ours through our detectors, YOLO's from its detections."""
     from rgbdman.deploy.predictor import load_backend
     from rgbdman.deploy.quantize import score_backends
-    from rgbdman.stats import match_run, read_ground_truth
+    from rgbdman.scoring import match_run, read_ground_truth
 
     scores = score_backends({n: load_backend(p, proposals=ckpt_proposals(n, proposals)) for n, p in files.items()},
                             dataset, modality,
@@ -401,7 +401,8 @@ def accuracy(
 
 def accuracy_rows(tables: dict[str, Any], reference: str | None) -> list[dict[str, Any]]:
     """mAP@0.5, Mean Precision, and the paired interval against ``reference`` (and int8 against fp32)."""
-    from rgbdman.stats import map_50, mean_precision, paired_interval
+    from rgbdman.scoring import map_50, mean_precision
+    from rgbdman.stats import paired_interval
 
     rows = []
     for name, t in tables.items():

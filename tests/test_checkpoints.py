@@ -11,12 +11,13 @@ import pytest
 import torch
 from tiny_capture import write_tiny_capture
 
+from rgbdman.boxes import coco_to_xyxy
 from rgbdman.cli import main
 from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.errors import DataError
 from rgbdman.evaluation import detection_metrics, evaluate_run, predict
-from rgbdman.loader import FusedDetectionDataset, coco_to_xyxy, label_map
+from rgbdman.loader import FusedDetectionDataset, label_map
 from rgbdman.training import load_checkpoint, train
 
 CFG = PRESETS["cpu_scratch"].replace(

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.dataset import build_dataset
+from rgbdman.dataset import DatasetManifest, build_dataset
 from rgbdman.deploy.predictor import Predictor
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.depth_fill import fill_depth, fill_params
 from rgbdman.errors import RgbdmanError
 from rgbdman.files import read_png_unchanged, read_rgb
@@ -65,15 +65,14 @@ def test_ipbasic_keeps_the_nearer_surface_at_an_edge() -> None:
     assert filled[15:25, 15:25].max() <= 720 and filled[2:6, 2:6].min() >= 980
 
 
-def _no_detector_predictor(modality: str, cal, depth_range_m, depth_fill) -> Predictor:
+def _no_detector_predictor(modality: str, cal, depth_encoding: DepthEncoding) -> Predictor:
     """A Predictor whose backend detects nothing: for checking the input it prepares."""
     return Predictor(
         backend=lambda image: (np.zeros((0, 4)), np.zeros(0, np.int64), np.zeros(0)),
         modality=modality,
         classes=["hex_nut", "small_gear"],
         calibration=cal,
-        depth_range_m=depth_range_m,
-        depth_fill=depth_fill,
+        depth_encoding=depth_encoding,
     )
 
 
@@ -92,8 +91,7 @@ def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture:
         read_png_unchanged(tmp_path / "filled" / "depth_mm" / f"{stem}.png"),
     )
     cal = load_calibration(tiny_capture / "calibration.json")
-    depth_range_m = (filled["depth"]["d_min_m"], filled["depth"]["d_max_m"])
-    predictor = _no_detector_predictor("rgbd", cal, depth_range_m, json.loads(json.dumps(filled["depth"]["fill"])))
+    predictor = _no_detector_predictor("rgbd", cal, DatasetManifest.load(tmp_path / "filled").depth_encoding)
     points, _ = read_cloud(tiny_capture / "clouds" / f"{stem}.npy")
     rgb = read_rgb(tiny_capture / "images" / f"{stem}.png")
     x = predictor.model_input(rgb, depth_map_from_points(points, cal.camera, cal.T_cam_from_depth))
@@ -103,7 +101,8 @@ def test_build_dataset_fills_the_channel_and_the_predictor_matches(tiny_capture:
 
 def test_a_guided_fill_predictor_needs_the_camera_image(tiny_capture: Path) -> None:
     cal = load_calibration(tiny_capture / "calibration.json")
-    predictor = _no_detector_predictor("depth", cal, (0.8, 1.4), {"method": "guided", "params": fill_params("guided")})
+    guided = DepthEncoding.from_range_m(0.8, 1.4, {"method": "guided", "params": fill_params("guided")})
+    predictor = _no_detector_predictor("depth", cal, guided)
     depth = np.full((cal.camera.height_px, cal.camera.width_px), 0.9, np.float32)
     with pytest.raises(RgbdmanError, match="guided by the camera image: give rgb too"):
         predictor.model_input(None, depth)
@@ -122,8 +121,6 @@ def test_one_depth_encoding_for_the_dataset_and_every_predictor() -> None:
         tree = ast.parse((root / module).read_text())
         called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
         assert not called & {"encode_depth", "fill_depth", "metres_to_depth_mm"} or module == "dataset.py", module
-    from rgbdman.depth_encoding import DepthEncoding
-
     enc = DepthEncoding.from_range_m(0.5, 0.7, {"method": "none", "params": {}})
     assert enc.fill is None and (enc.d_min_mm, enc.d_max_mm) == (500, 700)
     assert enc.encode_m(np.array([[0.6, 0.0]])).tolist() == [[128, 0]]

@@ -14,8 +14,8 @@ from rgbdman.errors import RgbdmanError
 from rgbdman.experiments import late_fusion_run, run_experiment
 from rgbdman.fusion import LateFusionParams, fuse_coco_results, tune_late_fusion, weighted_boxes_fusion
 from rgbdman.results import read_results
+from rgbdman.scoring import read_ground_truth
 from rgbdman.splits import SplitSpec
-from rgbdman.stats import read_ground_truth
 
 
 def test_two_identical_prediction_sets_come_back_unchanged() -> None:

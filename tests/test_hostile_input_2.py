@@ -305,6 +305,7 @@ def _fake_predictor():
     """A Predictor whose detector always finds one part at a known box (known by construction: no training)."""
     from rgbdman.capture import Calibration
     from rgbdman.deploy.predictor import Predictor
+    from rgbdman.depth_encoding import DepthEncoding
     from rgbdman.projection import Camera
 
     cam = Camera("pinhole", 64, 48, np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]]))
@@ -312,7 +313,7 @@ def _fake_predictor():
     def backend(image):
         return np.array([[10, 10, 30, 30]], np.float32), np.array([1]), np.array([0.9], np.float32)
 
-    return Predictor(backend, "rgbd", ["part"], Calibration(cam, np.eye(4)), (0.3, 1.5))
+    return Predictor(backend, "rgbd", ["part"], Calibration(cam, np.eye(4)), DepthEncoding.from_range_m(0.3, 1.5))
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,7 @@ from rgbdman.cli import main
 from rgbdman.deploy.detect import FrameInput, detections_schema, document, image_record
 from rgbdman.deploy.export import _batched_nms_padded, export_model, write_openvino
 from rgbdman.deploy.predictor import Predictor, load_backend, torch_backend, valid_detections
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import DataError
 from rgbdman.files import write_png
 from rgbdman.metadata import as_metadata
@@ -42,6 +43,7 @@ from rgbdman.model import build_model
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
 CLASSES = ["a", "b"]
 META = {"modality": "rgbd", "classes": CLASSES, "depth_range_m": [0.5, 0.7], "image_size_px": [200, 125]}
+ENCODING = DepthEncoding.from_range_m(0.5, 0.7)
 H, W = 125, 200
 
 
@@ -94,7 +96,7 @@ def test_openvino_returns_no_row_on_empty_frames(exported: dict[str, Path]) -> N
     backend, _ = load_backend(exported["openvino"])
     rows = [[len(a) for a in backend(frame)] for frame in _frames(50)]
     assert rows == [[0, 0, 0]] * 50
-    predictor = Predictor(backend, "rgbd", CLASSES, None, (0.5, 0.7), score_threshold=0.0, runtime="openvino")
+    predictor = Predictor(backend, "rgbd", CLASSES, None, ENCODING, score_threshold=0.0, runtime="openvino")
     assert all(predictor.detect_input(f, None) == [] for f in _frames(4)) and predictor.dropped_invalid == 0
 
 
@@ -164,7 +166,7 @@ def test_no_predictor_output_breaks_the_schema(rows: list[Any], runtime: str | N
     boxes = np.array([r[0] for r in rows], np.float32).reshape(-1, 4)
     labels = np.array([r[1] for r in rows], np.int64 if ints else np.float64)
     scores = np.array([r[2] for r in rows], np.float32)
-    predictor = Predictor(lambda image: (boxes, labels, scores), "rgbd", CLASSES, None, (0.5, 0.7),
+    predictor = Predictor(lambda image: (boxes, labels, scores), "rgbd", CLASSES, None, ENCODING,
                           score_threshold=0.0, runtime=runtime)  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -187,7 +189,7 @@ def test_no_predictor_output_breaks_the_schema(rows: list[Any], runtime: str | N
 def test_the_phantom_row_is_dropped_and_named() -> None:
     """What OpenVINO gave: one row of label 0, score 3.39e29, box 0s; the Predictor returns nothing and says why."""
     phantom = (np.zeros((1, 4), np.float32), np.zeros(1, np.int64), np.array([3.39e29], np.float32))
-    predictor = Predictor(lambda image: phantom, "rgbd", CLASSES, None, (0.5, 0.7), runtime="openvino")
+    predictor = Predictor(lambda image: phantom, "rgbd", CLASSES, None, ENCODING, runtime="openvino")
     said = (
         r"^OpenVINO returned 1 invalid detection\(s\), dropped \(first: row 0 "
         r"\(label 0, score 3\.39e\+29, box \[0, 0, 0, 0\]\): label not in 1\.\.2, score not in"
@@ -212,9 +214,7 @@ def test_shapes_that_do_not_fit_are_dropped_not_raised() -> None:
 def test_torch_backend_output_passes_the_check_unchanged() -> None:
     """A real detector's rows are all valid: the check drops nothing and keeps PyTorch's boxes."""
     model = tiny_model()
-    predictor = Predictor(
-        torch_backend(model), "rgbd", CLASSES, None, (0.5, 0.7), score_threshold=0.0, runtime="pytorch"
-    )
+    predictor = Predictor(torch_backend(model), "rgbd", CLASSES, None, ENCODING, score_threshold=0.0, runtime="pytorch")
     image = np.random.default_rng(7).random((4, H, W), dtype=np.float32)
     dets = predictor.detect_input(image, None)
     with torch.inference_mode():

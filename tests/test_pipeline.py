@@ -21,6 +21,7 @@ from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.deploy.detect import detections_schema, run_detect
 from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.predictor import Predictor
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import read_png_unchanged, read_rgb
 
@@ -73,7 +74,8 @@ class MeanDetector:
 def _predictor(capture: Path) -> Predictor:
     return Predictor(
         backend=MeanDetector(), modality="rgbd", classes=["hex_nut", "small_gear"],
-        calibration=load_calibration(capture / "calibration.json"), depth_range_m=(0.7, 1.5), score_threshold=0.0,
+        calibration=load_calibration(capture / "calibration.json"),
+        depth_encoding=DepthEncoding.from_range_m(0.7, 1.5), score_threshold=0.0,
     )  # fmt: skip
 
 

@@ -232,11 +232,13 @@ def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
     """PredictorMetadata -> dict -> JSON -> dict -> PredictorMetadata, and -> ONNX strings -> back, are identities."""
     from rgbdman.checkpoint import checkpoint_metadata, load_detector, read_checkpoint
     from rgbdman.deploy.predictor import metadata_from_strings, metadata_to_strings
+    from rgbdman.depth_encoding import DepthEncoding
     from rgbdman.metadata import PredictorMetadata
 
     fill = {"method": "ipbasic", "params": {"kernel": 5}}
-    m = PredictorMetadata("rgbd", ["a", "b"], depth_range_m=[0.5, 0.7], image_size_px=(96, 64), depth_fill=fill)
-    assert m.classes == ("a", "b") and m.depth_range_m == (0.5, 0.7) and m.image_size_px == (96, 64)
+    m = PredictorMetadata("rgbd", ["a", "b"], depth_encoding=DepthEncoding(500, 700, fill), image_size_px=(96, 64))
+    assert m.classes == ("a", "b") and m.depth_encoding.range_m == (0.5, 0.7) and m.image_size_px == (96, 64)
+    assert m.depth_encoding.fill == fill
     as_dict = m.to_dict()
     assert as_dict == {"modality": "rgbd", "classes": ["a", "b"], "depth_range_m": [0.5, 0.7],
                        "image_size_px": [96, 64], "depth_fill": fill}  # fmt: skip
@@ -246,33 +248,36 @@ def test_predictor_metadata_round_trip(twin_model: TwinModel) -> None:
         m.modality = "rgb"  # type: ignore[misc]  # frozen
     # the optional keys may be absent; an rgb model needs no depth range
     rgb = PredictorMetadata.from_dict({"modality": "rgb", "classes": ["a"]})
-    assert rgb.depth_range_m is None and rgb.image_size_px is None and rgb.depth_fill is None
+    assert rgb.depth_encoding is None and rgb.image_size_px is None
+    assert rgb.to_dict()["depth_range_m"] is None and rgb.to_dict()["depth_fill"] is None
     assert PredictorMetadata.from_dict(rgb.to_dict()) == rgb
     # a real checkpoint: its one typed record is what the Predictor reads
     detector = load_detector(twin_model.checkpoint)
     meta = detector.metadata
     hp = detector.hyper_parameters
     assert meta.modality == "rgbd" and list(meta.classes) == hp["classes"]
-    assert meta.depth_range_m == tuple(hp["depth_range_m"]) and meta.image_size_px == (640, 400)
+    assert meta.depth_encoding == DepthEncoding.from_range_m(*hp["depth_range_m"], hp["depth_fill"])
+    assert meta.image_size_px == (640, 400)
     assert checkpoint_metadata(read_checkpoint(twin_model.checkpoint), source=twin_model.checkpoint) == meta
     assert PredictorMetadata.from_dict(meta.to_dict()) == meta
     p = Predictor.from_checkpoint(twin_model.checkpoint, calibration=twin_model.calibration)
-    assert (p.modality, p.classes, p.depth_range_m, p.depth_fill) == (
-        meta.modality, list(meta.classes), meta.depth_range_m, meta.depth_fill)  # fmt: skip
+    assert (p.modality, p.classes, p.depth_encoding) == (meta.modality, list(meta.classes), meta.depth_encoding)
 
 
 def test_metadata_lacking_a_needed_field_is_a_clear_error(tmp_path: Path) -> None:
     """A checkpoint (or dict, or ONNX metadata) without what inference needs: a DataError naming it and the field."""
     from rgbdman.checkpoint import checkpoint_metadata
     from rgbdman.deploy.predictor import metadata_from_strings
+    from rgbdman.depth_encoding import DepthEncoding
     from rgbdman.metadata import PredictorMetadata
 
     ckpt = tmp_path / "old.ckpt"
     old = {"hyper_parameters": {"config": {"modality": "rgbd"}, "classes": ["a"]}}  # no record, no depth range
-    with pytest.raises(DataError, match=r"old\.ckpt: holds no depth range .*depth_range_m=\(d_min_m, d_max_m\)"):
+    with pytest.raises(DataError, match=r"old\.ckpt: holds no depth range .*config\.json names no dataset"):
         checkpoint_metadata(old, source=ckpt)
-    # the range given by the caller fills the gap (checkpoints written before it was stored)
-    assert checkpoint_metadata(old, source=ckpt, depth_range_m=(0.5, 0.7)).depth_range_m == (0.5, 0.7)
+    # the encoding given to the one adapter fills the gap (checkpoints written before it was stored)
+    given = DepthEncoding(500, 700)
+    assert checkpoint_metadata(old, source=ckpt, depth_encoding=given).depth_encoding == given
     with pytest.raises(DataError, match=r"m\.json: the model's metadata lacks 'classes'"):
         PredictorMetadata.from_dict({"modality": "rgbd", "depth_range_m": [0.5, 0.7]}, source=tmp_path / "m.json")
     with pytest.raises(DataError, match=r"^model: the model's metadata lacks 'modality', 'classes'"):

@@ -83,7 +83,7 @@ def _schema() -> schemathesis.BaseSchema:
     (``schemathesis.pytest.from_fixture`` would load it from the fixture instead, but 4.32.5's
     lazy loader reads ``Function._nodeid``, which pytest 9 no longer has.)
     """
-    schema_only = Predictor(backend=_no_boxes, modality="rgb", classes=["part"], calibration=None, depth_range_m=None)
+    schema_only = Predictor(backend=_no_boxes, modality="rgb", classes=["part"], calibration=None, depth_encoding=None)
     loaded = schemathesis.openapi.from_dict(create_app(schema_only, token=TOKEN).openapi())
     # our token, not generated ones (those would only ever meet the 401)
     loaded.config.generation.update(

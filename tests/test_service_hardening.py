@@ -32,6 +32,7 @@ from rgbdman.capture import Calibration
 from rgbdman.deploy.predictor import Predictor
 from rgbdman.deploy.server import ConnectionTable, LogFloodFilter, ServerLimits, make_server
 from rgbdman.deploy.service import MAX_DETAIL_CHARS, TokenBackoff, TokenFailures, create_app
+from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError
 from rgbdman.projection import Camera
 
@@ -48,7 +49,7 @@ def stub_predictor(inference_s: float = 0.0) -> Predictor:
         time.sleep(inference_s)
         return np.array([[10, 10, 30, 30]], np.float32), np.array([1]), np.array([0.9], np.float32)
 
-    return Predictor(backend, "rgbd", ["part"], Calibration(cam, np.eye(4)), (0.3, 1.5))
+    return Predictor(backend, "rgbd", ["part"], Calibration(cam, np.eye(4)), DepthEncoding.from_range_m(0.3, 1.5))
 
 
 def frame_files() -> dict[str, tuple[str, bytes, str]]:

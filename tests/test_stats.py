@@ -11,19 +11,22 @@ import torch
 from rgbdman.errors import InputError
 from rgbdman.evaluation import detection_metrics
 from rgbdman.results import RunRecord
-from rgbdman.stats import (
+from rgbdman.scoring import (
     GroundTruth,
-    compare,
+    ap_50_per_class,
     draw_image_weights,
     ground_truth_from_coco,
-    holm,
     map_50,
     match_run,
     mean_precision,
     mean_recall,
+    replicate_values,
+)
+from rgbdman.stats import (
+    compare,
+    holm,
     paired_interval,
     paired_t,
-    replicate_values,
 )
 
 W, H = 200, 150
@@ -254,7 +257,7 @@ def test_one_class_of_nine_always_right_scores_below_nine_classes_at_90_percent(
 
 
 def test_matching_is_cocos_between_equally_overlapping_boxes() -> None:
-    # the hand case of rgbdman.matching: the same answer (0.5) as rgbdman.evaluation gives
+    # the hand case of rgbdman.boxes: the same answer (0.5) as rgbdman.evaluation gives
     coco = {"images": [{"id": 1}], "annotations": [
         {"image_id": 1, "category_id": 1, "bbox": [0, 0, 10, 10]},
         {"image_id": 1, "category_id": 1, "bbox": [4, 0, 10, 10]}]}  # fmt: skip
@@ -332,3 +335,26 @@ def test_runs_without_predictions_fall_back_to_seeds_and_say_so(tmp_path) -> Non
     assert all(x.role == "secondary" for x in secondary)
     for x in secondary:  # the interval beside a secondary is the one of its verdict
         assert x.ci is not None and (x.ci[0] > 0 or x.ci[1] < 0) == (x.verdict == "decided")
+
+
+@pytest.mark.filterwarnings("ignore:Encountered more than 100 detections")  # on purpose: COCO keeps 100
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_engine_and_detection_metrics_match_torchmetrics_the_oracle(seed: int) -> None:
+    # detection_metrics reports the engine's mAP@0.5 and per-class AP; torchmetrics (faster-coco-eval) checks them
+    from torchmetrics.detection import MeanAveragePrecision
+
+    coco, preds = _random_split(seed)
+    gt = ground_truth_from_coco(coco)
+    table = match_run(gt, preds)
+    p, t = _torch_lists(gt, preds, list(range(len(gt.image_ids))))
+    oracle = MeanAveragePrecision(iou_thresholds=[0.5], class_metrics=True, backend="faster_coco_eval")
+    oracle.update(p, t)
+    r = oracle.compute()
+    want = {int(c): float(a) for c, a in zip(r["classes"].tolist(), r["map_per_class"].tolist(), strict=True) if a >= 0}
+    names = ["c1", "c2", "c3", "c4"]
+    m = detection_metrics(p, t, class_names=names)
+    assert 0.05 < float(r["map"]) < 0.95, "a non-trivial case"
+    assert map_50(table) == pytest.approx(float(r["map"]), abs=1e-6)
+    assert m["map_50"] == pytest.approx(float(r["map"]), abs=1e-6)
+    assert ap_50_per_class(table) == pytest.approx(want, abs=1e-6)
+    assert m["ap_50_per_class"] == pytest.approx({names[c - 1]: a for c, a in want.items()}, abs=1e-6)

@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rgbdman.stats import draw_image_weights, seed_image_interval
+from rgbdman.scoring import draw_image_weights
+from rgbdman.stats import seed_image_interval
 
 DELTA = 0.02
 N_IMAGES = 200

@@ -16,11 +16,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from rgbdman.scoring import GroundTruth, match_run, mean_precision
 from rgbdman.stats import (
     Comparison,
-    GroundTruth,
-    match_run,
-    mean_precision,
     paired_interval,
     seed_image_interval,
     with_verdicts,

@@ -12,9 +12,10 @@ Lightning) is a ``torch.save`` dict::
 :func:`read_checkpoint` loads it with ``torch.load(weights_only=True)`` (tensors and plain data:
 a crafted file cannot run code) and checks the digests; :func:`load_detector` builds the detector
 its settings describe and loads its weights strictly; :class:`~rgbdman.metadata.PredictorMetadata` is the one
-typed record of what inference needs (modality, classes, depth encoding range, image size,
-depth fill), read from the ``hyper_parameters`` (:func:`checkpoint_metadata`): one home, which
-the digest covers. Importing this module does not import Lightning.
+typed record of what inference needs (modality, classes, the one
+:class:`~rgbdman.depth_encoding.DepthEncoding`, image size), read from the ``hyper_parameters``
+(:func:`checkpoint_metadata`, the one adapter of their format, old checkpoints included): one home,
+which the digest covers. Importing this module does not import Lightning.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from rgbdman.config import TrainConfig
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest, check_depth_encoding
 from rgbdman.depth_encoding import DepthEncoding
 from rgbdman.errors import ConfigError, DataError, InputError
-from rgbdman.files import PathLike
+from rgbdman.files import PathLike, read_json
 from rgbdman.metadata import PredictorMetadata
 from rgbdman.model import model_from_config
 
@@ -163,15 +164,19 @@ def verify_checkpoint(checkpoint: Mapping[str, Any], source: PathLike) -> bool:
 
 
 def checkpoint_metadata(
-    checkpoint: Mapping[str, Any], *, source: PathLike, depth_range_m: tuple[float, float] | None = None
+    checkpoint: Mapping[str, Any], *, source: PathLike, depth_encoding: DepthEncoding | None = None
 ) -> PredictorMetadata:
-    """The :class:`PredictorMetadata` of a checkpoint's ``hyper_parameters``.
+    """The :class:`PredictorMetadata` of a checkpoint's ``hyper_parameters``: the checkpoint boundary's one adapter.
 
-    ``depth_range_m`` is used when the checkpoint holds none (written before it was stored).
+    The checkpoint spells the depth encoding out as ``depth_range_m`` + ``depth_fill``
+    (:func:`metadata_hyper_parameters`); here it becomes the one
+    :class:`~rgbdman.depth_encoding.DepthEncoding` inference uses. A depth or rgbd checkpoint written
+    before the range was stored gets it from ``depth_encoding`` when given, else from the dataset its
+    run trained on (``config.json``'s ``dataset`` beside ``source``, its ``dataset.json``).
 
     Raises:
-        DataError: naming ``source``: a depth or rgbd checkpoint without a depth range, or a value
-            that is not usable.
+        DataError: naming ``source``: a depth or rgbd checkpoint without a depth range and no dataset
+            to take it from, or a value that is not usable.
     """
     hp = checkpoint.get("hyper_parameters") or {}
     config = hp.get("config") or {}
@@ -182,15 +187,40 @@ def checkpoint_metadata(
         "image_size_px": hp.get("image_size_px"),
         "depth_fill": hp.get("depth_fill"),
     }
-    if meta.get("depth_range_m") is None and depth_range_m is not None:
-        meta["depth_range_m"] = list(depth_range_m)
-    if meta.get("depth_range_m") is None and meta.get("modality") not in (None, "rgb"):
+    if meta["depth_range_m"] is None and meta["modality"] not in (None, "rgb"):
+        old = depth_encoding if depth_encoding is not None else _run_dataset_encoding(source)
+        meta.update(depth_range_m=list(old.range_m), depth_fill=None if old.fill is None else dict(old.fill))
+    return PredictorMetadata.from_dict(meta, source=source)
+
+
+def _run_dataset_encoding(source: PathLike) -> DepthEncoding:
+    """The depth encoding of the dataset a checkpoint's run trained on, for checkpoints that record none.
+
+    Raises:
+        DataError: naming ``source``: no ``config.json`` beside it naming a dataset with a ``dataset.json``.
+    """
+    record = Path(source).parent / "config.json"
+    try:
+        dataset = read_json(record).get("dataset") if record.is_file() else None
+    except (DataError, AttributeError):
+        dataset = None
+    if not isinstance(dataset, str) or not (Path(dataset) / MANIFEST_NAME).is_file():
         raise DataError(
             source,
-            "holds no depth range (written by an older rgbdman): pass depth_range_m=(d_min_m, d_max_m) "
-            "from the dataset's dataset.json",
+            "holds no depth range (written by an older rgbdman) and its run's config.json names no dataset "
+            "to take it from: put the run's config.json beside it, or give the dataset's encoding, "
+            "checkpoint_metadata(..., depth_encoding=DatasetManifest.load(DATASET).depth_encoding)",
         )
-    return PredictorMetadata.from_dict(meta, source=source)
+    return DatasetManifest.load(dataset).depth_encoding
+
+
+def metadata_hyper_parameters(meta: PredictorMetadata) -> dict[str, Any]:
+    """What a checkpoint's ``hyper_parameters`` hold of ``meta`` (``depth_range_m``, ``image_size_px``, ``depth_fill``).
+
+    :func:`checkpoint_metadata` reads them back (with the run's modality and classes) as ``meta``.
+    """
+    values = meta.to_dict()
+    return {k: values[k] for k in ("depth_range_m", "image_size_px", "depth_fill")}
 
 
 def model_depth_encoding(hyper_parameters: Mapping[str, Any], *, source: PathLike) -> DepthEncoding | None:
@@ -261,7 +291,6 @@ class Detector:
         epoch, global_step: where training was when the file was written (None: unknown).
         weights_sha256: the digest recorded in the file (None: an older file without one).
         hyper_parameters: the checkpoint's settings as stored.
-        depth_range_m: the caller's depth range for checkpoints that record none.
     """
 
     model: nn.Module
@@ -271,13 +300,11 @@ class Detector:
     global_step: int | None = None
     weights_sha256: str | None = None
     hyper_parameters: dict[str, Any] = field(default_factory=dict)
-    depth_range_m: tuple[float, float] | None = None
 
     @functools.cached_property
     def metadata(self) -> PredictorMetadata:
         """What inference needs (:func:`checkpoint_metadata`): read on first use (a DataError without a depth range)."""
-        ckpt = {"hyper_parameters": self.hyper_parameters}
-        return checkpoint_metadata(ckpt, source=self.source, depth_range_m=self.depth_range_m)
+        return checkpoint_metadata({"hyper_parameters": self.hyper_parameters}, source=self.source)
 
     @property
     def classes(self) -> list[str]:
@@ -297,9 +324,7 @@ def read_checkpoint_settings(path: PathLike) -> tuple[dict[str, Any], dict[str, 
     return ckpt, hp
 
 
-def load_detector(
-    path: PathLike, *, depth_range_m: tuple[float, float] | None = None, proposals: int | None = None
-) -> Detector:
+def load_detector(path: PathLike, *, proposals: int | None = None) -> Detector:
     """The detector of a checkpoint (read by :func:`read_checkpoint`: safe and verified), in eval mode.
 
     The model is built from the checkpoint's settings (``hyper_parameters``) and its weights
@@ -336,5 +361,4 @@ def load_detector(
         global_step=ckpt.get("global_step"),
         weights_sha256=record.get("weights_sha256") if isinstance(record, dict) else None,
         hyper_parameters=hp,
-        depth_range_m=depth_range_m,
     )

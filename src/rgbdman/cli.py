@@ -16,6 +16,7 @@ from typing import Any
 from rgbdman import __version__
 from rgbdman.errors import CalibrationError, ConfigError, RgbdmanError
 from rgbdman.files import atomic_write_json, read_json
+from rgbdman.modality import MODALITIES
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -104,7 +105,7 @@ def _depth_range_flag(text: str) -> tuple[float, float]:
 def _synth(args: argparse.Namespace) -> int:
     import warnings
 
-    from rgbdman.twin.synth import format_report, synth_report, synthesize
+    from rgbdman.twin.synth import RAY_INSTALL_HINT, format_report, synth_report, synthesize
 
     if args.report:
         print(format_report(synth_report(args.out, progress=not args.quiet)))
@@ -116,6 +117,10 @@ def _synth(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.ray is not None:  # Ray missing: one line, before anything is written
+        from rgbdman.cluster import import_ray
+
+        import_ray(RAY_INSTALL_HINT)
     with warnings.catch_warnings(record=True) as caught:  # each warning as one line, not Python's two
         warnings.simplefilter("always", UserWarning)
         try:
@@ -128,6 +133,7 @@ def _synth(args: argparse.Namespace) -> int:
                 calibration_pairs=args.calibration_pairs,
                 workers=args.workers,
                 progress=not args.quiet,
+                ray=args.ray,
                 **_synth_cell_options(args),
             )
         finally:
@@ -475,8 +481,32 @@ def _compare(args: argparse.Namespace) -> int:
 def _export_dataset(args: argparse.Namespace) -> int:
     from rgbdman.interchange import export_dataset
 
-    out = export_dataset(args.dataset, args.out, fmt=args.format, modality=args.modality, progress=not args.quiet)
+    if args.format != "bop" and args.modality is None:
+        raise ConfigError(f"--format {args.format} needs --modality (rgb, depth or rgbd)")
+    out = export_dataset(
+        args.dataset, args.out, fmt=args.format, modality=args.modality, parts=args.parts, progress=not args.quiet
+    )
     print(f"exported: {out}" + (f" (Ultralytics: data={out / 'data.yaml'})" if args.format == "yolo" else ""))
+    return 0
+
+
+def _import_bop(args: argparse.Namespace) -> int:
+    from rgbdman.bop import import_bop
+
+    try:
+        scenes = None if args.scenes is None else [int(s) for s in args.scenes.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(f"--scenes must be a comma list of scene ids (1,2), got {args.scenes!r}") from None
+    out = import_bop(
+        args.dataset_dir,
+        args.out,
+        split=args.split,
+        scenes=scenes,
+        min_visib_fract=args.min_visib_fract,
+        gray_to_rgb=args.gray_to_rgb,
+        progress=not args.quiet,
+    )
+    print(f"capture: {out} (parts file: {out / 'parts.yaml'})")
     return 0
 
 
@@ -744,6 +774,19 @@ def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_synth_ray_flag(p: argparse.ArgumentParser) -> None:
+    """synth's ``--ray``: each scene a Ray task (docs/twin.md, "A large twin on a cluster")."""
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS|auto|local",
+        help="each scene a Ray task (pip install ray; docs/twin.md): alone or 'local' starts Ray here, "
+        "HOST:6379 or auto joins a cluster (OUT on storage every node sees at the same path)",
+    )
+
+
 def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     """The commands synth, calibrate and build-dataset: from the sensors' files to the fused dataset."""
     p = sub.add_parser(
@@ -808,7 +851,8 @@ def _add_data_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--renderer", default="tiny", help="tiny (default, pybullet CPU) or mitsuba")
     p.add_argument("--size", default="cpu", choices=["cpu", "full"], help="camera size: cpu 640x400 or full 1920x1200")
     p.add_argument("--calibration-pairs", type=int, default=60, help="checkerboard image/cloud pairs (default 60)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2); with --ray: scenes at once")
+    _add_synth_ray_flag(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_synth_cell_flags(p)
     handlers["synth"] = _synth
@@ -864,9 +908,7 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
         "score the best checkpoint on the test split.",
     )
     p.add_argument("dataset", type=Path, help="a dataset folder from `rgbdman build-dataset`")
-    p.add_argument(
-        "--modality", default=None, choices=["rgb", "depth", "rgbd"], help="required unless --config sets it"
-    )
+    p.add_argument("--modality", default=None, choices=MODALITIES, help="required unless --config sets it")
     p.add_argument(
         "--preset",
         default="paper",
@@ -997,10 +1039,25 @@ def _add_interchange_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     )
     p.add_argument("dataset", type=Path)
     p.add_argument("out", type=Path, help="folder to create (refused if it exists)")
-    p.add_argument("--format", required=True, choices=["yolo", "coco"])
-    p.add_argument("--modality", required=True, choices=["rgb", "depth", "rgbd"])
+    p.add_argument("--format", required=True, choices=["yolo", "coco", "bop"], help="bop: DATASET is a twin capture")
+    p.add_argument("--modality", choices=MODALITIES, help="the channels (yolo and coco)")
+    p.add_argument("--parts", type=Path, help="bop: the twin's parts file (when synth was given --parts)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     handlers["export-dataset"] = _export_dataset
+
+    p = sub.add_parser(
+        "import-bop",
+        help="read a BOP dataset split as a capture and its CAD models as a parts file",
+        description="DATASET_DIR/SPLIT/NNNNNN/ (BOP-scenewise) -> OUT: a capture and OUT/parts.yaml (docs/twin.md).",
+    )
+    p.add_argument("dataset_dir", type=Path)
+    p.add_argument("out", type=Path, help="folder to create (refused if it exists)")
+    p.add_argument("--split", required=True, help="test, val, train_pbr, ...")
+    p.add_argument("--scenes", help="comma list of scene ids (default: all)")
+    p.add_argument("--min-visib-fract", type=float, default=0.0, help="drop boxes less visible (0..1; default 0)")
+    p.add_argument("--gray-to-rgb", action="store_true", help="read grey images (ITODD) as RGB")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    handlers["import-bop"] = _import_bop
 
     p = sub.add_parser(
         "evaluate-predictions",

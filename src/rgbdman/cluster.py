@@ -48,12 +48,12 @@ class RunsFailedError(RuntimeError):
         super().__init__(f"{len(self.failures)} run(s) failed after {attempts} attempt(s) each: {said}")
 
 
-def import_ray() -> Any:
-    """The ``ray`` module, or a :class:`~rgbdman.errors.ConfigError` saying how to install it."""
+def import_ray(hint: str = INSTALL_HINT) -> Any:
+    """The ``ray`` module, or a :class:`~rgbdman.errors.ConfigError` saying how to install it (``hint``)."""
     try:
         import ray
     except ImportError:
-        raise ConfigError(f"--ray needs Ray, which is not installed: {INSTALL_HINT}") from None
+        raise ConfigError(f"--ray needs Ray, which is not installed: {hint}") from None
     return ray
 
 
@@ -124,7 +124,7 @@ def run_on_ray(
         args.append(
             (str(dataset), str(run), str(config_file), preset, accelerator, str(where / "logs" / f"{run.name}.log"))
         )
-    started = _connect(ray, address)
+    started = connect_ray(ray, address)
     try:
         options = _task_resources(ray, accelerator, cpus_per_run or base.num_workers + 1)
         task = ray.remote(_train_task).options(**options, max_retries=retries, retry_exceptions=True)
@@ -137,12 +137,18 @@ def run_on_ray(
         raise RunsFailedError(failures, retries + 1)
 
 
-def _connect(ray: Any, address: str | None) -> bool:
-    """Initialise Ray unless it already is; True when this call did (and so shuts it down)."""
+def connect_ray(ray: Any, address: str | None, num_cpus: int | None = None) -> bool:
+    """Initialise Ray unless it already is; True when this call did (and so shuts it down).
+
+    ``address``: ``"local"`` starts a Ray instance on this machine (of ``num_cpus`` CPUs, default
+    all); a cluster's address (``HOST:6379``, ``auto``, ``ray://HOST:10001``) joins it (``num_cpus``
+    ignored: the cluster has its own); None: Ray's default (``RAY_ADDRESS``, else a cluster started
+    here with ``ray start``, else a new local one).
+    """
     if ray.is_initialized():
         return False
     if address == "local":
-        ray.init(address="local", include_dashboard=False)  # the dashboard needs ray[default]
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False)  # the dashboard needs ray[default]
     else:
         ray.init(address=address)
     return True

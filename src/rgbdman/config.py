@@ -32,6 +32,7 @@ from typing import Any
 
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_bytes, read_json, read_regular_bytes
+from rgbdman.modality import MODALITIES
 
 #: Backbones of ``rgbdman.model.build_model`` (spelled out here so that the CLI does not import torch).
 BACKBONES = (
@@ -57,7 +58,7 @@ def _f(default: Any, help: str, *, choices: Sequence[str] | None = None, alias: 
 class TrainConfig:
     """Every setting of a training run; the defaults are the paper's protocol."""
 
-    modality: str = _f("rgbd", "input channels: rgb, depth or rgbd", choices=("rgb", "depth", "rgbd"))
+    modality: str = _f("rgbd", "input channels: rgb, depth or rgbd", choices=MODALITIES)
     backbone: str = _f("resnet50", "detector backbone (resnet50 is the paper's)", choices=BACKBONES)
     norm: str = _f("batch", "trainable normalisation: batch or group", choices=("batch", "group"))
     batch_size: int = _f(4, "images per training step")
@@ -138,10 +139,8 @@ class TrainConfig:
         for name in ("patience", "warmup_steps", "num_workers"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.fusion == "mid" and (self.modality != "rgbd" or self.backbone not in ("resnet18", "resnet50")):
-            raise ConfigError(
-                f"fusion mid needs modality rgbd and a ResNet backbone, got {self.modality} and {self.backbone}"
-            )
+        if self.fusion == "mid" and self.modality != "rgbd":  # every backbone takes it (rgbdman.model)
+            raise ConfigError(f"fusion mid needs modality rgbd (an RGB and a depth body), got {self.modality}")
         if self.also is not None:
             parse_also(self.also)
         if self.max_time_s is not None and not self.max_time_s > 0:

@@ -44,8 +44,16 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from rgbdman import __version__
+from rgbdman.boxes import clip_xyxy, coco_to_xyxy, xyxy_to_coco
 from rgbdman.capture import Capture, Frame, load_capture, read_cloud
-from rgbdman.depth_encoding import DEPTH_MM_SCALE_M, DepthEncoding, check_depth_range_m, metres_to_depth_mm
+from rgbdman.depth_encoding import (
+    DEPTH_MM_SCALE_M,
+    DepthEncoding,
+    check_depth_range_m,
+    m_to_mm,
+    metres_to_depth_mm,
+    mm_to_m,
+)
 from rgbdman.depth_fill import fill_params
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import (
@@ -171,6 +179,11 @@ class DepthInfo:
             measured_range_m=r.items("measured_range_m", _is_num, "a list of two numbers", optional=True),
             extra=r.extra(),
         )
+
+    @property
+    def depth_encoding(self) -> DepthEncoding:
+        """The one :class:`~rgbdman.depth_encoding.DepthEncoding` this record spells out: its range and fill."""
+        return DepthEncoding.from_range_m(self.d_min_m, self.d_max_m, self.fill)
 
 
 #: ``dataset.json``'s ``depth.range_from``: the range is the dataset's own valid depth (min-max, the default)
@@ -342,7 +355,7 @@ class DatasetManifest:
     @property
     def depth_encoding(self) -> DepthEncoding:
         """How this dataset's ``D`` channel was made from ``depth_mm/``: its range and fill, one object."""
-        return DepthEncoding.from_range_m(self.depth.d_min_m, self.depth.d_max_m, self.depth.fill)
+        return self.depth.depth_encoding
 
     def normalization(self, modality: str) -> tuple[list[float], list[float]]:
         """Per-channel ``(mean, std)`` of ``modality`` (values scaled to 0..1), over the train split."""
@@ -563,9 +576,11 @@ def build_dataset(
         for frame in tqdm(capture.frames, desc="depth maps", unit="img", disable=not progress)
     ]
     measured_mm = _depth_range_mm(capture, frame_stats)
-    d_min_mm, d_max_mm = measured_mm if fixed_mm is None else fixed_mm
+    range_mm = measured_mm if fixed_mm is None else fixed_mm
+    depth = _depth_info(range_mm, measured_mm, fill, fixed=fixed_mm is not None, range_from=range_from)
+    encoding = depth.depth_encoding  # the one object every frame is encoded with, as dataset.json records it
     channel_sums = {
-        frame.stem: _rgbd_pass(frame, stage, build, d_min_mm, d_max_mm, digests[frame.stem], fill)
+        frame.stem: _rgbd_pass(frame, stage, build, encoding, digests[frame.stem], fill)
         for frame in tqdm(capture.frames, desc="RGB-D images", unit="img", disable=not progress)
     }
     mean, std = _mean_std([channel_sums[s] for s in splits["train"]])
@@ -582,7 +597,7 @@ def build_dataset(
         modality_channels={k: tuple(v) for k, v in MODALITY_CHANNELS.items()},
         rgbd_dir="rgbd",
         depth_mm_dir="depth_mm",
-        depth=_depth_info((d_min_mm, d_max_mm), measured_mm, fill, fixed=fixed_mm is not None, range_from=range_from),
+        depth=depth,
         mean=tuple(mean),
         std=tuple(std),
         normalization_split="train",
@@ -611,7 +626,7 @@ def _fixed_range(
     if depth_range_m is None:
         return None, range_from
     lo_m, hi_m = check_depth_range_m(*depth_range_m)
-    return (float(round(lo_m * 1000.0)), float(round(hi_m * 1000.0))), range_from
+    return (float(m_to_mm(lo_m)), float(m_to_mm(hi_m))), range_from
 
 
 def _depth_info(
@@ -623,19 +638,15 @@ def _depth_info(
     range_from: str | None,
 ) -> DepthInfo:
     """The manifest's ``depth``: the encoding's range (metres, whole millimetres), where it came from, the fill."""
-
-    def metres(mm: float) -> float:
-        return round(mm * DEPTH_MM_SCALE_M, 3)
-
     return DepthInfo(
         encoding="D8 = round(255 * (D - d_min) / (d_max - d_min)); 0 where no return",
-        d_min_m=metres(range_mm[0]),
-        d_max_m=metres(range_mm[1]),
+        d_min_m=mm_to_m(range_mm[0]),
+        d_max_m=mm_to_m(range_mm[1]),
         depth_mm_scale_m=DEPTH_MM_SCALE_M,
         fill=fill,
         range_from=RANGE_FROM_DATA if not fixed else RANGE_FROM_FILE if range_from else RANGE_FROM_USER,
         encoding_from=range_from if fixed else None,
-        measured_range_m=(metres(measured_mm[0]), metres(measured_mm[1])),
+        measured_range_m=(mm_to_m(measured_mm[0]), mm_to_m(measured_mm[1])),
     )
 
 
@@ -844,25 +855,29 @@ def _rgbd_pass(
     frame: Frame,
     out: Path,
     build: Path,
-    d_min_mm: float,
-    d_max_mm: float,
+    encoding: DepthEncoding,
     digests: dict[str, str],
     fill: dict[str, Any],
 ) -> dict[str, Any]:
-    """RGB + encoded (optionally filled) depth -> ``rgbd/<stem>.png``; returns per-channel sums for mean/std.
+    """RGB + depth encoded by ``encoding`` (the dataset's: range and fill) -> ``rgbd/<stem>.png``; per-channel sums.
 
-    Skipped when done from the same image and depth files with the same depth range and fill.
+    Skipped when done from the same image and depth files with the same depth range and fill (``fill``: the
+    build's ``{"method", "params"}``, as recorded).
     """
     sums_path = build / f"{frame.stem}.rgbd.json"
     rgbd_path = out / "rgbd" / f"{frame.stem}.png"
-    made_from = {"inputs": digests, "d_min_mm": d_min_mm, "d_max_mm": d_max_mm, "fill": fill}
+    made_from = {
+        "inputs": digests,
+        "d_min_mm": float(encoding.d_min_mm),
+        "d_max_mm": float(encoding.d_max_mm),
+        "fill": fill,
+    }
     if sums_path.exists() and rgbd_path.exists():
         sums: dict[str, Any] = read_json(sums_path)
         if sums.get("made_from") == made_from:
             return sums
     rgb = read_rgb(frame.image_path)
     depth_mm = read_png_unchanged(out / "depth_mm" / f"{frame.stem}.png")
-    encoding = DepthEncoding(round(d_min_mm), round(d_max_mm), fill)
     depth_mm = encoding.fill_mm(depth_mm, rgb=rgb)
     d8 = encoding.encode_filled_mm(depth_mm)
     clipped = (depth_mm > 0) & ((depth_mm < encoding.d_min_mm) | (depth_mm > encoding.d_max_mm))
@@ -910,9 +925,8 @@ def _write_split_annotations(capture: Capture, splits: dict[str, list[str]], out
         if ann["image_id"] not in frame_by_id or ann["category_id"] not in keep_cat:
             continue
         img = image_by_id[ann["image_id"]]
-        x, y, w, h = (float(v) for v in ann["bbox"])
-        x1, y1 = max(x, 0.0), max(y, 0.0)
-        x2, y2 = min(x + w, float(img["width"])), min(y + h, float(img["height"]))
+        xyxy = coco_to_xyxy(ann["bbox"])
+        x1, y1, x2, y2 = clip_xyxy([xyxy], float(img["width"]), float(img["height"]))[0].tolist()
         new = copy.deepcopy(ann)
         if x2 <= x1 or y2 <= y1:
             dropped += 1
@@ -925,9 +939,9 @@ def _write_split_annotations(capture: Capture, splits: dict[str, list[str]], out
                 }
             )
             continue
-        if (x1, y1, x2, y2) != (x, y, x + w, y + h):
+        if [x1, y1, x2, y2] != xyxy:
             clipped += 1
-            new["bbox"] = [x1, y1, x2 - x1, y2 - y1]
+            new["bbox"] = xyxy_to_coco([x1, y1, x2, y2])
             new["area"] = (x2 - x1) * (y2 - y1)
             examples.append(
                 {
@@ -937,7 +951,7 @@ def _write_split_annotations(capture: Capture, splits: dict[str, list[str]], out
                     "action": f"clipped to {new['bbox']}",
                 }
             )
-        new.setdefault("area", w * h)
+        new.setdefault("area", float(ann["bbox"][2]) * float(ann["bbox"][3]))
         new.setdefault("iscrowd", 0)
         per_split[split_of[frame_by_id[ann["image_id"]].stem]]["annotations"].append(new)
     categories = [c for c in coco["categories"] if c["id"] in keep_cat]

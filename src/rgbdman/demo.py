@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from rgbdman.files import PathLike
+from rgbdman.modality import MODALITIES
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,7 @@ DEMO_NOTE = (
 
 QUICK = DemoConfig(
     scenes=12, split=(8, 2, 2), calibration_pairs=10, seeds=2, max_epochs=1, min_size=96, max_size=160, warmup_steps=2,
-    modalities=("rgb", "depth", "rgbd"), parallel=1,
+    modalities=MODALITIES, parallel=1,
 )  # fmt: skip
 
 
@@ -83,8 +84,10 @@ def run_demo(out_dir: PathLike, config: DemoConfig = DemoConfig(), *, seed: int 
     from rgbdman.splits import SplitSpec
     from rgbdman.twin.synth import synthesize
 
-    if not config.modalities or any(m not in ("rgb", "depth", "rgbd") for m in config.modalities):
-        raise ConfigError(f"the demo's modalities are some of rgb, depth, rgbd; got {','.join(config.modalities)!r}")
+    if not config.modalities or any(m not in MODALITIES for m in config.modalities):
+        raise ConfigError(
+            f"the demo's modalities are some of {', '.join(MODALITIES)}; got {','.join(config.modalities)!r}"
+        )
     if config.parallel < 1:
         raise ConfigError(f"the demo's --parallel must be >= 1, got {config.parallel}")
     out = Path(out_dir)

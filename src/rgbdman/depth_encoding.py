@@ -35,6 +35,8 @@ from rgbdman.errors import ConfigError, InputError
 
 #: metres per unit of ``depth_mm/`` and of the encoding's millimetres
 DEPTH_MM_SCALE_M = 0.001
+#: millimetres per metre (:func:`m_to_mm`, :func:`metres_to_depth_mm`)
+MM_PER_M = 1000.0
 _UINT16_MAX = 65535
 #: the farthest end of a depth range a user may fix (metres): beyond any RGB-D sensor rgbdman reads
 MAX_DEPTH_RANGE_M = 20.0
@@ -64,9 +66,29 @@ def check_depth_range_m(d_min_m: float, d_max_m: float) -> tuple[float, float]:
         raise ConfigError(f"{given}: MIN must be below MAX (metres, e.g. 0.3,3.5)")
     if hi > MAX_DEPTH_RANGE_M:
         raise ConfigError(f"{given}: MAX must be at most {MAX_DEPTH_RANGE_M:g} m (the range is in metres, not mm)")
-    if round(hi * 1000.0) - round(lo * 1000.0) < 1:
+    if m_to_mm(hi) - m_to_mm(lo) < 1:
         raise ConfigError(f"{given}: the range must span at least 1 mm")
     return lo, hi
+
+
+def m_to_mm(value_m: float) -> int:
+    """A distance in metres as whole millimetres (a depth range's end; ``depth_mm/``'s unit).
+
+    Example:
+        >>> m_to_mm(0.683), m_to_mm(2.0444)
+        (683, 2044)
+    """
+    return round(float(value_m) * MM_PER_M)
+
+
+def mm_to_m(value_mm: float) -> float:
+    """Millimetres as metres, to the millimetre (:func:`m_to_mm`'s inverse; ``dataset.json``'s ``depth.d_min_m``).
+
+    Example:
+        >>> mm_to_m(683), mm_to_m(2044.0)
+        (0.683, 2.044)
+    """
+    return round(float(value_mm) * DEPTH_MM_SCALE_M, 3)
 
 
 def encode_depth(depth_mm: NDArray[np.uint16], *, d_min_mm: float, d_max_mm: float) -> NDArray[np.uint8]:
@@ -93,10 +115,20 @@ def metres_to_depth_mm(depth_m: NDArray[np.floating]) -> tuple[NDArray[np.uint16
         >>> mm.tolist(), far
         ([[500, 0, 0]], 1)
     """
-    mm = np.rint(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
+    mm = np.rint(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0) * MM_PER_M)
     far = mm > _UINT16_MAX
     mm[far | (mm < 0)] = 0
     return mm.astype(np.uint16), int(np.count_nonzero(far))
+
+
+def depth_mm_to_metres(depth_mm: NDArray[np.integer]) -> NDArray[np.float64]:
+    """Depth in millimetres (``depth_mm/``, 0 = no return) as float64 metres: :func:`metres_to_depth_mm`'s inverse.
+
+    Example:
+        >>> depth_mm_to_metres(np.array([[0, 500, 2044]], np.uint16)).tolist()
+        [[0.0, 0.5, 2.044]]
+    """
+    return np.asarray(depth_mm).astype(np.float64) / MM_PER_M
 
 
 @dataclass(frozen=True)
@@ -125,12 +157,12 @@ class DepthEncoding:
     @classmethod
     def from_range_m(cls, d_min_m: float, d_max_m: float, fill: Mapping[str, Any] | None = None) -> DepthEncoding:
         """The encoding of ``dataset.json``'s ``d_min_m``, ``d_max_m`` (metres) and ``fill``."""
-        return cls(round(float(d_min_m) * 1000.0), round(float(d_max_m) * 1000.0), fill)
+        return cls(m_to_mm(d_min_m), m_to_mm(d_max_m), fill)
 
     @property
     def range_m(self) -> tuple[float, float]:
         """``(d_min_m, d_max_m)``, metres (``dataset.json``'s ``depth.d_min_m``, ``depth.d_max_m``)."""
-        return round(self.d_min_mm * DEPTH_MM_SCALE_M, 3), round(self.d_max_mm * DEPTH_MM_SCALE_M, 3)
+        return mm_to_m(self.d_min_mm), mm_to_m(self.d_max_mm)
 
     def describe(self) -> str:
         """The encoding in words, for messages: ``"0.683-2.044 m"`` (and ``", fill ipbasic"`` with a fill).

@@ -1,23 +1,27 @@
 """Detection metrics: mAP@0.5 (the paper's), per-class AP@0.5, COCO mAP@[.5:.95], Mean Precision.
 
+The numbers at IoU 0.5 come from the one metric engine, :mod:`rgbdman.scoring` (numpy; the
+bootstrap of ``rgbdman.stats`` resamples the same tables), so a run's ``*_metrics.json`` and its
+report's intervals are computed by the same code:
+
 * **mAP@0.5**: COCO-style average precision at IoU 0.5 (101-point interpolated
-  precision-recall curve, up to 100 detections per image), averaged over the
-  classes that have ground truth; computed by torchmetrics'
-  ``MeanAveragePrecision`` (faster-coco-eval back end, cross-checked against
-  pycocotools in the tests).
+  precision-recall curve, up to 100 detections per image and class), averaged over the
+  classes that have ground truth (:func:`rgbdman.scoring.map_50`; torchmetrics'
+  ``MeanAveragePrecision``, faster-coco-eval back end, is the tests' oracle, and pycocotools
+  agrees with it).
 * **Mean Precision** (the paper's second number): for each class with ground truth, the
   precision ``TP / (TP + FP)`` of the detections with score >= ``score_threshold``
   (0.5 by default), a detection being a true positive when it matches a
   not-yet-matched ground-truth box of its class with IoU >= 0.5 (COCO's greedy
-  matching, highest score first, :mod:`rgbdman.matching`); averaged over the
+  matching, highest score first, :func:`rgbdman.boxes.greedy_match`); averaged over the
   classes that have ground truth. A class with ground truth and no detection >= the
   threshold counts as precision 0 (a model cannot win by staying silent on it); a
   class without ground truth is left out (COCO's -1). The rule is
-  :func:`rgbdman.matching.class_means`, and the bootstrap of ``rgbdman.stats`` uses it in
-  every resample.
+  :func:`rgbdman.scoring.class_means`, in the estimate and in every bootstrap resample.
 * **Mean recall**, beside it: per class with ground truth, the share of its boxes found by
   a detection >= ``score_threshold`` at the same IoU, averaged over the same classes: what
   a high Mean Precision cost.
+* **mAP@[.5:.95]**: COCO's, from torchmetrics.
 
 Inputs follow torchvision: per image, predictions ``{"boxes": [N, 4] xyxy px,
 "scores": [N], "labels": [N]}`` and targets ``{"boxes": [M, 4], "labels": [M]}``.
@@ -35,13 +39,14 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
+from rgbdman.boxes import IOU_THRESHOLD, xyxy_to_coco
 from rgbdman.checkpoint import check_checkpoint_encoding, load_detector
 from rgbdman.dataset import DatasetManifest
-from rgbdman.errors import DataError
+from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.loader import FusedDetectionDataset, class_names, collate, label_map
-from rgbdman.matching import class_means, greedy_match, iou_xyxy
 from rgbdman.results import read_metrics_csv
+from rgbdman.scoring import MatchTable, ap_50_per_class, map_50, match_detections, mean_precision, mean_recall
 
 Detections = dict[str, torch.Tensor]
 
@@ -50,7 +55,7 @@ Detections = dict[str, torch.Tensor]
 class PrecisionRecall:
     """Mean Precision and mean recall of a split, with their per-class values (label -> value).
 
-    The per-class dicts hold every class with ground truth (:func:`rgbdman.matching.class_means`).
+    The per-class dicts hold every class with ground truth (:func:`rgbdman.scoring.class_means`).
     """
 
     mean_precision: float
@@ -59,19 +64,56 @@ class PrecisionRecall:
     recall_per_class: dict[int, float]
 
 
+def match_split(
+    preds: Sequence[Detections],
+    targets: Sequence[Detections],
+    *,
+    score_threshold: float = 0.5,
+    iou_threshold: float = IOU_THRESHOLD,
+) -> MatchTable:
+    """The metric engine's table of a split (:func:`rgbdman.scoring.match_detections`): image ``i`` is ``preds[i]``.
+
+    ``preds[i]``: ``{"boxes": [N, 4] xyxy px, "scores": [N], "labels": [N]}``; ``targets[i]``:
+    ``{"boxes": [M, 4], "labels": [M]}`` (tensors, any device); the labels are the table's classes.
+    """
+    if len(preds) != len(targets):
+        raise InputError(None, f"need one target per prediction, got {len(preds)} predictions and {len(targets)}")
+
+    def column(ds: Sequence[Detections], key: str, dtype: type[np.generic], shape: tuple[int, ...]) -> Any:
+        parts = [d[key].detach().cpu().numpy().astype(dtype).reshape(shape) for d in ds]
+        return np.concatenate(parts) if parts else np.zeros((0, *shape[1:]), dtype)
+
+    def image_of(ds: Sequence[Detections]) -> Any:
+        return np.repeat(np.arange(len(ds), dtype=np.int64), [int(d["labels"].numel()) for d in ds])
+
+    return match_detections(
+        list(range(len(preds))),
+        image_of(preds),
+        column(preds, "labels", np.int64, (-1,)),
+        column(preds, "scores", np.float64, (-1,)),
+        column(preds, "boxes", np.float64, (-1, 4)),
+        image_of(targets),
+        column(targets, "labels", np.int64, (-1,)),
+        column(targets, "boxes", np.float64, (-1, 4)),
+        score_threshold=score_threshold,
+        iou_threshold=iou_threshold,
+    )
+
+
 def precision_recall(
     preds: Sequence[Detections],
     targets: Sequence[Detections],
     *,
     score_threshold: float = 0.5,
-    iou_threshold: float = 0.5,
+    iou_threshold: float = IOU_THRESHOLD,
 ) -> PrecisionRecall:
     """Mean Precision and mean recall at ``iou_threshold`` of the detections scoring >= ``score_threshold``.
 
-    Matching is COCO's (:func:`rgbdman.matching.greedy_match`): per image and class, detections
-    in descending score order (stable), each taking the unmatched ground-truth box of highest IoU
-    (the later one on a tie). The class means are :func:`rgbdman.matching.class_means`: every class
-    with ground truth counts, a class without a detection >= the threshold with precision 0.
+    Matching is COCO's (:func:`rgbdman.boxes.greedy_match`, through :func:`match_split`): per image
+    and class, detections in descending score order (stable), each taking the unmatched ground-truth
+    box of highest IoU (the later one on a tie). The class means are
+    :func:`rgbdman.scoring.class_means`: every class with ground truth counts, a class without a
+    detection >= the threshold with precision 0.
 
     Example (one box found, one false positive; a second class with a box and no detection):
         >>> gt = [{"boxes": torch.tensor([[0.0, 0, 10, 10], [40.0, 40, 50, 50]]), "labels": torch.tensor([1, 2])}]
@@ -81,33 +123,19 @@ def precision_recall(
         >>> r.mean_precision, r.mean_recall, r.precision_per_class
         (0.25, 0.5, {1: 0.5, 2: 0.0})
     """
-    tp: dict[int, int] = {}
-    n: dict[int, int] = {}
-    n_gt: dict[int, int] = {}
-    for p, t in zip(preds, targets, strict=True):
-        scores = p["scores"].detach().cpu().numpy().astype(np.float64)
-        keep = scores >= score_threshold
-        boxes = p["boxes"].detach().cpu().numpy().astype(np.float64)[keep]
-        labels = p["labels"].detach().cpu().numpy()[keep]
-        scores = scores[keep]
-        gt_boxes = t["boxes"].detach().cpu().numpy().astype(np.float64).reshape(-1, 4)
-        gt_labels = t["labels"].detach().cpu().numpy()
-        for c in gt_labels.tolist():
-            n_gt[int(c)] = n_gt.get(int(c), 0) + 1
-        for c in sorted({int(v) for v in labels}):
-            sel = labels == c
-            order = np.argsort(-scores[sel], kind="mergesort")
-            hits = greedy_match(iou_xyxy(boxes[sel][order], gt_boxes[gt_labels == c]), iou_threshold=iou_threshold)
-            tp[c] = tp.get(c, 0) + int(hits.sum())
-            n[c] = n.get(c, 0) + len(hits)
-    classes = sorted(n_gt)
-    counts = [[d.get(c, 0) for c in classes] for d in (n, tp, n_gt)]
-    mp, mr = class_means(*counts) if classes else (np.zeros(1), np.zeros(1))
+    table = match_split(preds, targets, score_threshold=score_threshold, iou_threshold=iou_threshold)
+    return _precision_recall(table)
+
+
+def _precision_recall(table: MatchTable) -> PrecisionRecall:
+    """:class:`PrecisionRecall` of a split's table (every image once)."""
+    n, tp, n_gt = (x.sum(axis=0).tolist() for x in (table.mp_n, table.mp_tp, table.n_gt))
+    counted = [k for k, g in enumerate(n_gt) if g > 0]
     return PrecisionRecall(
-        mean_precision=float(mp[0]),
-        mean_recall=float(mr[0]),
-        precision_per_class={c: tp.get(c, 0) / n[c] if n.get(c) else 0.0 for c in classes},
-        recall_per_class={c: tp.get(c, 0) / n_gt[c] for c in classes},
+        mean_precision=mean_precision(table),
+        mean_recall=mean_recall(table),
+        precision_per_class={table.classes[k]: tp[k] / n[k] if n[k] else 0.0 for k in counted},
+        recall_per_class={table.classes[k]: tp[k] / n_gt[k] for k in counted},
     )
 
 
@@ -120,8 +148,8 @@ def detection_metrics(
 ) -> dict[str, Any]:
     """All metrics of a split, as written to ``*_metrics.json``.
 
-    Keys: ``map_50``, ``map_50_95``, ``mean_precision``, ``mean_recall`` (both at
-    ``score_threshold`` and IoU 0.5, :func:`precision_recall`), ``ap_50_per_class``,
+    Keys: ``map_50`` (:func:`rgbdman.scoring.map_50`), ``map_50_95`` (torchmetrics), ``mean_precision``,
+    ``mean_recall`` (both at ``score_threshold`` and IoU 0.5, :func:`precision_recall`), ``ap_50_per_class``,
     ``precision_per_class`` and ``recall_per_class`` (by class name; classes without ground
     truth are absent from all three), ``score_threshold``, ``images``.
     """
@@ -131,24 +159,18 @@ def detection_metrics(
     t = [{k: v.detach().cpu() for k, v in d.items() if k in ("boxes", "labels")} for d in targets]
     # sync_on_compute=False: the caller gathers what it scores (training.gather_validation under DDP);
     # after fit only rank 0 scores the test split, and a sync would wait for ranks that have exited
-    at50 = MeanAveragePrecision(
-        iou_thresholds=[0.5], class_metrics=True, backend="faster_coco_eval", sync_on_compute=False
-    )
-    at50.update(p, t)
-    r50 = at50.compute()
     coco = MeanAveragePrecision(backend="faster_coco_eval", sync_on_compute=False)
     coco.update(p, t)
     rcoco = coco.compute()
-    pr = precision_recall(p, t, score_threshold=score_threshold)
-    classes = r50["classes"].reshape(-1).tolist()
-    ap = r50["map_per_class"].reshape(-1).tolist()
+    table = match_split(p, t, score_threshold=score_threshold)
+    pr = _precision_recall(table)
     name = {i + 1: n for i, n in enumerate(class_names)}
     return {
-        "map_50": _clean(float(r50["map"])),
+        "map_50": map_50(table),
         "map_50_95": _clean(float(rcoco["map"])),
         "mean_precision": pr.mean_precision,
         "mean_recall": pr.mean_recall,
-        "ap_50_per_class": {name.get(int(c), str(c)): _clean(a) for c, a in zip(classes, ap, strict=True) if a >= 0},
+        "ap_50_per_class": {name.get(c, str(c)): a for c, a in ap_50_per_class(table).items()},
         "precision_per_class": {name.get(c, str(c)): v for c, v in pr.precision_per_class.items()},
         "recall_per_class": {name.get(c, str(c)): v for c, v in pr.recall_per_class.items()},
         "score_threshold": score_threshold,
@@ -198,17 +220,6 @@ def predict(module: nn.Module, dataset: FusedDetectionDataset, *, batch_size: in
     return preds, targets
 
 
-def xyxy_to_coco(box: Sequence[float]) -> list[float]:
-    """``[x1, y1, x2, y2]`` to COCO ``[x, y, w, h]`` (pixels): the inverse of :func:`rgbdman.loader.coco_to_xyxy`.
-
-    Example:
-        >>> xyxy_to_coco([10.0, 20.0, 15.0, 28.0])
-        [10.0, 20.0, 5.0, 8.0]
-    """
-    x1, y1, x2, y2 = (float(v) for v in box)
-    return [x1, y1, x2 - x1, y2 - y1]
-
-
 def coco_results(
     preds: Sequence[Any],
     targets: Sequence[Any],
@@ -216,6 +227,8 @@ def coco_results(
     classes: Sequence[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Detections in COCO results format: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}`` each.
+
+    Boxes go from ``xyxy`` to COCO's ``xywh`` by :func:`rgbdman.boxes.xyxy_to_coco`.
 
     ``image_id`` is the split's COCO image id (the targets'), ``category_id`` the
     dataset's COCO category id of the model's label; every detection, no threshold.

@@ -36,6 +36,7 @@ from typing import Any
 from rgbdman.config import PRESETS, TrainConfig, write_config_yaml
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json, read_json
+from rgbdman.modality import MODALITIES
 from rgbdman.results import RunRecord, append_result, read_results, run_dir_of
 from rgbdman.training import train
 from rgbdman.variants import LATE, ORDER, VARIANTS, run_config, variant
@@ -45,7 +46,7 @@ def run_experiment(
     dataset_dir: PathLike,
     exp_dir: PathLike,
     *,
-    modalities: Sequence[str] = ("rgb", "depth", "rgbd"),
+    modalities: Sequence[str] = MODALITIES,
     seeds: Sequence[int] = tuple(range(10)),
     preset: str = "paper",
     overrides: dict[str, Any] | None = None,
@@ -154,10 +155,11 @@ def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> RunR
     from rgbdman.evaluation import evaluate_run
     from rgbdman.fusion import fuse_coco_results, tune_late_fusion
     from rgbdman.interchange import evaluate_predictions
-    from rgbdman.stats import read_ground_truth
+    from rgbdman.scoring import read_ground_truth
 
     exp = Path(exp_dir)
-    sources = {m: run_dir_of(exp, m, seed) for m in ("rgb", "depth")}
+    rgb, depth = VARIANTS[LATE].combines  # the two variants whose runs it fuses: rgb, then depth
+    sources = {m: run_dir_of(exp, m, seed) for m in (rgb, depth)}
     preds: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for m, run in sources.items():
         if not (run / "test_predictions.json").is_file():
@@ -165,13 +167,13 @@ def late_fusion_run(dataset_dir: PathLike, exp_dir: PathLike, seed: int) -> RunR
         if not (run / "val_predictions.json").is_file():
             evaluate_run(run, split="val")
         preds[m] = {split: read_json(run / f"{split}_predictions.json") for split in ("val", "test")}
-    params, tried = tune_late_fusion(preds["rgb"]["val"], preds["depth"]["val"], read_ground_truth(dataset_dir, "val"))
+    params, tried = tune_late_fusion(preds[rgb]["val"], preds[depth]["val"], read_ground_truth(dataset_dir, "val"))
     run = run_dir_of(exp, LATE, seed)
     run.mkdir(parents=True, exist_ok=True)
     for split in ("val", "test"):
-        fused = fuse_coco_results(preds["rgb"][split], preds["depth"][split], params)
+        fused = fuse_coco_results(preds[rgb][split], preds[depth][split], params)
         atomic_write_json(run / f"{split}_predictions.json", fused)
-    rgb_config = read_json(sources["rgb"] / "config.json")
+    rgb_config = read_json(sources[rgb] / "config.json")
     threshold = float((rgb_config.get("config") or {}).get("score_threshold", 0.5))
     metrics = evaluate_predictions(dataset_dir, run / "test_predictions.json", score_threshold=threshold)
     atomic_write_json(run / "test_metrics.json", metrics)

@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rgbdman.boxes import iou_xyxy, xywh_from_xyxy, xyxy_from_xywh
 from rgbdman.errors import ConfigError, InputError
-from rgbdman.matching import iou_xyxy
 
 #: the grid :func:`tune_late_fusion` searches: (w_rgb, w_depth) and IoU thresholds
 WEIGHT_GRID = ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0), (3.0, 1.0), (1.0, 3.0))
@@ -154,15 +154,13 @@ def fuse_coco_results(
     out: list[dict[str, Any]] = []
     for image_id in sorted(by_image):
         parts = by_image[image_id]
-        boxes = [
-            np.array([[x, y, x + w, y + h] for x, y, w, h in (d["bbox"] for d in p)]).reshape(-1, 4) for p in parts
-        ]
+        boxes = [xyxy_from_xywh([d["bbox"] for d in p]) for p in parts]
         scores = [np.array([float(d["score"]) for d in p]) for p in parts]
         labels = [np.array([int(d["category_id"]) for d in p], dtype=np.int64) for p in parts]
         fb, fs, fl = weighted_boxes_fusion(boxes, scores, labels, params)
         out += [
-            {"image_id": image_id, "category_id": int(c), "bbox": [x1, y1, x2 - x1, y2 - y1], "score": float(s)}
-            for (x1, y1, x2, y2), s, c in zip(fb.tolist(), fs.tolist(), fl.tolist(), strict=True)
+            {"image_id": image_id, "category_id": int(c), "bbox": bbox, "score": float(s)}
+            for bbox, s, c in zip(xywh_from_xyxy(fb).tolist(), fs.tolist(), fl.tolist(), strict=True)
         ]
     return out
 
@@ -179,9 +177,9 @@ def tune_late_fusion(
 
     Args:
         val_a, val_b: the two detectors' COCO results on the validation split.
-        val_truth: that split's :class:`rgbdman.stats.GroundTruth`.
+        val_truth: that split's :class:`rgbdman.scoring.GroundTruth`.
     """
-    from rgbdman.stats import map_50, match_run
+    from rgbdman.scoring import map_50, match_run
 
     tried = []
     best: tuple[float, LateFusionParams] | None = None

@@ -41,10 +41,12 @@ import torch
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from rgbdman.bop import export_bop
+from rgbdman.boxes import coco_to_xyxy
 from rgbdman.dataset import DatasetManifest
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json, read_png_unchanged, write_png
-from rgbdman.loader import class_names, coco_to_xyxy, label_map
+from rgbdman.loader import class_names, label_map
 from rgbdman.modality import MODALITY_CHANNELS, check_modality
 
 FORMATS = ("yolo", "coco")
@@ -72,15 +74,30 @@ def yolo_label_lines(boxes_xywh: Sequence[Sequence[float]], labels: Sequence[int
     return "".join(lines)
 
 
-def export_dataset(dataset_dir: PathLike, out_dir: PathLike, *, fmt: str, modality: str, progress: bool = True) -> Path:
+def export_dataset(
+    dataset_dir: PathLike,
+    out_dir: PathLike,
+    *,
+    fmt: str,
+    modality: str | None,
+    parts: PathLike | None = None,
+    progress: bool = True,
+) -> Path:
     """Export the dataset's three splits as ``fmt`` ("yolo" or "coco") with ``modality``'s channels; return OUT.
+
+    ``fmt="bop"`` takes a twin capture instead of a dataset (:func:`rgbdman.bop.export_bop`, ``parts``: its
+    parts file) and no modality.
 
     Raises:
         DataError: ``out_dir`` exists, or a dataset file is damaged (named).
         ConfigError: unknown format or modality.
     """
+    if fmt == "bop":
+        return export_bop(dataset_dir, out_dir, parts=parts, progress=progress)
     if fmt not in FORMATS:
         raise ConfigError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
+    if modality is None:
+        raise ConfigError(f"format {fmt} needs a modality (rgb, depth or rgbd)")
     check_modality(modality)
     root, out = Path(dataset_dir), Path(out_dir)
     if out.exists():

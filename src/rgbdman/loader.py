@@ -7,7 +7,7 @@ Data contract (torchvision's detection models):
 * target: ``{"boxes": FloatTensor[N, 4]`` (x1, y1, x2, y2) in pixels,
   ``"labels": Int64Tensor[N]`` in 1..K (0 is background), ``"image_id": int}``.
   COCO's ``[x, y, w, h]`` becomes ``[x, y, x + w, y + h]`` in one place,
-  :func:`coco_to_xyxy`. Images without boxes are kept (``boxes`` is ``[0, 4]``).
+  :func:`rgbdman.boxes.coco_to_xyxy`. Images without boxes are kept (``boxes`` is ``[0, 4]``).
 
 Labels: the manifest's classes sorted by COCO id get 1..K (:func:`label_map`), or, given the model's
 class names (``classes=``), each class the label of its name there (two datasets trained together,
@@ -57,6 +57,7 @@ from torchvision import tv_tensors
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as tvf
 
+from rgbdman.boxes import coco_to_xyxy
 from rgbdman.dataset import DatasetManifest
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, read_json, read_png_unchanged
@@ -71,17 +72,6 @@ SHIFT = 0.05  # of the image side
 BRIGHTNESS = CONTRAST = SATURATION = 0.3
 HUE = 0.02
 MIN_BOX_PX = 2.0
-
-
-def coco_to_xyxy(bbox: list[float]) -> list[float]:
-    """COCO ``[x, y, w, h]`` to ``[x1, y1, x2, y2]`` (pixels).
-
-    Example:
-        >>> coco_to_xyxy([10.0, 20.0, 5.0, 8.0])
-        [10.0, 20.0, 15.0, 28.0]
-    """
-    x, y, w, h = (float(v) for v in bbox)
-    return [x, y, x + w, y + h]
 
 
 def _classes_by_id(manifest: DatasetManifest | Mapping[str, Any]) -> list[Mapping[str, Any]]:

@@ -5,6 +5,8 @@ paper's 8-bit depth. A modality is the tuple of channels a detector takes; the R
 Depth-only and RGB-D variants share files, labels and split, and differ only here.
 
 Example:
+    >>> MODALITIES
+    ('rgb', 'depth', 'rgbd')
     >>> MODALITY_CHANNELS["rgbd"], channel_names("depth"), uses_rgb("depth"), uses_depth("rgbd")
     ((0, 1, 2, 3), ['D'], False, True)
     >>> check_modality("rgbx")
@@ -23,12 +25,15 @@ CHANNELS = ("R", "G", "B", "D")
 MODALITY_CHANNELS: dict[str, tuple[int, ...]] = {"rgb": (0, 1, 2), "depth": (3,), "rgbd": (0, 1, 2, 3)}
 #: The index of the depth channel.
 DEPTH_CHANNEL = 3
+#: The modalities, in the order flags, experiments and reports list them: the one home of this tuple
+#: (``deploy/detections.schema.json`` repeats it as an enum; a test keeps the two equal).
+MODALITIES: tuple[str, ...] = tuple(MODALITY_CHANNELS)
 
 
 def check_modality(modality: str) -> tuple[int, ...]:
     """The channel indices of ``modality``; an unknown one is a :class:`~rgbdman.errors.ConfigError`."""
     if modality not in MODALITY_CHANNELS:
-        raise ConfigError(f"modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}")
+        raise ConfigError(f"modality must be one of {sorted(MODALITIES)}, got {modality!r}")
     return MODALITY_CHANNELS[modality]
 
 

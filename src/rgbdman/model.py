@@ -125,10 +125,11 @@ def build_model(
             head are new (seeded by ``init_seed``; the body keeps its weights). Other backbones
             raise ``PretrainedWeightsUnavailableError`` (use ``--init-weights PATH``). A model
             rebuilt to load a trained checkpoint needs ``pretrained=False`` (and no wheel).
-        fusion: "early" (one body takes the 4-channel input: the paper's) or "mid" (rgbd with a
-            ResNet only: an RGB body and a depth body whose maps ``mid_fusion`` merges before the
-            FPN, :class:`rgbdman.backbones.MidFusionBackbone`). A seeded mid-fusion model's RGB body
-            starts as the rgb model's and its depth body as the depth model's.
+        fusion: "early" (one body takes the 4-channel input: the paper's) or "mid" (rgbd, any
+            backbone: an RGB body and a depth body whose maps ``mid_fusion`` merges before the
+            FPN, :class:`rgbdman.backbones.MidFusionBackbone`). A mid-fusion model's RGB body
+            starts as the rgb model's and its depth body as the depth model's: seeded alike, or,
+            ``pretrained``, both with the ImageNet weights (the depth stem the mean of the RGB kernels).
         mid_fusion: "concat" (+ a 1x1 conv), "sum" or "max".
 
     Example:
@@ -146,21 +147,16 @@ def build_model(
         pretrained_weights_path(backbone)  # raises PretrainedWeightsUnavailableError: no offline weights
     body: nn.Module
     if fusion == "mid":
-        body, anchor_generator = _mid_fusion_backbone(
-            modality,
-            backbone,
-            norm_layer,
-            fpn_channels=fpn_channels,
-            sizes=sizes,
-            mode=mid_fusion,
+        body, anchor_generator, pretrained_bodies = _mid_fusion_backbone(
+            modality, backbone, norm, norm_layer, fpn_channels=fpn_channels, sizes=sizes, mode=mid_fusion,
             pretrained=pretrained,
-        )
-        pretrained_body = None
+        )  # fmt: skip
     elif fusion == "early":
         body, anchor_generator, pretrained_body = _backbone_with_fpn(
             backbone, norm, norm_layer, channels=channels, fpn_channels=fpn_channels, sizes=sizes, pretrained=pretrained
         )
         _set_in_channels(body, channels)
+        pretrained_bodies = () if pretrained_body is None else (pretrained_body,)
     else:
         raise ConfigError(f"fusion must be early or mid, got {fusion!r}")
     if activation_checkpointing:
@@ -182,7 +178,7 @@ def build_model(
         box_score_thresh=box_score_thresh,
     )
     if init_seed is not None:
-        _seeded_init_keeping(model, init_seed, modality, pretrained_body)
+        _seeded_init_keeping(model, init_seed, modality, pretrained_bodies)
         torch.random.set_rng_state(rng_state)
     return model
 
@@ -288,34 +284,36 @@ def _backbone_with_fpn(
 def _mid_fusion_backbone(
     modality: str,
     backbone: str,
+    norm: str,
     norm_layer: Callable[[int], nn.Module],
     *,
     fpn_channels: int,
     sizes: tuple[int, ...],
     mode: str,
     pretrained: bool,
-) -> tuple[MidFusionBackbone, AnchorGenerator]:
-    """Two ResNet bodies (RGB 3 channels, depth 1) fused at the FPN's 4 inputs, and the anchors of its 5 maps."""
-    if modality != "rgbd" or backbone not in ("resnet50", "resnet18") or pretrained:
-        raise ConfigError(
-            f"mid fusion is built for rgbd on a ResNet from scratch, got {modality}, {backbone}, "
-            f"pretrained={pretrained}"
+) -> tuple[MidFusionBackbone, AnchorGenerator, tuple[nn.Module, ...]]:
+    """Two bodies of ``backbone`` (RGB 3 channels, depth 1) fused at the FPN's inputs, anchors, pretrained bodies.
+
+    Each body is the body of the early-fusion backbone of the rgb (depth) model
+    (:func:`_backbone_with_fpn`: the same modules, names and, ``pretrained``, weights; their FPNs are
+    dropped); the fused maps feed one new FPN with the early-fusion model's anchors. The pretrained
+    bodies (both, or none) are those whose weights a seeded initialisation keeps.
+    """
+    if modality != "rgbd":
+        raise ConfigError(f"mid fusion fuses an RGB and a depth body: it takes modality rgbd, got {modality}")
+    bodies: list[nn.Module] = []
+    pretrained_bodies: list[nn.Module] = []
+    for channels in (3, 1):
+        with_fpn, anchor_generator, pretrained_body = _backbone_with_fpn(
+            backbone, norm, norm_layer, channels=channels, fpn_channels=fpn_channels, sizes=sizes, pretrained=pretrained
         )
-    if len(sizes) != 5:
-        raise ConfigError(f"the ResNet FPN has 5 feature maps: give 5 anchor sizes, got {sizes}")
-    rgb_net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
-    depth_net = getattr(resnet, backbone)(weights=None, norm_layer=norm_layer)
-    depth_net.conv1 = nn.Conv2d(1, 64, kernel_size=7, stride=2, padding=3, bias=False)
-    stage2 = rgb_net.inplanes // 8
-    body = MidFusionBackbone(
-        rgb_net,
-        depth_net,
-        {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"},
-        [stage2 * 2 ** (i - 1) for i in (1, 2, 3, 4)],
-        fpn_channels,
-        mode,
-    )
-    return body, AnchorGenerator(tuple((a,) for a in sizes), ((0.5, 1.0, 2.0),) * 5)
+        _set_in_channels(with_fpn, channels)
+        bodies.append(with_fpn.get_submodule("body"))
+        pretrained_bodies += [] if pretrained_body is None else [pretrained_body]
+    # the FPN's inputs, finest first: the input channels of its 1x1 lateral convolutions
+    in_channels_list = [first_conv(b).in_channels for b in with_fpn.get_submodule("fpn.inner_blocks").children()]
+    body = MidFusionBackbone(bodies[0], bodies[1], in_channels_list, fpn_channels, mode)
+    return body, anchor_generator, tuple(pretrained_bodies)
 
 
 def _checkpoint_stages(body: nn.Module, backbone: str) -> None:
@@ -335,12 +333,14 @@ def _input_convs(model: nn.Module, modality: str) -> dict[nn.Module, list[str]]:
     return {first_conv(model): [CHANNELS[c] for c in MODALITY_CHANNELS[modality]]}
 
 
-def _seeded_init_keeping(model: FasterRCNN, seed: int, modality: str, pretrained_body: nn.Module | None) -> None:
-    """:func:`seeded_init` of ``model``, then ``pretrained_body`` (a part of it) given its weights back."""
-    kept = None if pretrained_body is None else {k: v.clone() for k, v in pretrained_body.state_dict().items()}
+def _seeded_init_keeping(
+    model: FasterRCNN, seed: int, modality: str, pretrained_bodies: Sequence[nn.Module] = ()
+) -> None:
+    """:func:`seeded_init` of ``model``, then each of ``pretrained_bodies`` (parts of it) given its weights back."""
+    kept = [{k: v.clone() for k, v in b.state_dict().items()} for b in pretrained_bodies]
     seeded_init(model, seed, modality)
-    if pretrained_body is not None and kept is not None:  # seeded FPN and heads, pretrained body
-        pretrained_body.load_state_dict(kept)
+    for body, state in zip(pretrained_bodies, kept, strict=True):  # seeded FPN and heads, pretrained bodies
+        body.load_state_dict(state)
 
 
 def _generator(*key: int | str) -> torch.Generator:

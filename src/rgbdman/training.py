@@ -59,6 +59,7 @@ from rgbdman.checkpoint import (
     CHECKPOINT_RECORD,
     check_checkpoint_encoding,
     checkpoint_record,
+    metadata_hyper_parameters,
     one_line,
     read_checkpoint,
     read_checkpoint_settings,
@@ -78,6 +79,7 @@ from rgbdman.loader import (
     collate,
     union_classes,
 )
+from rgbdman.metadata import PredictorMetadata
 from rgbdman.modality import CHANNELS, check_modality
 from rgbdman.model import load_init_weights, model_from_config
 from rgbdman.results import append_metrics_row, read_metrics_csv
@@ -102,12 +104,8 @@ class DetectorModule(L.LightningModule):
         self.save_hyperparameters()
         self.cfg = TrainConfig(**config)
         self.classes = classes
-        #: the dataset's depth encoding range [d_min_m, d_max_m] and image size [width, height]:
-        #: what inference needs to prepare an input as build-dataset did (rgbdman.deploy.predictor)
-        self.depth_range_m = depth_range_m
-        self.image_size_px = image_size_px
-        #: the dataset's hole fill of the depth channel ({"method", "params"}; None = none)
-        self.depth_fill = depth_fill
+        # depth_range_m, image_size_px, depth_fill: the checkpoint's spelling of the model's
+        # PredictorMetadata (rgbdman.checkpoint.metadata_hyper_parameters writes it, checkpoint_metadata reads it)
         self.model = model_from_config(
             self.cfg, num_classes, image_mean=image_mean, image_std=image_std, pretrained=pretrained
         )
@@ -674,15 +672,19 @@ def _new_module(config: TrainConfig, manifest: DatasetManifest, record: dict[str
     ``record`` is the run's ``config.json`` record (classes, image mean and std); the
     ``init_weights`` or ``init_from`` of the config are loaded when given.
     """
+    meta = PredictorMetadata(
+        config.modality,
+        record["classes"],
+        depth_encoding=manifest.depth_encoding,
+        image_size_px=(int(manifest.image_size.width), int(manifest.image_size.height)),
+    )
     module = DetectorModule(
         dataclasses.asdict(config),
         len(record["classes"]),
         record["classes"],
         record["image_mean"],
         record["image_std"],
-        depth_range_m=[float(manifest.depth.d_min_m), float(manifest.depth.d_max_m)],
-        image_size_px=[int(manifest.image_size.width), int(manifest.image_size.height)],
-        depth_fill=manifest.depth.fill,
+        **metadata_hyper_parameters(meta),
         pretrained=config.pretrained,
     )
     module.hparams["pretrained"] = False  # the weights are in the checkpoint: rebuilding needs no wheel

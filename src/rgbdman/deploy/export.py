@@ -64,6 +64,7 @@ import torch
 import torchvision
 from numpy.typing import NDArray
 
+from rgbdman.boxes import match_by_iou, same_class_iou_xyxy
 from rgbdman.checkpoint import Detector, load_detector
 from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend, metadata_to_strings
 from rgbdman.errors import ConfigError, DataError, InputError
@@ -174,7 +175,6 @@ def export_checkpoint(
     runtime: str = "onnx",
     samples: Sequence[NDArray[np.float32]] | None = None,
     image_size_px: tuple[int, int] | None = None,
-    depth_range_m: tuple[float, float] | None = None,
     dataset_dir: PathLike | None = None,
     score_floor: float = 0.05,
     proposals: int | None = None,
@@ -191,7 +191,6 @@ def export_checkpoint(
             (real detections to compare), else two random images of the training size.
         image_size_px: ``(width, height)`` of the graph's input, for checkpoints
             that do not record it.
-        depth_range_m: for checkpoints that do not record it (see ``Predictor.from_checkpoint``).
         dataset_dir: the fused dataset to take the samples from.
         score_floor: matched detections below this score are not counted in the report.
         proposals: RPN proposals per image in the exported graph (default: the checkpoint's
@@ -201,7 +200,7 @@ def export_checkpoint(
         DataError: the checkpoint cannot be read, or the runtime differs from PyTorch
             (see the module docstring; the file is not kept).
     """
-    detector = load_detector(checkpoint, depth_range_m=depth_range_m, proposals=proposals)
+    detector = load_detector(checkpoint, proposals=proposals)
     meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     source = "given"
     if samples is None:
@@ -217,14 +216,13 @@ def export_onnx(
     *,
     samples: Sequence[NDArray[np.float32]] | None = None,
     image_size_px: tuple[int, int] | None = None,
-    depth_range_m: tuple[float, float] | None = None,
     dataset_dir: PathLike | None = None,
     score_floor: float = 0.05,
 ) -> ParityReport:
     """:func:`export_checkpoint` to an ``.onnx`` file, checked against ONNX Runtime."""
     return export_checkpoint(
         checkpoint, out_path, runtime="onnx", samples=samples, image_size_px=image_size_px,
-        depth_range_m=depth_range_m, dataset_dir=dataset_dir, score_floor=score_floor,
+        dataset_dir=dataset_dir, score_floor=score_floor,
     )  # fmt: skip
 
 
@@ -750,8 +748,8 @@ def compare_detections(
     for k, (ref, cand) in enumerate(zip(reference, candidate, strict=True)):
         rb, rl, rs = (np.asarray(x) for x in ref)
         cb, cl, cs = (np.asarray(x) for x in cand)
-        iou = same_class_iou(rb, rl, cb, cl)
-        pairs = match_boxes(iou, match_iou)
+        iou = same_class_iou_xyxy(rb, rl, cb, cl)
+        pairs = match_by_iou(iou, match_iou)
         for i, j in pairs:
             if rs[i] >= score_floor:
                 n_pairs += 1
@@ -797,36 +795,3 @@ def compare_detections(
         match_iou=match_iou,
         score_tolerance=score_tolerance,
     )
-
-
-def same_class_iou(
-    boxes_a: NDArray[Any], labels_a: NDArray[Any], boxes_b: NDArray[Any], labels_b: NDArray[Any]
-) -> NDArray[np.float64]:
-    """``(len(a), len(b))`` IoU of x1, y1, x2, y2 boxes; -1 where the labels differ."""
-    a, b = boxes_a.astype(np.float64).reshape(-1, 4), boxes_b.astype(np.float64).reshape(-1, 4)
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(axis=2)
-    area_a = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(axis=1)
-    area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    iou = np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
-    iou[np.asarray(labels_a).reshape(-1)[:, None] != np.asarray(labels_b).reshape(-1)[None, :]] = -1.0
-    return iou
-
-
-def match_boxes(iou: NDArray[np.float64], min_iou: float) -> list[tuple[int, int]]:
-    """Pairs ``(i, j)`` with ``iou[i, j] >= min_iou``, highest IoU first, each row and column in one pair at most."""
-    pairs: list[tuple[int, int]] = []
-    if not iou.size:
-        return pairs
-    used_a, used_b = set(), set()
-    for flat in np.argsort(-iou, axis=None, kind="stable"):
-        i, j = divmod(int(flat), iou.shape[1])
-        if iou[i, j] < min_iou:
-            break
-        if i not in used_a and j not in used_b:
-            pairs.append((i, j))
-            used_a.add(i)
-            used_b.add(j)
-    return pairs

@@ -31,8 +31,9 @@ With fewer than ``min_depth_px`` valid pixels the position is NaN and
 frame.
 
 What the model needs besides its weights and the calibration (modality, classes,
-depth range, image size, depth fill) is a :class:`PredictorMetadata`, read from
-the checkpoint or the ONNX file.
+the dataset's :class:`~rgbdman.depth_encoding.DepthEncoding`, image size) is a
+:class:`PredictorMetadata`, read from the checkpoint or the ONNX file; the Predictor
+keeps its encoding (one object, built once) for every frame.
 
 The detector runs on PyTorch (a ``.ckpt`` of ``rgbdman train``), ONNX Runtime (an
 ``.onnx``) or OpenVINO (an ``.xml`` IR with its ``.bin``), the last two written by
@@ -145,11 +146,11 @@ class Predictor:
         classes: class names in label order (label 1 = ``classes[0]``).
         calibration: the camera and ``T_cam_from_depth``; None only for an rgb
             model used without depth (positions are then NaN).
-        depth_range_m: the dataset's ``(d_min_m, d_max_m)`` depth encoding range.
+        depth_encoding: the dataset's depth encoding (range and hole fill), the one object every
+            frame's depth is encoded with, as build-dataset encoded it (the model's
+            :class:`PredictorMetadata`'s); None only for an rgb model.
         score_threshold: detections below it are dropped.
         T_robot_from_cam: optional ``(4, 4)`` rigid transform, camera frame to robot frame (metres).
-        depth_fill: the dataset's hole fill of the depth channel (``{"method", "params"}``,
-            :mod:`rgbdman.depth_fill`), applied as build-dataset applied it; None = none.
         runtime: what runs the detector ("pytorch", "onnx", "openvino", "late fusion of ...";
             None: a backend given by the caller).
         dropped_invalid: how many of the backend's rows were not a valid detection and were dropped
@@ -162,11 +163,10 @@ class Predictor:
     modality: str
     classes: list[str]
     calibration: Calibration | None
-    depth_range_m: tuple[float, float] | None
+    depth_encoding: DepthEncoding | None
     score_threshold: float = 0.5
     T_robot_from_cam: NDArray[np.float64] | None = None
     min_depth_px: int = 5
-    depth_fill: dict[str, Any] | None = None
     runtime: str | None = None
     dropped_invalid: int = field(default=0, init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -175,9 +175,13 @@ class Predictor:
 
     def __post_init__(self) -> None:
         check_modality(self.modality)
-        if self.modality != "rgb" and self.depth_range_m is None:
+        if self.depth_encoding is not None and not isinstance(self.depth_encoding, DepthEncoding):
+            raise ConfigError(
+                f"depth_encoding must be a DepthEncoding or None, got {type(self.depth_encoding).__name__}"
+            )
+        if self.modality != "rgb" and self.depth_encoding is None:
             raise InputError(
-                "depth_range_m", f"a {self.modality} model needs the dataset's depth range (depth_range_m)"
+                "depth_encoding", f"a {self.modality} model needs the dataset's depth encoding (depth_encoding)"
             )
         if self.T_robot_from_cam is not None:
             self.T_robot_from_cam = check_rigid(self.T_robot_from_cam, name="T_robot_from_cam")
@@ -192,7 +196,6 @@ class Predictor:
         calibration: Calibration | PathLike | None,
         score_threshold: float = 0.5,
         T_robot_from_cam: NDArray[np.floating] | None = None,
-        depth_range_m: tuple[float, float] | None = None,
         device: str = "cpu",
         threads: int | None = None,
         runtime: str | None = None,
@@ -205,11 +208,10 @@ class Predictor:
         ("pytorch", "onnx", "openvino"). ``device``: PyTorch's ("cpu", "cuda") or OpenVINO's ("CPU",
         "GPU"); ``threads``: ONNX Runtime's and OpenVINO's inference threads (None: the runtime's
         default; PyTorch uses the process's ``torch.set_num_threads``); ``providers``: ONNX Runtime's
-        execution providers. ``depth_range_m`` is only
-        needed for checkpoints written before it was stored in them (``dataset.json``'s
-        ``depth.d_min_m, d_max_m``); exported files always carry it. ``proposals``: a checkpoint's RPN
-        proposals per image instead of its own (an exported graph has its own, ``rgbdman export
-        --proposals``).
+        execution providers. The model's depth encoding comes with it (a checkpoint written before it
+        was stored: from its run's dataset, :func:`rgbdman.checkpoint.checkpoint_metadata`).
+        ``proposals``: a checkpoint's RPN proposals per image instead of its own (an exported graph has
+        its own, ``rgbdman export --proposals``).
 
         Raises:
             DataError: naming the file: an unknown suffix, a file that is not a model of that
@@ -217,9 +219,8 @@ class Predictor:
         """
         kind = runtime or runtime_of(path)
         backend, meta = load_backend(
-            path, runtime=kind, device=device, threads=threads, depth_range_m=depth_range_m, providers=providers,
-            proposals=proposals,
-        )  # fmt: skip
+            path, runtime=kind, device=device, threads=threads, providers=providers, proposals=proposals
+        )
         return cls._make(backend, meta, calibration, score_threshold, T_robot_from_cam, source=path, runtime=kind)
 
     @classmethod
@@ -230,17 +231,12 @@ class Predictor:
         calibration: Calibration | PathLike | None,
         score_threshold: float = 0.5,
         T_robot_from_cam: NDArray[np.floating] | None = None,
-        depth_range_m: tuple[float, float] | None = None,
         device: str = "cpu",
     ) -> Predictor:
-        """A Predictor on a ``best.ckpt`` of ``rgbdman train`` (PyTorch on ``device``), whatever its suffix.
-
-        ``depth_range_m`` is only needed for checkpoints written before it was
-        stored in them (it is ``dataset.json``'s ``depth.d_min_m, d_max_m``).
-        """
+        """A Predictor on a ``best.ckpt`` of ``rgbdman train`` (PyTorch on ``device``), whatever its suffix."""
         return cls.load(
             path, calibration=calibration, score_threshold=score_threshold, T_robot_from_cam=T_robot_from_cam,
-            depth_range_m=depth_range_m, device=device, runtime="pytorch",
+            device=device, runtime="pytorch",
         )  # fmt: skip
 
     @classmethod
@@ -336,9 +332,11 @@ class Predictor:
         for path, meta, want in ((rgb_model, rgb_meta, "rgb"), (depth_model, depth_meta, "depth")):
             if meta.modality != want:
                 raise DataError(path, f"is a {meta.modality} model; late fusion takes an rgb and a depth model")
-        for what in ("classes", "image_size_px", "depth_range_m", "depth_fill"):
+        for what in ("classes", "image_size_px", "depth_encoding"):
             a, b = getattr(rgb_meta, what), getattr(depth_meta, what)
             if a is not None and b is not None and a != b:
+                if isinstance(a, DepthEncoding) and isinstance(b, DepthEncoding):
+                    what, a, b = "depth encoding", a.describe(), b.describe()
                 raise DataError(depth_model, f"was trained with {what} {b}, the rgb model with {a}: not one dataset")
 
         def backend(image: NDArray[np.float32]) -> Any:
@@ -348,8 +346,8 @@ class Predictor:
             return boxes.astype(np.float32), labels, scores.astype(np.float32)
 
         meta = PredictorMetadata(
-            "rgbd", rgb_meta.classes, depth_range_m=depth_meta.depth_range_m,
-            image_size_px=rgb_meta.image_size_px or depth_meta.image_size_px, depth_fill=depth_meta.depth_fill,
+            "rgbd", rgb_meta.classes, depth_encoding=depth_meta.depth_encoding,
+            image_size_px=rgb_meta.image_size_px or depth_meta.image_size_px,
         )  # fmt: skip
         runtime = f"late fusion of {runtime_of(rgb_model)} + {runtime_of(depth_model)}"
         return cls._make(
@@ -387,10 +385,9 @@ class Predictor:
             modality=meta.modality,
             classes=list(meta.classes),
             calibration=cal,
-            depth_range_m=meta.depth_range_m,
+            depth_encoding=meta.depth_encoding,
             score_threshold=score_threshold,
             T_robot_from_cam=None if T_robot_from_cam is None else np.asarray(T_robot_from_cam, np.float64),
-            depth_fill=meta.depth_fill,
             runtime=runtime,
         )
 
@@ -451,9 +448,8 @@ class Predictor:
         if uses_depth(self.modality):
             if depth_m is None:
                 raise InputError("cloud", f"a {self.modality} model needs a cloud or an aligned depth map")
-            assert self.depth_range_m is not None
-            encoding = DepthEncoding.from_range_m(self.depth_range_m[0], self.depth_range_m[1], self.depth_fill)
-            d8 = encoding.encode_m(depth_m, rgb=rgb)  # the one encoding build-dataset used
+            assert self.depth_encoding is not None
+            d8 = self.depth_encoding.encode_m(depth_m, rgb=rgb)  # the one encoding build-dataset used
             parts.append(d8[None])
         shape = (sum(len(q) for q in parts), *parts[0].shape[1:])
         out = np.empty(shape, np.float32)
@@ -742,14 +738,13 @@ def load_backend(
     runtime: str | None = None,
     device: str = "cpu",
     threads: int | None = None,
-    depth_range_m: tuple[float, float] | None = None,
     providers: Sequence[str] = ("CPUExecutionProvider",),
     proposals: int | None = None,
 ) -> tuple[Backend, PredictorMetadata]:
     """The detector and metadata of a model file: the one place that switches on the runtime.
 
     ``runtime`` defaults to :func:`runtime_of` the file's suffix. "pytorch": a checkpoint of ``rgbdman
-    train`` on ``device`` (``depth_range_m`` for checkpoints that do not record it); "onnx": ONNX Runtime
+    train`` on ``device``; "onnx": ONNX Runtime
     with ``providers`` and ``threads`` intra-op threads; "openvino": OpenVINO on ``device`` (upper-cased:
     "CPU", "GPU") with ``threads`` inference threads. None threads: the runtime's default. ``proposals``: a
     checkpoint's RPN proposals per image instead of its own (:func:`rgbdman.checkpoint.load_detector`); an
@@ -761,7 +756,7 @@ def load_backend(
     if kind == "pytorch":
         from rgbdman.checkpoint import load_detector
 
-        detector = load_detector(path, depth_range_m=depth_range_m, proposals=proposals)
+        detector = load_detector(path, proposals=proposals)
         return torch_backend(detector.model, device=device), detector.metadata
     if kind == "onnx":
         backend, props = onnx_backend(path, providers=providers, threads=threads)

@@ -11,7 +11,7 @@ What it does (:func:`export_int8`):
    :data:`FLOAT_OUTSIDE_NETWORK`), ONNX with ONNX Runtime's static quantisation (QDQ, int8 weights per channel, uint8
    activations, min-max calibration) of the convolutions and matrix products;
 3. scores the float32 and the int8 model on every test image with rgbdman's evaluator
-   (:func:`rgbdman.stats.match_run`, :func:`~rgbdman.stats.map_50`, Mean Precision at the run's
+   (:func:`rgbdman.scoring.match_run`, :func:`~rgbdman.scoring.map_50`, Mean Precision at the run's
    score threshold), the two runtimes called in turn on each image (their times side by side), and
    the paired interval of int8 - fp32 (:func:`rgbdman.stats.paired_interval`, one model: it covers
    the test images only);
@@ -69,11 +69,11 @@ FLOAT_OUTSIDE_NETWORK = r"^(?!.*/(backbone|rpn/head|roi_heads/box_head|roi_heads
 class ModelScore:
     """One model on the test split: its matched detections and the seconds of each image's inference."""
 
-    table: Any  # rgbdman.stats.MatchTable
+    table: Any  # rgbdman.scoring.MatchTable
     seconds: list[float]
 
     def summary(self) -> dict[str, float]:
-        from rgbdman.stats import map_50, mean_precision
+        from rgbdman.scoring import map_50, mean_precision
 
         return {
             "map_50": round(map_50(self.table), 6),
@@ -197,7 +197,7 @@ def score_backends(
     from rgbdman.dataset import DatasetManifest
     from rgbdman.evaluation import coco_results
     from rgbdman.loader import FusedDetectionDataset
-    from rgbdman.stats import match_run, read_ground_truth
+    from rgbdman.scoring import match_run, read_ground_truth
 
     ds = FusedDetectionDataset(dataset_dir, "test", modality)
     preds: dict[str, list[dict[str, Any]]] = {name: [] for name in backends}
@@ -238,7 +238,6 @@ def export_int8(
     calibration_images: int = DEFAULT_CALIBRATION_IMAGES,
     max_map_drop: float = DEFAULT_MAX_MAP_DROP,
     image_size_px: tuple[int, int] | None = None,
-    depth_range_m: tuple[float, float] | None = None,
     threads: int | None = None,
     proposals: int | None = None,
 ) -> dict[str, Any]:
@@ -272,7 +271,7 @@ def export_int8(
         raise ConfigError(
             "--int8 needs the dataset (its train images calibrate, its test split scores): give --dataset"
         )
-    detector = load_detector(checkpoint, depth_range_m=depth_range_m, proposals=proposals)
+    detector = load_detector(checkpoint, proposals=proposals)
     modality = detector.config.modality
     meta = export_metadata(detector, checkpoint, image_size_px=image_size_px)
     work = out.with_name(f".{out.name}.int8.tmp")

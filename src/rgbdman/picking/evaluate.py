@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rgbdman.matching import iou_xyxy
+from rgbdman.boxes import coco_to_xyxy, greedy_assign, iou_xyxy
 
 if TYPE_CHECKING:
     from rgbdman.picking.cell import CellSettings, PickOutcome, SimScene
@@ -226,43 +226,33 @@ def scene_from_truth(truth: dict[str, Any]) -> SimScene:
     return SimScene(parts, None if board is None else np.asarray(board, dtype=np.float64))
 
 
-def _xyxy(bbox: Sequence[float]) -> tuple[float, float, float, float]:
-    x, y, w, h = (float(v) for v in bbox)
-    return (x, y, x + w, y + h)
-
-
 def match_targets(
     truth: dict[str, Any], detections: Sequence[tuple[str, float, Sequence[float]]] | None
 ) -> list[Target]:
     """The scene's labelled parts with their matched detection ``(class, score, box_px)``.
 
     ``None`` detections is the oracle: each part's own true box and class. Otherwise each
-    detection (highest score first) takes the unmatched part whose true box it overlaps
-    most, if by IoU >= :data:`MATCH_IOU`.
+    detection (highest score first, stable) takes the unmatched part whose true box it overlaps
+    most, if by IoU >= :data:`MATCH_IOU`; of equally overlapping parts the first label
+    (:func:`rgbdman.boxes.greedy_assign`, ``ties="first"``; any class: a wrong class is a cause of failure).
     """
     objects = {int(o["instance_id"]): o for o in truth["objects"]}
-    targets = [
-        Target(int(lab["instance_id"]), str(lab["category"]), str(objects[int(lab["instance_id"])]["placement"]),
-               _xyxy(lab["bbox"]))
-        for lab in truth["labels"]
-    ]  # fmt: skip
+    targets = []
+    for lab in truth["labels"]:
+        x1, y1, x2, y2 = coco_to_xyxy(lab["bbox"])
+        placement = str(objects[int(lab["instance_id"])]["placement"])
+        targets.append(Target(int(lab["instance_id"]), str(lab["category"]), placement, (x1, y1, x2, y2)))
     if detections is None:
         return [
             Target(**{**asdict(t), "detected_class": t.true_class, "score": 1.0, "box_px": t.true_box_px})
             for t in targets
         ]
+    ranked = sorted(detections, key=lambda d: -d[1])
+    ious = iou_xyxy([box for _, _, box in ranked], [t.true_box_px for t in targets])  # [detections, parts]
     taken: dict[int, Target] = {}
-    for name, score, box in sorted(detections, key=lambda d: -d[1]):
-        free = [t for t in targets if t.instance_id not in taken]
-        if not free:
-            break
-        best = max(free, key=lambda t: _iou(t.true_box_px, box))
-        if _iou(best.true_box_px, box) >= MATCH_IOU:
+    for (name, score, box), j in zip(ranked, greedy_assign(ious, iou_threshold=MATCH_IOU, ties="first"), strict=True):
+        if j >= 0:
+            best = targets[int(j)]
             taken[best.instance_id] = Target(**{**asdict(best), "detected_class": name, "score": float(score),
                                                 "box_px": tuple(float(v) for v in box)})  # fmt: skip
     return [taken.get(t.instance_id, t) for t in targets]
-
-
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two ``(x1, y1, x2, y2)`` boxes (:func:`rgbdman.matching.iou_xyxy`)."""
-    return float(iou_xyxy([a], [b])[0, 0])

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from rgbdman.capture import Calibration
+from rgbdman.depth_encoding import metres_to_depth_mm
 from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.projection import Camera, pixel_rays, project_points, transform_points
@@ -288,6 +289,5 @@ def merged_depth(frame: RealFrame, merged: Composite, sensed_z_m: NDArray[np.flo
 
 
 def depth_mm(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
-    """Metres to the capture's uint16 millimetres (0 = no return; beyond 65.535 m clipped)."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    return np.where(d > 0, np.clip(np.rint(d * 1000.0), 1, 65535), 0).astype(np.uint16)
+    """Metres to the capture's uint16 millimetres (0 = no return; beyond 65.535 m too): the dataset's conversion."""
+    return metres_to_depth_mm(np.asarray(depth_m, dtype=np.float64))[0]

@@ -50,7 +50,8 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from rgbdman.capture import Calibration, save_calibration
-from rgbdman.errors import ConfigError, DataError
+from rgbdman.depth_encoding import depth_mm_to_metres, metres_to_depth_mm
+from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, atomic_open, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import Camera, pixel_rays, project_points, transform_points
 from rgbdman.twin.backgrounds import (
@@ -972,7 +973,7 @@ def _sense(
             rgb=depth_view.rgb,
             **kwargs,  # type: ignore[arg-type]
         )
-        depth_mm = np.where(z > 0, np.clip(np.rint(z * 1000.0), 1, 65535), 0).astype(np.uint16)
+        depth_mm, _ = metres_to_depth_mm(z)
         write_png(out / "depth" / f"{stem}.png", depth_mm, compression=6)
         return int(np.count_nonzero(depth_mm))
     cloud = sense(depth_view.z_m, depth_view.instance, rig.depth_camera, **kwargs)  # type: ignore[arg-type]
@@ -1002,6 +1003,7 @@ def synthesize(
     calibration_pairs: int = 60,
     workers: int | None = None,
     progress: bool = True,
+    ray: str | None = None,
     parts: PathLike | None = None,
     rig: PathLike | None = None,
     depth_sensor: str = "d435",
@@ -1033,6 +1035,10 @@ def synthesize(
             and whether depth is in the camera's frame (:func:`~rgbdman.twin.rig.make_rig`).
         backgrounds: a real capture (RGB-D frames of the user's cell) the parts are rendered into
             (:mod:`rgbdman.twin.backgrounds`): its calibration is the rig's camera.
+        workers: processes that make the scenes (default: up to 2); with ``ray``, at most that many
+            scenes at once (and a ``local`` Ray of that many CPUs).
+        ray: make each scene a Ray task (:func:`_run_scenes_on_ray`): ``local`` starts Ray here,
+            ``auto`` or ``HOST:6379`` joins a cluster; every node must see ``out_dir`` at the same path.
 
     Raises:
         ConfigError: bad arguments (no scenes, unknown renderer or size).
@@ -1085,7 +1091,7 @@ def synthesize(
     _write_rig_truth(out, the_rig)
     deck = scene_classes(options.parts, scenes, seed)
     todo = [i for i in range(scenes) if not (out / "truth" / "scenes" / f"scene_{i:04d}.json").exists()]
-    _run_scenes([(out, i, seed, deck[i]) for i in todo], (the_rig, renderer, options), scenes, workers, progress)
+    _run_scenes([(out, i, seed, deck[i]) for i in todo], (the_rig, renderer, options), scenes, workers, progress, ray)
     _write_annotations(out, scenes, options.parts.names)
     _check_placements(out, scenes, options)
     _write_pairs(out, the_rig, calibration_pairs, seed=seed, progress=progress)
@@ -1202,8 +1208,13 @@ def _run_scenes(
     scenes: int,
     workers: int | None,
     progress: bool,
+    ray: str | None = None,
 ) -> None:
-    """Make the scenes of ``jobs``, in up to two processes (each gets what the scenes share once)."""
+    """Make the scenes of ``jobs``, in up to two processes (each gets what the scenes share once), or as
+    Ray tasks on the cluster at address ``ray`` (:func:`_run_scenes_on_ray`)."""
+    if ray is not None:
+        _run_scenes_on_ray(jobs, shared, scenes, ray, workers=workers, progress=progress)
+        return
     n_workers = workers or min(2, os.cpu_count() or 1)
     bar = tqdm(total=scenes, initial=scenes - len(jobs), desc="scenes", unit="scene", disable=not progress)
     if n_workers > 1 and len(jobs) > 1:
@@ -1215,6 +1226,137 @@ def _run_scenes(
             _make_scene(*job, *shared)
             bar.update()
     bar.close()
+
+
+#: with ``--ray`` and no ``--workers``: scenes submitted at once per CPU of the cluster (the others wait on the driver)
+RAY_SCENES_PER_CPU = 2
+#: what ``--ray`` needs installed
+RAY_INSTALL_HINT = "pip install ray (or pip install 'rgbdman[cluster]')"
+
+
+def _run_scenes_on_ray(
+    jobs: list[tuple[Path, int, int, list[str]]],
+    shared: tuple[Rig, str, TwinOptions],
+    scenes: int,
+    address: str,
+    *,
+    workers: int | None,
+    progress: bool,
+) -> None:
+    """Make the scenes of ``jobs`` as Ray tasks, one a scene (one CPU each), on the cluster at ``address``.
+
+    ``address``: ``local`` starts Ray on this machine (``workers`` CPUs, default all), ``auto`` or
+    ``HOST:6379`` joins a cluster (:func:`rgbdman.cluster.connect_ray`); a Ray already initialised in
+    this process is used as it is. What the scenes share goes into Ray's object store once. At most
+    ``workers`` scenes are submitted at once (default :data:`RAY_SCENES_PER_CPU` per CPU of the
+    cluster, counted again every 10 s as nodes join), so a driver of 100 000 scenes holds that
+    many task references, not 100 000. Each task writes its scene's files itself: every node must see the
+    output folder at the same path (shared storage). A scene's truth file is written last, so a
+    scene is made or missing, never half made: a task retried after its node died, or a re-run of
+    the command, makes only the scenes whose truth is missing.
+
+    Raises:
+        ConfigError: Ray is not installed, or ``workers`` is below 1.
+        RgbdmanError: a scene's own error (a bad file ...), as the scene raised it; the other scenes
+            are cancelled (those finished are kept).
+    """
+    from rgbdman.cluster import connect_ray, import_ray
+
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be at least 1 with --ray (scenes at once), got {workers}")
+    ray = import_ray(RAY_INSTALL_HINT)
+    if not jobs:
+        return
+    started = connect_ray(ray, address, workers)
+    try:
+        shared_ref = ray.put(_portable(shared))
+        task = ray.remote(_ray_scene).options(num_cpus=1, max_retries=3)
+        portable = [(out.resolve(), i, seed, classes) for out, i, seed, classes in jobs]
+        with tqdm(total=scenes, initial=scenes - len(jobs), desc="scenes", unit="scene", disable=not progress) as bar:
+            _submit_and_wait(ray, lambda job: task.remote(job, shared_ref), portable, workers, bar)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _submit_and_wait(
+    ray: Any, submit: Any, jobs: list[tuple[Path, int, int, list[str]]], workers: int | None, bar: Any
+) -> None:
+    """Submit the scenes of ``jobs`` (``submit(job)``: its task's reference), a window at a time; wait for each.
+
+    Raises the first failed scene's error after cancelling the tasks in flight (Ctrl-C too).
+    """
+    import time
+
+    queue = iter(jobs)
+    in_flight: dict[Any, int] = {}
+    limit, counted = 1, -float("inf")
+    try:
+        while True:
+            if workers is None and time.monotonic() - counted > 10.0:
+                limit = max(1, int(RAY_SCENES_PER_CPU * ray.cluster_resources().get("CPU", 1)))
+                counted = time.monotonic()
+            while len(in_flight) < (workers or limit) and (job := next(queue, None)) is not None:
+                in_flight[submit(job)] = job[1]
+            if not in_flight:
+                return
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            for ref in done:
+                _raise_scene_error(ray, ref, in_flight.pop(ref))
+                bar.update()
+    except BaseException:
+        for ref in in_flight:
+            ray.cancel(ref)
+        raise
+
+
+def _raise_scene_error(ray: Any, ref: Any, index: int) -> None:
+    """Nothing when scene ``index``'s task succeeded; else its own exception (a Ray error when there is none)."""
+    try:
+        failed = ray.get(ref)
+    except ray.exceptions.RayError as e:  # RayTaskError: the scene raised; others: its worker or node died
+        cause = getattr(e, "cause", None)  # the scene's exception, raised in the task
+        if isinstance(cause, Exception):
+            raise cause from None
+        raise RuntimeError(f"scene_{index:04d}: its Ray task failed: {' '.join(str(e).split())[:500]}") from None
+    if failed is not None:  # what _ray_scene sent of a DataError or an InputError
+        kind, where, problem = failed
+        raise DataError(where, problem) if kind == "DataError" else InputError(where, problem)
+
+
+def _ray_scene(
+    job: tuple[Path, int, int, list[str]], shared: tuple[Rig, str, TwinOptions, bool]
+) -> tuple[str, Any, str] | None:
+    """One scene (a Ray task): :func:`_make_scene`, which keeps a scene whose truth file exists.
+
+    ``shared``: :func:`_portable`'s; when its last item says so, the parts are this process's
+    :func:`~rgbdman.twin.parts.builtin_parts` (the default twin is known by them, not by a copy).
+    Returns None, or the scene's DataError or InputError as ``(kind, path or argument, problem)``:
+    their pickles do not load (they are made of two arguments, pickled as one message), so Ray
+    could not hand them to the driver as they are.
+    """
+    rig, renderer, options, builtin = shared
+    if builtin:
+        options = dataclasses.replace(options, parts=builtin_parts())
+    try:
+        _make_scene(*job, rig, renderer, options)
+    except DataError as e:
+        return "DataError", str(e.path), e.problem
+    except InputError as e:
+        return "InputError", e.argument, str(e)
+    return None
+
+
+def _portable(shared: tuple[Rig, str, TwinOptions]) -> tuple[Rig, str, TwinOptions, bool]:
+    """What the scenes share, as a Ray task gets it: the folders the scenes read named by absolute path
+    (a task's working folder is not the driver's; ``--textures`` files are absolute already), and
+    whether the parts are the built-in ones (:attr:`TwinOptions.is_default` asks ``parts is
+    builtin_parts()``, which a copy sent to another process is not)."""
+    rig, renderer, options = shared
+    if options.backgrounds is not None:
+        real = dataclasses.replace(options.backgrounds, folder=options.backgrounds.folder.resolve())
+        options = dataclasses.replace(options, backgrounds=real)
+    return rig, renderer, options, options.parts is builtin_parts()
 
 
 def _options(
@@ -1605,7 +1747,7 @@ def _returns(
     if rig.aligned:
         depth_mm = read_png_unchanged(out / "depth" / f"{stem}.png")
         row, col = np.nonzero(depth_mm)
-        return col, row, depth_mm[row, col].astype(np.float64) / 1000.0
+        return col, row, depth_mm_to_metres(depth_mm[row, col])
     cloud = np.load(out / "clouds" / f"{stem}.npy").astype(np.float64)
     col = np.rint(cloud[:, 0] / cloud[:, 2] * Kd[0, 0] + Kd[0, 2]).astype(int)
     row = np.rint(cloud[:, 1] / cloud[:, 2] * Kd[1, 1] + Kd[1, 2]).astype(int)

@@ -56,6 +56,7 @@ import rerun as rr
 from numpy.typing import ArrayLike, NDArray
 
 from rgbdman.capture import Calibration, read_cloud
+from rgbdman.depth_encoding import MM_PER_M, metres_to_depth_mm
 from rgbdman.errors import ConfigError
 from rgbdman.files import TMP_SUFFIX, PathLike, read_png_unchanged
 from rgbdman.projection import depth_map_from_points
@@ -349,9 +350,13 @@ class Recorder:
         self._log(entity, rr.Image(np.ascontiguousarray(pixels)))
 
     def depth_m(self, depth_m: NDArray[np.floating]) -> None:
-        """The camera-aligned depth ``(H, W)``, metres (0 = no return), stored as uint16 millimetres."""
-        mm = np.clip(np.round(np.nan_to_num(depth_m) * 1000.0), 0, 65535).astype(np.uint16)
-        self.depth_image(mm, meter=1000.0)
+        """The camera-aligned depth ``(H, W)``, metres (0 = no return), stored as uint16 millimetres.
+
+        The conversion is the dataset's (:func:`~rgbdman.depth_encoding.metres_to_depth_mm`: beyond
+        65.535 m is no return).
+        """
+        mm, _ = metres_to_depth_mm(depth_m)
+        self.depth_image(mm, meter=MM_PER_M)
 
     def depth_image(self, depth: NDArray[Any], *, meter: float) -> None:
         """The camera-aligned depth ``(H, W)`` in its own units: ``meter`` units a metre."""

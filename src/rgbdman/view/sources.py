@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from rgbdman.boxes import xyxy_from_xywh
 from rgbdman.calibration import Board, BoardNotFound, board_pose, detect_corners, find_board_in_cloud, list_pairs
 from rgbdman.capture import Calibration, load_calibration, load_capture, read_cloud
 from rgbdman.dataset import FORMAT as DATASET_FORMAT
@@ -149,7 +150,7 @@ def _view_capture(root: Path, rec: Recorder, frames: int | None, progress: bool)
 
 def _truth_boxes(rec: Recorder, annotations: Sequence[Mapping[str, Any]], names: Mapping[int, str]) -> None:
     """COCO annotations (``bbox`` x, y, width, height) as the frame's ground-truth boxes."""
-    xyxy = [[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]] for a in annotations]
+    xyxy = xyxy_from_xywh([a["bbox"] for a in annotations]).tolist()
     ids = [int(a["category_id"]) for a in annotations]
     rec.boxes(entities.TRUTH_BOXES, xyxy, class_ids=ids, labels=[names.get(i, str(i)) for i in ids])
 
