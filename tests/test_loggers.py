@@ -2,7 +2,7 @@
 
 Each test trains the tiny dataset for two epochs with one logger, reads the logged scalars back
 with the tool's own reader (TensorBoard's event accumulator, MLflow's client on the local file
-store) and checks that the per-epoch train loss and val mAP@0.5 are metrics.csv's, epoch by epoch.
+store) and checks that the per-epoch train loss, val mAP@0.5 and val mean recall are metrics.csv's, epoch by epoch.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ def _expected(run: Path) -> dict[str, dict[int, float]]:
     return {
         "train_loss_epoch": {int(r["epoch"]): float(r["train_loss"]) for r in rows},
         "val_map_50": {int(r["epoch"]): float(r["val_map_50"]) for r in rows},
+        "val_mean_recall": {int(r["epoch"]): float(r["val_mean_recall"]) for r in rows},
     }
 
 
@@ -56,7 +57,8 @@ def test_tensorboard_logs_the_epochs_of_metrics_csv(tiny_dataset: Path, tmp_path
     acc.Reload()
     epochs = [(e.step, e.value) for e in acc.Scalars("epoch")]
     logged = {
-        k: _by_epoch([(e.step, e.value) for e in acc.Scalars(k)], epochs) for k in ("train_loss_epoch", "val_map_50")
+        k: _by_epoch([(e.step, e.value) for e in acc.Scalars(k)], epochs)
+        for k in ("train_loss_epoch", "val_map_50", "val_mean_recall")
     }
     _assert_same(logged, _expected(run))
     assert acc.Scalars("train_loss"), "the per-step loss is logged too"
@@ -78,5 +80,8 @@ def test_mlflow_logs_the_epochs_of_metrics_csv(tiny_dataset: Path, tmp_path: Pat
         return [(m.step, m.value) for m in client.get_metric_history(logged_run.info.run_id, key)]
 
     epochs = history("epoch")
-    _assert_same({k: _by_epoch(history(k), epochs) for k in ("train_loss_epoch", "val_map_50")}, _expected(run))
+    _assert_same(
+        {k: _by_epoch(history(k), epochs) for k in ("train_loss_epoch", "val_map_50", "val_mean_recall")},
+        _expected(run),
+    )
     assert logged_run.data.params["config/modality"] == "rgbd", sorted(logged_run.data.params)

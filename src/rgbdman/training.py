@@ -147,6 +147,7 @@ class DetectorModule(L.LightningModule):
         self._val.clear()
         self.log("val_map_50", m["map_50"], prog_bar=True, sync_dist=True)
         self.log("val_mean_precision", m["mean_precision"], sync_dist=True)
+        self.log("val_mean_recall", m["mean_recall"], sync_dist=True)
         if self.metrics_csv is not None and not self.trainer.sanity_checking and self.trainer.global_rank == 0:
             train_loss = self._loss_sum / max(self._loss_n, 1)
             self.log("train_loss_epoch", train_loss, rank_zero_only=True)  # metrics.csv's, for TensorBoard and MLflow
@@ -157,6 +158,7 @@ class DetectorModule(L.LightningModule):
                     "train_loss": train_loss,
                     "val_map_50": m["map_50"],
                     "val_mean_precision": m["mean_precision"],
+                    "val_mean_recall": m["mean_recall"],
                     "lr": self.trainer.optimizers[0].param_groups[0]["lr"],
                     "seconds": round(time.perf_counter() - self._t0, 2),
                 },
