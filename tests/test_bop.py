@@ -12,8 +12,10 @@ import pytest
 from rgbdman.bop import export_bop, import_bop, m_from_mm_text, mm_text, twin_poses
 from rgbdman.capture import load_calibration, load_capture, read_aligned_depth
 from rgbdman.cli import main
+from rgbdman.dataset import build_dataset
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import read_png_unchanged, write_png
+from rgbdman.splits import SplitSpec
 from rgbdman.twin.parts import load_parts
 from rgbdman.twin.synth import synthesize
 
@@ -50,6 +52,15 @@ def _raw_depth(scene: int, im: int) -> np.ndarray:
     return (np.arange(W * H, dtype=np.uint16).reshape(H, W) * 7 + 1000 * scene + im) % 6000
 
 
+def _box_mask(bbox_visib: list[int]) -> np.ndarray:
+    """A 0/255 mask filling ``bbox_visib`` (COCO pixel edges); empty for ``[-1, -1, -1, -1]``."""
+    mask = np.zeros((H, W), np.uint8)
+    x, y, w, h = bbox_visib
+    if w > 0:
+        mask[y : y + h, x : x + w] = 255
+    return mask
+
+
 def _write_bop(root: Path, *, grey: bool = False, other_k: bool = False) -> Path:
     """A BOP-scenewise dataset written from the format document: 2 scenes x 2 images, 2 box models."""
     (root / "models").mkdir(parents=True)
@@ -74,6 +85,9 @@ def _write_bop(root: Path, *, grey: bool = False, other_k: bool = False) -> Path
                 {"bbox_obj": b, "bbox_visib": b, "px_count_all": 100, "px_count_valid": 90, "px_count_visib": n,
                  "visib_fract": f} for _, _, b, f, n in insts
             ]  # fmt: skip
+            if scene == 1:  # scene 2 has no mask_visib/ (nothing to import there)
+                for g, (*_, b, _f, _n) in enumerate(insts):
+                    write_png(d / "mask_visib" / f"{im:06d}_{g:06d}.png", _box_mask(b))
         (d / "scene_camera.json").write_text(json.dumps(cams))
         (d / "scene_gt.json").write_text("{" + ", ".join(gts) + "}")
         (d / "scene_gt_info.json").write_text(json.dumps(infos))
@@ -113,6 +127,18 @@ def test_import_bop_gives_the_expected_capture(tmp_path: Path) -> None:
     parts = load_parts(out / "parts.yaml")
     assert parts.names == ("housing", "obj_000002")
     assert np.allclose(parts.parts[0].mesh.extents, [0.04, 0.03, 0.02])
+    for im, (_, insts) in SCENES[1].items():  # mask_visib/ -> truth/masks/: instance g as id g + 1
+        ids = read_png_unchanged(out / "truth" / "masks" / f"000001_{im:06d}.png")
+        expected = np.zeros((H, W), np.uint8)
+        for g, (*_, b, _f, _n) in enumerate(insts):
+            expected[(_box_mask(b) > 0) & (expected == 0)] = g + 1
+        assert np.array_equal(ids, expected) and ids.max() >= 1
+    assert not (out / "truth" / "masks" / "000002_000000.png").exists()  # no mask_visib/ in scene 2
+    manifest = build_dataset(out, tmp_path / "ds", split=SplitSpec(sizes=(2, 1, 1), counts=True), progress=False)
+    assert [manifest["splits"][n]["images"] for n in ("train", "val", "test")] == [2, 1, 1]  # build-dataset takes it
+    twin = synthesize(tmp_path / "twin", scenes=1, seed=1, calibration_pairs=0, workers=1, progress=False,
+                      parts=out / "parts.yaml", rig=out / "calibration.json", scene="table")  # fmt: skip
+    assert (twin / "images" / "scene_0000.png").is_file()  # and synth --parts renders its parts file
     fewer = import_bop(tmp_path / "bop", tmp_path / "cap2", split="test", scenes=[2], min_visib_fract=0.6)
     coco2 = json.loads((fewer / "annotations.json").read_text())
     assert [im["sequence"] for im in coco2["images"]] == [2, 2] and len(coco2["annotations"]) == 1
@@ -176,6 +202,12 @@ def test_twin_to_bop_to_capture_keeps_boxes_and_poses_exactly(twin: tuple[Path, 
         for o, t in zip(objects, truth["objects"], strict=True):
             expected = T_cam_from_world @ np.asarray(o["T_world_from_obj"])
             assert np.array_equal(np.asarray(t["T_cam_from_obj"]), expected) and t["category"] == o["category"]
+        ids, twin_ids = (
+            read_png_unchanged(d / "truth" / "masks" / f"{s}.png") for d, s in ((cap, bop_stem), (twin_dir, stem))
+        )
+        for g, o in enumerate(objects):  # the imported mask of an instance lies inside the twin's (no lens distortion)
+            assert np.all(twin_ids[ids == g + 1] == o["instance_id"]), (stem, g)
+        assert np.count_nonzero(ids) > 0
         image = (cap / "images" / f"{bop_stem}.png").read_bytes()
         assert image == (twin_dir / "images" / f"{stem}.png").read_bytes()
     for im_id, infos in gt_info.items():

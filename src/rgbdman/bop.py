@@ -16,7 +16,8 @@ The BOP-scenewise layout (``docs/data-format.md``, "BOP datasets"; the BOP toolk
         scene_gt_info.json                       per image: [{bbox_obj, bbox_visib, px_count_*, visib_fract}]
 
 :func:`import_bop` turns a split into a capture (``calibration.json``, ``images/``, aligned ``depth/``,
-``annotations.json`` with the scene id as each image's ``sequence``, ``truth/scenes/`` with the poses)
+``annotations.json`` with the scene id as each image's ``sequence``, ``truth/scenes/`` with the poses,
+``truth/masks/`` from ``mask_visib/`` where the split has it)
 and a parts file of the CAD models. :func:`export_bop` writes a twin (``rgbdman synth``) as a split.
 
 Translations travel between millimetres (files) and metres (code) as decimal text shifted by three
@@ -321,6 +322,7 @@ def import_bop(
             if inst.px_count_visib > 0 and inst.bbox_visib_px[2] > 0 and inst.visib_fract >= min_visib_fract:
                 coco["annotations"].append(_annotation(len(coco["annotations"]) + 1, image_id, inst))
         atomic_write_json(partial / "truth" / "scenes" / f"{stem}.json", _truth(stem, split, im, names))
+        _import_masks(im, partial / "truth" / "masks" / f"{stem}.png", calibration.camera.size)
     atomic_write_json(partial / "calibration.json", calibration.to_json())
     atomic_write_json(partial / "annotations.json", coco)
     _write_parts(root, partial, names)
@@ -406,6 +408,33 @@ def _import_depth(im: BopImage, path: Path, size: tuple[int, int], scale_mm: Dec
             raise DataError(im.depth_path, f"x {k} (its depth_scale over the split's smallest) overflows 16 bits")
         raw = wide.astype(np.uint16)
     write_png(path, raw)
+
+
+def _import_masks(im: BopImage, path: Path, size: tuple[int, int]) -> None:
+    """``truth/masks/<stem>.png`` from the image's ``mask_visib/`` PNGs: instance ``g`` as id ``g + 1``, 0 elsewhere.
+
+    The twin's format (uint8, the ids of ``truth/scenes/<stem>.json``'s ``instance_id``); nothing is written
+    when the scene has no ``mask_visib/`` folder. A pixel claimed by two instances keeps the first.
+
+    Raises:
+        DataError: a mask file missing beside others, not 8-bit single-channel, or of another size (named);
+            more instances than an 8-bit mask holds.
+    """
+    folder = im.image_path.parent.parent / "mask_visib"
+    if not im.instances or not folder.is_dir():
+        return
+    if len(im.instances) >= 255:
+        raise DataError(folder, f"image {im.im_id} has {len(im.instances)} instances; 8-bit masks hold 254")
+    ids = np.zeros((size[1], size[0]), np.uint8)
+    for g in range(len(im.instances)):
+        mask_path = folder / f"{im.im_id:06d}_{g:06d}.png"
+        if not mask_path.is_file():
+            raise DataError(mask_path, "file not found (mask_visib/ must hold a mask for every instance)")
+        mask = read_png_unchanged(mask_path, expected_size=size)
+        if mask.dtype != np.uint8 or mask.ndim != 2:
+            raise DataError(mask_path, f"a mask must be a single-channel 8-bit PNG, got {mask.dtype} {mask.shape}")
+        ids[(mask > 0) & (ids == 0)] = g + 1
+    write_png(path, ids, compression=6)
 
 
 def _annotation(ann_id: int, image_id: int, inst: BopInstance) -> dict[str, Any]:
