@@ -21,7 +21,7 @@ from rgbdman.calibration_report import write_outputs
 from rgbdman.capture import Calibration, save_calibration
 from rgbdman.files import read_json
 from rgbdman.twin.checkerboard import write_calibration_pairs
-from rgbdman.twin.synth import default_rig
+from rgbdman.twin.rig import default_rig
 
 
 def main() -> None:

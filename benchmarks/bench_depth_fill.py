@@ -31,7 +31,9 @@ from rgbdman.depth_fill import fill_depth
 from rgbdman.files import read_json, read_rgb
 from rgbdman.projection import depth_map_from_points
 from rgbdman.twin.render import make_renderer
-from rgbdman.twin.synth import default_rig, sample_scene, synthesize
+from rgbdman.twin.rig import default_rig
+from rgbdman.twin.scenes import sample_scene
+from rgbdman.twin.synth import synthesize
 
 
 def main() -> None:

@@ -4,7 +4,7 @@ Renders the same default twin (``--size cpu``, no checkerboard pairs) three time
 folders: with one worker process; as Ray tasks on a local Ray instance of ``--cpus`` CPUs, its
 worker processes started cold (their imports and renderer set-up in the time); then again on the
 same instance, the workers warm (what each scene costs in a long run, where a worker starts once).
-Times the loop over the scenes only (``rgbdman.twin.synth._run_scenes``): not the driver's
+Times the loop over the scenes only (``rgbdman.twin.runner.run_scenes``, as ``synth`` calls it): not the driver's
 annotations and report, nor Ray's own start (printed apart). Also the CPU time the loop took, of
 this process and every process under it (Ray's workers, raylet and GCS): CPU-seconds a scene,
 which other jobs on the same cores change less than the wall time. Checks that the three folders
@@ -61,18 +61,18 @@ def cpu_s() -> float:
 def timed_scenes(out: Path, scenes: int, **kw: Any) -> tuple[float, float]:
     """Wall and CPU seconds the loop over the scenes of a fresh twin in ``out`` took."""
     spent: list[tuple[float, float]] = []
-    loop = synth._run_scenes
+    loop = synth.run_scenes
 
     def timed(*args: Any, **kwargs: Any) -> None:
         t0, c0 = time.perf_counter(), cpu_s()
         loop(*args, **kwargs)
         spent.append((time.perf_counter() - t0, cpu_s() - c0))
 
-    synth._run_scenes = timed
+    synth.run_scenes = timed
     try:
         synth.synthesize(out, scenes=scenes, seed=0, calibration_pairs=0, progress=False, **kw)
     finally:
-        synth._run_scenes = loop
+        synth.run_scenes = loop
     return spent[0]
 
 

@@ -29,7 +29,7 @@ from rgbdman.cli import main
 from rgbdman.errors import CalibrationError, ConfigError, DataError, RgbdmanError
 from rgbdman.projection import Camera
 from rgbdman.twin.checkerboard import write_calibration_pairs
-from rgbdman.twin.synth import default_rig
+from rgbdman.twin.rig import default_rig
 
 BOARD = Board((9, 6), 0.025, (0.30, 0.225))
 K = np.array([[700.0, 0.0, 322.0], [0.0, 702.0, 198.0], [0.0, 0.0, 1.0]])

@@ -16,9 +16,13 @@ from rgbdman.files import read_json
 from rgbdman.projection import Camera, pixel_rays
 from rgbdman.twin.checkerboard import TWIN_BOARD, write_calibration_pairs
 from rgbdman.twin.depth_sensor import DepthSensorModel, sense
+from rgbdman.twin.layout import PlacedPart
 from rgbdman.twin.parts import PART_NAMES, STEEL, TABLE, part_mesh
 from rgbdman.twin.render import Scene, SceneObject, TinyRenderer, make_renderer
-from rgbdman.twin.synth import PlacedPart, class_deck, default_rig, labels_from_render, sample_scene, synthesize
+from rgbdman.twin.rig import default_rig
+from rgbdman.twin.scenes import class_deck, sample_scene
+from rgbdman.twin.synth import synthesize
+from rgbdman.twin.truth import labels_from_render
 
 
 def _pose(t: list[float]) -> np.ndarray:

@@ -15,10 +15,12 @@ from rgbdman.errors import ConfigError
 from rgbdman.files import read_json, read_png_unchanged, read_rgb, write_png
 from rgbdman.projection import project_points, transform_points
 from rgbdman.twin.backgrounds import frame_and_plane, load_backgrounds
+from rgbdman.twin.layout import PlacedPart
 from rgbdman.twin.parts import Material, PartSpec, load_parts
 from rgbdman.twin.render import Light, TinyRenderer
 from rgbdman.twin.rig import make_rig, pose
-from rgbdman.twin.synth import PlacedPart, render_into_frame, synthesize
+from rgbdman.twin.shots import render_into_frame
+from rgbdman.twin.synth import synthesize
 
 W, H, F = 160, 120, 200.0
 PLANE_MM, BOX_MM = 1000, 800

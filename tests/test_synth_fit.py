@@ -11,8 +11,11 @@ import pytest
 from rgbdman.cli import main
 from rgbdman.errors import DataError
 from rgbdman.files import read_json
+from rgbdman.twin.layout import smallest_footprint_radius_m
 from rgbdman.twin.rig import default_rig
-from rgbdman.twin.synth import _options, not_placed, sample_scene, smallest_footprint_radius_m, synthesize
+from rgbdman.twin.scenes import sample_scene
+from rgbdman.twin.synth import _options, synthesize
+from rgbdman.twin.truth import not_placed
 
 #: the YCB-Video camera (640x480, fx 1067: a 33 degree view), as in ../shared/data/real/ycb_video
 YCB_CALIBRATION = {

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rgbdman.twin.synth import sample_scene, synthesize
+from rgbdman.twin.scenes import sample_scene
+from rgbdman.twin.synth import synthesize
 
 
 def _digests(root: Path) -> dict[str, str]:

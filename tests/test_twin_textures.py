@@ -314,7 +314,7 @@ def test_vertex_colours_bake_into_one_cell_per_face() -> None:
 
 
 def test_rest_mixed_stands_upright_with_its_fraction(tmp_path: Path) -> None:
-    from rgbdman.twin.synth import _rest_rotation
+    from rgbdman.twin.layout import rest_rotation
 
     assert "mixed" in REST_KINDS
     trimesh.creation.box(extents=[50.0, 30.0, 20.0]).export(tmp_path / "block.stl")
@@ -333,7 +333,7 @@ def test_rest_mixed_stands_upright_with_its_fraction(tmp_path: Path) -> None:
         w for R, w in zip(stable.rest_rotations, stable.rest_weights, strict=True) if np.allclose(R, np.eye(3))
     )
     rng = np.random.default_rng(0)
-    upright = sum(np.allclose(_rest_rotation(rng, spec), np.eye(3)) for _ in range(4000)) / 4000
+    upright = sum(np.allclose(rest_rotation(rng, spec), np.eye(3)) for _ in range(4000)) / 4000
     assert upright == pytest.approx(0.3 + 0.7 * identity, abs=0.03)
     assert _parts(tmp_path, "mesh: block.stl, unit: mm, rest: mixed").rest_weights[0] == pytest.approx(0.5)
     for entry, expected in {

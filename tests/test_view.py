@@ -221,7 +221,7 @@ def test_view_of_a_dataset_records_each_frames_split(tiny_dataset: Path, tmp_pat
 @pytest.mark.slow
 def test_view_of_a_calibration_shows_every_pair_its_errors_and_the_pruned_one(tmp_path: Path) -> None:
     from rgbdman.twin.checkerboard import write_calibration_pairs
-    from rgbdman.twin.synth import default_rig
+    from rgbdman.twin.rig import default_rig
 
     root = tmp_path / "cap"  # the twin's layout: calibration.json beside the calibration/ pairs
     write_calibration_pairs(

@@ -105,7 +105,9 @@ def _depth_range_flag(text: str) -> tuple[float, float]:
 def _synth(args: argparse.Namespace) -> int:
     import warnings
 
-    from rgbdman.twin.synth import RAY_INSTALL_HINT, format_report, synth_report, synthesize
+    from rgbdman.twin.realism import format_report, synth_report
+    from rgbdman.twin.runner import RAY_INSTALL_HINT
+    from rgbdman.twin.synth import synthesize
 
     if args.report:
         print(format_report(synth_report(args.out, progress=not args.quiet)))

@@ -517,8 +517,8 @@ def board_boxes(scene: SimScene) -> list[tuple[tuple[float, float, float], tuple
         >>> len(boxes), boxes[2]  # the floor of the hole at (-0.10, -0.07): 21 mm square, 1.6 mm thick
         (17, ((0.0105, 0.0105, 0.000799), (-0.1, -0.07, -0.005201)))
     """
+    from rgbdman.twin.layout import BOARD_DIMS_M, HOLES_BOARD_XY_M
     from rgbdman.twin.parts import INCH_M
-    from rgbdman.twin.synth import BOARD_DIMS_M, HOLES_BOARD_XY_M
 
     bx, by, bz = BOARD_DIMS_M
     half = HOLE_SIDE_M / 2

@@ -35,7 +35,6 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from rgbdman.capture import Calibration
-from rgbdman.depth_encoding import metres_to_depth_mm
 from rgbdman.errors import DataError, InputError
 from rgbdman.files import PathLike
 from rgbdman.projection import Camera, pixel_rays, project_points, transform_points
@@ -286,8 +285,3 @@ def merged_depth(frame: RealFrame, merged: Composite, sensed_z_m: NDArray[np.flo
     (0 where the sensor model drops the return). ``(H, W)`` float32 metres, 0 = no return."""
     real = np.where(np.isfinite(frame.depth_m), frame.depth_m, 0.0)
     return np.where(merged.visible, sensed_z_m, real).astype(np.float32)
-
-
-def depth_mm(depth_m: NDArray[np.floating]) -> NDArray[np.uint16]:
-    """Metres to the capture's uint16 millimetres (0 = no return; beyond 65.535 m too): the dataset's conversion."""
-    return metres_to_depth_mm(np.asarray(depth_m, dtype=np.float64))[0]

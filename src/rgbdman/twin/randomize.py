@@ -189,11 +189,37 @@ def background_textures(
 # ---------------------------------------------------------------- light, colours, image
 
 
-def wide_light(rng: np.random.Generator) -> Light:
-    """A directional light 20-88 deg above the table, tinted up to 40 %, coefficients over wide ranges."""
-    elevation = rng.uniform(np.deg2rad(20), np.deg2rad(88))
+@dataclass(frozen=True)
+class LightRanges:
+    """The ranges a scene's directional light is drawn from (:func:`sample_light`).
+
+    Attributes:
+        elevation_deg: the light's angle above the table, degrees (its azimuth is any).
+        tint: the most each colour channel is dimmed (0..1), before the colour is scaled to a maximum of 1.
+        ambient, diffuse, specular: the light's coefficients.
+    """
+
+    elevation_deg: tuple[float, float]
+    tint: float
+    ambient: tuple[float, float]
+    diffuse: tuple[float, float]
+    specular: tuple[float, float]
+
+
+#: the default twin's light: 35-80 deg above the table, slightly tinted
+TWIN_LIGHT = LightRanges(
+    elevation_deg=(35, 80), tint=0.22, ambient=(0.35, 0.6), diffuse=(0.4, 0.75), specular=(0.3, 0.8)
+)
+#: ``--randomize``'s: 20-88 deg above the table, tinted up to 40 %, coefficients over wide ranges
+WIDE_LIGHT = LightRanges(elevation_deg=(20, 88), tint=0.4, ambient=(0.2, 0.8), diffuse=(0.3, 0.9), specular=(0.1, 1.0))
+
+
+def sample_light(rng: np.random.Generator, ranges: LightRanges) -> Light:
+    """A directional light drawn within ``ranges`` (:data:`TWIN_LIGHT`, :data:`WIDE_LIGHT`), in a fixed order:
+    elevation, azimuth, the tint's three channels, ambient, diffuse, specular."""
+    elevation = rng.uniform(np.deg2rad(ranges.elevation_deg[0]), np.deg2rad(ranges.elevation_deg[1]))
     azimuth = rng.uniform(0, 2 * np.pi)
-    tint = 1.0 - rng.uniform(0, 0.4, size=3)
+    tint = 1.0 - rng.uniform(0, ranges.tint, size=3)
     return Light(
         direction=(
             float(np.cos(elevation) * np.cos(azimuth)),
@@ -201,9 +227,9 @@ def wide_light(rng: np.random.Generator) -> Light:
             float(np.sin(elevation)),
         ),
         color=tuple(float(t) for t in tint / tint.max()),  # type: ignore[arg-type]
-        ambient=float(rng.uniform(0.2, 0.8)),
-        diffuse=float(rng.uniform(0.3, 0.9)),
-        specular=float(rng.uniform(0.1, 1.0)),
+        ambient=float(rng.uniform(*ranges.ambient)),
+        diffuse=float(rng.uniform(*ranges.diffuse)),
+        specular=float(rng.uniform(*ranges.specular)),
     )
 
 
