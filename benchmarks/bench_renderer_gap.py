@@ -60,7 +60,7 @@ import trimesh
 from rgbdman.cluster import RunsFailedError
 from rgbdman.config import PRESETS
 from rgbdman.costs import cpu_name
-from rgbdman.experiments import TrainJob, available_cores, cpu_slots, run_experiment, train_in_processes
+from rgbdman.experiments import InProcesses, TrainJob, available_cores, cpu_slots, run_experiment
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.modality import MODALITIES
 from rgbdman.results import run_dir_of
@@ -184,11 +184,11 @@ def analyse(root: Path, seeds: list[int], samples: int) -> dict[str, Any]:
 def _train_runs(dataset: Path, runs: dict[Path, Any], parallel: int) -> None:
     """Train each ``run dir -> TrainConfig`` not finished yet as its own ``rgbdman train`` process, ``parallel``
     at a time with ``cores // parallel`` threads each (``rgbdman experiment --parallel``'s
-    :func:`rgbdman.experiments.train_in_processes`)."""
-    jobs = [TrainJob(run, config, run.parent / f"{run.name}.yaml", "cpu") for run, config in runs.items()
+    :class:`rgbdman.experiments.InProcesses`)."""
+    jobs = [TrainJob(config.modality, config.seed, config, run) for run, config in runs.items()
             if not (run / "test_metrics.json").exists()]  # fmt: skip
     try:
-        train_in_processes(dataset, jobs, cpu_slots(parallel, available_cores()), accelerator="cpu")
+        InProcesses(dataset, cpu_slots(parallel, available_cores()), preset="cpu", accelerator="cpu").run(jobs)
     except RunsFailedError as e:
         raise SystemExit(f"runs failed (re-run to retry them): {e}") from None
 

@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 from rgbdman.cluster import RunsFailedError, run_on_ray, train_command
+from rgbdman.config import preset_config
 from rgbdman.errors import ConfigError
+from rgbdman.experiments import plan_jobs, recorder
 from rgbdman.results import read_metrics_csv, read_results
 
 FAST = {"min_size": 48, "max_size": 64, "batch_size": 2, "num_workers": 0, "warmup_steps": 2, "max_epochs": 2}
@@ -50,7 +52,7 @@ if argv[1:4] == ["-m", "rgbdman.cli", "train"]:
 def test_without_ray_installed_the_error_says_what_to_install(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(ConfigError, match=r"--ray needs Ray.*pip install 'rgbdman\[cluster\]'"):
-        run_on_ray(tmp_path / "ds", tmp_path / "exp", [("rgb", 0)], preset="cpu_scratch", overrides={})
+        run_on_ray(tmp_path / "ds", tmp_path / "exp", plan_jobs(preset_config("cpu_scratch"), ["rgb"], [0], tmp_path))
     assert not (tmp_path / "exp").exists()
 
 
@@ -85,12 +87,16 @@ def test_runs_are_ray_tasks_recorded_once_retried_after_a_crash_and_skipped_when
     monkeypatch.setenv("RGBDMAN_TEST_CRASH_ONCE", "rgb_s0")
     monkeypatch.setenv("RGBDMAN_TEST_ALWAYS_FAIL", "depth_s7")
     exp = tmp_path / "exp"
-    kw = {"preset": "cpu", "overrides": FAST, "retries": 1, "progress": False, "cpus_per_run": 1}
+    kw = {"preset": "cpu", "retries": 1, "progress": False, "cpus_per_run": 1, "on_done": recorder(exp)}
+
+    def jobs(variants: list[str], seed: int) -> list:
+        return plan_jobs(preset_config("cpu", FAST), variants, [seed], exp)
+
     ray.init(
         address="local", num_cpus=2, include_dashboard=False, object_store_memory=80 * 2**20
     )  # its workers get the env above
     try:
-        run_on_ray(tiny_dataset, exp, [("rgb", 0), ("depth", 0)], **kw)
+        run_on_ray(tiny_dataset, exp, jobs(["rgb", "depth"], 0), **kw)
         records = read_results(exp)
         assert sorted(r.key for r in records) == [("depth", 0), ("rgb", 0)]
         assert len((exp / "results.jsonl").read_text().splitlines()) == 2
@@ -104,13 +110,13 @@ def test_runs_are_ray_tasks_recorded_once_retried_after_a_crash_and_skipped_when
         assert log.count("=== start") == 2 and "rgbdman.cli train" in log
         assert "=== exit 3" in log and log.rstrip().endswith("=== exit 0")
         # the same runs again: finished, so nothing is trained, and still one line a run
-        run_on_ray(tiny_dataset, exp, [("rgb", 0), ("depth", 0)], **kw)
+        run_on_ray(tiny_dataset, exp, jobs(["rgb", "depth"], 0), **kw)
         assert len(_starts(starts)) == 3 and len(read_results(exp)) == 2
         # a run that fails every attempt: tried 1 + retries times, named in the error; the others stay recorded
         with pytest.raises(
             RunsFailedError, match=r"1 run\(s\) failed after 2 attempt\(s\) each: depth_s7: rgbdman train exited 3"
         ):
-            run_on_ray(tiny_dataset, exp, [("depth", 7)], **kw)
+            run_on_ray(tiny_dataset, exp, jobs(["depth"], 7), **kw)
         assert _starts(starts).count(("depth_s7", False)) == 2
         assert len(read_results(exp)) == 2
     finally:

@@ -83,8 +83,12 @@ def test_multi_gpu_fan_out_builds_train_commands_the_cli_accepts(tmp_path: Path,
                  "activation_checkpointing": False, "fpn_channels": 128}  # fmt: skip
     exp = tmp_path / "exp"
     gpus = [{"CUDA_VISIBLE_DEVICES": "0"}, {"CUDA_VISIBLE_DEVICES": "1"}]
-    todo = [("rgb", 0), ("rgbd", 1)]
-    experiments_module._run_in_processes(tmp_path / "ds", exp, todo, "cpu_scratch", overrides, gpus)
+    base = PRESETS["cpu_scratch"].replace(**overrides)
+    jobs = [
+        j for j in experiments_module.plan_jobs(base, ["rgb", "rgbd"], [0, 1], exp) if j.name in ("rgb_s0", "rgbd_s1")
+    ]
+    executor = experiments_module.InProcesses(tmp_path / "ds", gpus, preset="cpu_scratch", config_dir=exp / "configs")
+    executor.run(jobs, on_done=experiments_module.recorder(exp))
     assert sorted(gpu for _, gpu in calls) == ["0", "1"]
     parser, _ = _parser()
     seen = set()
@@ -133,7 +137,7 @@ def test_parallel_refuses_nonsense() -> None:
         experiments_module.run_experiment("ds", "exp", parallel=2, ray="local")
 
 
-def test_train_in_processes_runs_each_jobs_own_settings(tmp_path: Path, monkeypatch) -> None:
+def test_in_processes_runs_each_jobs_own_settings(tmp_path: Path, monkeypatch) -> None:
     """Jobs with settings of their own (few-shot runs differ in init_from and epochs): each process reads back its
     job's config and writes its run; a finished run reaches on_done once; a failed one is named."""
     from rgbdman.cluster import RunsFailedError
@@ -153,13 +157,16 @@ def test_train_in_processes_runs_each_jobs_own_settings(tmp_path: Path, monkeypa
     monkeypatch.setattr(experiments_module.subprocess, "run", fake_run)
     a = PRESETS["cpu"].replace(modality="rgbd", max_epochs=15, init_from=str(tmp_path / "twin.ckpt"))
     b = PRESETS["cpu"].replace(modality="rgb", max_epochs=50)
-    jobs = [experiments_module.TrainJob(tmp_path / name, cfg, tmp_path / "cfg" / f"{name}.yaml", "cpu")
+    jobs = [experiments_module.TrainJob(cfg.modality, cfg.seed, cfg, tmp_path / name)
             for name, cfg in (("n10", a), ("n30", b), ("bad", b))]  # fmt: skip
     done: list[tuple[str, float]] = []
     with pytest.raises(RunsFailedError, match="bad"):
-        experiments_module.train_in_processes(
-            tmp_path / "ds", jobs, [{"OMP_NUM_THREADS": "1"}] * 2, accelerator="cpu",
-            on_done=lambda job, m: done.append((job.run_dir.name, m["map_50"])),
-        )  # fmt: skip
+        experiments_module.InProcesses(
+            tmp_path / "ds",
+            [{"OMP_NUM_THREADS": "1"}] * 2,
+            preset="cpu",
+            accelerator="cpu",
+            config_dir=tmp_path / "cfg",
+        ).run(jobs, on_done=lambda job, m: done.append((job.run_dir.name, m["map_50"])))
     assert seen == {"n10": a, "n30": b, "bad": b}
     assert sorted(done) == [("n10", 0.25), ("n30", 0.25)]

@@ -419,9 +419,7 @@ def _experiment(args: argparse.Namespace) -> int:
         from rgbdman.stats import PAIRS, resolve_primary
 
         resolve_primary(args.primary, PAIRS)
-    base = PRESETS[args.preset]
-    wanted = config_from_args(args, base=base, exclude=("modality", "seed")).to_dict()
-    overrides = {k: v for k, v in wanted.items() if v != base.to_dict()[k] and k not in ("modality", "seed")}
+    base = config_from_args(args, base=PRESETS[args.preset], exclude=("modality", "seed"))  # the one TrainConfig
     seeds = list(range(args.seeds)) if args.seed_list is None else [int(s) for s in args.seed_list.split(",")]
     try:
         records = run_experiment(
@@ -430,7 +428,7 @@ def _experiment(args: argparse.Namespace) -> int:
             modalities=args.modalities.split(","),
             seeds=seeds,
             preset=args.preset,
-            overrides=overrides,
+            base=base,
             progress=not args.quiet,
             accelerator=args.accelerator,
             ray=args.ray,
@@ -946,7 +944,7 @@ def _add_training_commands(sub: Any, handlers: dict[str, Handler]) -> None:
 
     p = sub.add_parser("experiment", help="train and test every modality x seed, then write the report")
     p.add_argument("dataset", type=Path)
-    p.add_argument("--modalities", default="rgb,depth,rgbd")
+    p.add_argument("--modalities", default=",".join(MODALITIES))
     p.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (the paper: 10)")
     p.add_argument("--seed-list", default=None, help="explicit seeds, e.g. 3,4,5 (overrides --seeds)")
     p.add_argument("--preset", default="paper", choices=["paper", "cpu", "cpu_scratch"])

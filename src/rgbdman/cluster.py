@@ -1,12 +1,12 @@
-"""Experiments on a Ray cluster: one Ray task per (variant, seed) run (``rgbdman experiment ... --ray``).
+"""Experiments on a Ray cluster: one Ray task per planned run, a TrainJob (``rgbdman experiment ... --ray``).
 
 Each task runs the same ``rgbdman train DATASET --preset P --config EXP/configs/<run>.yaml --out
 EXP/runs/<run> [--resume]`` process as the multi-GPU fan-out of :mod:`rgbdman.experiments`, on
 whichever node Ray gives it: one GPU (``num_gpus=1``, Ray sets ``CUDA_VISIBLE_DEVICES``) when
 the cluster has GPUs, else ``cpus_per_run`` CPUs (Ray sets ``OMP_NUM_THREADS``). Only the
 driver (the machine that ran ``rgbdman experiment``) writes ``EXP/results.jsonl``: one record
-as each task finishes, so a killed driver loses no finished run. The runs' own folders are
-written by their ``rgbdman train``.
+as each task finishes (its job handed to ``on_done``), so a killed driver loses no finished run.
+The runs' own folders are written by their ``rgbdman train``.
 
 Every node must see ``DATASET`` and ``EXP`` at the same paths (a shared file system) and have
 rgbdman installed (``pip install 'rgbdman[cluster]'``). See docs/cluster.md.
@@ -25,16 +25,17 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rgbdman.config import PRESETS, write_config_yaml
+from rgbdman.config import TrainJob, write_config_yaml
 from rgbdman.errors import ConfigError
 from rgbdman.files import PathLike, read_json
-from rgbdman.results import RunRecord, append_result, run_dir_of
-from rgbdman.variants import run_config
 
+#: what a caller of :func:`run_on_ray` is told as each job finishes: the job and its ``test_metrics.json``
+_OnDone = Callable[[TrainJob, dict[str, Any]], None]
 #: what ``--ray`` needs installed
 INSTALL_HINT = "pip install 'rgbdman[cluster]'"
 
@@ -75,66 +76,89 @@ def train_command(
     return cmd + ["--resume"] * resume
 
 
+@dataclass(frozen=True)
+class RayExecutor:
+    """``rgbdman.experiments.Executor``: each job a Ray task (:func:`run_on_ray`, with these keywords)."""
+
+    dataset_dir: PathLike
+    exp_dir: PathLike
+    address: str | None = None
+    retries: int = 0
+    progress: bool = True
+    cpus_per_run: int | None = None
+    accelerator: str = "auto"
+    preset: str = "paper"
+
+    def run(self, jobs: Sequence[TrainJob], on_done: _OnDone | None = None) -> dict[TrainJob, dict[str, Any]]:
+        return run_on_ray(
+            self.dataset_dir, self.exp_dir, jobs, on_done=on_done, preset=self.preset, address=self.address,
+            retries=self.retries, progress=self.progress, cpus_per_run=self.cpus_per_run, accelerator=self.accelerator,
+        )  # fmt: skip
+
+
 def run_on_ray(
     dataset_dir: PathLike,
     exp: PathLike,
-    todo: Sequence[tuple[str, int]],
+    jobs: Sequence[TrainJob],
     *,
-    preset: str,
-    overrides: Mapping[str, Any],
+    on_done: _OnDone | None = None,
+    preset: str = "paper",
     address: str | None = None,
     retries: int = 0,
     progress: bool = True,
     cpus_per_run: int | None = None,
     accelerator: str = "auto",
-) -> None:
-    """Train and test each ``(variant, seed)`` of ``todo`` as a Ray task; record each in ``EXP/results.jsonl``.
+) -> dict[TrainJob, dict[str, Any]]:
+    """Train and test each job as a Ray task; ``on_done(job, test_metrics)`` as each finishes; return them all.
 
     Args:
         dataset_dir, exp: the dataset and experiment folders, at the same paths on every node.
-        todo: the runs to make (trained variants only: late fusion is not a training run).
-        preset, overrides: the experiment's settings (``EXP/experiment.json``).
+        jobs: the runs to make (``rgbdman.experiments.plan_jobs``; each job's run folder, resolved,
+            is where its node writes); their config files go to ``EXP/configs/<run>.yaml``, their
+            logs to ``EXP/logs/<run>.log``.
+        on_done: called in the driver as each run finishes (``rgbdman experiment``: its record into
+            ``EXP/results.jsonl``, so that a killed driver loses no finished run).
+        preset: the preset named on each ``rgbdman train`` command (the config file decides).
         address: ``"local"`` starts a Ray instance on this machine; a cluster's address
             (``HOST:6379``, ``auto``, ``ray://HOST:10001``) joins it; None: Ray's default (``RAY_ADDRESS``,
             else a cluster started here with ``ray start``, else a new local one). Ignored when Ray
             is already initialised in this process.
         retries: attempts after the first of a failed run (each resumes from its ``last.ckpt``).
         cpus_per_run: CPUs a run asks for (its training threads on a CPU node); default: the
-            config's data-loader workers + 1.
+            largest job's data-loader workers + 1.
         accelerator: ``auto`` asks for one GPU a run where the cluster has GPUs, ``gpu`` always,
             ``cpu`` never.
 
     Raises:
         ConfigError: Ray is not installed.
-        RunsFailedError: some runs failed on every attempt (the others are recorded).
+        RunsFailedError: some runs failed on every attempt (the others are done and passed to ``on_done``).
     """
 
     ray = import_ray()
-    if not todo:
-        return
+    if not jobs:
+        return {}
     where = Path(exp).resolve()  # the tasks' working folder is not this one
     dataset = Path(dataset_dir).resolve()
-    base = PRESETS[preset].replace(**overrides)
     args = []
-    for m, s in todo:
-        config = run_config(base, m, s)
-        config_file = where / "configs" / f"{m}_s{s}.yaml"  # the worker reads its settings, not rebuilt flags
-        write_config_yaml(config, config_file)
-        run = run_dir_of(where, m, s)
-        args.append(
-            (str(dataset), str(run), str(config_file), preset, accelerator, str(where / "logs" / f"{run.name}.log"))
-        )
+    for job in jobs:
+        config_file = where / "configs" / f"{job.name}.yaml"  # the worker reads its settings, not rebuilt flags
+        write_config_yaml(job.config, config_file)
+        log = where / "logs" / f"{job.name}.log"
+        args.append((str(dataset), str(job.run_dir.resolve()), str(config_file), preset, accelerator, str(log)))
     started = connect_ray(ray, address)
     try:
-        options = _task_resources(ray, accelerator, cpus_per_run or base.num_workers + 1)
+        cpus = cpus_per_run or max(job.config.num_workers for job in jobs) + 1
+        options = _task_resources(ray, accelerator, cpus)
         task = ray.remote(_train_task).options(**options, max_retries=retries, retry_exceptions=True)
-        pending = {task.remote(*a): pair for pair, a in zip(todo, args, strict=True)}
-        failures = _gather(ray, pending, Path(exp), progress)  # records name the runs as the other paths do
+        pending = {task.remote(*a): job for job, a in zip(jobs, args, strict=True)}
+        results: dict[TrainJob, dict[str, Any]] = {}
+        failures = _gather(ray, pending, where, progress, results, on_done)
     finally:
         if started:
             ray.shutdown()
     if failures:
         raise RunsFailedError(failures, retries + 1)
+    return results
 
 
 def connect_ray(ray: Any, address: str | None, num_cpus: int | None = None) -> bool:
@@ -168,42 +192,38 @@ def _task_resources(ray: Any, accelerator: str, cpus: int) -> dict[str, Any]:
     return {"num_cpus": cpus, "num_gpus": gpus}
 
 
-def _gather(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, progress: bool) -> dict[str, str]:
-    """Wait for the tasks; record each finished run at once; return the failed runs' reasons."""
+def _gather(
+    ray: Any, pending: dict[Any, TrainJob], exp: Path, progress: bool, results: dict[TrainJob, dict[str, Any]],
+    on_done: _OnDone | None,
+) -> dict[str, str]:  # fmt: skip
+    """Wait for the tasks; each finished job into ``results`` and ``on_done`` at once; the failed runs' reasons."""
     from tqdm import tqdm
 
     failures: dict[str, str] = {}
     with tqdm(total=len(pending), desc="runs", unit="run", disable=not progress, file=sys.stderr) as bar:
         try:
-            _record_as_they_finish(ray, pending, exp, bar, failures)
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    job = pending.pop(ref)
+                    try:
+                        metrics = ray.get(ref)
+                    except ray.exceptions.RayError as e:
+                        failures[job.name] = _reason(e)
+                        bar.write(f"failed: {job.name}: {failures[job.name]}", file=sys.stderr)
+                    else:
+                        results[job] = metrics
+                        if on_done is not None:
+                            on_done(job, metrics)
+                        bar.set_postfix_str(f"{job.name} mAP@0.5 {metrics['map_50']:.3f}")
+                    bar.update(1)
         except KeyboardInterrupt:
             _stop_tasks(ray, pending, exp)
             raise
     return failures
 
 
-def _record_as_they_finish(
-    ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, bar: Any, failures: dict[str, str]
-) -> None:
-    """Take each task out of ``pending`` as it ends: its record into ``results.jsonl``, or its failure."""
-
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            m, s = pending.pop(ref)
-            run = run_dir_of(exp, m, s)
-            try:
-                metrics = ray.get(ref)
-            except ray.exceptions.RayError as e:
-                failures[run.name] = _reason(e)
-                bar.write(f"failed: {run.name}: {failures[run.name]}", file=sys.stderr)
-            else:
-                append_result(exp, RunRecord.from_metrics(m, s, run, metrics))
-                bar.set_postfix_str(f"{run.name} mAP@0.5 {metrics['map_50']:.3f}")
-            bar.update(1)
-
-
-def _stop_tasks(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, grace_s: float = 120.0) -> None:
+def _stop_tasks(ray: Any, pending: dict[Any, TrainJob], exp: Path, grace_s: float = 120.0) -> None:
     """Ctrl-C in the driver: cancel the tasks; their ``rgbdman train`` get SIGTERM and write their ``last.ckpt``.
 
     Waits (at most ``grace_s``) until each started run's log says its process ended: once this
@@ -212,7 +232,7 @@ def _stop_tasks(ray: Any, pending: dict[Any, tuple[str, int]], exp: Path, grace_
 
     for ref in pending:
         ray.cancel(ref)
-    logs = [exp / "logs" / f"{run_dir_of(exp, m, s).name}.log" for m, s in pending.values()]
+    logs = [exp / "logs" / f"{job.name}.log" for job in pending.values()]
     print(f"rgbdman experiment: stopping {len(logs)} run(s) after their step in progress", file=sys.stderr)
     deadline = time.monotonic() + grace_s
     while time.monotonic() < deadline and not all(_ended(log) for log in logs):

@@ -10,7 +10,7 @@ closest valid name. Every run saves its settings as ``RUN/config.yaml``, which `
 takes back. Pure Python: importing it does not import torch.
 
 Example:
-    >>> c = PRESETS["cpu_scratch"].replace(modality="depth", lr=0.01)
+    >>> c = preset_config("cpu_scratch", {"modality": "depth", "lr": 0.01})
     >>> c.backbone, c.lr, config_from_mapping({"lr": 0.02, "max_epochs": 3}, base=c, source="x.yaml").lr
     ('resnet18', 0.01, 0.02)
     >>> config_from_mapping({"learning_rate": 0.1}, base=c, source="x.yaml")
@@ -240,6 +240,55 @@ PRESETS: dict[str, TrainConfig] = {
         anchor_sizes=(16, 32, 64, 128, 256),
     ),
 }
+
+
+def preset_config(preset: str, overrides: Mapping[str, Any] | None = None) -> TrainConfig:
+    """``PRESETS[preset]`` with ``overrides``: the one place a preset meets its changes.
+
+    :func:`config_overrides` gives the changes back, exactly.
+
+    Raises:
+        ConfigError: an unknown preset, an unknown setting (naming the closest) or a bad value.
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    return PRESETS[preset].replace(**dict(overrides or {}))
+
+
+def config_overrides(config: TrainConfig, preset: str) -> dict[str, Any]:
+    """The settings of ``config`` that differ from ``PRESETS[preset]`` (JSON-ready values, as ``to_dict``).
+
+    A value of another type differs too: ``limit_train_batches`` 1 (one batch) is not 1.0 (every batch).
+
+    Example:
+        >>> c = preset_config("cpu", {"limit_train_batches": 1, "lr": 0.02})
+        >>> config_overrides(c, "cpu"), preset_config("cpu", config_overrides(c, "cpu")) == c
+        ({'lr': 0.02, 'limit_train_batches': 1}, True)
+    """
+    base = preset_config(preset).to_dict()
+    return {k: v for k, v in config.to_dict().items() if type(v) is not type(base[k]) or v != base[k]}
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One training run an experiment plans (``rgbdman.experiments.plan_jobs``) and an executor runs.
+
+    Attributes:
+        variant: the variant trained (``rgbdman.variants``; the ``modality`` of its ``results.jsonl`` record).
+        seed: its seed (``config.seed`` too).
+        config: every setting of the run.
+        run_dir: its run folder (``EXP/runs/<variant>_s<seed>`` in an experiment).
+    """
+
+    variant: str
+    seed: int
+    config: TrainConfig
+    run_dir: Path
+
+    @property
+    def name(self) -> str:
+        """The run folder's name (``rgb_s0``): how logs, config files and failures name the run."""
+        return self.run_dir.name
 
 
 #: Names users reach for, and the field they mean.
