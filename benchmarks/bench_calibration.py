@@ -8,12 +8,12 @@ Goal (issue 4): <= 60 s on a 2-core machine. Also prints the accuracy against th
 
 from __future__ import annotations
 
-import sys
+import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _harness import machine_line, stopwatch
 from scipy.spatial.transform import Rotation
 
 from rgbdman.calibration import Board, calibrate
@@ -25,9 +25,11 @@ from rgbdman.twin.synth import default_rig
 
 
 def main() -> None:
-    if len(sys.argv) > 1:
-        twin = Path(sys.argv[1])
-    else:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("twin", type=Path, nargs="?", help="a folder made by rgbdman synth (default: 60 fresh pairs)")
+    twin = ap.parse_args().twin
+    print(machine_line())
+    if twin is None:
         twin = Path(tempfile.mkdtemp(prefix="rgbdman-bench-cal-"))
         rig = default_rig("cpu")
         write_calibration_pairs(
@@ -40,13 +42,13 @@ def main() -> None:
         )
         save_calibration(Calibration(rig.camera, rig.T_cam_from_depth), twin / "truth" / "calibration.json")
     board = Board.from_json(read_json(twin / "calibration" / "board.json"))
-    t0 = time.perf_counter()
+    elapsed = stopwatch()
     result = calibrate(twin / "calibration", board=board)
     cal, report = result.calibration, result.to_dict()
-    t_solve = time.perf_counter() - t0
+    t_solve = elapsed()
     out = Path(tempfile.mkdtemp(prefix="rgbdman-bench-cal-out-")) / "calibration.json"
     write_outputs(result, out)
-    t_all = time.perf_counter() - t0
+    t_all = elapsed()
     truth = Calibration.from_json(read_json(twin / "truth" / "calibration.json"))
     T, Tt = cal.T_cam_from_depth, truth.T_cam_from_depth
     dt_mm = 1000 * np.linalg.norm(T[:3, 3] - Tt[:3, 3])

@@ -10,9 +10,10 @@ default) and inference time, and the ratios against torchvision's heads, measure
 
 from __future__ import annotations
 
-import time
+import argparse
 
 import torch
+from _harness import machine_line, repeat_s, stopwatch
 
 from rgbdman.config import PRESETS
 from rgbdman.model import build_model
@@ -40,29 +41,32 @@ def bench(steps: int = 4, **kw: object) -> tuple[float, float]:
     images = [torch.rand(4, 400, 640) for _ in range(4)]
     boxes = torch.tensor([[100.0, 100.0, 130.0, 140.0], [300, 200, 320, 230], [400, 50, 480, 120]])
     targets = [{"boxes": boxes, "labels": torch.tensor([1, 2, 3])} for _ in range(4)]
-    m.train()
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
+
+    def train_step() -> None:
         loss = sum(m(images, targets).values())
         opt.zero_grad()
         loss.backward()  # type: ignore[union-attr]
         opt.step()
-        times.append(time.perf_counter() - t)
+
+    m.train()
+    times = repeat_s(train_step, steps - 1, warmup=1)
     m.eval()
     with torch.no_grad():
-        t = time.perf_counter()
+        elapsed = stopwatch()
         m(images)
-        infer = time.perf_counter() - t
-    return min(times[1:]), infer
+        infer = elapsed()
+    return min(times), infer
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=4, help="training steps per setting, the first untimed")
+    steps = ap.parse_args().steps
     torch.set_flush_denormal(True)
-    print(f"torch threads: {torch.get_num_threads()}; 4 images 640x400 resized to 320x200")
+    print(machine_line(f"torch threads: {torch.get_num_threads()}; 4 images 640x400 resized to 320x200"))
     base = None
     for name, kw in SETTINGS.items():
-        step, infer = bench(**kw)
+        step, infer = bench(steps, **kw)
         base = base or (step, infer)
         print(f"{name:<55} train step {step:.2f} s ({step / base[0]:.2f}x), inference {infer:.2f} s "
               f"({infer / base[1]:.2f}x)")  # fmt: skip

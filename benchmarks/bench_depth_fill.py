@@ -15,17 +15,17 @@ Goals: <= 15 ms per 640x400 frame on one core, >= 90 % of pixels covered.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from _harness import machine_line, median_ms, repeat_s
 
 from rgbdman.capture import load_calibration, read_cloud
-from rgbdman.costs import cpu_name
 from rgbdman.depth_encoding import metres_to_depth_mm
 from rgbdman.depth_fill import fill_depth
 from rgbdman.files import read_json, read_rgb
@@ -61,22 +61,18 @@ def main() -> None:
             rgb = read_rgb(cap / "images" / f"{stem}.png")
             for method in ("none", "ipbasic", "guided"):
                 filled = fill_depth(sparse, method, rgb=rgb)
-                times = []
-                for _ in range(args.repeats):
-                    t0 = time.perf_counter()
-                    fill_depth(sparse, method, rgb=rgb)
-                    times.append(time.perf_counter() - t0)
+                times = repeat_s(functools.partial(fill_depth, sparse, method, rgb=rgb), args.repeats)
                 added = (filled > 0) & (sparse == 0) & (exact_mm > 0)
                 err = filled.astype(np.float64) - exact_mm
                 r = rows.setdefault(method, {k: [] for k in ("ms", "cover", "mae_p", "rmse_p", "mae_b", "rmse_b")})
-                r["ms"].append(1000 * statistics.median(times))
+                r["ms"].append(median_ms(times))
                 r["cover"].append(float((filled > 0).mean()))
                 for tag, m in (("p", added & parts), ("b", added & ~parts)):
                     if m.any():
                         r[f"mae_{tag}"].append(float(np.abs(err[m]).mean()))
                         r[f"rmse_{tag}"].append(float(np.sqrt((err[m] ** 2).mean())))
 
-    print(f"machine: {cpu_name()}, {len(rows['none']['ms'])} twin scenes, one thread")
+    print(machine_line(f"{len(rows['none']['ms'])} twin scenes, one thread"))
     print("| fill | ms / frame (median) | pixels covered | parts MAE / RMSE (mm) | background MAE / RMSE (mm) |")
     print("| --- | --- | --- | --- | --- |")
     summary = {}

@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import subprocess
 import sys
-import time
 
 import torch
+from _harness import interleaved_seconds, machine_line, median_ms, stopwatch
 
 
 def inference_ratio(backbone: str, repeats: int) -> None:
@@ -33,16 +32,10 @@ def inference_ratio(backbone: str, repeats: int) -> None:
             modality, 9, backbone=backbone, image_mean=[0.5] * c, image_std=[0.25] * c
         ).eval()
         inputs[modality] = [torch.rand(c, 1200, 1920)]
-    samples: dict[str, list[float]] = {"rgb": [], "rgbd": []}
-    with torch.no_grad():
-        for m in ("rgb", "rgbd"):
-            models[m](inputs[m])  # warm-up
-        for _ in range(repeats):  # interleaved, so drifts of the machine hit both alike
-            for m in ("rgb", "rgbd"):
-                t0 = time.perf_counter()
-                models[m](inputs[m])
-                samples[m].append(time.perf_counter() - t0)
-    times = {m: statistics.median(v) for m, v in samples.items()}
+    runs = {m: (lambda _, m=m: models[m](inputs[m])) for m in ("rgb", "rgbd")}
+    with torch.no_grad():  # interleaved, so drifts of the machine hit both alike; one untimed call each first
+        samples = interleaved_seconds(runs, [None, None], rounds=repeats, warmup=1)
+    times = {m: median_ms(v) / 1000 for m, v in samples.items()}
     r = times["rgbd"] / times["rgb"]
     print(
         f"1. inference {backbone}-FPN, 1920x1200 -> 1280x800, {torch.get_num_threads()} threads, median of {repeats}: "
@@ -63,15 +56,14 @@ def loader_overhead(dataset: str, steps: int) -> None:
             self.epoch = 0.0
 
         def on_train_epoch_start(self, trainer, pl_module) -> None:
-            self._e0 = time.perf_counter()
+            self._epoch = stopwatch()
 
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-            self._s0 = time.perf_counter()
+            self._step = stopwatch()
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-            now = time.perf_counter()
-            self.steps.append(now - self._s0)
-            self.epoch = now - self._e0  # the training part of the epoch (validation excluded)
+            self.steps.append(self._step())
+            self.epoch = self._epoch()  # the training part of the epoch (validation excluded)
 
     import tempfile
 
@@ -116,12 +108,12 @@ def _one_paper_step() -> None:
         for _ in images
     ]
     m.train()
-    t0 = time.perf_counter()
+    elapsed = stopwatch()
     loss = sum(m(images, targets).values())
     opt.zero_grad()
     loss.backward()
     opt.step()
-    dt = time.perf_counter() - t0
+    dt = elapsed()
     rss_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
     print(json.dumps({"seconds": dt, "max_rss_gib": rss_gib}))
 
@@ -150,6 +142,7 @@ def main() -> None:
     if args.one_paper_step:
         _one_paper_step()
         return
+    print(machine_line(f"torch threads: {torch.get_num_threads()}"))
     inference_ratio(args.backbone, args.repeats)
     if args.dataset:
         loader_overhead(args.dataset, args.steps)

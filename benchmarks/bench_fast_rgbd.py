@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
 from dataclasses import replace
@@ -31,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from bench_peer_yolo import timed_s  # the same timer as the peer benchmark (a sibling script, stdlib only)
+from _harness import machine, machine_line, median_ms, timed_s
 
 from rgbdman.checkpoint import load_detector
 from rgbdman.dataset import DatasetManifest
@@ -55,9 +54,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def torch_ms(model: torch.nn.Module, images: list[torch.Tensor], warmup: int) -> float:
-    """Median ms of ``model([x])`` over ``images[warmup:]`` (bench_peer_yolo's timer)."""
+    """Median ms of ``model([x])`` over ``images[warmup:]`` (the harness's timer, bench_peer_yolo's too)."""
     with torch.no_grad():
-        return 1000 * statistics.median(timed_s(lambda x: model([x]), images, warmup))
+        return median_ms(timed_s(lambda x: model([x]), images, warmup))
 
 
 def measure_checkpoint(ckpt: Path, dataset: Path, proposals: list[int], a: argparse.Namespace) -> list[dict[str, Any]]:
@@ -135,11 +134,13 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     a = _args(argv)
     torch.set_num_threads(a.threads)
+    print(machine_line(f"{a.threads} torch threads"))
     proposals = [int(v) for v in a.proposals.split(",") if v.strip()]
     rows = [row for ckpt in a.checkpoint for row in measure_checkpoint(ckpt, a.dataset, proposals, a)]
     print(markdown(rows))
     if a.out is not None:
-        atomic_write_json(a.out, {"rows": rows, "threads": a.threads, "images": a.images, "warmup": a.warmup})
+        record = {"machine": machine(), "rows": rows, "threads": a.threads, "images": a.images, "warmup": a.warmup}
+        atomic_write_json(a.out, record)
     return 0
 
 

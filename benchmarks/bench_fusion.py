@@ -16,11 +16,10 @@ fusion's ratio to mid fusion's. Parameters are counted from the same models.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from collections.abc import Callable
 
 import torch
+from _harness import interleaved_seconds, machine_line, median_ms
 
 from rgbdman.config import PRESETS
 from rgbdman.fusion import LateFusionParams, weighted_boxes_fusion
@@ -57,27 +56,16 @@ def bench(preset: str, repeats: int) -> dict[str, dict[str, float]]:
         "early": _model(preset, "rgbd"),
         **{f"mid_{mode}": _model(preset, "rgbd", fusion="mid", mid_fusion=mode) for mode in ("concat", "sum", "max")},
     }
-    runs: dict[str, Callable[[], object]] = {}
+    runs: dict[str, Callable[[torch.Tensor], object]] = {}
     for name, m in models.items():
-        x = image[:3] if m is rgb else image
-        runs[name] = lambda m=m, x=x: m([x])  # type: ignore[misc]
-    runs["late"] = lambda: _late(rgb, depth, image)
+        runs[name] = (lambda x, m=m: m([x[:3]])) if m is rgb else (lambda x, m=m: m([x]))  # type: ignore[misc]
+    runs["late"] = lambda x: _late(rgb, depth, x)
     params = {name: sum(p.numel() for p in m.parameters()) for name, m in models.items()}
     params["late"] = params["rgb"] + sum(p.numel() for p in depth.parameters())
-    times: dict[str, list[float]] = {name: [] for name in runs}
-    with torch.inference_mode():
-        for fn in runs.values():  # warm-up
-            fn()
-        for _ in range(repeats):
-            for name, fn in runs.items():
-                t0 = time.perf_counter()
-                fn()
-                times[name].append(time.perf_counter() - t0)
-    med = {name: statistics.median(t) for name, t in times.items()}
-    return {
-        name: {"ms": 1000 * med[name], "vs_rgb": med[name] / med["rgb"], "params_m": params[name] / 1e6}
-        for name in runs
-    }
+    with torch.inference_mode():  # one untimed call each, then `repeats` rounds
+        times = interleaved_seconds(runs, [image, image], rounds=repeats, warmup=1)
+    med = {name: median_ms(t) for name, t in times.items()}
+    return {name: {"ms": med[name], "vs_rgb": med[name] / med["rgb"], "params_m": params[name] / 1e6} for name in runs}
 
 
 def main() -> None:
@@ -88,6 +76,7 @@ def main() -> None:
     ap.add_argument("--only-paper", action="store_true", help="only the paper preset")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    print(machine_line(f"{args.threads} torch threads"))
     presets = ("cpu",) if args.no_paper else ("paper",) if args.only_paper else ("cpu", "paper")
     for preset in presets:
         r = bench(preset, args.repeats)

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from _harness import machine_line, median_ms, stopwatch
 
 from rgbdman.capture import load_calibration, read_cloud
 from rgbdman.config import PRESETS
@@ -51,19 +52,19 @@ def time_frames(p: Predictor, frames: list[tuple[Any, Any]], repeats: int) -> di
     p.predict(*frames[0][:1], cloud=frames[0][1])  # warm-up
     for _ in range(repeats):
         for rgb, cloud in frames:
-            t0 = time.perf_counter()
+            elapsed = stopwatch()
             depth = p.depth_map(cloud=cloud)
-            t1 = time.perf_counter()
+            t1 = elapsed()
             dets = p.detect(rgb, depth)
-            t2 = time.perf_counter()
-            proj.append(t1 - t0)
+            t2 = elapsed()
+            proj.append(t1)
             det.append(t2 - t1)
-            total.append(t2 - t0)
+            total.append(t2)
             n_det.append(len(dets))
     return {
-        "projection_ms": 1000 * statistics.median(proj),
-        "detect_and_positions_ms": 1000 * statistics.median(det),
-        "end_to_end_ms": 1000 * statistics.median(total),
+        "projection_ms": median_ms(proj),
+        "detect_and_positions_ms": median_ms(det),
+        "end_to_end_ms": median_ms(total),
         "detections_per_frame": statistics.mean(n_det),
     }
 
@@ -88,24 +89,23 @@ def service_throughput(p: Predictor, capture: Path, stems: list[str], clients: i
          "cloud": (f"{s}.npy", (capture / "clouds" / f"{s}.npy").read_bytes())}
         for s in stems
     ]  # fmt: skip
-    deadline = time.perf_counter() + max_s
     latencies: list[float] = []
     status: list[int] = []
 
     def worker(i: int) -> None:
         with httpx.Client(timeout=120) as client:
             for k in range(i, requests, clients):
-                if time.perf_counter() > deadline:
+                if clock() > max_s:
                     return
-                t = time.perf_counter()
+                elapsed = stopwatch()
                 r = client.post(url, files=bodies[k % len(bodies)])
-                latencies.append(time.perf_counter() - t)
+                latencies.append(elapsed())
                 status.append(r.status_code)
 
-    t0 = time.perf_counter()
+    clock = stopwatch()  # the clients' deadline and the wall time
     with ThreadPoolExecutor(clients) as pool:
         list(pool.map(worker, range(clients)))
-    wall = time.perf_counter() - t0
+    wall = clock()
     server.should_exit = True
     th.join(10)
     return {
@@ -114,7 +114,7 @@ def service_throughput(p: Predictor, capture: Path, stems: list[str], clients: i
         "ok": status.count(200),
         "wall_s": wall,
         "requests_per_s": len(status) / wall,
-        "median_latency_ms": 1000 * statistics.median(latencies),
+        "median_latency_ms": median_ms(latencies),
     }
 
 
@@ -129,7 +129,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     torch.manual_seed(0)
-    print(f"torch threads: {torch.get_num_threads()}")
+    print(machine_line(f"torch threads: {torch.get_num_threads()}"))
     tmp = Path(tempfile.mkdtemp(prefix="bench-inference-"))
     try:
         cap = synthesize(tmp / "capture", scenes=args.frames, seed=11, calibration_pairs=0, progress=False)

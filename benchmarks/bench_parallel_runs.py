@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
-import time
 from pathlib import Path
+
+from _harness import machine, machine_line, stopwatch
 
 from rgbdman.experiments import available_cores, run_experiment
 from rgbdman.files import atomic_write_json
@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--parallel", type=int, default=2)
     args = ap.parse_args()
+    print(machine_line())
     overrides = {"backbone": "resnet18", "max_epochs": args.epochs, "min_size": 200, "max_size": 320, "lr": 0.01,
                  "warmup_steps": 20}  # fmt: skip
     shutil.rmtree(args.work, ignore_errors=True)
@@ -43,9 +44,9 @@ def main() -> None:
     wall: dict[str, float] = {}
     maps: dict[str, dict[str, float]] = {}
     for n in (1, args.parallel):
-        t0 = time.perf_counter()
+        elapsed = stopwatch()
         records = run_experiment(args.dataset, args.work / f"parallel_{n}", parallel=n, **kw)
-        wall[str(n)] = time.perf_counter() - t0
+        wall[str(n)] = elapsed()
         maps[str(n)] = {f"{r.variant}_s{r.seed}": r.map_50 for r in records}
         print(f"--parallel {n}: {len(records)} runs in {wall[str(n)]:.0f} s", flush=True)
     ratio = wall["1"] / wall[str(args.parallel)]
@@ -54,7 +55,7 @@ def main() -> None:
         print(f"  {name}: test mAP@0.5 {one:.3f} one at a time, {maps[str(args.parallel)][name]:.3f} in parallel")
     atomic_write_json(
         args.work / "parallel_runs.json",
-        {"cores": available_cores(), "machine": platform.processor() or platform.machine(), "epochs": args.epochs,
+        {"cores": available_cores(), "machine": machine(), "epochs": args.epochs,
          "runs": len(maps["1"]), "wall_s": wall, "throughput_ratio": ratio, "map_50": maps},
     )  # fmt: skip
     print(json.dumps({"wall_s": wall, "ratio": round(ratio, 3)}))

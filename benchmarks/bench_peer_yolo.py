@@ -83,10 +83,10 @@ import shutil
 import statistics
 import subprocess
 import sys
-import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from _harness import machine, machine_line, median_ms, stopwatch, timed_s  # stdlib at import, as this file
 
 HERE = Path(__file__).resolve()
 
@@ -109,20 +109,6 @@ def _worker_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--warmup-images", type=int, required=True)
     p.add_argument("--out", type=Path, required=True)
     return p.parse_args(argv)
-
-
-def timed_s(fn: Any, inputs: Sequence[Any], warmup: int) -> list[float]:
-    """Seconds of ``fn(x)`` for each of ``inputs[warmup:]`` (the first ``warmup`` calls run untimed).
-
-    The one timer of both models here (and of ``bench_fast_rgbd.py``): stdlib only, so the peer venv has it too.
-    """
-    samples = []
-    for i, x in enumerate(inputs):
-        t = time.perf_counter()
-        fn(x)
-        if i >= warmup:
-            samples.append(time.perf_counter() - t)
-    return samples
 
 
 def _predict_kw(imgsz: int) -> dict[str, Any]:
@@ -159,7 +145,7 @@ def yolo_worker(argv: list[str]) -> int:
     yolo_data_utils.check_font = lambda *args, **kwargs: None  # offline: no Arial.ttf download (plots=False)
 
     model = YOLO("yolo26n.yaml")  # the architecture from its yaml, random weights
-    t0 = time.perf_counter()
+    elapsed = stopwatch()
     model.train(
         data=str(a.data),
         time=a.budget_s / 3600.0,  # hours; epochs are re-planned after each epoch
@@ -178,7 +164,7 @@ def yolo_worker(argv: list[str]) -> int:
         exist_ok=True,
         verbose=False,
     )
-    train_wall_s = time.perf_counter() - t0
+    train_wall_s = elapsed()
     trainer = model.trainer
     rows = _read_results_csv(Path(trainer.save_dir) / "results.csv")
     fitness_key = "metrics/mAP50-95(B)"  # 8.4.190's fitness: weights [0, 0, 0, 1] on P, R, mAP50, mAP50-95
@@ -206,7 +192,7 @@ def yolo_worker(argv: list[str]) -> int:
         "test_dir": str(test_dir),
         "channels": int(trainer.data.get("channels", 3)),
         "detections": detections,
-        "latency_ms": round(1000 * statistics.median(samples), 2) if samples else None,
+        "latency_ms": median_ms(samples, 2) if samples else None,
         "latency_images": len(samples),
         "threads": torch.get_num_threads(),
         "versions": {"ultralytics": ultralytics.__version__, "torch": torch.__version__},
@@ -257,7 +243,7 @@ def yolo_latency_worker(argv: list[str]) -> int:
     from ultralytics import YOLO
 
     samples = _yolo_latency(YOLO(str(a.weights)), a.test_dir, a.channels, a)
-    print(json.dumps({"latency_ms": round(1000 * statistics.median(samples), 2), "latency_images": len(samples),
+    print(json.dumps({"latency_ms": median_ms(samples, 2), "latency_images": len(samples),
                       "latency_threads": torch.get_num_threads()}))  # fmt: skip
     return 0
 
@@ -343,7 +329,7 @@ def our_latency_ms(run_dir: Path, dataset: Path, modality: str, threads: int, n:
     images = [ds[i][0] for i in range(min(len(ds), warmup + n))]
     with torch.no_grad():
         samples = timed_s(lambda x: module.model([x]), images, warmup)
-    return round(1000 * statistics.median(samples), 2)
+    return median_ms(samples, 2)
 
 
 def to_coco_results(detections: list[dict[str, Any]], dataset: Path) -> list[dict[str, Any]]:
@@ -569,7 +555,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no runs of {modalities} in the results.jsonl of {[str(e) for e in a.exp]}")
     imgsz = a.imgsz or 32 * math.ceil(max(r["max_size"] for r in ours) / 32)
     a.score_threshold = ours[0]["score_threshold"]
-    load_start = os.getloadavg()
+    print(machine_line(f"{a.threads} threads"))
+    at_start = machine()
     yolo = []
     for m in modalities:
         mine = [r["train_s"] for r in ours if r["modality"] == m]
@@ -599,8 +586,9 @@ def main(argv: list[str] | None = None) -> int:
         "score_threshold": a.score_threshold,
         "latency_images": a.latency_images,
         "warmup_images": a.warmup_images,
-        "loadavg_start": load_start,  # 1, 5, 15 min: a busy machine slows both models' training and timing
-        "loadavg_end": os.getloadavg(),
+        "machine": at_start,
+        "loadavg_start": at_start["loadavg"],  # 1, 5, 15 min: a busy machine slows both models' training and timing
+        "loadavg_end": machine()["loadavg"],
     }
     out = a.json or a.work / "peer_yolo.json"
     record = {"settings": settings, "rows": rows, "differences": diffs, "runs": runs, "table": table}

@@ -11,11 +11,9 @@ in the same run, and their ratio.
 from __future__ import annotations
 
 import argparse
-import platform
-import statistics
-import time
 
 import numpy as np
+from _harness import machine_line, median_ms, repeat_s
 
 from rgbdman.projection import Camera, depth_map_from_points, depth_map_from_points_reference
 
@@ -29,16 +27,6 @@ def cloud_like_a_table_scene(n: int, seed: int = 0) -> np.ndarray:
     on_part = rng.random(n) < 0.3
     z[on_part] -= rng.uniform(0.01, 0.06, on_part.sum())
     return np.stack([x, y, z], axis=1).astype(np.float32)
-
-
-def median_ms(fn, repeats: int) -> float:
-    fn()  # warm up (thread pool, caches)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1000 * statistics.median(times)
 
 
 def main() -> None:
@@ -57,14 +45,13 @@ def main() -> None:
         "fisheye": Camera("fisheye", 1920, 1200, K, np.array([-0.054, -0.078, 0.096, -0.052])),
     }
     pts = cloud_like_a_table_scene(args.points)
-    print(
-        f"machine: {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores; "
-        f"numpy {np.__version__}; {args.points:,} points -> 1920x1200; median of {args.repeats}"
-    )
+    print(machine_line(f"numpy {np.__version__}; {args.points:,} points -> 1920x1200; median of {args.repeats}"))
     print(f"{'camera':<38}{'fast ms':>9}{'reference ms':>14}{'ratio':>8}  goal <= 35 ms")
     for name, cam in cameras.items():
-        fast = median_ms(lambda cam=cam: depth_map_from_points(pts, cam, T), args.repeats)
-        ref = median_ms(lambda cam=cam: depth_map_from_points_reference(pts, cam, T), max(5, args.repeats // 3))
+        # one untimed call first each (thread pool, caches)
+        fast = median_ms(repeat_s(lambda cam=cam: depth_map_from_points(pts, cam, T), args.repeats, warmup=1))
+        ref_repeats = max(5, args.repeats // 3)
+        ref = median_ms(repeat_s(lambda cam=cam: depth_map_from_points_reference(pts, cam, T), ref_repeats, warmup=1))
         assert np.array_equal(depth_map_from_points(pts, cam, T), depth_map_from_points_reference(pts, cam, T))
         print(f"{name:<38}{fast:>9.1f}{ref:>14.1f}{ref / fast:>7.1f}x  {'met' if fast <= 35 else 'MISSED'}")
 

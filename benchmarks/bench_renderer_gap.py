@@ -50,16 +50,15 @@ import argparse
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import trimesh
+from _harness import machine, machine_line, stopwatch
 
 from rgbdman.cluster import RunsFailedError
 from rgbdman.config import PRESETS
-from rgbdman.costs import cpu_name
 from rgbdman.experiments import TrainJob, available_cores, cpu_slots, run_experiment, train_in_processes
 from rgbdman.files import atomic_write_json, read_json
 from rgbdman.modality import MODALITIES
@@ -320,9 +319,9 @@ def render_times(root: Path, scenes: int, renderers: list[str]) -> dict[str, Any
         for name, n in (("warm_up", 1), ("one", 1), ("many", 1 + scenes)):
             cap = root / f"timing_{renderer}_{name}"
             shutil.rmtree(cap, ignore_errors=True)
-            t0 = time.perf_counter()
+            elapsed = stopwatch()
             synthesize(cap, scenes=n, renderer=renderer, parts=parts, calibration_pairs=0, workers=1, progress=False)
-            seconds.append(time.perf_counter() - t0)
+            seconds.append(elapsed())
         out[renderer] = {
             "seconds_per_scene": (seconds[2] - seconds[1]) / scenes,
             "scenes": scenes,
@@ -349,9 +348,10 @@ def markdown(result: dict[str, Any]) -> str:
         holm_p = "-" if v.get("holm_p") is None else f"{v['holm_p']:.2g}"
         return f"{v['diff']:+.3f} ({v['ci95'][0]:+.3f} to {v['ci95'][1]:+.3f}), Holm p {holm_p}: {v['verdict']}"
 
-    seeds = result["settings"]["seeds"]
+    seeds, m = result["settings"]["seeds"], result["machine"]
     lines = [
-        f"Machine: {result['machine']}. {result['settings']['train_scenes']} training scenes (seed 0), "
+        f"Machine: {m['cpu']}, {m['cores']} cores; {m['training']}. {result['settings']['train_scenes']} training "
+        f"scenes (seed 0), "
         f"{result['settings']['test_scenes']} test scenes (seed 1) in both renders, {len(seeds)} seeds, "
         f"{result['settings']['epochs']} epochs (cpu preset).",
         "",
@@ -405,7 +405,8 @@ def main() -> None:
         args.time_scenes, args.samples, args.few_shot, args.few_shot_steps = 2, 200, "3", 2
     root = args.out
     seeds = list(range(args.seeds))
-    t_start = time.perf_counter()
+    print(machine_line())
+    since_start = stopwatch()
     tests = {t: _synth(root / "captures" / f"test_{t}", args.test_scenes, 1, t, False, args.parts) for t in TESTS}
     for name, (renderer, randomize) in TRAINING.items():
         train = _synth(root / "captures" / f"train_{name}", args.train_scenes, 0, renderer, randomize, args.parts)
@@ -430,9 +431,12 @@ def main() -> None:
             modalities=few_modalities, steps=args.few_shot_steps, parallel=args.parallel,
         )  # fmt: skip
     result = {
-        "machine": f"{cpu_name()}, {os.cpu_count()} cores; {args.parallel} training runs at once, "
-        f"{cpu_slots(args.parallel, available_cores())[0]['OMP_NUM_THREADS']} torch thread(s) each",
-        "seconds_training_and_rendering": time.perf_counter() - t_start,
+        "machine": {
+            **machine(),
+            "training": f"{args.parallel} training runs at once, "
+            f"{cpu_slots(args.parallel, available_cores())[0]['OMP_NUM_THREADS']} torch thread(s) each",
+        },
+        "seconds_training_and_rendering": since_start(),
         "settings": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "seeds": seeds},
         "analysis": analyse(root, seeds, args.samples),
         "few_shot": analyse_few_shot(root, shots, few_modalities, seeds, args.samples),

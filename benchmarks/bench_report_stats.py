@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _harness import machine_line, stopwatch
 
 from rgbdman.results import RunRecord
 from rgbdman.scoring import GroundTruth, ground_truth_from_coco, match_run
@@ -67,9 +66,9 @@ def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float,
         for k, (m, q) in enumerate(quality.items())
         for s in range(seeds)
     }
-    t0 = time.perf_counter()
+    elapsed = stopwatch()
     tables = {key: match_run(gt, json.loads(text)) for key, text in files.items()}
-    t_match = time.perf_counter() - t0
+    t_match = elapsed()
     records = [
         RunRecord(m, s, scoring.map_50(t), scoring.mean_precision(t), run_dir=f"/nonexistent/{m}_s{s}")
         for (m, s), t in tables.items()
@@ -77,9 +76,9 @@ def time_synthetic(seeds: int, images: int, samples: int) -> tuple[float, float,
     original = stats._tables
     stats._tables = lambda recs, split: (tables, {})  # the runs' files are in memory here
     try:
-        t0 = time.perf_counter()
+        elapsed = stopwatch()
         found = compare(records, samples=samples)
-        t_compare = time.perf_counter() - t0
+        t_compare = elapsed()
     finally:
         stats._tables = original
     return t_match, t_compare, len(found)
@@ -92,15 +91,15 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=DEFAULT_SAMPLES)
     ap.add_argument("--exp", type=Path, help="time a real experiment's summary instead")
     args = ap.parse_args()
-    print(f"machine: {platform.processor() or platform.machine()}, {platform.python_version()}")
+    print(machine_line())
     if args.exp is not None:
         from rgbdman.results import read_results
         from rgbdman.stats import summarize_experiment
 
         records = read_results(args.exp)
-        t0 = time.perf_counter()
+        elapsed = stopwatch()
         summary = summarize_experiment(records, samples=args.samples)
-        seconds = time.perf_counter() - t0
+        seconds = elapsed()
         print(f"{args.exp}: {len(records)} runs, {len(summary['comparisons'])} comparisons, {args.samples} "
               f"resamples: {seconds:.1f} s (matching and intervals)")  # fmt: skip
         return

@@ -59,14 +59,13 @@ import json
 import math
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
+from _harness import machine, machine_line, median_ms, stopwatch  # stdlib at import (interleaved_seconds: not)
 from bench_peer_yolo import _peer_threads, _predict_kw, to_coco_results  # sibling script, stdlib at import
 
 HERE = Path(__file__).resolve()
@@ -161,9 +160,9 @@ def _yolo_set_threads(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, A
 def _yolo_time(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
     entry = state["models"][cmd["name"]]
     image = state["images"][cmd["index"]]
-    t = time.perf_counter()
+    elapsed = stopwatch()
     entry["model"].predict(image, **_predict_kw(entry["imgsz"]))
-    return {"s": time.perf_counter() - t}
+    return {"s": elapsed()}
 
 
 def _yolo_detect(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
@@ -309,35 +308,28 @@ def our_backends(files: dict[str, Path], threads: int, proposals: int | None = N
             for name, path in files.items()}  # fmt: skip
 
 
-def interleaved_latency(
+def latency_seconds(
     ours: dict[str, Any], worker: YoloWorker | None, yolo_names: list[str], images: list[Any], a: argparse.Namespace
 ) -> dict[str, list[float]]:
-    """Seconds per call of every model on every image, ``a.repeats`` passes, models in a rotating order.
+    """Seconds per call of every model on every image after the first ``a.warmup`` (untimed), ``a.repeats``
+    passes, models in a rotating order (the harness's interleaved timer).
 
-    ``ours``: label -> detector; ``yolo_names``: the worker's models, labelled ``YOLO26n <name>``.
+    ``ours``: label -> detector; ``yolo_names``: the worker's models, labelled ``YOLO26n <name>``, each timing
+    its own call in the worker (on the worker's copy of the same image).
     """
-    worker_name = {f"YOLO26n {n}": n for n in yolo_names}
-    names = [*ours, *worker_name]
-    out: dict[str, list[float]] = {n: [] for n in names}
-    for rep in range(a.repeats):
-        for i, image in enumerate(images):
-            shift = (i + rep) % len(names)
-            for name in names[shift:] + names[:shift]:
-                if name in ours:
-                    t = time.perf_counter()
-                    ours[name](image)
-                    s = time.perf_counter() - t
-                else:
-                    assert worker is not None
-                    s = worker.call("time", name=worker_name[name], index=i)["s"]
-                if i >= a.warmup or rep > 0:
-                    out[name].append(s)
-    return out
+    from _harness import interleaved_seconds
+
+    yolo: dict[str, Any] = {}
+    if worker is not None:
+        yolo = {f"YOLO26n {n}": (lambda i, n=n: worker.call("time", name=n, index=i)["s"]) for n in yolo_names}
+    warmup = min(a.warmup, len(images) - 1)
+    return interleaved_seconds(ours, images, rounds=a.repeats, warmup=warmup, rotate=True, self_timed=yolo)
 
 
 def end_to_end(files: dict[str, Path], frames: list[Any], cal: Path, threads: int, a: argparse.Namespace) -> Any:
     """Per runtime: seconds of decode + ``Predictor.predict`` per frame (interleaved), and detect's pipelined fps."""
     import torch
+    from _harness import interleaved_seconds
 
     from rgbdman.capture import read_cloud
     from rgbdman.deploy.detect import run_detect
@@ -347,15 +339,10 @@ def end_to_end(files: dict[str, Path], frames: list[Any], cal: Path, threads: in
     torch.set_num_threads(threads)
     predictors = {n: Predictor.load(p, calibration=cal, threads=threads, proposals=ckpt_proposals(n, a.proposals))
                   for n, p in files.items()}  # fmt: skip
-    seconds: dict[str, list[float]] = {n: [] for n in predictors}
-    names = list(predictors)
-    for i, frame in enumerate(frames):
-        shift = i % len(names)
-        for name in names[shift:] + names[:shift]:
-            t = time.perf_counter()
-            predictors[name].predict(read_rgb(frame.image), cloud=read_cloud(frame.cloud)[0])
-            if i >= min(a.warmup, len(frames) - 1):
-                seconds[name].append(time.perf_counter() - t)
+    decode_and_predict = {
+        n: (lambda f, p=p: p.predict(read_rgb(f.image), cloud=read_cloud(f.cloud)[0])) for n, p in predictors.items()
+    }
+    seconds = interleaved_seconds(decode_and_predict, frames, warmup=min(a.warmup, len(frames) - 1), rotate=True)
     fps = {}
     inputs = [str(p) for f in frames for p in (f.image, f.cloud)]
     for name, predictor in predictors.items():
@@ -414,10 +401,6 @@ def accuracy_rows(tables: dict[str, Any], reference: str | None) -> list[dict[st
                 row[f"vs_{key}"] = {"against": other, "diff": iv.diff, "ci95": list(iv.ci95), "p": iv.p}
         rows.append(row)
     return rows
-
-
-def median_ms(samples: list[float]) -> float:
-    return round(1000 * statistics.median(samples), 2) if samples else math.nan
 
 
 def goals(
@@ -481,12 +464,6 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines + [""] + report["goals"])
 
 
-def machine() -> dict[str, Any]:
-    from rgbdman.costs import cpu_name
-
-    return {"cpu": cpu_name(), "cores": os.cpu_count(), "loadavg_start": os.getloadavg()}
-
-
 def versions() -> dict[str, str]:
     import onnxruntime
     import openvino
@@ -503,7 +480,8 @@ def main(argv: list[str] | None = None) -> int:
     from rgbdman.checkpoint import load_detector
 
     a.work.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"machine": machine(), "versions": versions()}
+    print(machine_line())
+    report: dict[str, Any] = {"machine": machine(), "versions": versions()}  # its loadavg: at the start
     cfg = load_detector(a.checkpoint, proposals=a.proposals).config
     imgsz = a.imgsz or 32 * math.ceil(int(cfg.max_size) / 32)
     files, int8_report = our_exports(a)
@@ -530,7 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     report["goals"] = goals(report["latency_ms"], report["end_to_end_ms"], report["accuracy"])
     report["settings"] = {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, "imgsz": imgsz,
                           "max_size": int(cfg.max_size), "yolo_files": yolo_files}  # fmt: skip
-    report["machine"]["loadavg_end"] = os.getloadavg()
+    report["machine"]["loadavg_end"] = machine()["loadavg"]
     text = markdown(report)
     print(text)
     (a.work / "runtimes.json").write_text(json.dumps({**report, "table": text}, indent=2, default=str))
@@ -550,11 +528,11 @@ def run_timings(
         ours = our_backends(files, threads, a.proposals)
         if worker is not None:
             out.setdefault("yolo_threads", {})[threads] = worker.call("threads", n=threads)
-        samples = interleaved_latency({f"rgbdman {n}": b for n, b in ours.items()}, worker, yolo_names, images, a)
+        samples = latency_seconds({f"rgbdman {n}": b for n, b in ours.items()}, worker, yolo_names, images, a)
         out["latency_s"][threads] = samples
-        out["latency_ms"][threads] = {n: median_ms(s) for n, s in samples.items()}
+        out["latency_ms"][threads] = {n: median_ms(s, 2) for n, s in samples.items()}
         seconds, fps = end_to_end(files, frames[: a.warmup + a.e2e_frames], cal, threads, a)
-        out["end_to_end_ms"][threads] = {n: median_ms(s) for n, s in seconds.items()}
+        out["end_to_end_ms"][threads] = {n: median_ms(s, 2) for n, s in seconds.items()}
         out["detect_fps"][threads] = fps
     return out
 

@@ -32,7 +32,6 @@ import json
 import os
 import shutil
 import socket
-import statistics
 import struct
 import subprocess
 import sys
@@ -47,6 +46,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from _harness import machine, machine_line, median_ms, stopwatch
 
 
 # ---------------------------------------------------------------- the server (this script, --serve)
@@ -174,27 +174,26 @@ class PeakRSS:
 def load(url: str, bodies: list[dict[str, tuple[str, bytes]]], clients: int, requests: int, max_s: float) -> dict:
     latencies: list[float] = []
     errors: list[str] = []
-    deadline = time.perf_counter() + max_s
 
     def worker(i: int) -> None:
         with httpx.Client(timeout=120) as client:
             for k in range(requests):
-                if time.perf_counter() > deadline:
+                if clock() > max_s:
                     return
-                t = time.perf_counter()
+                elapsed = stopwatch()
                 try:
                     r = client.post(f"{url}/detect", files=bodies[(i + k * clients) % len(bodies)])
                 except httpx.HTTPError as e:
                     errors.append(type(e).__name__)
                     continue
-                latencies.append(time.perf_counter() - t)
+                latencies.append(elapsed())
                 if r.status_code != 200:
                     errors.append(f"{r.status_code} {r.text[:80]}")
 
-    t0 = time.perf_counter()
+    clock = stopwatch()  # the clients' deadline and the wall time
     with ThreadPoolExecutor(clients) as pool:
         list(pool.map(worker, range(clients)))
-    wall = time.perf_counter() - t0
+    wall = clock()
     lat = sorted(latencies)
     return {
         "clients": clients,
@@ -203,7 +202,7 @@ def load(url: str, bodies: list[dict[str, tuple[str, bytes]]], clients: int, req
         "error_kinds": sorted(set(errors))[:5],
         "wall_s": wall,
         "requests_per_s": len(lat) / wall,
-        "p50_ms": 1000 * statistics.median(lat),
+        "p50_ms": median_ms(lat),
         "p95_ms": 1000 * lat[min(len(lat) - 1, round(0.95 * (len(lat) - 1)))],
         "max_ms": 1000 * lat[-1],
     }
@@ -211,13 +210,13 @@ def load(url: str, bodies: list[dict[str, tuple[str, bytes]]], clients: int, req
 
 def hostile(url: str, pid: int, name: str, files: Any = None, content: Any = None, headers: Any = None) -> dict:
     with PeakRSS(pid) as peak:
-        t = time.perf_counter()
+        elapsed = stopwatch()
         try:
             r = httpx.post(f"{url}/detect", files=files, content=content, headers=headers, timeout=120)
             status, detail = r.status_code, r.text[:120]
         except httpx.HTTPError as e:
             status, detail = 0, f"{type(e).__name__}: {e}"
-        seconds = time.perf_counter() - t
+        seconds = elapsed()
     return {"case": name, "status": status, "seconds": seconds, "rss_growth_mb": peak.growth_mb, "detail": detail}
 
 
@@ -284,7 +283,9 @@ def main() -> None:
                 if server.poll() is not None or time.monotonic() > deadline:
                     raise SystemExit("the service did not start") from None
                 time.sleep(0.2)
+        print(machine_line())
         results: dict[str, Any] = {
+            "machine": machine(),
             "model": str(args.checkpoint or "cpu preset, random weights"),
             "image_size_px": health["image_size_px"],
             "frames": len(bodies),

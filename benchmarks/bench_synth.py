@@ -9,11 +9,11 @@ Prints wall time, seconds per scene and the size of each folder.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import tempfile
-import time
 from pathlib import Path
+
+from _harness import machine_line, stopwatch
 
 from rgbdman.twin.synth import synthesize
 
@@ -31,13 +31,13 @@ def main() -> None:
     out = args.out or Path(tempfile.mkdtemp(prefix="rgbdman-bench-")) / "twin"
     if out.exists():
         shutil.rmtree(out)
-    t0 = time.perf_counter()
+    print(machine_line(f"{args.workers} workers"))
+    elapsed = stopwatch()
     synthesize(out, scenes=args.scenes, seed=0, calibration_pairs=0, workers=args.workers, progress=False)
-    t_scenes = time.perf_counter() - t0
-    t1 = time.perf_counter()
+    t_scenes = elapsed()
+    elapsed = stopwatch()
     synthesize(out, scenes=args.scenes, seed=0, calibration_pairs=60, workers=args.workers, progress=False)
-    t_pairs = time.perf_counter() - t1
-    print(f"{os.cpu_count()} cores, {args.workers} workers")
+    t_pairs = elapsed()
     print(
         f"{args.scenes} scenes: {t_scenes:.1f} s ({t_scenes / args.scenes:.2f} s/scene); goal <= 180 s: "
         f"{'met' if t_scenes <= 180 else 'MISSED'}"

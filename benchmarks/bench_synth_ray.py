@@ -16,33 +16,15 @@ hold the same bytes. Prints the machine, the rates and their ratios.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 import psutil
+from _harness import machine_line, stopwatch
 
 import rgbdman.twin.synth as synth
-
-
-def machine() -> str:
-    """CPU model, cores, memory, GPU (none unless nvidia-smi is on PATH) and the load when the run began."""
-    cpu = platform.processor() or platform.machine()
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            cpu = line.split(":", 1)[1].strip()
-            break
-    mem = ""
-    for line in Path("/proc/meminfo").read_text().splitlines() if Path("/proc/meminfo").exists() else []:
-        if line.startswith("MemTotal"):
-            mem = f", {int(line.split()[1]) / 2**20:.1f} GiB"
-    gpu = "GPU (nvidia-smi found)" if shutil.which("nvidia-smi") else "no GPU"
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    return f"{cpu}, {os.cpu_count()} cores{mem}, {gpu}; load average at start {load}"
 
 
 def cpu_s() -> float:
@@ -64,9 +46,9 @@ def timed_scenes(out: Path, scenes: int, **kw: Any) -> tuple[float, float]:
     loop = synth._run_scenes
 
     def timed(*args: Any, **kwargs: Any) -> None:
-        t0, c0 = time.perf_counter(), cpu_s()
+        elapsed, c0 = stopwatch(), cpu_s()
         loop(*args, **kwargs)
-        spent.append((time.perf_counter() - t0, cpu_s() - c0))
+        spent.append((elapsed(), cpu_s() - c0))
 
     synth._run_scenes = timed
     try:
@@ -87,13 +69,13 @@ def main() -> None:
     args = ap.parse_args()
     import ray
 
-    print(machine())
+    print(machine_line())
     root = Path(tempfile.mkdtemp(prefix="rgbdman-bench-ray-"))
     n = args.scenes
     one = timed_scenes(root / "one", n, workers=1)
-    t0 = time.perf_counter()
+    elapsed = stopwatch()
     ray.init(address="local", num_cpus=args.cpus, include_dashboard=False)
-    t_init = time.perf_counter() - t0
+    t_init = elapsed()
     try:
         cold = timed_scenes(root / "cold", n, ray="local")
         warm = timed_scenes(root / "warm", n, ray="local")

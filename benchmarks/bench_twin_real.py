@@ -36,6 +36,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from _harness import machine, machine_line
 from tqdm import tqdm
 
 from rgbdman import scoring, stats
@@ -326,6 +327,7 @@ def main() -> None:
     if not (args.real / "annotations.json").is_file():
         sys.exit(f"no real frames at {args.real} (../shared/data/real/ycb_video): nothing to measure")
     args.work.mkdir(parents=True, exist_ok=True)
+    print(machine_line(f"{args.parallel} runs at once"))
     args.twin_dataset, args.twin_exp = args.twin_dataset.resolve(), args.twin_exp.resolve()
     splits = fold_splits(read_json(args.real / "annotations.json"))
     folds = sorted(splits)
@@ -339,7 +341,7 @@ def main() -> None:
     for name, stage in jobs(args, folds).items():
         if name in args.stages.split(","):
             run_stage(stage, args.parallel, args.work / "logs")
-    result = analyse(args.work, folds, args.seeds, args.real, args.levers)
+    result = {**analyse(args.work, folds, args.seeds, args.real, args.levers), "machine": machine()}
     atomic_write_json(args.work / "twin_real.json", result)
     atomic_write_bytes(args.work / "twin_real.md", markdown(result).encode())
     detections_figure(args.work, args.real, args.work / "twin_real_detections.png", fold=folds[-1])

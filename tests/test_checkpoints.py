@@ -12,13 +12,14 @@ import torch
 from tiny_capture import write_tiny_capture
 
 from rgbdman.boxes import coco_to_xyxy
+from rgbdman.checkpoint import load_detector
 from rgbdman.cli import main
 from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.errors import DataError
 from rgbdman.evaluation import detection_metrics, evaluate_run, predict
 from rgbdman.loader import FusedDetectionDataset, label_map
-from rgbdman.training import load_checkpoint, train
+from rgbdman.training import train
 
 CFG = PRESETS["cpu_scratch"].replace(
     modality="rgbd", min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, lr=0.01
@@ -118,21 +119,18 @@ def test_flipped_bytes_in_the_weights_are_a_clear_error(tiny_run: Path, tmp_path
     _flip_tensor_bytes(tiny_run / "best.ckpt", damaged)
     torch.load(damaged, map_location="cpu", weights_only=True)  # torch itself notices nothing
     with pytest.raises(DataError, match=r"damaged\.ckpt: damaged: the SHA-256 of its model weights"):
-        load_checkpoint(damaged)
+        load_detector(damaged)
     assert main(["evaluate", str(tiny_run), "--checkpoint", str(damaged)]) == 2
     line = _one_error_line(capsys.readouterr().err)
     assert line.startswith(f"rgbdman evaluate: error: {damaged}: damaged: the SHA-256")
     # the digest is of the weights, not of the file: a copy or a re-save of the same weights loads
     ckpt = torch.load(tiny_run / "best.ckpt", map_location="cpu", weights_only=True)
     torch.save(ckpt, tmp_path / "resaved.ckpt")
-    assert (
-        load_checkpoint(tmp_path / "resaved.ckpt").checkpoint_info["weights_sha256"]
-        == ckpt["rgbdman"]["weights_sha256"]
-    )
+    assert load_detector(tmp_path / "resaved.ckpt").weights_sha256 == ckpt["rgbdman"]["weights_sha256"]
     ckpt["hyper_parameters"]["classes"] = ["hex_nut", "large_gear"]  # a flipped byte in the settings
     torch.save(ckpt, tmp_path / "renamed.ckpt")
     with pytest.raises(DataError, match=r"renamed\.ckpt: damaged: its settings"):
-        load_checkpoint(tmp_path / "renamed.ckpt")
+        load_detector(tmp_path / "renamed.ckpt")
 
 
 def test_resume_from_a_damaged_last_ckpt_is_refused(tiny_run: Path, tmp_path: Path) -> None:
@@ -190,9 +188,9 @@ def test_test_predictions_round_trip(tiny_run: Path) -> None:
     assert {r["category_id"] for r in results} <= set(CATEGORY_IDS.values())
     assert {r["image_id"] for r in results} <= {im["id"] for im in coco["images"]}
     # the file is the model's detections, all of them, mapped back to COCO ids and [x, y, w, h]
-    module = load_checkpoint(tiny_run / "best.ckpt")
+    detector = load_detector(tiny_run / "best.ckpt")
     ds = FusedDetectionDataset(dataset, "test", "rgbd")
-    preds, targets = predict(module, ds)
+    preds, targets = predict(detector.model, ds)
     assert len(results) == sum(len(p["scores"]) for p in preds)
     label_of = label_map(manifest)
     by_image: dict[int, list[dict]] = {}
@@ -222,7 +220,7 @@ def test_test_predictions_round_trip(tiny_run: Path) -> None:
             }
         )
     recorded = json.loads((tiny_run / "test_metrics.json").read_text())
-    again = detection_metrics(file_preds, file_targets, class_names=module.classes, score_threshold=0.5)
+    again = detection_metrics(file_preds, file_targets, class_names=detector.classes, score_threshold=0.5)
     assert again["map_50"] == pytest.approx(recorded["map_50"], abs=1e-6)
     assert recorded["predictions"] == "test_predictions.json"
 

@@ -153,9 +153,8 @@ def test_the_import_graph_has_no_cycle_not_even_through_imports_inside_functions
 
 DOCS = PACKAGE.parents[1] / "docs" / "architecture.md"
 #: folder loops that stand today, each ``sorted`` as :func:`cycles` gives it; each must still be found, so that
-#: a fixed one is taken off. deploy <-> view: view/sources.py takes ``SCHEMA_ID`` from deploy/detect.py, which
-#: types its ``recorder`` argument with view.recorder's Recorder (under TYPE_CHECKING); issue 40 item 5 moves it.
-KNOWN_FOLDER_LOOPS: list[list[str]] = [["rgbdman.deploy", "rgbdman.view"]]
+#: a fixed one is taken off. None stands (issue 40 item 5 took off deploy <-> view).
+KNOWN_FOLDER_LOOPS: list[list[str]] = []
 #: the top-level modules that import a subpackage's modules, and how: "function" = only inside functions,
 #: "module" = at module level too. Each pair must still be found, so that one no longer needed is taken off.
 SUBPACKAGE_USERS: dict[tuple[str, str], str] = {
@@ -164,7 +163,6 @@ SUBPACKAGE_USERS: dict[tuple[str, str], str] = {
     ("rgbdman.cli", "rgbdman.twin"): "function",
     ("rgbdman.cli", "rgbdman.view"): "function",
     ("rgbdman.demo", "rgbdman.twin"): "function",  # `rgbdman demo` synthesises its capture first
-    ("rgbdman.report", "rgbdman.picking"): "function",  # reads pick_results.json (issue 40 item 5)
     ("rgbdman.bop", "rgbdman.twin"): "module",  # BOP export is built on the twin's meshes, parts, renderer
 }
 
@@ -266,7 +264,7 @@ def test_no_import_arrow_runs_back_up_between_folders() -> None:
        must still be there (a fixed one is taken off the list).
     2. A subpackage's modules may import top-level modules freely (under rule 1). A top-level module imports
        a subpackage's module only as :data:`SUBPACKAGE_USERS` lists: the command line (``cli.py``, the entry
-       point of every stage), the demo and the report inside functions only, so that importing them loads
+       point of every stage) and the demo inside functions only, so that importing them loads
        no subpackage; ``bop.py``, which is built on the twin, at module level. A listed pair that no longer
        exists must be taken off.
     """

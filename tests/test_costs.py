@@ -10,8 +10,9 @@ import torch
 from tiny_capture import write_tiny_capture
 
 from rgbdman.config import PRESETS
-from rgbdman.costs import experiment_costs
+from rgbdman.costs import experiment_costs, interleaved_seconds
 from rgbdman.dataset import build_dataset
+from rgbdman.errors import ConfigError
 from rgbdman.loader import class_names
 from rgbdman.report import write_report
 from rgbdman.results import RunRecord
@@ -100,3 +101,21 @@ def test_costs_time_every_variant_and_the_report_shows_the_table(costed: tuple[P
     assert (exp / "cost_scatter.png").stat().st_size > 10_000
     summary = json.loads((exp / "summary.json").read_text())
     assert summary["costs"]["rgbd_late"]["parameters"] == costs["rgbd_late"].parameters
+
+
+def test_interleaved_timing_takes_turns_warms_up_untimed_and_rotates() -> None:
+    calls: list[tuple[str, str]] = []
+    fns = {n: (lambda x, n=n: calls.append((n, x))) for n in ("a", "b")}
+    seconds = interleaved_seconds(fns, ["w", "x", "y"], rounds=2, warmup=1)
+    # the warm-up input once through each, then every input through each in turn, round after round
+    assert calls == [("a", "w"), ("b", "w")] + [("a", "x"), ("b", "x"), ("a", "y"), ("b", "y")] * 2
+    assert {n: len(s) for n, s in seconds.items()} == {"a": 4, "b": 4}
+    assert all(t >= 0 for s in seconds.values() for t in s)
+    calls.clear()
+    worker = {"w": lambda i: calls.append(("w", str(i))) or 0.25}  # times itself: given the input's index
+    seconds = interleaved_seconds(fns, ["x", "y", "z"], rotate=True, self_timed=worker)
+    assert calls == [("a", "x"), ("b", "x"), ("w", "0"), ("b", "y"), ("w", "1"), ("a", "y"),
+                     ("w", "2"), ("a", "z"), ("b", "z")]  # fmt: skip
+    assert seconds["w"] == [0.25, 0.25, 0.25]
+    with pytest.raises(ConfigError, match="warmup"):
+        interleaved_seconds(fns, ["x"], warmup=2)

@@ -17,12 +17,12 @@ from rgbdman.dataset import (
     build_dataset,
     load_manifest,
     normalization,
-    split_sizes,
 )
 from rgbdman.depth_encoding import encode_depth
 from rgbdman.errors import DataError
 from rgbdman.files import read_png_unchanged, read_rgb, write_png
 from rgbdman.modality import MODALITY_CHANNELS
+from rgbdman.splits import split_sizes
 
 
 def test_split_sizes_match_the_paper() -> None:

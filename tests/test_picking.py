@@ -18,10 +18,17 @@ import pytest
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.picking.cell import Cell, SimPart, SimScene, board_boxes
 from rgbdman.picking.command import add_pick_eval_command
-from rgbdman.picking.evaluate import PickAttempt, _record_json, attempt_cause, match_targets, summarize
+from rgbdman.picking.evaluate import (
+    PickAttempt,
+    _record_json,
+    attempt_cause,
+    match_targets,
+    summarize,
+)
 from rgbdman.picking.grasp import PartPoints, grasp_misses, plan_grasp
 from rgbdman.picking.motion import pick
-from rgbdman.picking.run import pick_eval, pick_success_rate
+from rgbdman.picking.run import pick_eval
+from rgbdman.report import pick_success_rate
 from rgbdman.twin.parts import part_mesh
 from rgbdman.twin.rig import pose, rot_z
 

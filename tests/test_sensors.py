@@ -6,14 +6,15 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from rgbdman.capture import read_cloud
 from rgbdman.cli import main
-from rgbdman.deploy.sensors import capture_pairs, file_clouds, file_images, next_index
-from rgbdman.errors import DataError
+from rgbdman.deploy.sensors import BaslerCamera, RealSenseCloud, capture_pairs, file_clouds, file_images, next_index
+from rgbdman.errors import ConfigError, DataError, DeviceError, RgbdmanError
 from rgbdman.files import read_rgb
 
 
@@ -87,3 +88,39 @@ def test_realsense_recording(tmp_path: Path) -> None:
     finally:
         src.close()
     assert pts.ndim == 2 and pts.shape[1] == 3 and len(pts) > 1000 and (pts[:, 2] > 0).all()
+
+
+def _fake_pylon(devices: list[object]) -> SimpleNamespace:
+    """pypylon's ``pylon`` as far as BaslerCamera uses it: a factory listing ``devices``, a camera whose grab fails."""
+    failed = SimpleNamespace(GrabSucceeded=lambda: False, GetErrorDescription=lambda: "timeout", Release=lambda: None)
+    camera = SimpleNamespace(Open=lambda: None, GrabOne=lambda ms: failed)
+    factory = SimpleNamespace(EnumerateDevices=lambda: devices, CreateDevice=lambda d: d)
+    return SimpleNamespace(
+        TlFactory=SimpleNamespace(GetInstance=lambda: factory), InstantCamera=lambda d: camera,
+        ImageFormatConverter=SimpleNamespace, PixelType_RGB8packed=0,
+    )  # fmt: skip
+
+
+def test_a_missing_driver_is_a_config_error_and_a_missing_or_failing_sensor_a_device_error(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "pypylon", None)  # not installed
+    with pytest.raises(ConfigError, match=r"pip install 'rgbdman\[basler\]'"):
+        BaslerCamera()
+    rc = main(["capture", str(tmp_path / "b"), "--camera", "basler", "--depth", "file",
+               "--depth-source", str(tmp_path), "--count", "1"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("rgbdman capture: error: --camera basler needs pypylon"), err
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)
+    with pytest.raises(ConfigError, match=r"pip install 'rgbdman\[realsense\]'"):
+        RealSenseCloud()
+    monkeypatch.setitem(sys.modules, "pypylon", SimpleNamespace(pylon=_fake_pylon([])))
+    with pytest.raises(DeviceError, match="no Basler camera found at all"):
+        BaslerCamera()
+    device = SimpleNamespace(GetSerialNumber=lambda: "123", GetFriendlyName=lambda: "Basler a2A1920")
+    monkeypatch.setitem(sys.modules, "pypylon", SimpleNamespace(pylon=_fake_pylon([device])))
+    with pytest.raises(DeviceError, match="with serial 999"):
+        BaslerCamera("999")
+    with pytest.raises(DeviceError, match=r"Basler a2A1920: grab failed \(timeout\)") as caught:
+        BaslerCamera("123").grab()
+    assert isinstance(caught.value, RgbdmanError)  # answered in one line by the CLI and the service

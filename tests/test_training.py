@@ -17,14 +17,14 @@ import pytest
 import torch
 from tiny_capture import write_tiny_capture
 
-from rgbdman.checkpoint import read_checkpoint
+from rgbdman.checkpoint import load_detector, read_checkpoint
 from rgbdman.config import PRESETS
 from rgbdman.dataset import build_dataset
 from rgbdman.errors import DataError
 from rgbdman.evaluation import evaluate_run
 from rgbdman.loader import FusedDetectionDataset
 from rgbdman.results import read_metrics_csv
-from rgbdman.training import load_checkpoint, train
+from rgbdman.training import train
 
 TINY = PRESETS["cpu_scratch"].replace(
     min_size=48, max_size=64, batch_size=2, num_workers=0, warmup_steps=2, max_epochs=2, patience=5, lr=0.01
@@ -180,9 +180,7 @@ def test_bad_datasets_and_checkpoints(tiny_dataset: Path, tmp_path: Path) -> Non
     with pytest.raises(DataError, match=r"channels \['R', 'G', 'B'\] are not \['R', 'G', 'B', 'D'\]"):
         train(other, tmp_path / "run", TINY, progress=False)
     with pytest.raises(DataError, match="checkpoint not found"):
-        from rgbdman.training import load_checkpoint
-
-        load_checkpoint(tmp_path / "missing.ckpt")
+        load_detector(tmp_path / "missing.ckpt")
 
 
 @pytest.mark.slow
@@ -290,8 +288,8 @@ def test_sigterm_stops_rgbdman_train_with_143_and_its_resume_command_finishes(
     resume = shlex.split(found[3])
     assert resume[:3] == ["rgbdman", "train", str(tiny_dataset)] and resume[-1] == "--resume"
     assert {"--config", str(run / "config.yaml"), "--out", str(run), "--quiet"} <= set(resume)  # the run's own settings
-    module = load_checkpoint(run / "last.ckpt")  # loadable, and its digest verified
-    assert module.checkpoint_info is not None and module.checkpoint_info["global_step"] >= 4
+    detector = load_detector(run / "last.ckpt")  # loadable, and its digest verified
+    assert detector.global_step is not None and detector.global_step >= 4
     assert not (run / "test_metrics.json").exists()
     # what a kill -9 in an atomic write leaves behind; --resume removes it
     for stale in (run / ".last.ckpt.x1y2z3.tmp", run / ".metrics.csv.abc.tmp"):

@@ -690,7 +690,7 @@ def _capture(args: argparse.Namespace) -> int:
     try:
         camera = open_camera(args.camera, source=args.camera_source, serial=args.camera_serial)
         depth = open_depth(args.depth, source=args.depth_source, serial=args.depth_serial)
-    except (RuntimeError, ConfigError) as e:
+    except (RuntimeError, RgbdmanError) as e:  # a sensor's own RuntimeError, or ours (DeviceError, ConfigError)
         if camera is not None:
             camera.close()
         print(f"rgbdman capture: error: {e}", file=sys.stderr)

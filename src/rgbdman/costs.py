@@ -23,7 +23,7 @@ from __future__ import annotations
 import platform
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -160,21 +160,67 @@ def _runners(runs: dict[str, Path]) -> tuple[dict[str, Callable[[Any], Any]], di
     return fns, params, dataset
 
 
-def _time_interleaved(fns: dict[str, Callable[[Any], Any]], images: Sequence[Any], rounds: int) -> dict[str, float]:
-    """Median ms per image of each function, timed in turn on each image, round after round."""
+def interleaved_seconds(
+    fns: Mapping[str, Callable[[Any], Any]],
+    inputs: Sequence[Any],
+    *,
+    rounds: int = 1,
+    warmup: int = 0,
+    rotate: bool = False,
+    self_timed: Mapping[str, Callable[[int], float]] | None = None,
+) -> dict[str, list[float]]:
+    """Seconds of every function on every input, timed in turn: the one interleaved timer of rgbdman.
+
+    The functions take turns on each input, input after input and round after round, so that a change
+    in the machine's load touches all alike (the cost table here, ``benchmarks/_harness.py`` for the
+    benchmarks).
+
+    Args:
+        fns: name -> function of one input, timed here with :func:`time.perf_counter`.
+        inputs: what the functions are called on, in order.
+        rounds: passes over ``inputs[warmup:]``.
+        warmup: the leading ``inputs[:warmup]`` go through every function once, untimed, before the rounds.
+        rotate: the functions' order shifts by one from input to input (and round to round), so that none
+            always runs first (after another's caches); otherwise each input sees them in ``fns``' order.
+        self_timed: name -> function that times itself (e.g. in a worker process): called with the index of
+            the input in ``inputs``, it returns the seconds its call took; it takes its turns like ``fns``.
+
+    Returns:
+        name -> seconds, ``rounds * (len(inputs) - warmup)`` per function (``fns``' names, then ``self_timed``'s).
+    """
+    if rounds < 1 or not 0 <= warmup <= len(inputs):
+        raise ConfigError(f"interleaved timing needs rounds >= 1 and 0 <= warmup <= {len(inputs)} inputs, "
+                          f"got rounds {rounds}, warmup {warmup}")  # fmt: skip
+    timed = {**{n: _timed_call(fn, inputs) for n, fn in fns.items()}, **(self_timed or {})}
+    names = list(timed)
+    for i in range(warmup):
+        for name in names:
+            timed[name](i)
+    seconds: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(rounds):
+        for k, i in enumerate(range(warmup, len(inputs))):
+            shift = (k + r) % len(names) if rotate and names else 0
+            for name in names[shift:] + names[:shift]:
+                seconds[name].append(timed[name](i))
+    return seconds
+
+
+def _timed_call(fn: Callable[[Any], Any], inputs: Sequence[Any]) -> Callable[[int], float]:
+    def call(i: int) -> float:
+        t0 = time.perf_counter()
+        fn(inputs[i])
+        return time.perf_counter() - t0
+
+    return call
+
+
+def _latency_ms(fns: Mapping[str, Callable[[Any], Any]], images: Sequence[Any], rounds: int) -> dict[str, float]:
+    """Median ms per image of each function, interleaved (after one untimed call each on the first image)."""
     import torch
 
-    times: dict[str, list[float]] = {name: [] for name in fns}
     with torch.inference_mode():
-        for fn in fns.values():  # warm-up
-            fn(images[0])
-        for _ in range(rounds):
-            for image in images:
-                for name, fn in fns.items():
-                    t0 = time.perf_counter()
-                    fn(image)
-                    times[name].append(1000 * (time.perf_counter() - t0))
-    return {name: statistics.median(t) for name, t in times.items()}
+        seconds = interleaved_seconds(fns, [images[0], *images], rounds=rounds, warmup=1)
+    return {name: 1000 * statistics.median(s) for name, s in seconds.items()}
 
 
 def experiment_costs(
@@ -202,7 +248,7 @@ def experiment_costs(
         test = FusedDetectionDataset(dataset, "test", "rgbd")
         images = [test[i][0] for i in range(min(latency_images, len(test)))]
         if images:
-            ms = _time_interleaved(fns, images, rounds)
+            ms = _latency_ms(fns, images, rounds)
     epoch_s = {v: _epoch_seconds(records, v) for v in runs}
     for v in runs:  # a combined variant trains nothing: its sources' epochs, added
         sources = VARIANTS[v].combines if v in VARIANTS else ()

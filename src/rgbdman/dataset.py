@@ -77,7 +77,6 @@ from rgbdman.splits import (
     near_duplicates,
     split_warnings,
 )
-from rgbdman.splits import split_sizes as split_sizes
 
 #: ``dataset.json``'s ``format`` and ``format_version``: a reader refuses any other.
 FORMAT = "rgbdman.dataset"

@@ -1,4 +1,4 @@
-"""rgbdman's errors: one base, four kinds.
+"""rgbdman's errors: one base, five kinds.
 
 Every error rgbdman raises on purpose is an :class:`RgbdmanError`, so a caller (the CLI, the
 HTTP service, a user's script) tells "bad input or settings, said clearly" from a bug with one
@@ -10,6 +10,7 @@ library's complaint rgbdman did not expect), and is not answered as bad input. O
 * :class:`InputError`: an in-memory input (an array, a camera, a transform) is bad; names the argument.
 * :class:`ConfigError`: a setting is unknown or out of range; names it (and the closest valid one).
 * :class:`CalibrationError`: calibration cannot be done with this input (too few usable pairs, ...).
+* :class:`DeviceError`: a sensor cannot be used (none connected, a grab failed); names it and what to check.
 
 Example:
     >>> try:
@@ -61,3 +62,9 @@ class ConfigError(RgbdmanError):
 
 class CalibrationError(RgbdmanError):
     """Calibration cannot be done with this input (too few usable pairs, degenerate poses, ...)."""
+
+
+class DeviceError(RgbdmanError):
+    """A sensor cannot be used: none is connected (or none with the serial asked for), a grab fails, a stream
+    does not start; the message names the sensor and what to check. A missing driver package is a
+    :class:`ConfigError` with its ``pip install`` line."""

@@ -25,6 +25,9 @@ METADATA_KEYS = ("modality", "classes", "depth_range_m", "image_size_px")
 OPTIONAL_METADATA_KEYS = ("depth_fill",)
 #: Keys :meth:`PredictorMetadata.from_dict` cannot do without.
 REQUIRED_METADATA_KEYS = ("modality", "classes")
+#: the ``schema`` of a ``detections.json``, what a model's detections are written as (rgbdman detect,
+#: deploy/detections.schema.json); here, below deploy/ and view/, so that the viewer recognises one too.
+DETECTIONS_SCHEMA_ID = "rgbdman.detections/1"
 
 
 @dataclass(frozen=True)

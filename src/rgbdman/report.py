@@ -39,7 +39,7 @@ import numpy as np
 from rgbdman.costs import VariantCost, experiment_costs
 from rgbdman.errors import DataError
 from rgbdman.files import PathLike, atomic_write_bytes, atomic_write_json, read_json
-from rgbdman.results import RunRecord, read_results
+from rgbdman.results import PICK_RESULTS_FORMAT, PICK_RESULTS_NAME, RunRecord, read_results
 from rgbdman.stats import DEFAULT_SAMPLES, METHOD, describe_variants, summarize_experiment
 from rgbdman.variants import ORDER, PAIRINGS, VARIANTS
 
@@ -444,14 +444,30 @@ def write_report(
 PICK_DIR = "pick"
 
 
+def pick_success_rate(path: PathLike) -> float | None:
+    """The success rate (0..1) in a ``pick_results.json`` (a file or its folder); None when absent or without attempts.
+
+    Raises:
+        DataError: the file is not a pick_results.json.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / PICK_RESULTS_NAME
+    if not p.is_file():
+        return None
+    doc = read_json(p)
+    if not isinstance(doc, dict) or doc.get("format") != PICK_RESULTS_FORMAT:
+        raise DataError(p, "is not a pick_results.json of rgbdman pick-eval")
+    rate = doc.get("success_rate")
+    return None if rate is None else float(rate)
+
+
 def pick_success(records: Sequence[RunRecord]) -> dict[str, dict[str, Any]]:
     """Per variant, the simulated pick success of its runs that have ``RUN/pick/pick_results.json``.
 
     Returns ``{variant: {"mean": rate, "runs": n}}`` (rates 0..1, the mean over the runs that
     have one); variants without any are left out.
     """
-    from rgbdman.picking.run import pick_success_rate
-
     rates: dict[str, list[float]] = {}
     for r in records:
         rate = pick_success_rate(Path(r.run_dir) / PICK_DIR)

@@ -34,6 +34,10 @@ from rgbdman.errors import DataError
 from rgbdman.files import PathLike, atomic_open, atomic_write_bytes, read_regular_bytes
 
 RESULTS_NAME = "results.jsonl"
+#: the file ``rgbdman pick-eval`` writes (a run's ``pick/`` folder) and the ``format`` it carries: here, below
+#: both rgbdman.picking (which writes it) and rgbdman.report (which reads its success rate)
+PICK_RESULTS_NAME = "pick_results.json"
+PICK_RESULTS_FORMAT = "rgbdman.pick_results"
 _REQUIRED = ("modality", "seed", "map_50", "mean_precision")
 
 

@@ -60,9 +60,7 @@ from rgbdman.checkpoint import (
     check_checkpoint_encoding,
     checkpoint_record,
     metadata_hyper_parameters,
-    one_line,
     read_checkpoint,
-    read_checkpoint_settings,
 )
 from rgbdman.config import TrainConfig, parse_also, write_config_yaml
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest, check_depth_encoding
@@ -114,8 +112,6 @@ class DetectorModule(L.LightningModule):
         self.metrics_csv: Path | None = None  # set by train(): one row per epoch
         #: linear lr warm-up steps; train() caps the config's at a fraction of the run (effective_warmup_steps)
         self.warmup_steps = self.cfg.warmup_steps
-        #: what load_checkpoint read besides the weights: epoch, global_step, weights_sha256 (None: not loaded)
-        self.checkpoint_info: dict[str, Any] | None = None
 
     def forward(self, images: list[torch.Tensor]) -> list[dict[str, torch.Tensor]]:
         return self.model(images)
@@ -405,32 +401,6 @@ def _check_dataset(dataset_dir: Path, modality: str) -> DatasetManifest:
         )
     check_modality(modality)
     return manifest
-
-
-def load_checkpoint(path: PathLike) -> DetectorModule:
-    """A trained detector from a checkpoint (read by :func:`read_checkpoint`: safe and verified).
-
-    The DetectorModule is built from the checkpoint's settings (``hyper_parameters``)
-    and its weights loaded strictly; a damaged or foreign file is a clear error.
-    """
-    p = Path(path)
-    ckpt, hp = read_checkpoint_settings(p)
-    try:
-        module = DetectorModule(**hp)
-    except (TypeError, ValueError, KeyError) as e:
-        raise DataError(p, f"holds settings this rgbdman cannot build a detector from ({one_line(str(e))})") from None
-    try:
-        module.load_state_dict(ckpt["state_dict"], strict=True)
-    except RuntimeError as e:
-        raise DataError(p, f"its weights do not fit the detector its settings describe ({one_line(str(e))})") from None
-    record = ckpt.get(CHECKPOINT_RECORD)
-    module.checkpoint_info = {
-        "epoch": ckpt.get("epoch"),
-        "global_step": ckpt.get("global_step"),
-        "weights_sha256": record.get("weights_sha256") if isinstance(record, dict) else None,
-    }
-    module.eval()
-    return module
 
 
 #: The lr warm-up takes at most this fraction of a run's steps (max_epochs x steps an epoch).

@@ -40,12 +40,12 @@ from rgbdman.deploy.pipeline import prefetch
 from rgbdman.deploy.predictor import Detection, Predictor
 from rgbdman.errors import ConfigError, DataError, InputError
 from rgbdman.files import PathLike, atomic_write_json, read_json, read_png_unchanged, read_rgb, write_png
+from rgbdman.metadata import DETECTIONS_SCHEMA_ID
 from rgbdman.projection import check_rigid
 
 if TYPE_CHECKING:
     from rgbdman.view.recorder import Recorder
 
-SCHEMA_ID = "rgbdman.detections/1"
 #: frames decoded and projected ahead of the one being inferred (the reader thread's queue)
 PIPELINE_AHEAD = 2
 
@@ -325,7 +325,7 @@ def document(
     """The whole ``detections.json`` object."""
     T = predictor.T_robot_from_cam
     return {
-        "schema": SCHEMA_ID,
+        "schema": DETECTIONS_SCHEMA_ID,
         "model": str(model),
         "calibration": None if calibration is None else str(calibration),
         "modality": predictor.modality,

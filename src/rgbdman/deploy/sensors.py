@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rgbdman.capture import CLOUD_SUFFIXES, IMAGE_SUFFIXES, read_cloud
-from rgbdman.errors import ConfigError, DataError
+from rgbdman.errors import ConfigError, DataError, DeviceError
 from rgbdman.files import PathLike, atomic_open, read_rgb, write_png
 
 
@@ -113,7 +113,7 @@ class BaslerCamera:
         try:
             from pypylon import pylon
         except ImportError:
-            raise RuntimeError("the Basler camera needs pypylon: pip install 'rgbdman[basler]'") from None
+            raise ConfigError("--camera basler needs pypylon: pip install 'rgbdman[basler]'") from None
         self._pylon = pylon
         tl = pylon.TlFactory.GetInstance()
         devices = tl.EnumerateDevices()
@@ -121,7 +121,7 @@ class BaslerCamera:
             devices = [d for d in devices if d.GetSerialNumber() == serial]
         if not devices:
             which = f"with serial {serial}" if serial else "at all"
-            raise RuntimeError(f"no Basler camera found {which} (for the emulation set PYLON_CAMEMU=1)")
+            raise DeviceError(f"no Basler camera found {which} (for the emulation set PYLON_CAMEMU=1)")
         self.camera = pylon.InstantCamera(tl.CreateDevice(devices[0]))
         self.camera.Open()
         for name, value in (settings or {}).items():
@@ -135,7 +135,7 @@ class BaslerCamera:
         result = self.camera.GrabOne(self.timeout_ms)
         try:
             if not result.GrabSucceeded():
-                raise RuntimeError(f"{self.name}: grab failed ({result.GetErrorDescription()})")
+                raise DeviceError(f"{self.name}: grab failed ({result.GetErrorDescription()})")
             return np.ascontiguousarray(self._converter.Convert(result).GetArray(), dtype=np.uint8)
         finally:
             result.Release()
@@ -167,8 +167,9 @@ class RealSenseCloud:
         try:
             import pyrealsense2 as rs
         except ImportError as e:
-            raise RuntimeError(
-                f"the RealSense needs pyrealsense2 (pip install 'rgbdman[realsense]') and libusb-1.0 ({e})"
+            raise ConfigError(
+                "--depth realsense: the RealSense needs pyrealsense2 (pip install 'rgbdman[realsense]') "
+                f"and libusb-1.0 ({e})"
             ) from None
         self._rs = rs
         config = rs.config()
@@ -179,7 +180,7 @@ class RealSenseCloud:
             config.enable_stream(rs.stream.depth)
         else:
             if len(rs.context().query_devices()) == 0:
-                raise RuntimeError("no RealSense device connected (give a recorded .bag as --depth-source)")
+                raise DeviceError("no RealSense device connected (give a recorded .bag as --depth-source)")
             if serial is not None:
                 config.enable_device(serial)
             config.enable_stream(rs.stream.depth, width_px, height_px, rs.format.z16, fps)
@@ -187,7 +188,7 @@ class RealSenseCloud:
         try:
             self.pipeline.start(config)
         except RuntimeError as e:
-            raise RuntimeError(f"RealSense: cannot start the depth stream ({e})") from None
+            raise DeviceError(f"RealSense: cannot start the depth stream ({e})") from None
         self._pc = rs.pointcloud()
         self.timeout_ms = timeout_ms
 

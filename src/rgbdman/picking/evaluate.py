@@ -36,13 +36,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rgbdman.boxes import coco_to_xyxy, greedy_assign, iou_xyxy
+from rgbdman.results import PICK_RESULTS_FORMAT, PICK_RESULTS_NAME
 
 if TYPE_CHECKING:
     from rgbdman.picking.cell import CellSettings, PickOutcome, SimScene
 
-FORMAT = "rgbdman.pick_results"
+FORMAT = PICK_RESULTS_FORMAT
 FORMAT_VERSION = 1
-RESULTS_NAME = "pick_results.json"
+RESULTS_NAME = PICK_RESULTS_NAME
 REPORT_NAME = "pick_report.md"
 CAUSES = ("no_detection", "wrong_class", "position_error", "grasp_slip", "collision")
 #: a detection matches a part when their boxes overlap this much (IoU)

@@ -280,21 +280,3 @@ def pick_eval(
     atomic_write_json(out_dir / RESULTS_NAME, results.to_json())
     write_report(out_dir, results, budget["taken"])
     return results
-
-
-def pick_success_rate(path: PathLike) -> float | None:
-    """The success rate (0..1) in a ``pick_results.json`` (a file or its folder); None when absent or without attempts.
-
-    Raises:
-        DataError: the file is not a pick_results.json.
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / RESULTS_NAME
-    if not p.is_file():
-        return None
-    doc = read_json(p)
-    if not isinstance(doc, dict) or doc.get("format") != "rgbdman.pick_results":
-        raise DataError(p, "is not a pick_results.json of rgbdman pick-eval")
-    rate = doc.get("success_rate")
-    return None if rate is None else float(rate)

@@ -33,9 +33,9 @@ from rgbdman.calibration import Board, BoardNotFound, board_pose, detect_corners
 from rgbdman.capture import Calibration, load_calibration, load_capture, read_cloud
 from rgbdman.dataset import FORMAT as DATASET_FORMAT
 from rgbdman.dataset import MANIFEST_NAME, DatasetManifest
-from rgbdman.deploy.detect import SCHEMA_ID
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, read_json, read_png_unchanged
+from rgbdman.metadata import DETECTIONS_SCHEMA_ID
 from rgbdman.view import recorder as entities
 from rgbdman.view.recorder import Recorder
 
@@ -73,7 +73,7 @@ def kind_of(path: PathLike) -> tuple[str, Path]:
         raise DataError(p, "not found")
     if p.suffix.lower() == ".json":
         doc = read_json(p)
-        if isinstance(doc, dict) and doc.get("schema") == SCHEMA_ID:
+        if isinstance(doc, dict) and doc.get("schema") == DETECTIONS_SCHEMA_ID:
             return "detections", p
         if isinstance(doc, dict) and doc.get("format") == DATASET_FORMAT:
             return "dataset", p.parent
@@ -82,7 +82,7 @@ def kind_of(path: PathLike) -> tuple[str, Path]:
     raise DataError(
         p,
         "is not something rgbdman view shows: give a capture or dataset folder, a calibration.json, "
-        f"a dataset.json or a detections.json ({SCHEMA_ID})",
+        f"a dataset.json or a detections.json ({DETECTIONS_SCHEMA_ID})",
     )
 
 
