@@ -25,17 +25,15 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rgbdman.config import TrainJob, write_config_yaml
+from rgbdman.config import OnDone, TrainJob, write_config_yaml
 from rgbdman.errors import ConfigError
 from rgbdman.files import PathLike, read_json
 
-#: what a caller of :func:`run_on_ray` is told as each job finishes: the job and its ``test_metrics.json``
-_OnDone = Callable[[TrainJob, dict[str, Any]], None]
 #: what ``--ray`` needs installed
 INSTALL_HINT = "pip install 'rgbdman[cluster]'"
 
@@ -89,7 +87,7 @@ class RayExecutor:
     accelerator: str = "auto"
     preset: str = "paper"
 
-    def run(self, jobs: Sequence[TrainJob], on_done: _OnDone | None = None) -> dict[TrainJob, dict[str, Any]]:
+    def run(self, jobs: Sequence[TrainJob], on_done: OnDone | None = None) -> dict[TrainJob, dict[str, Any]]:
         return run_on_ray(
             self.dataset_dir, self.exp_dir, jobs, on_done=on_done, preset=self.preset, address=self.address,
             retries=self.retries, progress=self.progress, cpus_per_run=self.cpus_per_run, accelerator=self.accelerator,
@@ -101,7 +99,7 @@ def run_on_ray(
     exp: PathLike,
     jobs: Sequence[TrainJob],
     *,
-    on_done: _OnDone | None = None,
+    on_done: OnDone | None = None,
     preset: str = "paper",
     address: str | None = None,
     retries: int = 0,
@@ -194,7 +192,7 @@ def _task_resources(ray: Any, accelerator: str, cpus: int) -> dict[str, Any]:
 
 def _gather(
     ray: Any, pending: dict[Any, TrainJob], exp: Path, progress: bool, results: dict[TrainJob, dict[str, Any]],
-    on_done: _OnDone | None,
+    on_done: OnDone | None,
 ) -> dict[str, str]:  # fmt: skip
     """Wait for the tasks; each finished job into ``results`` and ``on_done`` at once; the failed runs' reasons."""
     from tqdm import tqdm

@@ -25,7 +25,7 @@ import argparse
 import dataclasses
 import difflib
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -289,6 +289,10 @@ class TrainJob:
     def name(self) -> str:
         """The run folder's name (``rgb_s0``): how logs, config files and failures name the run."""
         return self.run_dir.name
+
+
+#: what an executor calls as each job finishes (``rgbdman.experiments.Executor``): the job and its ``test_metrics.json``
+OnDone = Callable[[TrainJob, dict[str, Any]], None]
 
 
 #: Names users reach for, and the field they mean.

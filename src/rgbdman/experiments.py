@@ -30,22 +30,19 @@ import os
 import queue
 import subprocess
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from rgbdman.config import TrainConfig, TrainJob, config_overrides, preset_config, write_config_yaml
+from rgbdman.config import OnDone, TrainConfig, TrainJob, config_overrides, preset_config, write_config_yaml
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json, read_json
 from rgbdman.modality import MODALITIES
 from rgbdman.results import RunRecord, append_result, read_results, run_dir_of
 from rgbdman.training import train
 from rgbdman.variants import LATE, ORDER, VARIANTS, run_config, variant
-
-#: what an executor calls as each job finishes: the job and its ``test_metrics.json``
-OnDone = Callable[[TrainJob, dict[str, Any]], None]
 
 
 class Executor(Protocol):

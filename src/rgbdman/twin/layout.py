@@ -203,19 +203,11 @@ def place_parts(
         R = rot_z(rng.uniform(0, 2 * np.pi)) @ rest_rotation(rng, spec)
         verts = mesh.vertices @ R.T
         half_height = -verts[:, 2].min()
-        radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
+        radius = _xy_radius(verts)
         on_board = rng.random() < 0.5 if support.kind == "board" else True
         if on_board and support.kind == "board" and radius > min(support.half_xy_m):
             on_board = False  # larger than the board: on the table beside it
-        spot = _free_spot(
-            rng,
-            on_board,
-            radius,
-            support.T_world_from_support,
-            footprints,
-            half_xy=support.half_xy_m,
-            top_z=support.top_z_m,
-        )
+        spot = _free_spot(rng, on_board, radius, support, footprints)
         if spot is None:
             continue  # no room: leave this part out (truth/scenes/<stem>.json's not_placed counts it)
         xy, z = spot
@@ -235,10 +227,15 @@ def rest_rotation(rng: np.random.Generator, spec: PartSpec) -> NDArray[np.float6
     return spec.rest_rotations[int(rng.choice(n, p=spec.rest_weights))]
 
 
+def _xy_radius(verts: NDArray[np.float64]) -> float:
+    """Half the diagonal of the ``(N, 3)`` vertices' box in x and y: the radius a part keeps clear (metres)."""
+    return 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
+
+
 def _footprint(part: PlacedPart) -> tuple[float, float, float]:
+    """A placed part's world ``(x, y, radius)`` (:func:`_xy_radius` of its posed mesh)."""
     verts = part.spec.mesh.vertices @ part.T_world_from_obj[:3, :3].T
-    radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
-    return float(part.T_world_from_obj[0, 3]), float(part.T_world_from_obj[1, 3]), radius
+    return float(part.T_world_from_obj[0, 3]), float(part.T_world_from_obj[1, 3]), _xy_radius(verts)
 
 
 def _drop_start(
@@ -260,15 +257,7 @@ def _drop_start(
         base = support.top_z_m + BIN_INNER_M[2]
     else:
         on_board = rng.random() < 0.5 if support.kind == "board" else True
-        spot = _free_spot(
-            rng,
-            on_board,
-            radius,
-            support.T_world_from_support,
-            footprints,
-            half_xy=support.half_xy_m,
-            top_z=support.top_z_m,
-        )
+        spot = _free_spot(rng, on_board, radius, support, footprints)
         if spot is None:
             return None
         xy, base = spot
@@ -300,18 +289,17 @@ def _free_spot(
     rng: np.random.Generator,
     on_board: bool,
     radius: float,
-    T_world_from_board: NDArray[np.float64],
+    support: Support,
     footprints: Sequence[tuple[float, float, float]],
-    *,
-    half_xy: tuple[float, float] = (BOARD_DIMS_M[0] / 2, BOARD_DIMS_M[1] / 2),
-    top_z: float = BOARD_DIMS_M[2],
 ) -> tuple[NDArray[np.float64], float] | None:
-    """World ``(xy, z)`` (metres) of a spot of ``radius`` on the board (or the table off it) that keeps
-    clear of ``footprints`` (neighbours may touch: 0.85 of the radii); None after 60 tries.
+    """World ``(xy, z)`` (metres) of a spot of ``radius`` on the support (or the table off the board) that
+    keeps clear of ``footprints`` (neighbours may touch: 0.85 of the radii); None after 60 tries.
 
-    ``half_xy`` and ``top_z``: the area "on the board" (a table scene's workspace: at ``top_z`` 0)."""
+    "On the board" is the support's area: ``half_xy_m`` about ``T_world_from_support`` at ``top_z_m`` (a
+    table scene's workspace: at 0)."""
     bx, by, _ = BOARD_DIMS_M
-    hx, hy = half_xy
+    hx, hy = support.half_xy_m
+    T_world_from_board, top_z = support.T_world_from_support, support.top_z_m
     if on_board and (radius > hx or radius > hy):
         return None  # larger than the area in this orientation (no draw: the default twin's parts always fit)
     for _attempt in range(60):
@@ -349,7 +337,7 @@ def place_on_plane(
         R = rot_z(rng.uniform(0, 2 * np.pi)) @ rest_rotation(rng, spec)
         verts = spec.mesh.vertices @ R.T
         half_height = -float(verts[:, 2].min())
-        radius = 0.5 * float(np.linalg.norm(verts[:, :2].max(0) - verts[:, :2].min(0)))
+        radius = _xy_radius(verts)
         xy = free_spot_on_plane(rng, radius, plane, camera, footprints, real_depth_m=real_depth_m, occupied=occupied)
         if xy is None:
             continue
