@@ -28,6 +28,13 @@ def test_demo_end_to_end_quick(tmp_path: Path, capsys) -> None:
     assert len((out / "experiment" / "results.jsonl").read_text().splitlines()) == 6
 
 
+def test_demo_trains_the_papers_three_rows_by_default() -> None:
+    from rgbdman.demo import DemoConfig
+
+    assert DemoConfig().modalities == ("rgb", "depth", "rgbd")
+    assert DemoConfig().parallel == 2
+
+
 def test_demo_refuses_an_unknown_modality_before_writing_anything(tmp_path: Path, capsys) -> None:
     out = tmp_path / "demo"
     assert main(["demo", "--modalities", "rgb,thermal", "--out", str(out)]) == 2

@@ -24,11 +24,11 @@ class DemoConfig:
     """The sizes of a demo; the defaults fit ~15 minutes on 2 CPU cores.
 
     The recipe is the paper's (every model from scratch), at a size that fits: the ``cpu_scratch``
-    preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds, of the two variants
-    users come to compare, RGB and RGB-D (``modalities``; ``rgbdman demo --modalities
-    rgb,depth,rgbd`` adds the depth-only variant's two runs). Two runs train at once on one torch
-    thread each (``parallel``): on a 2-core AMD EPYC a pair takes ~3.8 minutes and the demo 9.5
-    (16.9 one 2-thread run after another). The pretrained EfficientNet-Lite0 of the ``cpu`` preset
+    preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds, of the paper's three
+    variants, RGB, Depth and RGB-D (``modalities``; ``rgbdman demo --modalities rgb,rgbd`` leaves
+    out the depth-only variant's two runs). Two runs train at once on one torch thread each
+    (``parallel``): on a 2-core AMD EPYC a pair takes ~3.8 minutes, so three pairs and the other
+    stages ~13 minutes (docs/benchmarks.md has the measured times). The pretrained EfficientNet-Lite0 of the ``cpu`` preset
     is about twice as slow per training image. What the demo can decide is said in its report
     (``DEMO_NOTE``).
     """
@@ -46,16 +46,16 @@ class DemoConfig:
     max_size: int = 320
     lr: float = 0.01
     warmup_steps: int = 20
-    #: the variants trained, each with every seed (rgbdman.variants: rgb, depth, rgbd)
-    modalities: tuple[str, ...] = ("rgb", "rgbd")
+    #: the variants trained, each with every seed (rgbdman.variants: the paper's rgb, depth and rgbd)
+    modalities: tuple[str, ...] = MODALITIES
     #: runs trained at once, each with its share of the cores (rgbdman experiment --parallel)
     parallel: int = 2
 
 
 #: RGB-D - RGB mAP@0.5 of this recipe on the 471-scene twin (docs/results.md), quoted by the note.
 TWIN_EFFECT = (
-    "+0.042 mAP@0.5 (95 % CI +0.002 to +0.082, p 0.042 as that experiment's primary comparison: depth helps, "
-    "by between +0.002 and +0.082; 10 seeds of 226 training images, 200 test images)"
+    "+0.052 mAP@0.5 (95 % CI +0.030 to +0.073, p 0.0003 as that experiment's primary comparison: depth helps, "
+    "by between +0.030 and +0.073; 10 seeds of 226 training images, 200 test images, re-trained 2026-12-22)"
 )
 
 #: What the demo's size can decide, printed under its report's title (docs/results.md has the figures).
