@@ -311,15 +311,20 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
             keep = (
                 torch.ones(len(det["labels"]), dtype=torch.bool) if what == "gt" else det["scores"] >= score_threshold
             )
+            placed: list[tuple[float, float, float, float]] = []
+            # data pixels per label character and per label line at this panel's size (fontsize 7)
+            px = w / (4.2 * 100)
+            char_w, line_h = 5.5 * px, 14.0 * px
             for k in torch.nonzero(keep).flatten().tolist():
                 x1, y1, x2, y2 = det["boxes"][k].tolist()
                 lab = int(det["labels"][k])
                 c = cmap((lab - 1) % 10)
                 ax.add_patch(patches.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, edgecolor=c, linewidth=1.6))
                 text = names[lab - 1].replace("_", " ") + ("" if what == "gt" else f" {float(det['scores'][k]):.2f}")
+                y_bottom = label_spot((x1, y1, x2, y2), len(text) * char_w, line_h, placed)
                 ax.text(
                     x1,
-                    y1 - 2,
+                    y_bottom,
                     text,
                     fontsize=7,
                     color="white",
@@ -330,6 +335,37 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
     fig.tight_layout()
     _save(fig, path)
     return True
+
+
+def label_spot(
+    box: tuple[float, float, float, float],
+    width_px: float,
+    height_px: float,
+    placed: list[tuple[float, float, float, float]],
+) -> float:
+    """The y (image pixels, y down) of the bottom of a box's label: above the box, else below it, else stacked up.
+
+    ``box`` is ``(x1, y1, x2, y2)`` in image pixels; the label is ``width_px`` x ``height_px``
+    with its left edge at ``x1``. The first spot that overlaps no rectangle of ``placed``
+    (``(x1, y1, x2, y2)`` of the labels drawn so far) is taken and appended to ``placed``.
+
+    >>> placed = []
+    >>> label_spot((10, 50, 40, 80), 30, 10, placed)
+    48
+    >>> label_spot((12, 52, 42, 82), 30, 10, placed)  # the same spot is taken: below the box
+    94
+    """
+    x1, y1, _, y2 = box
+    tries = [y1 - 2, y2 + 2 + height_px] + [y1 - 2 - n * (height_px + 1) for n in range(1, 8)]
+
+    def free(bottom: float) -> bool:
+        top = bottom - height_px
+        right = x1 + width_px
+        return all(not (x1 < bx2 and bx1 < right and top < by2 and by1 < bottom) for bx1, by1, bx2, by2 in placed)
+
+    bottom = next((t for t in tries if free(t)), tries[0])
+    placed.append((x1, bottom - height_px, x1 + width_px, bottom))
+    return bottom
 
 
 def _save(fig: Any, path: Path) -> None:
