@@ -1021,7 +1021,7 @@ def _add_report_commands(sub: Any, handlers: dict[str, Handler]) -> None:
     p.add_argument("--quick", action="store_true", help="a few scenes and one epoch (a smoke test, ~2 minutes)")
     p.add_argument(
         "--modalities", default=None,
-        help="comma list of rgb, depth, rgbd (default all three, the paper's table; rgb,rgbd leaves out the depth-only runs)",
+        help="comma list of rgb, depth, rgbd (default all three, the paper's table; rgb,rgbd leaves out Depth)",
     )  # fmt: skip
     p.add_argument(
         "--parallel", type=int, default=None, metavar="N",
