@@ -287,9 +287,13 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
     cmap = plt.get_cmap("tab10")
     cols = ["ground truth"] + [LABEL[m] for m in mods]
     h, w = gt_ds[0][0].shape[1:]
+    panel_in, dpi = 4.2, 100  # a panel's width in inches, and the figure's dots per inch
     fig, axes = plt.subplots(
-        len(idx), len(cols), figsize=(4.2 * len(cols), 4.2 * len(idx) * h / w + 0.6), dpi=100, squeeze=False
+        len(idx), len(cols), figsize=(panel_in * len(cols), panel_in * len(idx) * h / w + 0.6), dpi=dpi, squeeze=False
     )
+    # image pixels per label character and per label line at that panel width (fontsize 7)
+    px = w / (panel_in * dpi)
+    char_w, line_h = 5.5 * px, 14.0 * px
     preds: dict[str, list[dict[str, torch.Tensor]]] = {}
     for m in mods:
         model = load_detector(Path(first[m].run_dir) / "best.ckpt").model
@@ -312,9 +316,6 @@ def qualitative(records: Sequence[RunRecord], path: Path, *, scenes: int = 3, sc
                 torch.ones(len(det["labels"]), dtype=torch.bool) if what == "gt" else det["scores"] >= score_threshold
             )
             placed: list[tuple[float, float, float, float]] = []
-            # data pixels per label character and per label line at this panel's size (fontsize 7)
-            px = w / (4.2 * 100)
-            char_w, line_h = 5.5 * px, 14.0 * px
             for k in torch.nonzero(keep).flatten().tolist():
                 x1, y1, x2, y2 = det["boxes"][k].tolist()
                 lab = int(det["labels"][k])
@@ -356,15 +357,15 @@ def label_spot(
     94
     """
     x1, y1, _, y2 = box
+    right = x1 + width_px
     tries = [y1 - 2, y2 + 2 + height_px] + [y1 - 2 - n * (height_px + 1) for n in range(1, 8)]
 
     def free(bottom: float) -> bool:
         top = bottom - height_px
-        right = x1 + width_px
         return all(not (x1 < bx2 and bx1 < right and top < by2 and by1 < bottom) for bx1, by1, bx2, by2 in placed)
 
     bottom = next((t for t in tries if free(t)), tries[0])
-    placed.append((x1, bottom - height_px, x1 + width_px, bottom))
+    placed.append((x1, bottom - height_px, right, bottom))
     return bottom
 
 
