@@ -23,6 +23,15 @@ Usage::
 
     python benchmarks/bench_twin_real.py --work /tmp/twin_real --twin-dataset twin_ds --twin-exp exp_twin
 
+A lever is a second twin made with one thing changed (for example ``synth`` without ``--views-from``)
+and trained as an experiment with the same seeds; ``--lever NAME=EXP[@SEQ,SEQ]`` scores it as (a) and
+compares it with the twin, paired by seed and frame (``twin-NAME:m - twin@NAME:m``)::
+
+    python benchmarks/bench_twin_real.py --work /tmp/twin_real --twin-dataset twin_ds --twin-exp exp_twin \
+        --stages build,twin,levers --lever views=exp_noviews --lever sensor=exp_nosensor
+
+The parts file of the 16 objects is ``benchmarks/ycb_video_parts.yaml`` (docs/twin.md's tutorial).
+
 Writes ``WORK/twin_real.json`` (every score and comparison) and ``WORK/twin_real.md`` (the tables).
 """
 

@@ -337,3 +337,22 @@ def test_a_fifo_among_the_images_is_refused_unopened(tmp_path: Path) -> None:
     write_png(cap / "depth" / "f01.png", np.zeros((H, W), np.uint16))
     with pytest.raises(DataError, match=r"f01.png: is a FIFO, not a regular file"):
         real_frames(cap)
+
+
+def test_the_benchmarks_ycb_parts_file_names_every_real_class(tmp_path: Path) -> None:
+    """benchmarks/ycb_video_parts.yaml, beside the shared meshes, loads: one part per real category, in metres."""
+    import shutil
+
+    from rgbdman.twin.parts import load_parts
+
+    root = real_data("ycb_video")
+    cell = tmp_path / "cell"
+    shutil.copytree(root / "models", cell / "models")
+    shutil.copy(Path(__file__).resolve().parents[1] / "benchmarks" / "ycb_video_parts.yaml", cell / "parts.yaml")
+    parts = load_parts(cell / "parts.yaml")
+    categories = {c["name"] for c in json.loads((root / "annotations.json").read_text())["categories"]}
+    assert set(parts.names) == categories and len(parts.names) == 16
+    assert parts.per_scene == (4, 7)
+    sizes_m = {p.name: float(p.mesh.extents.max()) for p in parts.parts}
+    assert 0.18 < sizes_m["003_cracker_box"] < 0.23  # the cracker box is 21 cm tall: the unit is metres
+    assert all(p.texture is None for p in parts.parts)  # a plain colour each (the maps are not shipped)
