@@ -154,11 +154,16 @@ def pooled_tables(work: Path, conditions: list[str], folds: list[str], seeds: in
     return out
 
 
+def lever_modalities(work: Path, name: str, folds: list[str]) -> list[str]:
+    """The modalities the lever's twin was trained in (a lever that changes depth alone may train rgbd alone)."""
+    return [m for m in MODALITIES if any((work / f"twin-{name}" / f / f"{m}_s0").is_dir() for f in folds)]
+
+
 def lever_seeds(work: Path, name: str, folds: list[str]) -> int:
-    """How many seeds (0, 1, ...) of the lever's twin were scored on every one of ``folds``."""
-    n = 0
-    while all((work / f"twin-{name}" / f / f"{m}_s{n}" / "test_predictions.json").is_file()
-              for f in folds for m in MODALITIES):  # fmt: skip
+    """How many seeds (0, 1, ...) of the lever's twin were scored on every one of ``folds``, in each modality."""
+    trained, n = lever_modalities(work, name, folds), 0
+    while trained and all((work / f"twin-{name}" / f / f"{m}_s{n}" / "test_predictions.json").is_file()
+                          for f in folds for m in trained):  # fmt: skip
         n += 1
     return n
 
@@ -194,11 +199,11 @@ def analyse(work: Path, folds: list[str], seeds: int, real: Path, levers: dict) 
         n = min(lever_seeds(work, name, lever_folds), seeds)
         if n == 0:
             continue
-        sub = fold_ground_truth(coco, lever_folds)
+        sub, trained = fold_ground_truth(coco, lever_folds), lever_modalities(work, name, lever_folds)
         for (c, m), ts in pooled_tables(work, ["twin", f"twin-{name}"], lever_folds, n, sub).items():
-            key = f"{c}:{m}" if c != "twin" else f"twin@{name}:{m}"
-            labelled[key] = ts
-        pairs += [(f"twin-{name}:{m}", f"twin@{name}:{m}") for m in MODALITIES]
+            if m in trained:
+                labelled[f"{c}:{m}" if c != "twin" else f"twin@{name}:{m}"] = ts
+        pairs += [(f"twin-{name}:{m}", f"twin@{name}:{m}") for m in trained]
     scores = {
         label: {metric: [float(fn(t)) for t in ts] for metric, fn in scoring.METRIC_FUNCTIONS.items()}
         for label, ts in labelled.items()
