@@ -27,8 +27,8 @@ class DemoConfig:
     preset's ResNet-18 at 320x200, 4 epochs of 75 training images, 2 seeds, of the paper's three
     variants, RGB, Depth and RGB-D (``modalities``; ``rgbdman demo --modalities rgb,rgbd`` leaves
     out the depth-only variant's two runs). Two runs train at once on one torch thread each
-    (``parallel``): on a 2-core AMD EPYC a pair takes ~3.6 minutes, and the demo 12 min 46 s
-    (docs/benchmarks.md has the measured times). The pretrained EfficientNet-Lite0 of the ``cpu``
+    (``parallel``): on a 2-core AMD EPYC a pair takes ~3.6-4 minutes, and the demo 12 min 46 s to
+    14 min 9 s (three timings in docs/benchmarks.md). The pretrained EfficientNet-Lite0 of the ``cpu``
     preset is about twice as slow per training image. What the demo can decide is said in its report
     (``DEMO_NOTE``).
     """
