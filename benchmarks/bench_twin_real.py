@@ -159,9 +159,9 @@ def lever_modalities(work: Path, name: str, folds: list[str]) -> list[str]:
     return [m for m in MODALITIES if any((work / f"twin-{name}" / f / f"{m}_s0").is_dir() for f in folds)]
 
 
-def lever_seeds(work: Path, name: str, folds: list[str]) -> int:
-    """How many seeds (0, 1, ...) of the lever's twin were scored on every one of ``folds``, in each modality."""
-    trained, n = lever_modalities(work, name, folds), 0
+def lever_seeds(work: Path, name: str, folds: list[str], trained: list[str]) -> int:
+    """How many seeds (0, 1, ...) of the lever's twin were scored on every one of ``folds``, in each of ``trained``."""
+    n = 0
     while trained and all((work / f"twin-{name}" / f / f"{m}_s{n}" / "test_predictions.json").is_file()
                           for f in folds for m in trained):  # fmt: skip
         n += 1
@@ -196,10 +196,11 @@ def analyse(work: Path, folds: list[str], seeds: int, real: Path, levers: dict) 
     across += [("twin", "real")]
     pairs += [(f"{c}:{m}", f"{d}:{m}") for m in MODALITIES for c, d in across]
     for name, (_, lever_folds) in levers.items():  # the twin with a lever changed, against the twin, same frames
-        n = min(lever_seeds(work, name, lever_folds), seeds)
+        trained = lever_modalities(work, name, lever_folds)
+        n = min(lever_seeds(work, name, lever_folds, trained), seeds)
         if n == 0:
             continue
-        sub, trained = fold_ground_truth(coco, lever_folds), lever_modalities(work, name, lever_folds)
+        sub = fold_ground_truth(coco, lever_folds)
         for (c, m), ts in pooled_tables(work, ["twin", f"twin-{name}"], lever_folds, n, sub).items():
             if m in trained:
                 labelled[f"{c}:{m}" if c != "twin" else f"twin@{name}:{m}"] = ts
