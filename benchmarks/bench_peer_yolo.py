@@ -111,8 +111,11 @@ def _worker_args(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _predict_kw(imgsz: int) -> dict[str, Any]:
-    """YOLO predict() settings of every test-split call: all detections our evaluator scores, on the CPU."""
+def _predict_kw(imgsz: int | list[int]) -> dict[str, Any]:
+    """YOLO predict() settings of every test-split call: all detections our evaluator scores, on the CPU.
+
+    ``imgsz``: a side, or ``[height, width]`` (an export of that fixed shape).
+    """
     return {"conf": 0.001, "max_det": 100, "imgsz": imgsz, "device": "cpu", "verbose": False}
 
 
@@ -387,7 +390,8 @@ def run_yolo(a: argparse.Namespace, modality: str, seed: int, budget_s: float, i
         shutil.rmtree(a.work / "yolo_runs" / tag, ignore_errors=True)  # a stopped run: its results.csv would grow
         env = _peer_env(a)
         cmd = [a.peer_python, str(HERE), "_yolo-worker", "--data", str(export / "data.yaml")]
-        cmd += ["--project", str(a.work / "yolo_runs"), "--name", tag, "--budget-s", str(budget_s)]
+        # absolute: Ultralytics puts a relative project under its runs_dir setting (runs/detect/<project>)
+        cmd += ["--project", str((a.work / "yolo_runs").resolve()), "--name", tag, "--budget-s", str(budget_s)]
         cmd += ["--seed", str(seed), "--threads", str(a.threads), "--imgsz", str(imgsz), "--batch", str(a.batch)]
         cmd += ["--nbs", str(a.nbs), "--latency-images", str(a.latency_images)]
         cmd += ["--warmup-images", str(a.warmup_images), "--out", str(result)]

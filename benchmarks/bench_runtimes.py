@@ -3,7 +3,14 @@
     nice -n 15 .venv/bin/python benchmarks/bench_runtimes.py DATASET --checkpoint RUN/best.ckpt \\
         --yolo-weights YOLO_RUN/weights/best.pt --work OUT [--peer-python /work/peer-venv/bin/python] \\
         [--threads 1,2,all] [--images 20] [--warmup 3] [--repeats 3] [--e2e-frames 20] \\
-        [--calibration-images 64] [--proposals N] [--imgsz PX] [--yolo-int8] [--no-yolo]
+        [--calibration-images 64] [--proposals N] [--imgsz PX | H,W] [--yolo-int8] [--no-yolo] \\
+        [--checkpoint RUN2/best.ckpt --yolo-weights YOLO_RUN2/weights/best.pt ...]
+
+Several seeds (issue 39): give ``--checkpoint`` and ``--yolo-weights`` once per seed, in the same order
+(the k-th of each is seed k's pair). The first pair is timed; every pair is exported and scored, and
+the accuracy table gives each model's mean +- sd over the seeds, with the paired intervals over seeds
+and test images (``rgbdman.stats.paired_interval``, as ``rgbdman report``) of ours minus YOLO26n like
+for like (int8 - int8, OpenVINO fp32 - fp32, ONNX - ONNX, PyTorch - PyTorch) and of int8 - fp32.
 
 Models, all on DATASET's test split:
 
@@ -18,8 +25,14 @@ Models, all on DATASET's test split:
   ``--yolo-int8``: NNCF, calibrated by Ultralytics on the export's val images; needs nncf in the peer
   venv), plus its PyTorch weights.
 
-The same input size: ours resize the 640x400 image to their ``max_size`` on the long side (the cpu
-preset: 320); YOLO gets ``imgsz`` = that, rounded up to a multiple of 32 (``--imgsz`` changes it).
+Input size: ours resize the 640x400 image to their ``max_size`` on the long side (the cpu preset:
+320x200). YOLO gets ``imgsz`` = that side, rounded up to a multiple of 32, square by default (320x320:
+the 320x200 image letterboxed into 1.6x its pixels); ``--imgsz 224,320`` (height, width) exports it at
+that fixed shape instead: the same 320x200 image pixels as ours, padded by Ultralytics' letterbox to
+the next multiple of 32 (12 % more pixels computed than ours). YOLO26n's int8 export is calibrated on
+the same train images as ours (``rgbdman.deploy.quantize.calibration_inputs``: ``--calibration-images``
+of the train split, evenly spaced), through a data.yaml whose val list is those images
+(``--yolo-calibration val`` gives Ultralytics' own choice, the val split, instead).
 
 **Latency** per model and thread count: the median ms over ``--images`` test images (decoded, in
 memory) x ``--repeats``, after ``--warmup`` untimed, **interleaved**: for every image every model
@@ -214,8 +227,19 @@ class YoloWorker:
 def _args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("dataset", type=Path, help="the fused dataset both models were trained on")
-    p.add_argument("--checkpoint", type=Path, required=True, help="our run's best.ckpt")
-    p.add_argument("--yolo-weights", type=Path, help="YOLO26n best.pt trained on the dataset's YOLO export")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        action="append",
+        required=True,
+        help="our run's best.ckpt (once per seed: the first is timed, every one scored)",
+    )
+    p.add_argument(
+        "--yolo-weights",
+        type=Path,
+        action="append",
+        help="YOLO26n best.pt trained on the dataset's YOLO export (once per --checkpoint, same order)",
+    )
     p.add_argument("--no-yolo", action="store_true", help="ours only (no peer venv)")
     p.add_argument("--work", type=Path, required=True, help="output folder: exports, worker log, runtimes.json")
     p.add_argument("--peer-python", default="/work/peer-venv/bin/python")
@@ -226,13 +250,46 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--e2e-frames", type=int, default=20, help="capture frames for the end-to-end timing")
     p.add_argument("--calibration-images", type=int, default=64, help="our int8 export's train images")
     p.add_argument("--proposals", type=int, help="our RPN proposals per image (default: the checkpoint's)")
-    p.add_argument("--imgsz", type=int, help="YOLO's input size (default: our max_size, rounded up to 32)")
+    p.add_argument(
+        "--imgsz",
+        type=parse_imgsz,
+        help="YOLO's input, PX (square) or H,W (default: our max_size, rounded up to 32, square)",
+    )
     p.add_argument("--yolo-int8", action="store_true", help="also YOLO26n OpenVINO int8 (nncf in the peer venv)")
+    p.add_argument(
+        "--yolo-calibration",
+        choices=["ours", "val"],
+        default="ours",
+        help="YOLO int8's calibration images: ours (the same train images as our int8) or its val split",
+    )
     p.add_argument("--capture", type=Path, help="the capture of the dataset (default: dataset.json's)")
     a = p.parse_args(argv)
-    if not a.no_yolo and a.yolo_weights is None:
-        p.error("give --yolo-weights (or --no-yolo)")
+    if not a.no_yolo and len(a.yolo_weights or []) != len(a.checkpoint):
+        p.error(f"give one --yolo-weights per --checkpoint ({len(a.checkpoint)}), or --no-yolo")
+    # absolute: the YOLO worker runs in WORK, and the paths it is given must hold there too
+    a.work, a.dataset = a.work.resolve(), a.dataset.resolve()
+    a.checkpoint = [c.resolve() for c in a.checkpoint]
+    a.yolo_weights = [w.resolve() for w in a.yolo_weights or []]
     return a
+
+
+def parse_imgsz(text: str) -> list[int]:
+    """YOLO's ``imgsz`` as ``[height, width]``: ``"320"`` -> ``[320, 320]``, ``"224,320"`` -> ``[224, 320]``.
+
+    Each side a positive multiple of 32 (YOLO26n's largest stride; a fixed-shape export needs it).
+
+        >>> parse_imgsz("224,320"), parse_imgsz("320")
+        ([224, 320], [320, 320])
+    """
+    try:
+        sides = [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--imgsz must be PX or H,W in pixels, got {text!r}") from None
+    if len(sides) == 1:
+        sides *= 2
+    if len(sides) != 2 or any(v < 32 or v % 32 for v in sides):
+        raise argparse.ArgumentTypeError(f"--imgsz sides must be positive multiples of 32 (PX or H,W), got {text!r}")
+    return sides
 
 
 def thread_counts(text: str) -> list[int]:
@@ -241,46 +298,79 @@ def thread_counts(text: str) -> list[int]:
     return list(dict.fromkeys(counts))
 
 
-def our_exports(a: argparse.Namespace) -> tuple[dict[str, Path], dict[str, Any]]:
-    """Our model files (exported once into WORK/ours, reused after) and the int8 report."""
+def pair_folder(work: Path, kind: str, k: int) -> Path:
+    """Where seed pair ``k``'s exports live: ``WORK/ours``, ``WORK/yolo`` for the first, ``WORK/ours_2`` ... after."""
+    return work / (kind if k == 0 else f"{kind}_{k + 1}")
+
+
+def our_exports(a: argparse.Namespace, checkpoint: Path, folder: Path) -> tuple[dict[str, Path], dict[str, Any]]:
+    """Our model files of ``checkpoint`` (exported once into ``folder``, reused after) and the int8 report."""
     from rgbdman.deploy.export import export_checkpoint
     from rgbdman.deploy.quantize import export_int8, report_path
 
-    folder = a.work / "ours"
-    source = {"checkpoint": str(a.checkpoint.resolve()), "mtime_ns": a.checkpoint.stat().st_mtime_ns,
+    source = {"checkpoint": str(checkpoint.resolve()), "mtime_ns": checkpoint.stat().st_mtime_ns,
               "dataset": str(a.dataset.resolve()), "calibration_images": a.calibration_images,
               "proposals": a.proposals}  # fmt: skip
     if (folder / "source.json").is_file() and json.loads((folder / "source.json").read_text()) != source:
         shutil.rmtree(folder)  # exports of another checkpoint or dataset
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "source.json").write_text(json.dumps(source))
-    files = {"pytorch": a.checkpoint, "onnx": folder / "rgbdman.onnx", "openvino": folder / "rgbdman.xml",
+    files = {"pytorch": checkpoint, "onnx": folder / "rgbdman.onnx", "openvino": folder / "rgbdman.xml",
              "openvino int8": folder / "rgbdman_int8.xml"}  # fmt: skip
     for runtime in ("onnx", "openvino"):
         if not files[runtime].is_file():
             print(f"export: {runtime}", flush=True)
-            export_checkpoint(a.checkpoint, files[runtime], runtime=runtime, dataset_dir=a.dataset,
+            export_checkpoint(checkpoint, files[runtime], runtime=runtime, dataset_dir=a.dataset,
                               proposals=a.proposals)  # fmt: skip
     if not files["openvino int8"].is_file():
         print("export: openvino int8", flush=True)
-        export_int8(a.checkpoint, files["openvino int8"], dataset_dir=a.dataset,
+        export_int8(checkpoint, files["openvino int8"], dataset_dir=a.dataset,
                     calibration_images=a.calibration_images, max_map_drop=1.0, proposals=a.proposals)  # fmt: skip
     return files, json.loads(report_path(files["openvino int8"]).read_text())
 
 
-def yolo_exports(a: argparse.Namespace, worker: YoloWorker, imgsz: int, modality: str) -> tuple[dict[str, str], Path]:
-    """YOLO26n's files (Ultralytics' exports of a copy of the weights in WORK/yolo) and the YOLO export's test dir."""
+def yolo_exports(
+    a: argparse.Namespace, worker: YoloWorker, weights_from: Path, folder: Path, imgsz: list[int], modality: str
+) -> tuple[dict[str, str], Path]:
+    """YOLO26n's files (Ultralytics' exports of a copy of ``weights_from`` in ``folder``) and the export's test dir."""
     export = a.work / f"yolo_{modality}"
     if not (export / "data.yaml").is_file():
         cmd = [sys.executable, "-m", "rgbdman.cli", "export-dataset", str(a.dataset), str(export), "--format", "yolo"]
         subprocess.run([*cmd, "--modality", modality, "--quiet"], check=True)
-    folder = a.work / "yolo"
+    data = export / "data.yaml"
+    if a.yolo_int8 and a.yolo_calibration == "ours":
+        data = calibration_data_yaml(a.dataset, export, modality, a.calibration_images)
     folder.mkdir(parents=True, exist_ok=True)
     weights = folder / "best.pt"
-    shutil.copy(a.yolo_weights, weights)  # Ultralytics writes its exports beside the weights: here, not in the run
-    print("export: YOLO26n (Ultralytics, peer venv)", flush=True)
-    files = worker.call("export", weights=str(weights), imgsz=imgsz, int8=a.yolo_int8, data=str(export / "data.yaml"))
+    shutil.copy(weights_from, weights)  # Ultralytics writes its exports beside the weights: here, not in the run
+    print(f"export: YOLO26n {weights_from} at {imgsz[0]}x{imgsz[1]} (HxW; Ultralytics, peer venv)", flush=True)
+    files = worker.call("export", weights=str(weights), imgsz=imgsz, int8=a.yolo_int8, data=str(data))
     return files, export / "images" / "test"
+
+
+def calibration_data_yaml(dataset: Path, export: Path, modality: str, n: int) -> Path:
+    """A copy of the YOLO export's data.yaml whose ``val`` lists the train images our int8 export calibrates on.
+
+    The images are :func:`rgbdman.deploy.quantize.calibration_inputs`' (``n`` of the train split, evenly
+    spaced), found in the export by file stem; Ultralytics' int8 export calibrates on ``val``.
+    """
+    from rgbdman.deploy.quantize import calibration_inputs
+    from rgbdman.loader import FusedDetectionDataset
+
+    _, ids = calibration_inputs(dataset, modality, n)
+    stem_of = {
+        int(im["id"]): Path(im["file_name"]).stem for im in FusedDetectionDataset(dataset, "train", modality).images
+    }
+    by_stem = {f.stem: f for f in (export / "images" / "train").iterdir()}
+    listing = export / f"calibration_{n}.txt"
+    listing.write_text("".join(f"{by_stem[stem_of[i]].resolve()}\n" for i in ids))
+    lines = [
+        f"val: {listing.name}" if ln.startswith("val:") else ln
+        for ln in (export / "data.yaml").read_text().splitlines()
+    ]
+    out = export / f"calibration_{n}.yaml"
+    out.write_text("\n".join(lines) + "\n")
+    return out
 
 
 def timed_images(dataset: Path, modality: str, n: int) -> tuple[list[Any], list[str]]:
@@ -386,27 +476,83 @@ def accuracy(
     return tables
 
 
-def accuracy_rows(tables: dict[str, Any], reference: str | None) -> list[dict[str, Any]]:
-    """mAP@0.5, Mean Precision, and the paired interval against ``reference`` (and int8 against fp32)."""
-    from rgbdman.scoring import map_50, mean_precision
+def our_input_hw(cfg: Any, height: int, width: int) -> list[int]:
+    """The height and width our model computes on for a ``height`` x ``width`` image (torchvision's resize).
+
+    >>> our_input_hw(type("C", (), {"min_size": 200, "max_size": 320})(), 400, 640)
+    [200, 320]
+    """
+    scale = min(int(cfg.min_size) / min(height, width), int(cfg.max_size) / max(height, width))
+    return [round(height * scale), round(width * scale)]
+
+
+METRICS = ("map_50", "mean_precision", "mean_recall")
+
+
+def _interval(a: list[Any], b: list[Any], metric: str) -> dict[str, Any]:
+    """``metric(a) - metric(b)``, paired by seed: the interval over seeds and test images, as ``rgbdman report``."""
     from rgbdman.stats import paired_interval
 
+    iv, _ = paired_interval(a, b, metric=metric)
+    return {"diff": iv.diff, "ci95": list(iv.ci95), "p": iv.p, "seeds": len(a)}
+
+
+def accuracy_rows(tables: list[dict[str, Any]], reference: str | None) -> list[dict[str, Any]]:
+    """Per model: mAP@0.5, Mean Precision and mean recall, each seed's and their mean and sd over the seeds;
+    the paired interval against ``reference`` and (ours) int8 against fp32.
+
+    ``tables``: one dict (model -> MatchTable) per seed pair, the same models in each.
+    """
+    import statistics
+
+    from rgbdman.scoring import map_50, mean_precision, mean_recall
+
+    fns = {"map_50": map_50, "mean_precision": mean_precision, "mean_recall": mean_recall}
     rows = []
-    for name, t in tables.items():
-        row: dict[str, Any] = {"model": name, "map_50": map_50(t), "mean_precision": mean_precision(t)}
+    for name in tables[0]:
+        runs = [t[name] for t in tables]
+        row: dict[str, Any] = {"model": name, "seeds": len(runs)}
+        for metric, fn in fns.items():
+            values = [fn(t) for t in runs]
+            row[f"{metric}_per_seed"] = values
+            row[metric] = statistics.fmean(values)
+            row[f"{metric}_sd"] = statistics.stdev(values) if len(values) > 1 else None
         against = {"reference": reference, "fp32": "rgbdman openvino" if name == "rgbdman openvino int8" else None}
         for key, other in against.items():
-            if other is not None and other != name and other in tables:
-                iv, _ = paired_interval([t], [tables[other]])
-                row[f"vs_{key}"] = {"against": other, "diff": iv.diff, "ci95": list(iv.ci95), "p": iv.p}
+            if other is not None and other != name and other in tables[0]:
+                row[f"vs_{key}"] = {"against": other, **_interval(runs, [t[other] for t in tables], "map_50")}
         rows.append(row)
     return rows
 
 
+#: ours against YOLO26n on the same runtime (and precision), and each int8 against its fp32
+LIKE_FOR_LIKE = (
+    ("rgbdman openvino int8", "YOLO26n openvino int8"),
+    ("rgbdman openvino", "YOLO26n openvino"),
+    ("rgbdman onnx", "YOLO26n onnx"),
+    ("rgbdman pytorch", "YOLO26n pytorch"),
+    ("rgbdman openvino int8", "rgbdman openvino"),
+    ("YOLO26n openvino int8", "YOLO26n openvino"),
+)
+
+
+def like_for_like(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """:data:`LIKE_FOR_LIKE`'s differences present in the run, each metric's paired interval over seeds x images."""
+    out = []
+    for a, b in LIKE_FOR_LIKE:
+        if a in tables[0] and b in tables[0]:
+            ra, rb = [t[a] for t in tables], [t[b] for t in tables]
+            out.append({"a": a, "b": b, **{m: _interval(ra, rb, m) for m in METRICS}})
+    return out
+
+
 def goals(
-    latency: dict[int, dict[str, float]], e2e: dict[int, dict[str, float]], acc: list[dict[str, Any]]
+    latency: dict[int, dict[str, float]],
+    e2e: dict[int, dict[str, float]],
+    acc: list[dict[str, Any]],
+    comparisons: list[dict[str, Any]] | None = None,
 ) -> list[str]:
-    """Issue 28's goals at 2 threads (or the first count measured), in words."""
+    """Issue 28's goals at 2 threads (or the first count measured) and issue 39's at every count, in words."""
     t = 2 if 2 in latency else next(iter(latency))
     ms = latency[t]
     rows = {r["model"]: r for r in acc}
@@ -437,23 +583,51 @@ def goals(
         best = min(e2e[t], key=lambda n: e2e[t][n])
         lines.append(f"goal 3 ({t} threads): end to end {e2e[t][best]:.1f} ms per frame ({best}; decode, projection, "
                      f"inference, 3D positions): {'met' if e2e[t][best] <= 50 else 'not met'} (<= 50 ms)")  # fmt: skip
+    int8_vs = next((c for c in comparisons or [] if (c["a"], c["b"]) == LIKE_FOR_LIKE[0]), None)
+    if int8_vs is not None:
+        iv = int8_vs["map_50"]
+        decided = (
+            "at least YOLO26n's (the interval excludes a loss)"
+            if iv["ci95"][0] >= 0
+            else ("below (interval under 0)" if iv["ci95"][1] < 0 else "cannot tell")
+        )
+        for n in sorted(latency):
+            ratio = latency[n]["rgbdman openvino int8"] / latency[n]["YOLO26n openvino int8"]
+            lines.append(f"issue 39 ({n} threads): rgbdman int8 {latency[n]['rgbdman openvino int8']:.1f} ms = "
+                         f"{ratio:.2f}x YOLO26n int8 ({latency[n]['YOLO26n openvino int8']:.1f} ms): "
+                         f"{'<= 1.0x' if ratio <= 1.0 else '> 1.0x'}; mAP@0.5 int8 - int8 {iv['diff']:+.3f} "
+                         f"[{iv['ci95'][0]:+.3f}, {iv['ci95'][1]:+.3f}] over {iv['seeds']} seed(s): "
+                         f"{decided}")  # fmt: skip
     return lines
 
 
 def markdown(report: dict[str, Any]) -> str:
     threads = sorted(report["latency_ms"], key=int)
     ref = report["reference"]
-    lines = [f"| model | test mAP@0.5 | Mean Precision | mAP@0.5 - {ref} [95 % CI] | int8 - fp32 [95 % CI] |",
-             "|---|---|---|---|---|"]  # fmt: skip
+    seeds = report["accuracy"][0]["seeds"] if report["accuracy"] else 0
+    lines = [f"| model | seeds | test mAP@0.5 | Mean Precision | mean recall | mAP@0.5 - {ref} [95 % CI] "
+             "| int8 - fp32 [95 % CI] |", "|---|---|---|---|---|---|---|"]  # fmt: skip
 
     def cell(iv: dict[str, Any] | None) -> str:
         return "" if iv is None else f"{iv['diff']:+.3f} [{iv['ci95'][0]:+.3f}, {iv['ci95'][1]:+.3f}]"
 
+    def value(r: dict[str, Any], m: str) -> str:
+        return f"{r[m]:.3f}" if r.get(f"{m}_sd") is None else f"{r[m]:.3f} ± {r[f'{m}_sd']:.3f}"
+
     for r in report["accuracy"]:
-        lines.append(f"| {r['model']} | {r['map_50']:.3f} | {r['mean_precision']:.3f} | {cell(r.get('vs_reference'))} "
+        lines.append(f"| {r['model']} | {r['seeds']} | {value(r, 'map_50')} | {value(r, 'mean_precision')} "
+                     f"| {value(r, 'mean_recall')} | {cell(r.get('vs_reference'))} "
                      f"| {cell(r.get('vs_fp32'))} |")  # fmt: skip
-    lines += ["", "| model | " + " | ".join(f"{t} threads ms" for t in threads) + " |",
-              "|---|" + "---|" * len(threads)]  # fmt: skip
+    if report.get("comparisons"):
+        lines += ["", f"| difference (paired by seed, {seeds} seed(s) x the test images) | mAP@0.5 [95 % CI] "
+                  "| Mean Precision [95 % CI] | mean recall [95 % CI] |", "|---|---|---|---|"]  # fmt: skip
+        for c in report["comparisons"]:
+            lines.append(f"| {c['a']} - {c['b']} | {cell(c['map_50'])} | {cell(c['mean_precision'])} "
+                         f"| {cell(c['mean_recall'])} |")  # fmt: skip
+    s = report["settings"]
+    lines += ["", f"Inputs (HxW): ours {s['our_input_hw'][0]}x{s['our_input_hw'][1]}, YOLO26n "
+              f"{s['imgsz_hw'][0]}x{s['imgsz_hw'][1]}; timed: the first pair.", ""]  # fmt: skip
+    lines += ["| model | " + " | ".join(f"{t} threads ms" for t in threads) + " |", "|---|" + "---|" * len(threads)]
     for name in report["latency_ms"][threads[0]]:
         lines.append(f"| {name} | " + " | ".join(f"{report['latency_ms'][t][name]:.1f}" for t in threads) + " |")
     lines += ["", "| ours, runtime | threads | end to end ms / frame | detect frames / s (pipelined) |",
@@ -482,32 +656,44 @@ def main(argv: list[str] | None = None) -> int:
     a.work.mkdir(parents=True, exist_ok=True)
     print(machine_line())
     report: dict[str, Any] = {"machine": machine(), "versions": versions()}  # its loadavg: at the start
-    cfg = load_detector(a.checkpoint, proposals=a.proposals).config
-    imgsz = a.imgsz or 32 * math.ceil(int(cfg.max_size) / 32)
-    files, int8_report = our_exports(a)
+    cfg = load_detector(a.checkpoint[0], proposals=a.proposals).config
+    imgsz = a.imgsz or [32 * math.ceil(int(cfg.max_size) / 32)] * 2
+    pairs = range(len(a.checkpoint))
+    ours = [our_exports(a, a.checkpoint[k], pair_folder(a.work, "ours", k)) for k in pairs]
     images, stems = timed_images(a.dataset, cfg.modality, a.warmup + a.images)
     worker = None if a.no_yolo else YoloWorker(a.peer_python, a.work, 1)
+    yolo_files: list[dict[str, str]] = [{} for _ in pairs]
+    yolo_dets: list[dict[str, list[Any]]] = [{} for _ in pairs]
     try:
-        yolo_files, yolo_dets, yolo_test = {}, {}, None
         if worker is not None:
-            yolo_files, yolo_test = yolo_exports(a, worker, imgsz, cfg.modality)
-            channels = {"rgb": 3, "depth": 1}.get(cfg.modality, 4)
-            worker.call("images", files=[str(next(yolo_test.glob(f"{s}.*"))) for s in stems], channels=channels)
-            for name, path in yolo_files.items():
-                worker.call("load", name=name, path=path, imgsz=imgsz)
-                yolo_dets[name] = worker.call("detect", name=name, test_dir=str(yolo_test))["detections"]
-        report.update(run_timings(a, files, worker, list(yolo_files), images, stems))
+            for k in pairs:
+                yolo_files[k], yolo_test = yolo_exports(a, worker, a.yolo_weights[k], pair_folder(a.work, "yolo", k),
+                                                        imgsz, cfg.modality)  # fmt: skip
+                if k == 0:
+                    channels = {"rgb": 3, "depth": 1}.get(cfg.modality, 4)
+                    timed = [str(next(yolo_test.glob(f"{s}.*"))) for s in stems]
+                    worker.call("images", files=timed, channels=channels)
+                for runtime, path in yolo_files[k].items():
+                    name = runtime if k == 0 else f"{runtime} (pair {k + 1})"  # the timed models: the first pair's
+                    worker.call("load", name=name, path=path, imgsz=imgsz)
+                    yolo_dets[k][runtime] = worker.call("detect", name=name, test_dir=str(yolo_test))["detections"]
+        report.update(run_timings(a, ours[0][0], worker, list(yolo_files[0]), images, stems))
     finally:
         if worker is not None:
             worker.close()
-    tables = accuracy(files, yolo_dets, a.dataset, cfg.modality, float(cfg.score_threshold), a.proposals)
-    reference = "YOLO26n openvino" if "YOLO26n openvino" in tables else None
+    tables = [accuracy(ours[k][0], yolo_dets[k], a.dataset, cfg.modality, float(cfg.score_threshold), a.proposals)
+              for k in pairs]  # fmt: skip
+    reference = "YOLO26n openvino" if "YOLO26n openvino" in tables[0] else None
     report["accuracy"] = accuracy_rows(tables, reference)
+    report["comparisons"] = like_for_like(tables)
     report["reference"] = reference
-    report["int8_report"] = int8_report
-    report["goals"] = goals(report["latency_ms"], report["end_to_end_ms"], report["accuracy"])
-    report["settings"] = {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, "imgsz": imgsz,
-                          "max_size": int(cfg.max_size), "yolo_files": yolo_files}  # fmt: skip
+    report["int8_report"] = [r for _, r in ours]
+    report["goals"] = goals(report["latency_ms"], report["end_to_end_ms"], report["accuracy"], report["comparisons"])
+    report["settings"] = {**{k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()},
+                          "checkpoint": [str(c) for c in a.checkpoint],
+                          "yolo_weights": [str(w) for w in a.yolo_weights or []], "imgsz_hw": imgsz,
+                          "our_input_hw": our_input_hw(cfg, *images[0].shape[1:]), "max_size": int(cfg.max_size),
+                          "yolo_files": yolo_files}  # fmt: skip
     report["machine"]["loadavg_end"] = machine()["loadavg"]
     text = markdown(report)
     print(text)
