@@ -22,8 +22,8 @@ Models, all on DATASET's test split:
 * YOLO26n, ``--yolo-weights`` (a ``bench_peer_yolo.py`` run's best.pt, trained on this dataset's
   YOLO export), copied to ``OUT/yolo/`` and exported there by Ultralytics itself (``YOLO.export``, in
   the peer venv: its own export, its own runtime code) to ONNX and to OpenVINO fp32 (and int8 with
-  ``--yolo-int8``: NNCF, calibrated by Ultralytics on the export's val images; needs nncf in the peer
-  venv), plus its PyTorch weights.
+  ``--yolo-int8``: NNCF, calibrated on the same train images as ours, below), plus its PyTorch weights.
+  Several seed pairs: ``OUT/ours_2``, ``OUT/yolo_2``, ... for the second pair on.
 
 Input size: ours resize the 640x400 image to their ``max_size`` on the long side (the cpu preset:
 320x200). YOLO gets ``imgsz`` = that side, rounded up to a multiple of 32, square by default (320x320:
@@ -49,20 +49,20 @@ frames with the files' decoding (image PNG, cloud) included: decode, projection,
 inference, 3D positions; interleaved as above. And ``rgbdman detect``'s pipelined frames per second
 on the same frames (``run_detect``, no overlays), each runtime one after the other.
 
-**Accuracy**: every model's test mAP@0.5 and Mean Precision with rgbdman's evaluator
-(``rgbdman.stats``; YOLO at conf 0.001, max_det 100, as ``bench_peer_yolo.py``); paired intervals
-over the test images (``rgbdman.stats.paired_interval``, one run each, so the test images' noise
-only): each of ours - YOLO26n (its OpenVINO export), and OpenVINO int8 - fp32.
+**Accuracy**: every model's test mAP@0.5, Mean Precision and mean recall with rgbdman's evaluator
+(``rgbdman.scoring``; YOLO at conf 0.001, max_det 100, as ``bench_peer_yolo.py``), mean +- sd over the
+seed pairs; paired intervals over the seeds and test images (``rgbdman.stats.paired_interval``; with
+one pair, the test images' noise only): each of ours - YOLO26n (its OpenVINO export), the like-for-like
+differences (:data:`LIKE_FOR_LIKE`), and OpenVINO int8 - fp32.
 
 Output: Markdown tables (printed), the goals of issue 28 evaluated at 2 threads, and
 ``OUT/runtimes.json`` (every sample, the settings, the machine, the load average). Timings need an
 otherwise idle machine. ``--no-yolo`` runs ours alone (no peer venv needed).
 
 The peer venv is ``bench_peer_yolo.py``'s (``benchmarks/peer_yolo_requirements.txt`` has the runtimes
-Ultralytics exports to, the versions of rgbdman's requirements.lock; ``--yolo-int8`` also needs
-``/work/peer-venv/bin/pip install nncf==3.4.0``). Ultralytics' OpenVINO backend compiles with the
-latency hint only, ours with f32 inference precision: on a CPU with bf16 units (AMX) YOLO's would run
-in bf16 and ours not; ``machine.cpu`` in the JSON says which CPU it was.
+Ultralytics exports to, the versions of rgbdman's requirements.lock, and NNCF for ``--yolo-int8``).
+Ultralytics' OpenVINO backend compiles with the latency hint only, ours with f32 inference precision:
+on a CPU with bf16 units (AMX) YOLO's would run in bf16 and ours not; ``machine.cpu`` in the JSON says which CPU it was.
 """
 
 from __future__ import annotations
