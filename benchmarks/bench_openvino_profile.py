@@ -51,6 +51,7 @@ def profile(xml: Path, images: list[Any], threads: int, warmup: int) -> dict[str
     request = core.compile_model(core.read_model(str(xml)), "CPU", config).create_infer_request()
     stages: collections.Counter[str] = collections.Counter()
     types: collections.Counter[str] = collections.Counter()
+    layers: collections.Counter[str] = collections.Counter()
     walls = []
     for k, x in enumerate(images):
         elapsed = stopwatch()
@@ -63,12 +64,14 @@ def profile(xml: Path, images: list[Any], threads: int, warmup: int) -> dict[str
             ms = layer.real_time.total_seconds() * 1e3
             stages[stage_of(layer.node_name)] += ms
             types[layer.node_type] += ms
+            layers[f"{layer.node_type} {layer.node_name}"] += ms
     n = max(len(walls), 1)
     total = sum(stages.values()) / n
     return {"model": str(xml), "threads": threads, "images": len(walls), "wall_ms": median_ms(walls, 2),
             "counted_ms": round(total, 2),
             "stages_ms": {s: round(v / n, 2) for s, v in stages.most_common()},
-            "types_ms": {t: round(v / n, 2) for t, v in types.most_common(10)}}  # fmt: skip
+            "types_ms": {t: round(v / n, 2) for t, v in types.most_common(10)},
+            "top_layers_ms": {t: round(v / n, 2) for t, v in layers.most_common(12)}}  # fmt: skip
 
 
 def label(model: str) -> str:
@@ -123,7 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     for xml in a.models:
         for t in counts:
             rows.append(profile(xml, images, t, a.warmup))
-            print(f"{xml} at {t} threads: {rows[-1]['stages_ms']}", flush=True)
+            print(
+                f"{xml} at {t} threads: {rows[-1]['stages_ms']}; the costliest layers (ms): "
+                f"{rows[-1]['top_layers_ms']}",
+                flush=True,
+            )
     timed = {t: side_by_side_ms(a.models, images, t, a) for t in counts}
     text = markdown(rows) + "\n\n| model | " + " | ".join(f"{t} threads ms, interleaved" for t in counts) + " |\n"
     text += "|---|" + "---|" * len(counts) + "\n"

@@ -43,6 +43,12 @@ the exported graph, or ``module.model([x])``); YOLO ``model.predict(image)`` (le
 box decoding and scaling). Threads: PyTorch ``torch.set_num_threads`` (both processes), ONNX Runtime
 ``intra_op_num_threads`` and OpenVINO ``INFERENCE_NUM_THREADS`` (ours: a session or compiled model
 per count; Ultralytics': its backend's session / compiled model replaced by one with the count).
+**Contention between runtimes**: with every thread count the cores' number (2 threads on 2 cores), a
+runtime that just ran leaves its thread pool spinning (ONNX Runtime's intra-op threads, OpenMP's) and
+the next model's call, in either process, waits on it: measured here, our OpenVINO fp32 took 46 ms
+interleaved with all eight models and 25 ms with the OpenVINO ones alone. ``--time-runtimes
+"openvino,openvino int8"`` times those alone (every runtime is still scored); compare runtimes of one
+family across runs, not ONNX Runtime against OpenVINO at the cores' thread count.
 
 **End to end** (ours, each runtime, each thread count): ``Predictor.predict`` on the capture's test
 frames with the files' decoding (image PNG, cloud) included: decode, projection, encoding,
@@ -95,7 +101,7 @@ def yolo_serve(argv: list[str]) -> int:
     _peer_threads(1)
     os.environ.setdefault("YOLO_VERBOSE", "False")
     handlers = {"export": _yolo_export, "load": _yolo_load, "images": _yolo_images, "threads": _yolo_set_threads,
-                "time": _yolo_time, "detect": _yolo_detect}  # fmt: skip
+                "time": _yolo_time, "detect": _yolo_detect, "unload": _yolo_unload}  # fmt: skip
     state: dict[str, Any] = {"models": {}, "images": []}
     for line in sys.stdin:
         cmd = json.loads(line)
@@ -176,6 +182,12 @@ def _yolo_time(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
     elapsed = stopwatch()
     entry["model"].predict(image, **_predict_kw(entry["imgsz"]))
     return {"s": elapsed()}
+
+
+def _yolo_unload(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
+    """Drop a model that is scored, not timed (its runtime's threads would sit beside the timed ones)."""
+    del state["models"][cmd["name"]]
+    return {"unloaded": cmd["name"]}
 
 
 def _yolo_detect(state: dict[str, Any], cmd: dict[str, Any]) -> dict[str, Any]:
@@ -263,6 +275,13 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         help="YOLO int8's calibration images: ours (the same train images as our int8) or its val split",
     )
     p.add_argument("--capture", type=Path, help="the capture of the dataset (default: dataset.json's)")
+    p.add_argument(
+        "--time-runtimes",
+        default=",".join(OURS),
+        help="the runtimes timed, both models (default all; every one is scored). On 2 cores at 2 "
+        "threads a runtime's idle thread pool (ONNX Runtime's and OpenMP's spin) slows the "
+        "next one's call: 'openvino,openvino int8' times those alone",
+    )
     a = p.parse_args(argv)
     if not a.no_yolo and len(a.yolo_weights or []) != len(a.checkpoint):
         p.error(f"give one --yolo-weights per --checkpoint ({len(a.checkpoint)}), or --no-yolo")
@@ -271,6 +290,24 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
     a.checkpoint = [c.resolve() for c in a.checkpoint]
     a.yolo_weights = [w.resolve() for w in a.yolo_weights or []]
     return a
+
+
+def check_pairs(checkpoints: list[Path], yolo_weights: list[Path]) -> None:
+    """Refuse seed pairs whose seeds differ: our run's ``config.json`` seed against YOLO's ``args.yaml`` one.
+
+    Either file missing (a checkpoint or weights copied out of their run): not checked.
+    """
+    import re
+
+    for ckpt, weights in zip(checkpoints, yolo_weights, strict=True):
+        ours, theirs = ckpt.parent / "config.json", weights.parent.parent / "args.yaml"
+        if not (ours.is_file() and theirs.is_file()):
+            continue
+        seed = json.loads(ours.read_text()).get("config", {}).get("seed")
+        found = re.search(r"^seed: *(\d+)", theirs.read_text(), re.MULTILINE)
+        if found is not None and seed is not None and int(found.group(1)) != int(seed):
+            raise SystemExit(f"seed pair {ckpt} (seed {seed}) and {weights} (seed {found.group(1)}): not the "
+                             "same seed; give --checkpoint and --yolo-weights in the same seed order")  # fmt: skip
 
 
 def parse_imgsz(text: str) -> list[int]:
@@ -659,6 +696,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_detector(a.checkpoint[0], proposals=a.proposals).config
     imgsz = a.imgsz or [32 * math.ceil(int(cfg.max_size) / 32)] * 2
     pairs = range(len(a.checkpoint))
+    check_pairs(a.checkpoint, a.yolo_weights)
+    timed_runtimes = [r.strip() for r in a.time_runtimes.split(",")]
     ours = [our_exports(a, a.checkpoint[k], pair_folder(a.work, "ours", k)) for k in pairs]
     images, stems = timed_images(a.dataset, cfg.modality, a.warmup + a.images)
     worker = None if a.no_yolo else YoloWorker(a.peer_python, a.work, 1)
@@ -677,7 +716,11 @@ def main(argv: list[str] | None = None) -> int:
                     name = runtime if k == 0 else f"{runtime} (pair {k + 1})"  # the timed models: the first pair's
                     worker.call("load", name=name, path=path, imgsz=imgsz)
                     yolo_dets[k][runtime] = worker.call("detect", name=name, test_dir=str(yolo_test))["detections"]
-        report.update(run_timings(a, ours[0][0], worker, list(yolo_files[0]), images, stems))
+                    if k > 0 or runtime not in timed_runtimes:
+                        worker.call("unload", name=name)
+        timed_ours = {n: f for n, f in ours[0][0].items() if n in timed_runtimes}
+        timed_yolo = [n for n in yolo_files[0] if n in timed_runtimes]
+        report.update(run_timings(a, timed_ours, worker, timed_yolo, images, stems))
     finally:
         if worker is not None:
             worker.close()

@@ -3,7 +3,7 @@ images, and the accuracy over several seed pairs.
 
 The timing itself needs the peer venv and an idle machine (docs/benchmarks.md "Peer"); these check the
 pieces a wrong comparison would come from, on known answers: the same train images for both int8
-exports, and the pooled intervals of a perfect model against an empty one.
+exports, the pooled means, sds and paired intervals of runs with known recalls, and seed pairs kept in order.
 """
 
 from __future__ import annotations
@@ -54,29 +54,56 @@ def test_yolo_int8_calibrates_on_our_int8_train_images(tiny_dataset: Path, tmp_p
     }
 
 
-def _tables(perfect: bool) -> object:
+def _table(found: int) -> object:
+    """A run on 20 one-box images that finds the box in the first ``found`` of them (and nothing else)."""
     from rgbdman.scoring import GroundTruth, match_run
 
     gt = GroundTruth(image_ids=list(range(20)), boxes=[[(1, [10.0, 10.0, 20.0, 20.0])] for _ in range(20)])
-    dets = [{"image_id": i, "category_id": 1, "bbox": [10.0, 10.0, 20.0, 20.0], "score": 0.9} for i in range(20)]
-    return match_run(gt, dets if perfect else [], score_threshold=0.5)
+    dets = [{"image_id": i, "category_id": 1, "bbox": [10.0, 10.0, 20.0, 20.0], "score": 0.9} for i in range(found)]
+    return match_run(gt, dets, score_threshold=0.5)
 
 
 def test_pooled_accuracy_and_like_for_like_intervals_over_seed_pairs() -> None:
-    good, none = _tables(True), _tables(False)
-    pairs = [{"rgbdman openvino int8": good, "YOLO26n openvino int8": none, "YOLO26n openvino": none}] * 3
+    import statistics
+
+    from rgbdman.scoring import map_50, mean_recall
+
+    ours, yolo = [_table(f) for f in (20, 16, 12)], [_table(f) for f in (10, 4, 6)]
+    pairs = [{"rgbdman openvino int8": o, "YOLO26n openvino int8": y, "YOLO26n openvino": y}
+             for o, y in zip(ours, yolo, strict=True)]  # fmt: skip
     rows = {r["model"]: r for r in bench_runtimes.accuracy_rows(pairs, "YOLO26n openvino")}
-    ours = rows["rgbdman openvino int8"]
-    assert ours["seeds"] == 3 and ours["map_50"] == pytest.approx(1.0) and ours["map_50_sd"] == pytest.approx(0.0)
-    assert ours["mean_recall_per_seed"] == pytest.approx([1.0] * 3) and ours["vs_reference"]["diff"] == pytest.approx(
-        1.0
-    )
-    assert rows["YOLO26n openvino"]["map_50"] == 0.0 and "vs_reference" not in rows["YOLO26n openvino"]
+    row = rows["rgbdman openvino int8"]
+    per_seed = [map_50(t) for t in ours]
+    assert row["seeds"] == 3 and row["map_50_per_seed"] == pytest.approx(per_seed)
+    assert row["map_50"] == pytest.approx(statistics.fmean(per_seed))
+    assert row["map_50_sd"] == pytest.approx(statistics.stdev(per_seed)) and row["map_50_sd"] > 0
+    assert row["mean_recall_per_seed"] == pytest.approx([1.0, 0.8, 0.6])
+    assert "vs_reference" not in rows["YOLO26n openvino"]
     comps = bench_runtimes.like_for_like(pairs)
-    # int8 against int8 is the first comparison; the fp32 ones need rgbdman openvino, absent here
+    # int8 against int8 first; the fp32 comparisons need rgbdman openvino, absent here
     assert [(c["a"], c["b"]) for c in comps] == [
         ("rgbdman openvino int8", "YOLO26n openvino int8"),
         ("YOLO26n openvino int8", "YOLO26n openvino"),
     ]
-    assert comps[0]["map_50"]["diff"] == pytest.approx(1.0) and comps[0]["map_50"]["seeds"] == 3
-    assert comps[0]["mean_recall"]["diff"] == pytest.approx(1.0) and comps[1]["map_50"]["diff"] == 0.0
+    iv = comps[0]["map_50"]
+    paired = statistics.fmean(map_50(o) - map_50(y) for o, y in zip(ours, yolo, strict=True))
+    assert iv["seeds"] == 3 and iv["diff"] == pytest.approx(paired) and iv["ci95"][0] < iv["diff"] < iv["ci95"][1]
+    recall = statistics.fmean(mean_recall(o) - mean_recall(y) for o, y in zip(ours, yolo, strict=True))
+    assert comps[0]["mean_recall"]["diff"] == pytest.approx(recall)
+    assert comps[1]["map_50"]["diff"] == 0.0  # a model against itself
+
+
+def test_seed_pairs_in_another_order_are_refused(tmp_path: Path) -> None:
+    def run(folder: str, ours_seed: int, yolo_seed: int) -> tuple[Path, Path]:
+        ckpt, weights = tmp_path / folder / "ours" / "best.ckpt", tmp_path / folder / "yolo" / "weights" / "best.pt"
+        weights.parent.mkdir(parents=True)
+        ckpt.parent.mkdir(parents=True)
+        (ckpt.parent / "config.json").write_text(f'{{"config": {{"seed": {ours_seed}}}}}')
+        (weights.parent.parent / "args.yaml").write_text(f"model: yolo26n.yaml\nseed: {yolo_seed}\nbatch: 8\n")
+        return ckpt, weights
+
+    same, swapped = run("a", 1, 1), run("b", 2, 3)
+    bench_runtimes.check_pairs([same[0]], [same[1]])  # same seed: accepted
+    bench_runtimes.check_pairs([tmp_path / "elsewhere.ckpt"], [same[1]])  # no config.json: not checked
+    with pytest.raises(SystemExit, match=r"seed 2.*seed 3"):
+        bench_runtimes.check_pairs([same[0], swapped[0]], [same[1], swapped[1]])
