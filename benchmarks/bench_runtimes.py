@@ -283,6 +283,9 @@ def _args(argv: list[str] | None) -> argparse.Namespace:
         "next one's call: 'openvino,openvino int8' times those alone",
     )
     a = p.parse_args(argv)
+    unknown = sorted({r.strip() for r in a.time_runtimes.split(",")} - set(OURS))
+    if unknown:
+        p.error(f"--time-runtimes: unknown {unknown}; the runtimes are {', '.join(OURS)}")
     if not a.no_yolo and len(a.yolo_weights or []) != len(a.checkpoint):
         p.error(f"give one --yolo-weights per --checkpoint ({len(a.checkpoint)}), or --no-yolo")
     # absolute: the YOLO worker runs in WORK, and the paths it is given must hold there too
@@ -388,19 +391,15 @@ def yolo_exports(
 def calibration_data_yaml(dataset: Path, export: Path, modality: str, n: int) -> Path:
     """A copy of the YOLO export's data.yaml whose ``val`` lists the train images our int8 export calibrates on.
 
-    The images are :func:`rgbdman.deploy.quantize.calibration_inputs`' (``n`` of the train split, evenly
+    The images are :func:`rgbdman.deploy.quantize.calibration_picks`' (``n`` of the train split, evenly
     spaced), found in the export by file stem; Ultralytics' int8 export calibrates on ``val``.
     """
-    from rgbdman.deploy.quantize import calibration_inputs
-    from rgbdman.loader import FusedDetectionDataset
+    from rgbdman.deploy.quantize import calibration_picks
 
-    _, ids = calibration_inputs(dataset, modality, n)
-    stem_of = {
-        int(im["id"]): Path(im["file_name"]).stem for im in FusedDetectionDataset(dataset, "train", modality).images
-    }
+    ds, picks = calibration_picks(dataset, modality, n)
     by_stem = {f.stem: f for f in (export / "images" / "train").iterdir()}
     listing = export / f"calibration_{n}.txt"
-    listing.write_text("".join(f"{by_stem[stem_of[i]].resolve()}\n" for i in ids))
+    listing.write_text("".join(f"{by_stem[Path(ds.images[i]['file_name']).stem].resolve()}\n" for i in picks))
     lines = [
         f"val: {listing.name}" if ln.startswith("val:") else ln
         for ln in (export / "data.yaml").read_text().splitlines()
@@ -523,9 +522,6 @@ def our_input_hw(cfg: Any, height: int, width: int) -> list[int]:
     return [round(height * scale), round(width * scale)]
 
 
-METRICS = ("map_50", "mean_precision", "mean_recall")
-
-
 def _interval(a: list[Any], b: list[Any], metric: str) -> dict[str, Any]:
     """``metric(a) - metric(b)``, paired by seed: the interval over seeds and test images, as ``rgbdman report``."""
     from rgbdman.stats import paired_interval
@@ -542,14 +538,13 @@ def accuracy_rows(tables: list[dict[str, Any]], reference: str | None) -> list[d
     """
     import statistics
 
-    from rgbdman.scoring import map_50, mean_precision, mean_recall
+    from rgbdman.scoring import METRIC_FUNCTIONS
 
-    fns = {"map_50": map_50, "mean_precision": mean_precision, "mean_recall": mean_recall}
     rows = []
     for name in tables[0]:
         runs = [t[name] for t in tables]
         row: dict[str, Any] = {"model": name, "seeds": len(runs)}
-        for metric, fn in fns.items():
+        for metric, fn in METRIC_FUNCTIONS.items():
             values = [fn(t) for t in runs]
             row[f"{metric}_per_seed"] = values
             row[metric] = statistics.fmean(values)
@@ -575,11 +570,13 @@ LIKE_FOR_LIKE = (
 
 def like_for_like(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """:data:`LIKE_FOR_LIKE`'s differences present in the run, each metric's paired interval over seeds x images."""
+    from rgbdman.scoring import METRIC_FUNCTIONS
+
     out = []
     for a, b in LIKE_FOR_LIKE:
         if a in tables[0] and b in tables[0]:
             ra, rb = [t[a] for t in tables], [t[b] for t in tables]
-            out.append({"a": a, "b": b, **{m: _interval(ra, rb, m) for m in METRICS}})
+            out.append({"a": a, "b": b, **{m: _interval(ra, rb, m) for m in METRIC_FUNCTIONS}})
     return out
 
 
@@ -611,7 +608,7 @@ def goals(
                 f"goal 1 ({t} threads): no model of ours has an interval of mAP@0.5 - YOLO26n above 0: not met"
             )
     i8, fp = rows.get("rgbdman openvino int8"), ms.get("rgbdman openvino")
-    if i8 and fp and "vs_fp32" in i8:
+    if i8 and fp and "vs_fp32" in i8 and "rgbdman openvino int8" in ms:  # both timed (--time-runtimes)
         speed = fp / ms["rgbdman openvino int8"]
         drop = -i8["vs_fp32"]["diff"]
         lines.append(f"goal 2 ({t} threads): int8 loses {drop:+.3f} mAP@0.5 (<= 0.01) and runs {speed:.2f}x fp32 "
@@ -628,7 +625,8 @@ def goals(
             if iv["ci95"][0] >= 0
             else ("below (interval under 0)" if iv["ci95"][1] < 0 else "cannot tell")
         )
-        for n in sorted(latency):
+        pair = ("rgbdman openvino int8", "YOLO26n openvino int8")
+        for n in sorted(t for t in latency if all(m in latency[t] for m in pair)):  # both timed (--time-runtimes)
             ratio = latency[n]["rgbdman openvino int8"] / latency[n]["YOLO26n openvino int8"]
             lines.append(f"issue 39 ({n} threads): rgbdman int8 {latency[n]['rgbdman openvino int8']:.1f} ms = "
                          f"{ratio:.2f}x YOLO26n int8 ({latency[n]['YOLO26n openvino int8']:.1f} ms): "

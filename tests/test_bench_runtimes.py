@@ -107,3 +107,23 @@ def test_seed_pairs_in_another_order_are_refused(tmp_path: Path) -> None:
     bench_runtimes.check_pairs([tmp_path / "elsewhere.ckpt"], [same[1]])  # no config.json: not checked
     with pytest.raises(SystemExit, match=r"seed 2.*seed 3"):
         bench_runtimes.check_pairs([same[0], swapped[0]], [same[1], swapped[1]])
+
+
+def test_goals_speak_of_the_thread_counts_where_both_int8_models_were_timed() -> None:
+    acc = [{"model": "rgbdman openvino int8", "vs_fp32": {"diff": -0.005}}]
+    comps = [{"a": "rgbdman openvino int8", "b": "YOLO26n openvino int8",
+              "map_50": {"diff": 0.1, "ci95": [0.05, 0.15], "seeds": 3}}]  # fmt: skip
+    latency = {1: {"rgbdman openvino int8": 30.0, "YOLO26n openvino int8": 12.0}, 2: {"rgbdman openvino": 40.0}}
+    lines = bench_runtimes.goals(latency, {}, acc, comps)
+    issue39 = [ln for ln in lines if ln.startswith("issue 39")]
+    assert len(issue39) == 1 and "(1 threads)" in issue39[0] and "2.50x" in issue39[0] and "> 1.0x" in issue39[0]
+    assert "at least YOLO26n's" in issue39[0]
+    assert not any(ln.startswith("goal 2") for ln in lines)  # int8 not timed at 2 threads: no speed to give
+
+
+def test_an_unknown_runtime_to_time_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["ds", "--checkpoint", "a.ckpt", "--work", "w", "--no-yolo", "--time-runtimes", "openvino,open vino"]
+    with pytest.raises(SystemExit):
+        bench_runtimes._args(argv)
+    assert "--time-runtimes: unknown ['open vino']" in capsys.readouterr().err
+    assert bench_runtimes._args([*argv[:-1], "openvino, openvino int8"]).time_runtimes == "openvino, openvino int8"

@@ -40,7 +40,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,6 +50,9 @@ from rgbdman.deploy.predictor import RUNTIME_NAMES, Backend, load_backend, valid
 from rgbdman.errors import ConfigError, DataError
 from rgbdman.files import PathLike, atomic_write_json
 from rgbdman.metadata import PredictorMetadata
+
+if TYPE_CHECKING:
+    from rgbdman.loader import FusedDetectionDataset
 
 REPORT_FORMAT = "rgbdman.int8/1"
 DEFAULT_CALIBRATION_IMAGES = 64
@@ -93,10 +96,10 @@ def report_path(out: PathLike) -> Path:
     return p.with_name(f"{p.name}.int8.json")
 
 
-def calibration_inputs(dataset_dir: PathLike, modality: str, n: int) -> tuple[list[NDArray[np.float32]], list[int]]:
-    """``n`` images of the dataset's **train** split, evenly spaced over it: ``(C, H, W)`` float32 0..1, and their ids.
+def calibration_picks(dataset_dir: PathLike, modality: str, n: int) -> tuple[FusedDetectionDataset, list[int]]:
+    """The dataset's **train** split and the indices of its ``n`` calibration images, evenly spaced over it.
 
-    Fewer when the split is smaller (all of it).
+    Fewer when the split is smaller (all of it). Nothing is decoded: ``ds.images[i]`` is each one's record.
     """
     from rgbdman.loader import FusedDetectionDataset
 
@@ -105,8 +108,13 @@ def calibration_inputs(dataset_dir: PathLike, modality: str, n: int) -> tuple[li
     ds = FusedDetectionDataset(dataset_dir, "train", modality)
     if len(ds) == 0:
         raise DataError(dataset_dir, "its train split is empty: nothing to calibrate the int8 model on")
-    picks = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int))
-    return [ds[int(i)][0].numpy() for i in picks], [int(ds.images[int(i)]["id"]) for i in picks]
+    return ds, [int(i) for i in np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int))]
+
+
+def calibration_inputs(dataset_dir: PathLike, modality: str, n: int) -> tuple[list[NDArray[np.float32]], list[int]]:
+    """:func:`calibration_picks`' images as ``(C, H, W)`` float32 0..1, and their ids."""
+    ds, picks = calibration_picks(dataset_dir, modality, n)
+    return [ds[i][0].numpy() for i in picks], [int(ds.images[i]["id"]) for i in picks]
 
 
 def quantize_openvino(fp32: Path, calibration: Sequence[NDArray[np.float32]], out: Path) -> str:
